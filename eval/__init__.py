@@ -1,0 +1,1 @@
+"""Evaluation: the task suite, scores against the expert, plots, and the CLI."""

@@ -1,0 +1,68 @@
+"""formation-marl: a multi-agent RL benchmark for general formation control.
+
+Entry points:
+
+* :func:`parallel_env` / :func:`env` — PettingZoo parallel / AEC environments.
+* :func:`batched_env` — ``B`` environments at once, arrays ``(B, N, ...)``.
+* :class:`FormationSpec` — an admissible general formation ``(R, d, Ω)``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from formation_marl.config import EnvConfig
+from formation_marl.controller import ExpertGains, expert_action, limit_cycle_frenet_acceleration
+from formation_marl.observation import ObservationLayout
+from formation_marl.pettingzoo_env import FormationParallelEnv, env, parallel_env, raw_env
+from formation_marl.simulator import FormationSimulator
+from formation_marl.spec import FORMATION_PRESETS, FormationSpec, make_formation
+from formation_marl.targets import (
+    CircleTarget,
+    ConstantVelocityTarget,
+    FigureEightTarget,
+    StaticTarget,
+    Target,
+    make_target,
+)
+from formation_marl.tasks import PAPER_TASKS, register_tasks, task_id
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "EnvConfig",
+    "ExpertGains",
+    "FORMATION_PRESETS",
+    "FormationParallelEnv",
+    "FormationSimulator",
+    "FormationSpec",
+    "ObservationLayout",
+    "PAPER_TASKS",
+    "Target",
+    "StaticTarget",
+    "ConstantVelocityTarget",
+    "CircleTarget",
+    "FigureEightTarget",
+    "batched_env",
+    "env",
+    "expert_action",
+    "limit_cycle_frenet_acceleration",
+    "make_formation",
+    "make_target",
+    "parallel_env",
+    "raw_env",
+    "task_id",
+]
+
+
+def batched_env(num_envs: int, **config: Any) -> FormationSimulator:
+    """``num_envs`` environments stepped together; keywords are :class:`EnvConfig` fields.
+
+    ``reset(seed=None, options=None) -> (obs (B, N, obs_dim), infos)`` and
+    ``step(actions (B, N, 2)) -> (obs, rewards (B, N), terminated (B,), truncated (B,), infos)``;
+    finished environments are reset inside ``step`` (see :mod:`formation_marl.simulator`).
+    """
+    return FormationSimulator(num_envs, EnvConfig.from_kwargs(config), autoreset=True)
+
+
+register_tasks()

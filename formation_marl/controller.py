@@ -1,0 +1,107 @@
+"""The paper's limit-cycle controller, evaluated from local observations only.
+
+World frame (paper eq. control:part1, sys:Polar_para1)::
+
+    u_i = [[E_i, -Γ_i], [Γ_i, E_i]] p̄_i + [[-1, -1], [1, -1]] v̄_i + a0
+    E_i = -μ (ρ_i - R_i) ρ_i^σ - Ω (Ω - 1)
+    Γ_i = Ω + f_i
+    f_i = d_{i-}/(d_i + d_{i-}) (λ1 α̂_i + λ2 dα̂_i/dt) - d_i/(d_i + d_{i-}) (λ1 α̂_{i-} + λ2 dα̂_{i-}/dt)
+
+Both matrices are of the form ``a I + b J`` (J the 90° rotation) and so commute with
+rotations: in agent i's Frenet-Serret frame, where ``p̄_i = (ρ_i, 0)`` and
+``v̄_i = (v_r, v_t)``, the law reads::
+
+    u_r = E_i ρ_i - v_r - v_t + a0_r
+    u_t = Γ_i ρ_i + v_r - v_t + a0_t
+
+This module is the one implementation of that formula.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from formation_marl.observation import ObservationLayout
+
+__all__ = ["ExpertGains", "limit_cycle_frenet_acceleration", "expert_action"]
+
+
+@dataclass(frozen=True)
+class ExpertGains:
+    """Controller constants; the paper requires λ1, λ2, μ > 0 and any real σ.
+
+    The paper's simulations use λ1 = λ2 = μ = 1, σ = -1.
+    """
+
+    lam1: float = 1.0
+    lam2: float = 1.0
+    mu: float = 1.0
+    sigma: float = -1.0
+
+    def __post_init__(self) -> None:
+        for name in ("lam1", "lam2", "mu", "sigma"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+                raise TypeError(f"expert gain {name} must be a number, got {value!r}")
+            if not np.isfinite(value):
+                raise ValueError(f"expert gain {name} must be finite, got {value!r}")
+            object.__setattr__(self, name, float(value))
+        for name in ("lam1", "lam2", "mu"):
+            if getattr(self, name) <= 0.0:
+                raise ValueError(f"expert gain {name} must be > 0, got {getattr(self, name)!r}")
+
+
+def limit_cycle_frenet_acceleration(
+    distance: np.ndarray,
+    relative_velocity: np.ndarray,
+    target_acceleration: np.ndarray,
+    desired_radius: np.ndarray,
+    desired_gap_next: np.ndarray,
+    desired_gap_prev: np.ndarray,
+    desired_rate: np.ndarray,
+    gap_next: np.ndarray,
+    gap_prev: np.ndarray,
+    gap_rate_next: np.ndarray,
+    gap_rate_prev: np.ndarray,
+    gains: ExpertGains,
+) -> np.ndarray:
+    """The paper's acceleration in each agent's Frenet frame, shape ``(..., 2)``.
+
+    Scalars are shape ``(...)``; ``relative_velocity`` and ``target_acceleration`` are
+    Frenet-frame vectors ``(..., 2)``. ``E ρ`` is evaluated as
+    ``-μ (ρ - R) ρ^(σ+1) - Ω(Ω-1) ρ``, which stays finite at ``ρ = 0`` for ``σ >= -1``.
+    """
+    lam1, lam2 = gains.lam1, gains.lam2
+    omega = desired_rate
+    weight_sum = desired_gap_next + desired_gap_prev
+    layout_term = (
+        desired_gap_prev * (lam1 * gap_next + lam2 * gap_rate_next)
+        - desired_gap_next * (lam1 * gap_prev + lam2 * gap_rate_prev)
+    ) / weight_sum
+    gamma = omega + layout_term
+    e_times_rho = -gains.mu * (distance - desired_radius) * distance ** (gains.sigma + 1.0) - omega * (omega - 1.0) * distance
+    radial_velocity, tangential_velocity = relative_velocity[..., 0], relative_velocity[..., 1]
+    radial = e_times_rho - radial_velocity - tangential_velocity + target_acceleration[..., 0]
+    tangential = gamma * distance + radial_velocity - tangential_velocity + target_acceleration[..., 1]
+    return np.stack([radial, tangential], axis=-1)
+
+
+def expert_action(observations: np.ndarray, layout: ObservationLayout, gains: ExpertGains) -> np.ndarray:
+    """The paper's law from observations ``(..., layout.size)``: Frenet accelerations ``(..., 2)``."""
+    field = layout.get
+    return limit_cycle_frenet_acceleration(
+        distance=field(observations, "target_distance"),
+        relative_velocity=field(observations, "target_velocity"),
+        target_acceleration=field(observations, "target_acceleration"),
+        desired_radius=field(observations, "desired_radius"),
+        desired_gap_next=field(observations, "desired_gap_next"),
+        desired_gap_prev=field(observations, "desired_gap_prev"),
+        desired_rate=field(observations, "desired_rate"),
+        gap_next=field(observations, "gap_next"),
+        gap_prev=field(observations, "gap_prev"),
+        gap_rate_next=field(observations, "gap_rate_next"),
+        gap_rate_prev=field(observations, "gap_rate_prev"),
+        gains=gains,
+    )

@@ -1,0 +1,205 @@
+"""PettingZoo adapters: the batched simulator at ``B = 1``.
+
+## Agents
+
+``agent_0 .. agent_{N-1}`` in label order (counter-clockwise around the target at the
+start); agent ``i``'s ring neighbours are ``agent_{i+1}`` and ``agent_{i-1}`` (mod N).
+
+## Observation Space
+
+``Box(-inf, inf, (obs_dim,), float64)``, the named layout of
+:mod:`formation_marl.observation` (``env.unwrapped.layout``), all in the agent's Frenet frame.
+
+## Action Space
+
+``Box(-max_acceleration, max_acceleration, (2,))``: the acceleration in the agent's Frenet
+frame (radial, tangential), or world ``(x, y)`` with ``action_frame="world"``. Actions
+outside the box are clipped component-wise; non-finite actions are a ``ValueError``.
+
+## Rewards
+
+See ``docs/environment.md``: minus the weighted squares of the agent's radial, gap and
+angular-rate errors and of its excess control effort; zero at the desired formation.
+
+## Episode End
+
+All agents are truncated at ``max_steps``; all are terminated when any agent is farther
+than ``bound`` from the target or the state is not finite (``infos[agent]["termination"]``).
+
+## Version History
+
+* v0: initial release.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any, Dict, Optional
+
+import gymnasium
+import numpy as np
+from pettingzoo import ParallelEnv
+from pettingzoo.utils.conversions import parallel_to_aec
+
+from formation_marl.config import EnvConfig
+from formation_marl.simulator import FormationSimulator
+
+__all__ = ["FormationParallelEnv", "parallel_env", "env", "raw_env"]
+
+
+class FormationParallelEnv(ParallelEnv):
+    """General formation control, PettingZoo parallel API (see module docstring)."""
+
+    metadata = {
+        "name": "formation_v0",
+        "render_modes": ["human", "rgb_array"],
+        "is_parallelizable": True,
+        "render_fps": 20,
+    }
+
+    def __init__(self, **config: Any):
+        self.config = EnvConfig.from_kwargs(config)
+        self.render_mode = self.config.render_mode
+        self.simulator = FormationSimulator(1, self.config, autoreset=False)
+        self.layout = self.simulator.layout
+        self.possible_agents = [f"agent_{i}" for i in range(self.config.num_agents)]
+        self.agents: list = []
+        self._agent_index = {name: i for i, name in enumerate(self.possible_agents)}
+        dtype = self.simulator.dtype
+        self._observation_space = gymnasium.spaces.Box(-np.inf, np.inf, (self.layout.size,), dtype)
+        limit = self.config.max_acceleration
+        self._action_space = gymnasium.spaces.Box(-limit, limit, (2,), dtype)
+        self.state_space = gymnasium.spaces.Box(-np.inf, np.inf, (self.simulator.state_size,), dtype)
+        self._renderer = None
+
+    # ----------------------------------------------------------------- spaces
+    @functools.lru_cache(maxsize=None)
+    def observation_space(self, agent: str) -> gymnasium.spaces.Box:
+        self._check_agent(agent)
+        return self._observation_space
+
+    @functools.lru_cache(maxsize=None)
+    def action_space(self, agent: str) -> gymnasium.spaces.Box:
+        self._check_agent(agent)
+        return self._action_space
+
+    def _check_agent(self, agent: str) -> None:
+        if agent not in self._agent_index:
+            raise ValueError(f"unknown agent {agent!r}; agents: {self.possible_agents}")
+
+    # ----------------------------------------------------------------- views of the state
+    @property
+    def positions(self) -> np.ndarray:
+        """World-frame agent positions ``(N, 2)`` (a copy)."""
+        return self.simulator.positions[0].copy()
+
+    @property
+    def velocities(self) -> np.ndarray:
+        """World-frame agent velocities ``(N, 2)`` (a copy)."""
+        return self.simulator.velocities[0].copy()
+
+    @property
+    def time(self) -> float:
+        return float(self.simulator.time[0])
+
+    @property
+    def target_state(self):
+        """Target position, velocity and acceleration, each ``(2,)``, at the current time."""
+        return tuple(part[0].copy() for part in self.simulator.target_state)
+
+    def state(self) -> np.ndarray:
+        return self.simulator.global_state()[0]
+
+    # ----------------------------------------------------------------- API
+    def reset(self, seed: Optional[int] = None, options: Optional[dict] = None):
+        observations, infos = self.simulator.reset(seed=seed, options=options)
+        self.agents = list(self.possible_agents)
+        if self._renderer is not None:
+            self._renderer.clear_trails()
+        self._record_frame()
+        return self._per_agent(observations[0]), self._agent_infos(infos)
+
+    def step(self, actions: Dict[str, Any]):
+        if not self.agents:
+            raise RuntimeError("the episode is over: call reset() before step()")
+        missing = [agent for agent in self.agents if agent not in actions]
+        if missing:
+            raise ValueError(f"actions are missing for agent(s) {missing}")
+        extra = [agent for agent in actions if agent not in self.agents]
+        if extra:
+            raise ValueError(f"actions given for unknown or finished agent(s) {extra}")
+        batch = np.empty((1, len(self.possible_agents), 2), dtype=self.simulator.dtype)
+        for agent, action in actions.items():
+            array = np.asarray(action, dtype=np.float64)
+            if array.shape != (2,):
+                raise ValueError(f"action for {agent} must have shape (2,), got {array.shape}")
+            if not np.all(np.isfinite(array)):
+                raise ValueError(f"action for {agent} must be finite, got {array.tolist()}")
+            batch[0, self._agent_index[agent]] = array
+        observations, rewards, terminated, truncated, infos = self.simulator.step(batch)
+        agent_infos = self._agent_infos(infos)
+        if terminated[0]:
+            reason = "non_finite" if infos["non_finite"][0] else "out_of_bounds"
+            for agent in self.agents:
+                agent_infos[agent]["termination"] = reason
+        result = (
+            self._per_agent(observations[0]),
+            {agent: float(rewards[0, i]) for i, agent in enumerate(self.possible_agents)},
+            {agent: bool(terminated[0]) for agent in self.possible_agents},
+            {agent: bool(truncated[0]) for agent in self.possible_agents},
+            agent_infos,
+        )
+        if terminated[0] or truncated[0]:
+            self.agents = []
+        self._record_frame()
+        if self.render_mode == "human":
+            self.render()
+        return result
+
+    def _per_agent(self, observations: np.ndarray) -> Dict[str, np.ndarray]:
+        return {agent: observations[i] for i, agent in enumerate(self.possible_agents)}
+
+    def _agent_infos(self, infos: Dict[str, Any]) -> Dict[str, dict]:
+        keys = ("radial_error", "gap_error", "prev_gap_error", "rate_error", "speed_error")
+        result = {}
+        for i, agent in enumerate(self.possible_agents):
+            result[agent] = {key: float(infos[key][0, i]) for key in keys}
+            if "out_of_bounds" in infos:
+                result[agent]["out_of_bounds"] = bool(infos["out_of_bounds"][0, i])
+        return result
+
+    # ----------------------------------------------------------------- rendering
+    def _record_frame(self) -> None:
+        if self.render_mode is None:
+            return
+        if self._renderer is None:
+            from formation_marl.render import FormationRenderer
+
+            self._renderer = FormationRenderer(self.simulator.radii, self.render_mode)
+        self._renderer.record(self.simulator.positions[0], self.simulator.target_state[0][0])
+
+    def render(self):
+        if self.render_mode is None:
+            gymnasium.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human'")
+            return None
+        if self._renderer is None:
+            raise RuntimeError("call reset() before render()")
+        return self._renderer.draw(self.time)
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+
+def parallel_env(**config: Any) -> FormationParallelEnv:
+    """A PettingZoo ``ParallelEnv``; keywords are :class:`EnvConfig` fields."""
+    return FormationParallelEnv(**config)
+
+
+def raw_env(**config: Any):
+    """The AEC view of :func:`parallel_env`."""
+    return parallel_to_aec(FormationParallelEnv(**config))
+
+
+env = raw_env

@@ -1,0 +1,1 @@
+"""Training: imitation datasets, behaviour cloning, DAgger, PPO (SB3) and RLlib."""
