@@ -4,6 +4,7 @@ Entry points:
 
 * :func:`parallel_env` / :func:`env` — PettingZoo parallel / AEC environments.
 * :func:`batched_env` — ``B`` environments at once, arrays ``(B, N, ...)``.
+* :func:`sb3_vec_env` — an SB3 ``VecEnv`` of ``B·N`` parameter-sharing rows.
 * :class:`FormationSpec` — an admissible general formation ``(R, d, Ω)``.
 """
 
@@ -51,6 +52,7 @@ __all__ = [
     "make_target",
     "parallel_env",
     "raw_env",
+    "sb3_vec_env",
     "task_id",
 ]
 
@@ -66,3 +68,12 @@ def batched_env(num_envs: int, **config: Any) -> FormationSimulator:
 
 
 register_tasks()
+
+
+def sb3_vec_env(num_envs: int, **config: Any):
+    """An SB3 ``VecEnv`` of ``num_envs`` formations × ``N`` agents as ``num_envs·N`` rows
+    sharing one policy (see :mod:`formation_marl.vec_env`); keywords are :class:`EnvConfig`
+    fields. Imported lazily so that ``import formation_marl`` does not import SB3 and torch."""
+    from formation_marl.vec_env import sb3_vec_env as make_vec_env
+
+    return make_vec_env(num_envs, **config)
