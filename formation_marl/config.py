@@ -81,7 +81,7 @@ class EnvConfig:
     rate_weight: float = 1.0
     effort_weight: float = 0.01
     spawn_radius: Tuple[float, float] = (0.5, 3.0)
-    initial_speed: float = 1.0
+    initial_speed: float = 0.5
     bound: float = 50.0
     render_mode: Optional[str] = None
     dtype: str = "float64"

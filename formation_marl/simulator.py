@@ -17,6 +17,7 @@ rewards, flags and error infos describe the finished step.
 
 from __future__ import annotations
 
+import warnings
 from typing import Any, Dict, Mapping, Optional, Tuple
 
 import numpy as np
@@ -135,7 +136,8 @@ class FormationSimulator:
         options = dict(options or {})
         unknown = sorted(set(options) - {"positions", "velocities"})
         if unknown:
-            raise ValueError(f"reset options: unknown key(s) {unknown}; known: ['positions', 'velocities']")
+            # A warning, not an error: PettingZoo's own API checks pass {"options": 1}.
+            warnings.warn(f"reset options: ignoring unknown key(s) {unknown}; known: ['positions', 'velocities']", stacklevel=3)
         start_times = np.zeros(count)
         target_position, target_velocity, _ = self._target_at(start_times)
         if "positions" in options:

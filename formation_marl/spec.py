@@ -74,7 +74,7 @@ class FormationSpec:
             bad = np.flatnonzero(array <= 0.0)
             if bad.size:
                 index = int(bad[0])
-                raise ValueError(f"FormationSpec.{name}[{index}] must be > 0, got {array[index]!r}")
+                raise ValueError(f"FormationSpec.{name}[{index}] must be > 0, got {float(array[index])!r}")
         if not math.isfinite(omega):
             raise ValueError(f"FormationSpec.omega must be finite, got {omega!r}")
         gap_sum = float(gaps.sum())
