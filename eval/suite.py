@@ -1,0 +1,226 @@
+"""The evaluation task suite: versioned tasks with fixed held-out starts.
+
+Every task id ends in ``-vK``; a task's formation, target, horizon, tolerance, safety radius
+and its evaluation starts never change within a version, so two policies evaluated on the
+same task id are always compared on the same initial states.
+
+Evaluation starts are drawn here, not by the simulator, so that a change of the simulator's
+random draws cannot move them: episode ``k`` of a task uses its own generator
+``numpy.random.default_rng([task.seed, k])`` to draw distances uniform in area in the spawn
+annulus, angles uniform, and relative velocities uniform in ``[-initial_speed, initial_speed]²``;
+agents are then labelled counter-clockwise by the paper's rule. Task seeds start at
+1,000,000 (crc32 of the id plus that offset), away from the small seeds used in training.
+
+| family | ids | what |
+|---|---|---|
+| paper | ``paper-{1,2,3}-v0`` | the paper's three examples (``formation_marl.PAPER_TASKS``) |
+| moving | ``paper-1-figure-eight-v0``, ``paper-2-circle-v0``, ``paper-3-constant-velocity-v0`` | paper formations around other moving targets |
+| random | ``random-n{3..12}-v0`` | random admissible general formations (fixed generator seed) |
+| scale | ``scale-n50-v0``, ``scale-n200-v0`` | regular polygons of 50 and 200 agents |
+"""
+
+from __future__ import annotations
+
+import math
+import zlib
+from dataclasses import dataclass, field
+from typing import Any, Dict, List, Mapping, Sequence, Tuple
+
+import numpy as np
+
+from formation_marl import PAPER_TASKS, EnvConfig, FormationSimulator, FormationSpec
+from formation_marl.simulator import label_by_paper_rule
+
+__all__ = [
+    "EvalTask",
+    "TASKS",
+    "SUITES",
+    "DEFAULT_SUITE",
+    "UnknownTaskError",
+    "get_task",
+    "resolve_tasks",
+    "random_formation",
+]
+
+SEED_OFFSET = 1_000_000
+RANDOM_FORMATION_SEED = 20_240_401
+
+
+class UnknownTaskError(KeyError):
+    """An unknown task or suite name; ``str(error)`` is the user-facing message."""
+
+    def __str__(self) -> str:
+        return str(self.args[0])
+
+
+@dataclass(frozen=True)
+class EvalTask:
+    """One evaluation task.
+
+    Attributes:
+        task_id: versioned id, e.g. ``paper-1-v0``.
+        family: ``paper``, ``moving``, ``random`` or ``scale``.
+        config: :class:`~formation_marl.EnvConfig` keywords (``formation``, ``target``, ...);
+            ``max_steps`` is set from ``horizon``.
+        horizon: steps per evaluation episode.
+        episodes: default number of evaluation episodes (starts).
+        tolerance: convergence threshold on the formation error.
+        safety_radius: pairs of agents closer than this count as a collision.
+        description: one line for tables.
+    """
+
+    task_id: str
+    family: str
+    config: Mapping[str, Any]
+    horizon: int = 600
+    episodes: int = 8
+    tolerance: float = 0.05
+    safety_radius: float = 0.05
+    description: str = ""
+    seed: int = field(init=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "seed", SEED_OFFSET + zlib.crc32(self.task_id.encode()))
+
+    def env_config(self, horizon: int | None = None) -> EnvConfig:
+        """The environment configuration, truncating episodes at ``horizon`` (default: the task's)."""
+        return EnvConfig.from_kwargs(dict(self.config, max_steps=int(horizon or self.horizon)))
+
+    @property
+    def spec(self) -> FormationSpec:
+        return self.env_config().spec
+
+    @property
+    def num_agents(self) -> int:
+        return self.spec.num_agents
+
+    def initial_states(self, episodes: int | None = None) -> Tuple[np.ndarray, np.ndarray]:
+        """World-frame starts of the first ``episodes`` evaluation episodes.
+
+        Returns:
+            positions, velocities, each ``(K, N, 2)``; episode ``k`` is the same for every ``K > k``.
+        """
+        count = int(self.episodes if episodes is None else episodes)
+        if count < 1:
+            raise ValueError(f"episodes must be >= 1, got {count}")
+        config = self.env_config()
+        low, high = config.spawn_radius
+        speed = config.initial_speed
+        num_agents = config.num_agents
+        target_position, target_velocity, _ = config.target_trajectory.evaluate(np.zeros(1))
+        positions = np.empty((count, num_agents, 2))
+        velocities = np.empty((count, num_agents, 2))
+        for episode in range(count):
+            rng = np.random.default_rng([self.seed, episode])
+            radius = np.sqrt(rng.uniform(low * low, high * high, size=num_agents))
+            angle = rng.uniform(0.0, 2.0 * math.pi, size=num_agents)
+            relative = radius[:, None] * np.stack([np.cos(angle), np.sin(angle)], axis=-1)
+            relative_velocity = rng.uniform(-speed, speed, size=(num_agents, 2))
+            order = label_by_paper_rule(relative[None], rng)[0]
+            positions[episode] = relative[order] + target_position[0]
+            velocities[episode] = relative_velocity[order] + target_velocity[0]
+        return positions, velocities
+
+    def make_simulator(self, episodes: int | None = None, horizon: int | None = None) -> FormationSimulator:
+        """A simulator of ``episodes`` environments, without auto-reset (one episode each)."""
+        count = int(self.episodes if episodes is None else episodes)
+        return FormationSimulator(count, self.env_config(horizon), autoreset=False)
+
+
+def random_formation(num_agents: int, seed: int = RANDOM_FORMATION_SEED) -> FormationSpec:
+    """A random admissible general formation of ``num_agents`` agents (deterministic in ``seed``).
+
+    Radii uniform in [0.6, 2.0]; gaps proportional to uniform draws in [0.5, 1.5] (so no gap
+    is less than a third of another), scaled to sum to 2π; Ω uniform in [-1, 1], rounded to
+    0.05, so some formations are static.
+    """
+    rng = np.random.default_rng([seed, num_agents])
+    radii = np.round(rng.uniform(0.6, 2.0, size=num_agents), 3)
+    weights = rng.uniform(0.5, 1.5, size=num_agents)
+    gaps = 2.0 * math.pi * weights / weights.sum()
+    gaps[-1] = 2.0 * math.pi - gaps[:-1].sum()
+    omega = float(np.round(rng.uniform(-1.0, 1.0) / 0.05) * 0.05)
+    return FormationSpec(R=radii, d=gaps, omega=omega, name=f"random-n{num_agents}")
+
+
+def _build_tasks() -> Dict[str, EvalTask]:
+    tasks: List[EvalTask] = []
+    descriptions = {
+        "paper-1": "paper example 1: circle R=1, Ω=-0.2, static target",
+        "paper-2": "paper example 2: concentric R=0.6/1.5, Ω=1, figure-eight target",
+        "paper-3": "paper example 3: right triangle, Ω=0, figure-eight target",
+    }
+    for name, kwargs in PAPER_TASKS.items():
+        tasks.append(EvalTask(f"{name}-v0", "paper", dict(kwargs), description=descriptions.get(name, name)))
+    for formation, target in (("paper-1", "figure-eight"), ("paper-2", "circle"), ("paper-3", "constant-velocity")):
+        tasks.append(
+            EvalTask(
+                f"{formation}-{target}-v0",
+                "moving",
+                {"formation": formation, "target": target},
+                description=f"{formation} formation, {target} target",
+            )
+        )
+    random_targets = ("static", "circle", "figure-eight")
+    for num_agents in range(3, 13):
+        spec = random_formation(num_agents)
+        target = random_targets[num_agents % 3]
+        tasks.append(
+            EvalTask(
+                f"random-n{num_agents}-v0",
+                "random",
+                {"formation": spec, "target": target},
+                description=f"random general formation, N={num_agents}, Ω={spec.omega:g}, {target} target",
+            )
+        )
+    for num_agents, episodes in ((50, 4), (200, 2)):
+        spec = FormationSpec.regular_polygon(num_agents, radius=2.0, omega=0.5)
+        # Neighbours of the desired 200-gon are 2R sin(π/N) ≈ 0.063 apart: a 0.05 radius would flag the goal.
+        tasks.append(
+            EvalTask(
+                f"scale-n{num_agents}-v0",
+                "scale",
+                {"formation": spec, "target": "static", "spawn_radius": (0.5, 4.0)},
+                episodes=episodes,
+                safety_radius=0.01,
+                description=f"regular {num_agents}-gon R=2, Ω=0.5, static target",
+            )
+        )
+    return {task.task_id: task for task in tasks}
+
+
+TASKS: Dict[str, EvalTask] = _build_tasks()
+
+SUITES: Dict[str, Tuple[str, ...]] = {
+    "paper": tuple(t for t in TASKS if TASKS[t].family == "paper"),
+    "moving": tuple(t for t in TASKS if TASKS[t].family == "moving"),
+    "random": tuple(t for t in TASKS if TASKS[t].family == "random"),
+    "scale": tuple(t for t in TASKS if TASKS[t].family == "scale"),
+    "all": tuple(TASKS),
+}
+SUITES["default"] = SUITES["all"]
+DEFAULT_SUITE: Tuple[str, ...] = SUITES["default"]
+
+
+def get_task(task_id: str) -> EvalTask:
+    """The task with this id; :class:`UnknownTaskError` listing the known ids otherwise."""
+    try:
+        return TASKS[task_id]
+    except KeyError:
+        raise UnknownTaskError(
+            f"unknown task {task_id!r}; known tasks: {', '.join(TASKS)}; suites: {', '.join(SUITES)}"
+        ) from None
+
+
+def resolve_tasks(names: Sequence[str]) -> List[EvalTask]:
+    """Tasks for a list of task ids and suite names (comma-separated entries allowed), in order."""
+    resolved: List[EvalTask] = []
+    for entry in names:
+        for name in (part.strip() for part in entry.split(",")):
+            if not name:
+                continue
+            ids = SUITES[name] if name in SUITES else (get_task(name).task_id,)
+            resolved.extend(TASKS[task_id] for task_id in ids if TASKS[task_id] not in resolved)
+    if not resolved:
+        raise UnknownTaskError("no task given")
+    return resolved
