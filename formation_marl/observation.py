@@ -19,7 +19,7 @@ __all__ = ["ObservationLayout", "OBSERVATION_FIELDS", "WORLD_HEADING_FIELD", "bu
 
 # (name, size, meaning) in layout order.
 OBSERVATION_FIELDS: Tuple[Tuple[str, int, str], ...] = (
-    ("target_distance", 1, "ρ_i = |p_i - p0|"),
+    ("target_distance", 1, "ρ_i = ‖p_i - p0‖"),
     ("target_velocity", 2, "v̄_i = v_i - v0 (radial, tangential)"),
     ("target_acceleration", 2, "a0, the target's acceleration"),
     ("next_position", 2, "p_{i+} - p_i, the successor's position relative to the agent"),
