@@ -33,7 +33,6 @@ than ``bound`` from the target or the state is not finite (``infos[agent]["termi
 
 from __future__ import annotations
 
-import functools
 from typing import Any, Dict, Optional
 
 import gymnasium
@@ -73,12 +72,10 @@ class FormationParallelEnv(ParallelEnv):
         self._renderer = None
 
     # ----------------------------------------------------------------- spaces
-    @functools.lru_cache(maxsize=None)
     def observation_space(self, agent: str) -> gymnasium.spaces.Box:
         self._check_agent(agent)
         return self._observation_space
 
-    @functools.lru_cache(maxsize=None)
     def action_space(self, agent: str) -> gymnasium.spaces.Box:
         self._check_agent(agent)
         return self._action_space

@@ -1,3 +1,4 @@
+import dataclasses
 import math
 import re
 
@@ -53,7 +54,7 @@ def test_regular_and_concentric():
 
 def test_spec_is_frozen():
     spec = FORMATION_PRESETS["paper-1"]
-    with pytest.raises(Exception):
+    with pytest.raises(dataclasses.FrozenInstanceError):
         spec.omega = 1.0
     with pytest.raises(ValueError):
         spec.R[0] = 5.0
