@@ -1,33 +1,213 @@
-"""The ``formation-marl`` command: ``paper``, ``eval`` and ``analyze`` subcommands."""
+"""The ``formation-marl`` command: ``eval``, ``tasks``, ``paper`` and ``analyze`` subcommands.
+
+``formation-marl eval`` with no options scores the bundled baselines (expert, zero, random)
+on the default suite; ``--policy`` takes a built-in name or a checkpoint path (repeatable),
+``--task`` a task id or a suite name (repeatable or comma-separated). Exit codes: 0 on
+success, 2 for a usage error (bad flag, unknown task or policy, missing or foreign checkpoint).
+"""
 
 from __future__ import annotations
 
+import argparse
+import os
+import re
 import sys
-from typing import Optional, Sequence
+import time
+from typing import Dict, List, Optional, Sequence
 
-USAGE = """usage: formation-marl {paper,eval,analyze} [options]
+USAGE = """usage: formation-marl {eval,tasks,paper,analyze} [options]
 
+  eval      score policies against the expert on the task suite (scores.json, scores.md, plots)
+  tasks     list the evaluation tasks and suites
   paper     simulate the paper's three examples with the expert (figures + final-error table)
-  eval      score policies against the expert on the task suite
   analyze   the paper's theory for a formation: eigenvalues, convergence rates, stability
 
 Run `formation-marl COMMAND --help` for a command's options."""
 
+DEFAULT_POLICIES = ("expert", "zero", "random")
+REFERENCE_POLICIES = ("expert", "zero")
+
+
+def _eval_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="formation-marl eval",
+        description="Score policies against the limit-cycle expert on fixed held-out starts.",
+    )
+    parser.add_argument(
+        "--policy", action="append", metavar="NAME_OR_PATH",
+        help="expert, zero, random, scaled-expert:F, or a .pt / .zip checkpoint (repeatable; "
+        "default: expert, zero, random)",
+    )
+    parser.add_argument(
+        "--task", action="append", metavar="TASK",
+        help="task id (e.g. paper-1-v0) or suite (default, paper, moving, random, scale, all); repeatable",
+    )
+    parser.add_argument("--episodes", type=int, default=None, metavar="K", help="starts per task (default: the task's)")
+    parser.add_argument("--horizon", type=int, default=None, metavar="STEPS", help="steps per episode (default: the task's)")
+    parser.add_argument("--seed", type=int, default=0, metavar="S", help="seeds the random policy and the bootstrap")
+    parser.add_argument("--out", default="results/eval", metavar="DIR", help="output folder (default results/eval)")
+    parser.add_argument("--resamples", type=int, default=2000, help="bootstrap resamples (default 2000)")
+    parser.add_argument("--no-plots", action="store_true", help="write only scores.json and scores.md")
+    parser.add_argument("--animate", action="store_true", help="also write a GIF (and MP4 with ffmpeg) per task and policy")
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    return parser
+
+
+def _file_label(policy: str) -> str:
+    """A file-name-safe label: the checkpoint's base name, or the policy name."""
+    base = os.path.splitext(os.path.basename(policy))[0] if os.sep in policy or "." in policy else policy
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", base)
+
+
+def _error(message: str) -> int:
+    print(f"formation-marl eval: error: {message}", file=sys.stderr)
+    return 2
+
+
+def run_eval(argv: Sequence[str]) -> int:
+    """``formation-marl eval``; returns the exit code."""
+    from eval.policies import PolicyLoadError, make_policy
+    from eval.suite import UnknownTaskError, resolve_tasks
+
+    parser = _eval_parser()
+    args = parser.parse_args(list(argv))
+    for name in ("episodes", "horizon", "resamples"):
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            parser.error(f"argument --{name}: must be >= 1, got {value}")
+    try:
+        tasks = resolve_tasks(args.task or ["default"])
+    except UnknownTaskError as error:
+        return _error(str(error))
+    requested = list(dict.fromkeys(args.policy or DEFAULT_POLICIES))
+    report_policies = requested + [name for name in REFERENCE_POLICIES if name not in requested]
+    # Load every policy once on a small simulator first, so a bad path fails before any rollout.
+    try:
+        for name in requested:
+            make_policy(name, tasks[0].make_simulator(1, 1), seed=args.seed)
+    except PolicyLoadError as error:
+        return _error(str(error))
+
+    from tqdm import tqdm
+
+    from eval.scores import build_report, evaluate_policy, write_report
+
+    started = time.perf_counter()
+    total_steps = sum(
+        len(report_policies) * (args.horizon or task.horizon) * 1 for task in tasks
+    )
+    results: Dict[str, Dict[str, object]] = {}
+    with tqdm(total=total_steps, desc="eval", unit="step", disable=args.no_progress, leave=False) as bar:
+        for task in tasks:
+            results[task.task_id] = {}
+            for name in report_policies:
+                bar.set_postfix_str(f"{task.task_id} {_file_label(name)}", refresh=False)
+                last = [0]
+
+                def advance(done: int, last: List[int] = last) -> None:
+                    bar.update(done - last[0])
+                    last[0] = done
+
+                def factory(simulator, name: str = name):
+                    return make_policy(name, simulator, seed=args.seed)
+
+                try:
+                    results[task.task_id][name] = evaluate_policy(
+                        task, name, factory, args.episodes, args.horizon, progress=advance
+                    )
+                except PolicyLoadError as error:  # e.g. a checkpoint whose obs size fits only some tasks
+                    return _error(str(error))
+    rollout_seconds = time.perf_counter() - started
+
+    plots: List[str] = []
+    if not args.no_plots:
+        from eval.plots import animate_episode, plot_episode, plot_error_curves
+
+        plot_dir = os.path.join(args.out, "plots")
+        for task in tqdm(tasks, desc="plots", disable=args.no_progress, leave=False):
+            by_policy = results[task.task_id]
+            plots.append(
+                plot_error_curves(
+                    {name: by_policy[name].step_errors for name in report_policies},
+                    task.env_config().dt,
+                    os.path.join(plot_dir, f"{task.task_id}_errors.png"),
+                    title=f"{task.task_id}: formation error over time ({task.description})",
+                    tolerance=task.tolerance,
+                    seed=args.seed,
+                )
+            )
+            for name in report_policies:
+                result = by_policy[name]
+                label = _file_label(name)
+                plots.append(
+                    plot_episode(
+                        result.trajectory,
+                        task.spec,
+                        os.path.join(plot_dir, f"{task.task_id}_{label}_episode0.png"),
+                        title=f"{task.task_id}, policy {name}, start 0",
+                        safety_radius=task.safety_radius,
+                    )
+                )
+                if args.animate and name in requested:
+                    plots.extend(
+                        animate_episode(
+                            result.trajectory, task.spec, os.path.join(plot_dir, f"{task.task_id}_{label}_episode0.gif")
+                        )
+                    )
+    extra = {
+        "command": ["formation-marl", "eval", *argv],
+        "rollout_seconds": round(rollout_seconds, 2),
+        "total_seconds": round(time.perf_counter() - started, 2),
+        "plots": [os.path.relpath(path, args.out) for path in plots],
+    }
+    report = build_report(results, report_policies, seed=args.seed, resamples=args.resamples, extra=extra)
+    paths = write_report(report, args.out)
+    lines = open(paths["markdown"], encoding="utf-8").read().split("\n\n")
+    print(lines[2] if len(lines) > 2 else "")
+    print(f"\nwrote {paths['json']}, {paths['markdown']} and {len(plots)} plot file(s) in {extra['total_seconds']:.1f} s")
+    return 0
+
+
+def run_tasks(argv: Sequence[str]) -> int:
+    """``formation-marl tasks``: the suite as a Markdown table."""
+    from eval.suite import SUITES, TASKS
+
+    argparse.ArgumentParser(prog="formation-marl tasks", description="List the evaluation tasks.").parse_args(list(argv))
+    print("| task | family | N | horizon | starts | description |\n|---|---|---|---|---|---|")
+    for task in TASKS.values():
+        print(f"| {task.task_id} | {task.family} | {task.num_agents} | {task.horizon} | {task.episodes} | {task.description} |")
+    print("\nsuites: " + "; ".join(f"{name} ({len(ids)} tasks)" for name, ids in SUITES.items()))
+    return 0
+
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Console entry point ``formation-marl``; returns the exit code."""
     arguments = list(sys.argv[1:] if argv is None else argv)
     if not arguments or arguments[0] in ("-h", "--help"):
         print(USAGE)
         return 0 if arguments else 2
     command, rest = arguments[0], arguments[1:]
+    if command == "eval":
+        return run_eval(rest)
+    if command == "tasks":
+        return run_tasks(rest)
     if command == "paper":
-        from eval.paper_examples import main as run
-    elif command == "analyze":
-        from formation_marl.analysis import main as run
-    else:
-        print(f"formation-marl: unknown command {command!r}\n\n{USAGE}", file=sys.stderr)
-        return 2
-    return run(rest)
+        from eval.paper_examples import main as run_paper
+
+        return run_paper(rest)
+    if command == "analyze":
+        try:
+            from formation_marl.analysis import main as run_analysis
+        except ImportError as error:
+            print(
+                f"formation-marl analyze: error: formation_marl.analysis is not available ({error}); "
+                "it is being written (see the analysis issue)",
+                file=sys.stderr,
+            )
+            return 2
+        return run_analysis(rest)
+    print(f"formation-marl: unknown command {command!r}\n\n{USAGE}", file=sys.stderr)
+    return 2
 
 
 if __name__ == "__main__":

@@ -337,9 +337,27 @@ def atomic_write_text(path: str, text: str) -> None:
         raise
 
 
+def _json_safe(value: Any) -> Any:
+    """Plain JSON values: numpy scalars to Python, non-finite floats to ``None``."""
+    if isinstance(value, Mapping):
+        return {str(key): _json_safe(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(item) for item in value]
+    if isinstance(value, np.ndarray):
+        return _json_safe(value.tolist())
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        return float(value) if math.isfinite(value) else None
+    return value
+
+
 def write_report(report: Mapping[str, Any], out_dir: str) -> Dict[str, str]:
     """Write ``scores.json`` and ``scores.md`` into ``out_dir`` atomically; returns their paths."""
     json_path = os.path.join(out_dir, "scores.json")
+    report = _json_safe(report)
     markdown_path = os.path.join(out_dir, "scores.md")
     atomic_write_text(json_path, json.dumps(report, indent=2, allow_nan=False) + "\n")
     atomic_write_text(markdown_path, markdown_report(report))

@@ -139,7 +139,7 @@ def random_formation(num_agents: int, seed: int = RANDOM_FORMATION_SEED) -> Form
     weights = rng.uniform(0.5, 1.5, size=num_agents)
     gaps = 2.0 * math.pi * weights / weights.sum()
     gaps[-1] = 2.0 * math.pi - gaps[:-1].sum()
-    omega = float(np.round(rng.uniform(-1.0, 1.0) / 0.05) * 0.05)
+    omega = round(float(np.round(rng.uniform(-1.0, 1.0) / 0.05) * 0.05), 2)
     return FormationSpec(R=radii, d=gaps, omega=omega, name=f"random-n{num_agents}")
 
 

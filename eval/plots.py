@@ -1,0 +1,278 @@
+"""Paper-style plots (matplotlib, Agg backend, PNG) and animations (GIF; MP4 with ffmpeg).
+
+* :func:`plot_episode` — the panels of the paper's Fig. 2 for one episode: trajectories in
+  the plane; each agent's distance to the target; the differences between the current and
+  desired neighbour gaps; the distances between all pairs of agents.
+* :func:`plot_error_curves` — the formation error over time of each policy, mean over the
+  task's starts with a 95% bootstrap band, against the expert's.
+* :func:`animate_episode` — the plane panel as an animation.
+
+Every file is written to a temporary name in the target folder and moved into place.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from typing import Dict, List, Mapping, Optional
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from eval.rollout import Trajectory  # noqa: E402
+from formation_marl.metrics import formation_errors, pairwise_distances  # noqa: E402
+from formation_marl.spec import FormationSpec  # noqa: E402
+
+__all__ = ["plot_episode", "plot_error_curves", "animate_episode", "bootstrap_mean_band"]
+
+# Above this many agents, per-agent and per-pair lines turn into quantile bands.
+MAX_LINES_AGENTS = 12
+POLICY_COLORS = {"expert": "black", "zero": "tab:orange", "random": "tab:red"}
+
+
+def _save(figure: plt.Figure, path: str, dpi: int = 110) -> str:
+    directory = os.path.dirname(os.path.abspath(path))
+    os.makedirs(directory, exist_ok=True)
+    handle, temporary = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=".png")
+    os.close(handle)
+    try:
+        figure.savefig(temporary, dpi=dpi, format="png")
+        os.replace(temporary, path)
+    finally:
+        plt.close(figure)
+        if os.path.exists(temporary):
+            os.remove(temporary)
+    return path
+
+
+def _agent_colors(num_agents: int) -> np.ndarray:
+    return plt.get_cmap("tab10" if num_agents <= 10 else "viridis")(
+        np.arange(num_agents) % 10 if num_agents <= 10 else np.linspace(0, 1, num_agents)
+    )
+
+
+def _band(axes: plt.Axes, times: np.ndarray, values: np.ndarray, color: str, label: str) -> None:
+    """Median line and 5-95% / min-max bands of ``values`` (T, M) over its columns."""
+    low, q05, median, q95, high = np.nanpercentile(values, [0, 5, 50, 95, 100], axis=1)
+    axes.fill_between(times, low, high, color=color, alpha=0.12, linewidth=0)
+    axes.fill_between(times, q05, q95, color=color, alpha=0.3, linewidth=0)
+    axes.plot(times, median, color=color, linewidth=1.2, label=label)
+
+
+def plot_episode(
+    trajectory: Trajectory,
+    spec: FormationSpec,
+    path: str,
+    episode: int = 0,
+    title: str = "",
+    safety_radius: Optional[float] = None,
+) -> str:
+    """The four panels of the paper's Fig. 2 for ``episode`` of ``trajectory``; returns ``path``."""
+    positions = trajectory.positions[:, episode]  # (T + 1, N, 2)
+    targets = trajectory.target_positions[:, episode]
+    times = trajectory.times
+    num_agents = spec.num_agents
+    errors = formation_errors(
+        positions, trajectory.velocities[:, episode], targets, trajectory.target_velocities[:, episode], spec
+    )
+    distance = errors.radial + spec.R
+    colors = _agent_colors(num_agents)
+    many = num_agents > MAX_LINES_AGENTS
+
+    figure, axes = plt.subplots(2, 2, figsize=(11, 8.5))
+    plane, radial, gaps, pairs = axes.ravel()
+
+    plane.plot(targets[:, 0], targets[:, 1], color="k", linewidth=1.0, linestyle=":", label="target")
+    plane.scatter(*targets[-1], marker="*", s=160, color="k", zorder=5)
+    for radius in np.unique(spec.R):
+        plane.add_patch(plt.Circle(targets[-1], radius, fill=False, linestyle="--", color="0.55", linewidth=0.8))
+    line_width = 0.4 if many else 1.0
+    for agent in range(num_agents):
+        plane.plot(positions[:, agent, 0], positions[:, agent, 1], color=colors[agent], linewidth=line_width, alpha=0.8)
+    plane.scatter(positions[0, :, 0], positions[0, :, 1], color=colors, marker="o", s=12 if many else 28,
+                  facecolors="none", label="start")
+    plane.scatter(positions[-1, :, 0], positions[-1, :, 1], color=colors, marker="o", s=10 if many else 36,
+                  zorder=4, label="end")
+    plane.set_aspect("equal", adjustable="datalim")
+    plane.set_xlabel("x")
+    plane.set_ylabel("y")
+    plane.set_title("trajectories in the plane")
+    plane.legend(loc="upper right", fontsize=8)
+
+    if many:
+        _band(radial, times, distance, "tab:blue", "ρ_i (median, 5-95%, min-max)")
+    else:
+        for agent in range(num_agents):
+            radial.plot(times, distance[:, agent], color=colors[agent], linewidth=1.0, label=f"agent {agent}")
+    for radius in np.unique(spec.R):
+        radial.axhline(radius, color="0.4", linestyle="--", linewidth=0.8)
+    radial.set_xlabel("time")
+    radial.set_ylabel("ρ_i = |p_i − p_0|")
+    radial.set_title("distance of each agent to the target (dashed: R_i)")
+    if not many:
+        radial.legend(fontsize=7, ncol=2, loc="upper right")
+
+    gap_error = errors.gap
+    if many:
+        _band(gaps, times, gap_error, "tab:green", "α̂_i − d_i (median, 5-95%, min-max)")
+    else:
+        for agent in range(num_agents):
+            gaps.plot(times, gap_error[:, agent], color=colors[agent], linewidth=1.0,
+                      label=f"{agent}→{(agent + 1) % num_agents}")
+        gaps.legend(fontsize=7, ncol=2, loc="upper right")
+    gaps.axhline(0.0, color="0.4", linewidth=0.8)
+    gaps.set_xlabel("time")
+    gaps.set_ylabel("α̂_i − d_i  [rad]")
+    winding = int(np.rint(errors.gap_next[-1].sum() / (2 * np.pi)))
+    gaps.set_title("current minus desired neighbour gaps" + ("" if winding == 1 else f" (wound: Σα̂ = {winding}·2π)"))
+
+    distances = pairwise_distances(positions)
+    rows, columns = np.triu_indices(num_agents, k=1)
+    pair_distances = distances[:, rows, columns]
+    if many:
+        _band(pairs, times, pair_distances, "tab:purple", "pair distances (median, 5-95%, min-max)")
+    else:
+        pairs.plot(times, pair_distances, linewidth=0.8, alpha=0.8)
+    pairs.plot(times, pair_distances.min(axis=1), color="k", linewidth=1.4, label="minimum")
+    if safety_radius is not None:
+        pairs.axhline(safety_radius, color="tab:red", linestyle="--", linewidth=1.0, label=f"safety radius {safety_radius:g}")
+    pairs.set_xlabel("time")
+    pairs.set_ylabel("|p_i − p_j|")
+    pairs.set_title(f"distances between all pairs of agents (min {pair_distances.min():.3f})")
+    pairs.legend(fontsize=8, loc="upper right")
+
+    figure.suptitle(title)
+    figure.tight_layout()
+    return _save(figure, path)
+
+
+def bootstrap_mean_band(values: np.ndarray, seed: int = 0, resamples: int = 1000) -> np.ndarray:
+    """Mean over columns of ``values`` (T, K) and its 95% percentile bootstrap band: ``(3, T)`` = mean, low, high."""
+    values = np.asarray(values, dtype=np.float64)
+    count = values.shape[1]
+    mean = values.mean(axis=1)
+    if count < 2:
+        return np.stack([mean, mean, mean])
+    rng = np.random.default_rng(seed)
+    # One set of resampled episode indices for every time step keeps the band cheap and consistent.
+    indices = rng.integers(0, count, size=(resamples, count))
+    means = values[:, indices].mean(axis=2)  # (T, resamples)
+    low, high = np.percentile(means, [2.5, 97.5], axis=1)
+    return np.stack([mean, low, high])
+
+
+def plot_error_curves(
+    step_errors: Mapping[str, np.ndarray],
+    dt: float,
+    path: str,
+    title: str = "",
+    tolerance: Optional[float] = None,
+    seed: int = 0,
+) -> str:
+    """Formation error over time, one mean curve with a 95% bootstrap band per policy.
+
+    Args:
+        step_errors: policy name → ``(T + 1, K)`` formation error per step and start.
+        dt: control period; tolerance: drawn as a dashed line when given.
+    """
+    figure, axes = plt.subplots(1, 1, figsize=(8, 4.5))
+    others: List[str] = [name for name in step_errors if name not in POLICY_COLORS]
+    cycle = plt.get_cmap("tab10")
+    colors: Dict[str, object] = dict(POLICY_COLORS)
+    for index, name in enumerate(others):
+        colors[name] = cycle((index + 1) % 10)
+    for index, (name, errors) in enumerate(step_errors.items()):
+        times = np.arange(errors.shape[0]) * dt
+        mean, low, high = bootstrap_mean_band(errors, seed=seed + index)
+        color = colors[name]
+        axes.fill_between(times, np.maximum(low, 1e-6), np.maximum(high, 1e-6), color=color, alpha=0.2, linewidth=0)
+        axes.plot(times, np.maximum(mean, 1e-6), color=color, linewidth=2.0 if name == "expert" else 1.4,
+                  label=f"{name} ({errors.shape[1]} starts)")
+    if tolerance is not None:
+        axes.axhline(tolerance, color="0.4", linestyle="--", linewidth=0.8, label=f"tolerance {tolerance:g}")
+    axes.set_yscale("log")
+    axes.set_xlabel("time")
+    axes.set_ylabel("formation error E (mean, 95% CI)")
+    axes.set_title(title or "formation error over time")
+    axes.grid(True, which="major", alpha=0.3)
+    axes.legend(fontsize=8, loc="best")
+    figure.tight_layout()
+    return _save(figure, path)
+
+
+def animate_episode(
+    trajectory: Trajectory,
+    spec: FormationSpec,
+    path: str,
+    episode: int = 0,
+    max_frames: int = 60,
+    fps: int = 15,
+    trail: int = 40,
+) -> List[str]:
+    """The plane panel of ``episode`` as ``path`` (``.gif``), plus an ``.mp4`` next to it when ffmpeg exists.
+
+    Returns:
+        the written paths.
+    """
+    from matplotlib import animation
+
+    positions = trajectory.positions[:, episode]
+    targets = trajectory.target_positions[:, episode]
+    times = trajectory.times
+    frames = np.unique(np.linspace(0, positions.shape[0] - 1, min(max_frames, positions.shape[0])).astype(int))
+    colors = _agent_colors(spec.num_agents)
+    relative = positions - targets[:, None, :]
+    extent = float(max(2.0 * spec.R.max(), np.abs(relative[frames[len(frames) // 4]:]).max() * 1.05))
+
+    figure, axes = plt.subplots(figsize=(4.5, 4.5), dpi=80)
+    circles = [plt.Circle((0, 0), radius, fill=False, linestyle="--", color="0.6") for radius in np.unique(spec.R)]
+    for circle in circles:
+        axes.add_patch(circle)
+    trails = [axes.plot([], [], color=colors[agent], linewidth=0.8)[0] for agent in range(spec.num_agents)]
+    dots = axes.scatter(positions[0, :, 0], positions[0, :, 1], color=colors, s=25, zorder=3)
+    star = axes.scatter([targets[0, 0]], [targets[0, 1]], marker="*", color="k", s=120, zorder=4)
+    axes.set_aspect("equal")
+    label = axes.set_title("")
+    stride = max(1, int(np.ceil(positions.shape[0] / len(frames))))
+
+    def draw(frame: int):
+        center = targets[frame]
+        start = max(0, frame - trail * stride)
+        for agent, line in enumerate(trails):
+            line.set_data(positions[start : frame + 1, agent, 0], positions[start : frame + 1, agent, 1])
+        dots.set_offsets(positions[frame])
+        star.set_offsets(center[None])
+        for circle in circles:
+            circle.center = tuple(center)
+        axes.set_xlim(center[0] - extent, center[0] + extent)
+        axes.set_ylim(center[1] - extent, center[1] + extent)
+        label.set_text(f"t = {times[frame]:.1f}")
+        return [*trails, dots, star, label]
+
+    movie = animation.FuncAnimation(figure, draw, frames=frames, blit=False)
+    written = []
+    directory = os.path.dirname(os.path.abspath(path))
+    os.makedirs(directory, exist_ok=True)
+    targets_and_writers = [(path, animation.PillowWriter(fps=fps))]
+    if shutil.which("ffmpeg"):
+        targets_and_writers.append((os.path.splitext(path)[0] + ".mp4", animation.FFMpegWriter(fps=fps)))
+    try:
+        for output, writer in targets_and_writers:
+            suffix = os.path.splitext(output)[1]
+            handle, temporary = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=suffix)
+            os.close(handle)
+            try:
+                movie.save(temporary, writer=writer)
+                os.replace(temporary, output)
+                written.append(output)
+            finally:
+                if os.path.exists(temporary):
+                    os.remove(temporary)
+    finally:
+        plt.close(figure)
+    return written
