@@ -1,0 +1,262 @@
+"""Evaluation: the task suite, scores against the expert, bootstrap intervals and the CLI end to end."""
+
+import json
+import math
+import os
+
+import numpy as np
+import pytest
+
+from eval.cli import main
+from eval.policies import PolicyLoadError, build_mlp, make_policy, save_mlp_checkpoint
+from eval.scores import SCORE_KEYS, aggregate, build_report, evaluate_policy, interquartile_mean, normalized_scores
+from eval.suite import SUITES, TASKS, UnknownTaskError, get_task, random_formation, resolve_tasks
+
+
+def run_policies(task, names, episodes=3, horizon=120):
+    return {name: evaluate_policy(task, name, lambda sim, n=name: make_policy(n, sim, seed=0), episodes, horizon)
+            for name in names}
+
+
+# ---------------------------------------------------------------- suite
+def test_suite_has_the_documented_tasks():
+    assert all(task_id.endswith("-v0") for task_id in TASKS)
+    assert set(SUITES["paper"]) == {"paper-1-v0", "paper-2-v0", "paper-3-v0"}
+    assert len(SUITES["moving"]) == 3
+    assert [TASKS[t].num_agents for t in SUITES["random"]] == list(range(3, 13))
+    assert [TASKS[t].num_agents for t in SUITES["scale"]] == [50, 200]
+    assert get_task("paper-2-v0").env_config().target == "figure-eight"
+
+
+def test_initial_states_are_fixed_and_prefix_stable():
+    task = get_task("random-n7-v0")
+    positions, velocities = task.initial_states(5)
+    again_positions, again_velocities = task.initial_states(3)
+    np.testing.assert_array_equal(positions[:3], again_positions)
+    np.testing.assert_array_equal(velocities[:3], again_velocities)
+    assert positions.shape == (5, 7, 2)
+    # Labelled counter-clockwise by angle about the target (static at the origin here? no: any target).
+    target = task.env_config().target_trajectory.evaluate(np.zeros(1))[0][0]
+    relative = positions - target
+    angles = np.mod(np.arctan2(relative[..., 1], relative[..., 0]), 2 * np.pi)
+    assert np.all(np.diff(angles, axis=1) > 0)
+    # Pinned values: a change here changes the v0 tasks and must bump the version.
+    paper_positions, paper_velocities = get_task("paper-1-v0").initial_states(2)
+    np.testing.assert_allclose(paper_positions[0, 0], [2.250244579702347, 1.319438800278313], rtol=1e-12)
+    np.testing.assert_allclose(paper_velocities[1, 2], [0.17122999842052355, -0.4388330087688167], rtol=1e-12)
+
+
+def test_random_formations_are_admissible_and_pinned():
+    spec = random_formation(3)
+    np.testing.assert_allclose(spec.R, [1.215, 1.238, 1.203])
+    np.testing.assert_allclose(spec.d, [2.359682410605971, 2.1283814962926115, 1.7951214002810039], rtol=1e-12)
+    assert spec.omega == -0.6
+    for num_agents in range(3, 13):
+        spec = random_formation(num_agents)
+        assert spec.d.sum() == pytest.approx(2 * math.pi, abs=1e-12)
+        assert spec.d.min() > 0 and spec.R.min() > 0
+
+
+def test_unknown_task_message():
+    with pytest.raises(UnknownTaskError) as raised:
+        get_task("nope-v0")
+    assert str(raised.value).startswith("unknown task 'nope-v0'; known tasks: paper-1-v0, paper-2-v0")
+    assert [task.task_id for task in resolve_tasks(["paper-1-v0,paper", "paper-2-v0"])] == list(SUITES["paper"])
+
+
+# ---------------------------------------------------------------- scores
+def test_expert_scores_one_zero_scores_zero_and_a_half_gain_expert_lands_between():
+    task = get_task("paper-1-v0")
+    results = run_policies(task, ["expert", "zero", "scaled-expert:0.5"], episodes=3, horizon=200)
+    errors = {name: result.metrics["formation_error"] for name, result in results.items()}
+    expert_scores = normalized_scores(errors["expert"], errors["expert"], errors["zero"])
+    zero_scores = normalized_scores(errors["zero"], errors["expert"], errors["zero"])
+    assert expert_scores.tolist() == [1.0] * 3
+    assert zero_scores.tolist() == [0.0] * 3
+    half = normalized_scores(errors["scaled-expert:0.5"], errors["expert"], errors["zero"])
+    assert 0.0 < half.mean() < 1.0
+    report = build_report({task.task_id: results}, ["expert", "zero", "scaled-expert:0.5"], seed=0, resamples=200)
+    assert report["aggregate"]["expert"]["iqm"] == {"value": 1.0, "ci_low": 1.0, "ci_high": 1.0}
+    assert report["aggregate"]["zero"]["mean"] == {"value": 0.0, "ci_low": 0.0, "ci_high": 0.0}
+    half_iqm = report["aggregate"]["scaled-expert:0.5"]["iqm"]
+    assert 0.0 < half_iqm["ci_low"] <= half_iqm["value"] <= half_iqm["ci_high"] < 1.0
+    summary = report["tasks"]["paper-1-v0"]["policies"]["scaled-expert:0.5"]
+    assert set(SCORE_KEYS) <= set(summary)
+    assert summary["ratio_to_expert"] > 1.0
+
+
+def test_same_task_gives_identical_expert_results():
+    task = get_task("paper-3-v0")
+    first = run_policies(task, ["expert"], episodes=2, horizon=30)["expert"]
+    second = run_policies(task, ["expert"], episodes=2, horizon=30)["expert"]
+    np.testing.assert_array_equal(first.step_errors, second.step_errors)
+
+
+def test_undefined_scores_are_nan():
+    scores = normalized_scores(np.array([1.0, 2.0]), np.array([1.0, 3.0]), np.array([2.0, 3.0]))
+    assert scores[0] == 1.0 and math.isnan(scores[1])
+
+
+def test_interquartile_mean_of_known_values():
+    assert interquartile_mean(np.arange(8.0)) == pytest.approx(3.5)  # mean of 2, 3, 4, 5
+    assert interquartile_mean(np.array([0.0, 1.0, 1.0, 100.0])) == pytest.approx(1.0)
+
+
+def test_bootstrap_intervals_cover_the_true_value_at_about_the_stated_rate():
+    rng = np.random.default_rng(12345)
+    true_means = np.array([0.2, 0.5, 0.9])
+    repetitions = 200
+    covered_mean = covered_iqm = 0
+    for repetition in range(repetitions):
+        # Three tasks (strata) with different means; mean of task means is the target of "mean".
+        scores = {f"task{k}": rng.normal(true_means[k], 0.3, size=25) for k in range(3)}
+        result = aggregate(scores, seed=repetition, resamples=500)
+        covered_mean += result["mean"]["ci_low"] <= true_means.mean() <= result["mean"]["ci_high"]
+        # Identical symmetric strata: the IQM of the population is its mean.
+        symmetric = {f"task{k}": rng.normal(0.7, 0.3, size=25) for k in range(3)}
+        result = aggregate(symmetric, seed=repetition, resamples=500)
+        covered_iqm += result["iqm"]["ci_low"] <= 0.7 <= result["iqm"]["ci_high"]
+    assert 0.9 <= covered_mean / repetitions <= 0.99
+    assert 0.9 <= covered_iqm / repetitions <= 0.99
+
+
+# ---------------------------------------------------------------- policies
+def test_missing_and_foreign_checkpoints_have_clear_errors(tmp_path):
+    simulator = get_task("paper-1-v0").make_simulator(1, 1)
+    missing = str(tmp_path / "missing.pt")
+    with pytest.raises(PolicyLoadError, match="^checkpoint not found: .*missing.pt$"):
+        make_policy(missing, simulator)
+    foreign = tmp_path / "foreign.pt"
+    foreign.write_text("not a checkpoint")
+    with pytest.raises(PolicyLoadError, match="not a torch checkpoint"):
+        make_policy(str(foreign), simulator)
+    with pytest.raises(PolicyLoadError, match="^unknown policy 'nope'"):
+        make_policy("nope", simulator)
+
+
+def test_torch_mlp_checkpoint_round_trip(tmp_path):
+    import torch
+
+    task = get_task("paper-1-v0")
+    simulator = task.make_simulator(2, 5)
+    obs_dim = simulator.layout.size
+    torch.manual_seed(0)
+    network = build_mlp(obs_dim, [16, 16])
+    path = str(tmp_path / "mlp.pt")
+    mean, std = np.zeros(obs_dim), np.full(obs_dim, 2.0)
+    save_mlp_checkpoint(path, network, obs_dim, [16, 16], obs_mean=mean, obs_std=std)
+    policy = make_policy(path, simulator)
+    observations, _ = simulator.reset(seed=1)
+    actions = policy.act(observations)
+    with torch.no_grad():
+        expected = network(torch.as_tensor(observations / 2.0, dtype=torch.float32)).numpy()
+    assert actions.shape == (2, 6, 2)
+    np.testing.assert_allclose(actions, expected, rtol=1e-6)
+    torch.save({"weights": 1}, str(tmp_path / "other.pt"))
+    with pytest.raises(PolicyLoadError, match="not a formation-marl MLP checkpoint"):
+        make_policy(str(tmp_path / "other.pt"), simulator)
+
+
+def test_sb3_zip_checkpoint_predicts_per_agent_rows(tmp_path):
+    gymnasium = pytest.importorskip("gymnasium")
+    stable_baselines3 = pytest.importorskip("stable_baselines3")
+    simulator = get_task("paper-1-v0").make_simulator(2, 5)
+    obs_dim = simulator.layout.size
+
+    class RowEnv(gymnasium.Env):
+        observation_space = gymnasium.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32)
+        action_space = gymnasium.spaces.Box(-20.0, 20.0, (2,), np.float32)
+
+        def reset(self, seed=None, options=None):
+            return np.zeros(obs_dim, np.float32), {}
+
+        def step(self, action):
+            return np.zeros(obs_dim, np.float32), 0.0, True, False, {}
+
+    model = stable_baselines3.PPO("MlpPolicy", RowEnv(), n_steps=8, batch_size=8, seed=0, device="cpu")
+    path = str(tmp_path / "ppo.zip")
+    model.save(path)
+    policy = make_policy(path, simulator)
+    observations, _ = simulator.reset(seed=2)
+    actions = policy.act(observations)
+    expected, _ = model.predict(observations.reshape(-1, obs_dim), deterministic=True)
+    assert actions.shape == (2, 6, 2)
+    np.testing.assert_allclose(actions.reshape(-1, 2), expected, rtol=1e-6)
+    (tmp_path / "junk.zip").write_bytes(b"PK junk")
+    with pytest.raises(PolicyLoadError, match="not a Stable-Baselines3 PPO model"):
+        make_policy(str(tmp_path / "junk.zip"), simulator)
+
+
+# ---------------------------------------------------------------- CLI
+def test_cli_eval_end_to_end_writes_documented_files(tmp_path, capsys):
+    out = tmp_path / "run"
+    code = main(["eval", "--task", "paper-1-v0,random-n3-v0", "--episodes", "2", "--horizon", "20",
+                 "--seed", "3", "--out", str(out), "--no-progress", "--resamples", "100"])
+    assert code == 0
+    report = json.loads((out / "scores.json").read_text())
+    assert {"version", "seed", "policies", "tasks", "aggregate", "command", "plots", "total_seconds"} <= set(report)
+    assert report["policies"] == ["expert", "zero", "random"]
+    assert set(report["tasks"]) == {"paper-1-v0", "random-n3-v0"}
+    task = report["tasks"]["paper-1-v0"]
+    assert {"num_agents", "episodes", "horizon", "policies"} <= set(task)
+    assert task["episodes"] == 2 and task["horizon"] == 20
+    assert set(SCORE_KEYS) <= set(task["policies"]["random"])
+    assert set(report["aggregate"]["random"]) >= {"iqm", "mean", "num_scores", "ratio_to_expert_median"}
+    assert report["aggregate"]["expert"]["iqm"]["value"] == 1.0
+    markdown = (out / "scores.md").read_text()
+    assert "| policy | IQM score [95% CI] |" in markdown and "| paper-1-v0 | 6 | random |" in markdown
+    for plot in report["plots"]:
+        assert (out / plot).stat().st_size > 1000
+    assert "plots/paper-1-v0_errors.png" in report["plots"]
+    assert not [name for name in os.listdir(out) if name.startswith(".tmp-")]
+    assert "| expert | 1.000 [1.000, 1.000]" in capsys.readouterr().out
+
+
+def test_cli_unknown_task_and_missing_checkpoint_exit_2(tmp_path, capsys):
+    assert main(["eval", "--task", "nope-v0", "--out", str(tmp_path)]) == 2
+    error = capsys.readouterr().err
+    assert error.startswith("formation-marl eval: error: unknown task 'nope-v0'; known tasks: paper-1-v0,")
+    missing = str(tmp_path / "missing.pt")
+    assert main(["eval", "--policy", missing, "--task", "paper-1-v0", "--out", str(tmp_path)]) == 2
+    assert capsys.readouterr().err == f"formation-marl eval: error: checkpoint not found: {missing}\n"
+    assert main(["eval", "--policy", "nope", "--task", "paper-1-v0", "--out", str(tmp_path)]) == 2
+    assert "unknown policy 'nope'" in capsys.readouterr().err
+    assert not (tmp_path / "scores.json").exists()
+
+
+def test_cli_bad_flag_names_the_flag(capsys):
+    with pytest.raises(SystemExit) as raised:
+        main(["eval", "--episodes", "many"])
+    assert raised.value.code == 2
+    assert "argument --episodes: invalid int value: 'many'" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["eval", "--no-such-flag"])
+    assert "unrecognized arguments: --no-such-flag" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["eval", "--horizon", "0"])
+    assert "argument --horizon: must be >= 1" in capsys.readouterr().err
+
+
+def test_cli_analyze_forwards_or_explains(capsys, monkeypatch):
+    try:
+        import formation_marl.analysis  # noqa: F401
+    except ImportError:
+        assert main(["analyze"]) == 2
+        assert "formation_marl.analysis is not available" in capsys.readouterr().err
+    else:
+        import formation_marl.analysis as analysis
+
+        seen = []
+        monkeypatch.setattr(analysis, "main", lambda argv: seen.append(list(argv)) or 0)
+        assert main(["analyze", "--x", "1"]) == 0
+        assert seen == [["--x", "1"]]
+
+
+def test_animation_writes_a_gif(tmp_path):
+    from eval.plots import animate_episode
+
+    task = get_task("paper-3-v0")
+    result = run_policies(task, ["expert"], episodes=1, horizon=10)["expert"]
+    written = animate_episode(result.trajectory, task.spec, str(tmp_path / "movie.gif"), max_frames=4)
+    assert written[0].endswith("movie.gif")
+    assert (tmp_path / "movie.gif").read_bytes()[:6] in (b"GIF87a", b"GIF89a")
