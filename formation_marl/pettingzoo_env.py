@@ -33,7 +33,7 @@ than ``bound`` from the target or the state is not finite (``infos[agent]["termi
 
 from __future__ import annotations
 
-from typing import Any, Dict, Optional
+from typing import Any, Dict, Mapping, Optional
 
 import gymnasium
 import numpy as np
@@ -119,6 +119,8 @@ class FormationParallelEnv(ParallelEnv):
     def step(self, actions: Dict[str, Any]):
         if not self.agents:
             raise RuntimeError("the episode is over: call reset() before step()")
+        if not isinstance(actions, Mapping):
+            raise TypeError(f"actions must be a dict {{agent: action of shape (2,)}}, got {type(actions).__name__}")
         missing = [agent for agent in self.agents if agent not in actions]
         if missing:
             raise ValueError(f"actions are missing for agent(s) {missing}")
@@ -127,7 +129,12 @@ class FormationParallelEnv(ParallelEnv):
             raise ValueError(f"actions given for unknown or finished agent(s) {extra}")
         batch = np.empty((1, len(self.possible_agents), 2), dtype=self.simulator.dtype)
         for agent, action in actions.items():
-            array = np.asarray(action, dtype=np.float64)
+            if np.iscomplexobj(action):
+                raise TypeError(f"action for {agent} must be real, got {action!r}")
+            try:
+                array = np.asarray(action, dtype=np.float64)
+            except (TypeError, ValueError):
+                raise ValueError(f"action for {agent} must be a numeric array of shape (2,), got {action!r}") from None
             if array.shape != (2,):
                 raise ValueError(f"action for {agent} must have shape (2,), got {array.shape}")
             if not np.all(np.isfinite(array)):
