@@ -131,7 +131,7 @@ def run_eval(argv: Sequence[str]) -> int:
                     {name: by_policy[name].step_errors for name in report_policies},
                     task.env_config().dt,
                     os.path.join(plot_dir, f"{task.task_id}_errors.png"),
-                    title=f"{task.task_id}: formation error over time ({task.description})",
+                    title=f"{task.task_id}: formation error over time\n{task.description}",
                     tolerance=task.tolerance,
                     seed=args.seed,
                 )

@@ -193,12 +193,14 @@ def plot_error_curves(
         axes.fill_between(times, np.maximum(low, 1e-6), np.maximum(high, 1e-6), color=color, alpha=0.2, linewidth=0)
         axes.plot(times, np.maximum(mean, 1e-6), color=color, linewidth=2.0 if name == "expert" else 1.4,
                   label=f"{name} ({errors.shape[1]} starts)")
+        # The median shows the typical start; the mean is pulled up by the few wound ones.
+        axes.plot(times, np.maximum(np.median(errors, axis=1), 1e-6), color=color, linewidth=0.9, linestyle="--")
     if tolerance is not None:
         axes.axhline(tolerance, color="0.4", linestyle="--", linewidth=0.8, label=f"tolerance {tolerance:g}")
     axes.set_yscale("log")
     axes.set_xlabel("time")
-    axes.set_ylabel("formation error E (mean, 95% CI)")
-    axes.set_title(title or "formation error over time")
+    axes.set_ylabel("formation error E (mean, 95% CI; dashed: median)")
+    axes.set_title(title or "formation error over time", fontsize=10)
     axes.grid(True, which="major", alpha=0.3)
     axes.legend(fontsize=8, loc="best")
     figure.tight_layout()

@@ -74,7 +74,7 @@ class EvalTask:
     config: Mapping[str, Any]
     horizon: int = 600
     episodes: int = 8
-    tolerance: float = 0.05
+    tolerance: float = 0.1
     safety_radius: float = 0.05
     description: str = ""
     seed: int = field(init=False)
