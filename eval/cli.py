@@ -55,7 +55,8 @@ def _eval_parser() -> argparse.ArgumentParser:
 
 def _file_label(policy: str) -> str:
     """A file-name-safe label: the checkpoint's base name, or the policy name."""
-    base = os.path.splitext(os.path.basename(policy))[0] if os.sep in policy or "." in policy else policy
+    is_path = os.sep in policy or policy.endswith((".pt", ".zip"))
+    base = os.path.splitext(os.path.basename(policy))[0] if is_path else policy
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", base)
 
 
@@ -81,6 +82,11 @@ def run_eval(argv: Sequence[str]) -> int:
         return _error(str(error))
     requested = list(dict.fromkeys(args.policy or DEFAULT_POLICIES))
     report_policies = requested + [name for name in REFERENCE_POLICIES if name not in requested]
+    labels: Dict[str, str] = {}
+    for name in report_policies:
+        label = _file_label(name)
+        # Two checkpoints named policy.pt in different folders must not overwrite each other's plots.
+        labels[name] = label if label not in labels.values() else f"{label}-{len(labels)}"
     # Load every policy once on a small simulator first, so a bad path fails before any rollout.
     try:
         for name in requested:
@@ -101,7 +107,7 @@ def run_eval(argv: Sequence[str]) -> int:
         for task in tasks:
             results[task.task_id] = {}
             for name in report_policies:
-                bar.set_postfix_str(f"{task.task_id} {_file_label(name)}", refresh=False)
+                bar.set_postfix_str(f"{task.task_id} {labels[name]}", refresh=False)
                 last = [0]
 
                 def advance(done: int, last: List[int] = last) -> None:
@@ -138,7 +144,7 @@ def run_eval(argv: Sequence[str]) -> int:
             )
             for name in report_policies:
                 result = by_policy[name]
-                label = _file_label(name)
+                label = labels[name]
                 plots.append(
                     plot_episode(
                         result.trajectory,
