@@ -18,6 +18,7 @@ ACTION_FRAMES = ("frenet", "world")
 REWARD_MODES = ("local", "team", "imitation")
 RENDER_MODES = (None, "human", "rgb_array")
 DTYPES = ("float64", "float32")
+BACKENDS = ("auto", "numba", "numpy")
 
 
 def _positive(name: str, value: Any) -> float:
@@ -67,6 +68,9 @@ class EnvConfig:
         bound: an episode terminates when an agent is farther than ``bound`` from the target.
         render_mode: ``None``, ``"human"`` or ``"rgb_array"``.
         dtype: ``"float64"`` (default) or ``"float32"`` state and observations.
+        backend: ``"auto"`` (numba when it imports, unless ``FORMATION_MARL_BACKEND=numpy``),
+            ``"numba"`` (the fused compiled kernel) or ``"numpy"`` (the array fallback); both
+            run the same formulas (``docs/performance.md``).
     """
 
     formation: Union[FormationSpec, str] = "paper-1"
@@ -85,6 +89,7 @@ class EnvConfig:
     bound: float = 50.0
     render_mode: Optional[str] = None
     dtype: str = "float64"
+    backend: str = "auto"
     spec: FormationSpec = field(init=False, repr=False, compare=False)
     target_trajectory: Target = field(init=False, repr=False, compare=False)
 
@@ -103,6 +108,7 @@ class EnvConfig:
         _choice("reward", self.reward, REWARD_MODES)
         _choice("render_mode", self.render_mode, RENDER_MODES)
         _choice("dtype", self.dtype, DTYPES)
+        _choice("backend", self.backend, BACKENDS)
         try:
             low, high = (float(v) for v in self.spawn_radius)
         except (TypeError, ValueError):

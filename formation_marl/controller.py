@@ -14,7 +14,9 @@ rotations: in agent i's Frenet-Serret frame, where ``p̄_i = (ρ_i, 0)`` and
     u_r = E_i ρ_i - v_r - v_t + a0_r
     u_t = Γ_i ρ_i + v_r - v_t + a0_t
 
-This module is the one implementation of that formula.
+This module is the one implementation of that formula: :func:`limit_cycle_components` is
+arithmetic only, so the numpy path calls it on arrays and :mod:`formation_marl.fused`
+compiles the same function object with numba.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ import numpy as np
 
 from formation_marl.observation import ObservationLayout
 
-__all__ = ["ExpertGains", "limit_cycle_frenet_acceleration", "expert_action"]
+__all__ = ["ExpertGains", "limit_cycle_components", "limit_cycle_frenet_acceleration", "expert_action"]
 
 
 @dataclass(frozen=True)
@@ -53,6 +55,41 @@ class ExpertGains:
                 raise ValueError(f"expert gain {name} must be > 0, got {getattr(self, name)!r}")
 
 
+def limit_cycle_components(
+    distance,
+    radial_velocity,
+    tangential_velocity,
+    target_acceleration_radial,
+    target_acceleration_tangential,
+    desired_radius,
+    desired_gap_next,
+    desired_gap_prev,
+    desired_rate,
+    gap_next,
+    gap_prev,
+    gap_rate_next,
+    gap_rate_prev,
+    lam1,
+    lam2,
+    mu,
+    sigma,
+):
+    """The paper's Frenet-frame acceleration ``(radial, tangential)`` from scalars or
+    same-shaped arrays (elementwise). ``E ρ`` is evaluated as
+    ``-μ (ρ - R) ρ^(σ+1) - Ω(Ω-1) ρ``, which stays finite at ``ρ = 0`` for ``σ >= -1``."""
+    omega = desired_rate
+    weight_sum = desired_gap_next + desired_gap_prev
+    layout_term = (
+        desired_gap_prev * (lam1 * gap_next + lam2 * gap_rate_next)
+        - desired_gap_next * (lam1 * gap_prev + lam2 * gap_rate_prev)
+    ) / weight_sum
+    gamma = omega + layout_term
+    e_times_rho = -mu * (distance - desired_radius) * distance ** (sigma + 1.0) - omega * (omega - 1.0) * distance
+    radial = e_times_rho - radial_velocity - tangential_velocity + target_acceleration_radial
+    tangential = gamma * distance + radial_velocity - tangential_velocity + target_acceleration_tangential
+    return radial, tangential
+
+
 def limit_cycle_frenet_acceleration(
     distance: np.ndarray,
     relative_velocity: np.ndarray,
@@ -70,21 +107,27 @@ def limit_cycle_frenet_acceleration(
     """The paper's acceleration in each agent's Frenet frame, shape ``(..., 2)``.
 
     Scalars are shape ``(...)``; ``relative_velocity`` and ``target_acceleration`` are
-    Frenet-frame vectors ``(..., 2)``. ``E ρ`` is evaluated as
-    ``-μ (ρ - R) ρ^(σ+1) - Ω(Ω-1) ρ``, which stays finite at ``ρ = 0`` for ``σ >= -1``.
+    Frenet-frame vectors ``(..., 2)``. See :func:`limit_cycle_components`.
     """
-    lam1, lam2 = gains.lam1, gains.lam2
-    omega = desired_rate
-    weight_sum = desired_gap_next + desired_gap_prev
-    layout_term = (
-        desired_gap_prev * (lam1 * gap_next + lam2 * gap_rate_next)
-        - desired_gap_next * (lam1 * gap_prev + lam2 * gap_rate_prev)
-    ) / weight_sum
-    gamma = omega + layout_term
-    e_times_rho = -gains.mu * (distance - desired_radius) * distance ** (gains.sigma + 1.0) - omega * (omega - 1.0) * distance
-    radial_velocity, tangential_velocity = relative_velocity[..., 0], relative_velocity[..., 1]
-    radial = e_times_rho - radial_velocity - tangential_velocity + target_acceleration[..., 0]
-    tangential = gamma * distance + radial_velocity - tangential_velocity + target_acceleration[..., 1]
+    radial, tangential = limit_cycle_components(
+        distance,
+        relative_velocity[..., 0],
+        relative_velocity[..., 1],
+        target_acceleration[..., 0],
+        target_acceleration[..., 1],
+        desired_radius,
+        desired_gap_next,
+        desired_gap_prev,
+        desired_rate,
+        gap_next,
+        gap_prev,
+        gap_rate_next,
+        gap_rate_prev,
+        gains.lam1,
+        gains.lam2,
+        gains.mu,
+        gains.sigma,
+    )
     return np.stack([radial, tangential], axis=-1)
 
 

@@ -13,10 +13,24 @@ an environment whose episode ends in a ``step`` is reset in that same call; the 
 observation row is the first of the new episode, the last observation of the finished one
 is in ``infos["final_observation"]`` (rows valid where ``terminated | truncated``), and
 rewards, flags and error infos describe the finished step.
+
+Arrays returned by :meth:`FormationSimulator.step` are new each call and not copied:
+the returned observations are ``simulator.observations`` until the next step or reset
+(the simulator never reads them back; the imitation reward uses its own expert cache).
+
+Two backends run the same formulas (see :mod:`formation_marl.fused`): ``"numba"``, one
+fused compiled kernel per step, and ``"numpy"``, the array fallback. ``backend="auto"``
+(the default) takes numba when it imports, unless the environment variable
+``FORMATION_MARL_BACKEND=numpy`` forces the fallback; ``simulator.backend`` says which runs.
+
+The per-element formulas of the dynamics and rewards (:func:`zero_order_hold`,
+:func:`holding_acceleration`, :func:`excess_effort`, :func:`local_reward`,
+:func:`clip_acceleration`) are arithmetic only, so numba compiles these same functions.
 """
 
 from __future__ import annotations
 
+import os
 import warnings
 from typing import Any, Dict, Mapping, Optional, Tuple
 
@@ -24,12 +38,103 @@ import numpy as np
 
 from formation_marl.config import EnvConfig
 from formation_marl.controller import ExpertGains, expert_action
-from formation_marl.geometry import Geometry, compute_geometry, from_frenet, to_frenet, wrap_gap
+from formation_marl.geometry import (
+    Geometry,
+    compute_geometry,
+    frenet_components,
+    from_frenet,
+    vector_norm,
+    world_components,
+    wrap_gap,
+)
 from formation_marl.observation import ObservationLayout, build_observations
+from formation_marl.targets import StaticTarget
 
-__all__ = ["FormationSimulator", "label_by_paper_rule"]
+__all__ = [
+    "FormationSimulator",
+    "label_by_paper_rule",
+    "resolve_backend",
+    "BACKEND_VARIABLE",
+    "zero_order_hold",
+    "holding_acceleration",
+    "excess_effort",
+    "local_reward",
+    "clip_acceleration",
+    "floor_reward",
+]
 
 Infos = Dict[str, Any]
+
+# Non-finite values never leave the simulator. A step that makes an env's state,
+# observations or error components non-finite (overflow from a huge dt, huge actions or an
+# extreme start) terminates that env with ``infos["non_finite"]``; its returned observation
+# and error components are the last finite ones (those the action was chosen from), and each
+# of its agents gets MIN_REWARD. Every reward is floored at MIN_REWARD, which is finite in
+# float32 (SB3 casts rewards to float32), so the worst outcome is never better than a blow-up.
+# A power of two (about -1.27e30), so that it is the same number in float32 and float64.
+MIN_REWARD = -(2.0**100)
+
+# Environment variable that overrides backend="auto": "numpy" forces the fallback.
+BACKEND_VARIABLE = "FORMATION_MARL_BACKEND"
+
+
+def zero_order_hold(position, velocity, acceleration, dt):
+    """Exact double-integrator update over ``dt`` with ``acceleration`` held (floats or arrays):
+    ``(p + v dt + u dt²/2, v + u dt)``."""
+    return position + (velocity * dt + acceleration * (0.5 * dt * dt)), velocity + acceleration * dt
+
+
+def holding_acceleration(target_acceleration, omega, relative_position):
+    """One component of the acceleration that holds the desired formation, ``a0 - Ω² p̄``
+    (target acceleration plus the centripetal term), against which effort is measured."""
+    return target_acceleration - omega * omega * relative_position
+
+
+def excess_effort(acceleration_x, acceleration_y, holding_x, holding_y):
+    """``|u - u_hold|²`` from world-frame components (floats or arrays)."""
+    return (acceleration_x - holding_x) ** 2 + (acceleration_y - holding_y) ** 2
+
+
+def local_reward(
+    radial_error, gap_error, prev_gap_error, rate_error, effort, radial_weight, gap_weight, rate_weight, effort_weight
+):
+    """An agent's local reward: minus the weighted squared errors and excess effort (floats or arrays)."""
+    return -(
+        radial_weight * radial_error**2
+        + gap_weight * 0.5 * (gap_error**2 + prev_gap_error**2)
+        + rate_weight * rate_error**2
+        + effort_weight * effort
+    )
+
+
+def floor_reward(reward):
+    """``reward`` floored at :data:`MIN_REWARD` (``fmax``: a NaN becomes ``MIN_REWARD`` too)."""
+    return np.fmax(reward, MIN_REWARD)
+
+
+def clip_acceleration(value, limit):
+    """Component-wise clip to ``[-limit, limit]`` (the documented action clipping)."""
+    return np.minimum(np.maximum(value, -limit), limit)
+
+
+def resolve_backend(requested: str) -> str:
+    """The backend that runs for ``requested`` (``"auto"``, ``"numba"`` or ``"numpy"``).
+
+    ``"auto"`` is ``"numba"`` when numba imports, unless ``FORMATION_MARL_BACKEND`` says
+    otherwise; ``"numba"`` without numba is an ``ImportError``.
+    """
+    if requested == "auto":
+        override = os.environ.get(BACKEND_VARIABLE, "auto")
+        if override not in ("auto", "numba", "numpy"):
+            raise ValueError(f"{BACKEND_VARIABLE} must be 'auto', 'numba' or 'numpy', got {override!r}")
+        requested = override
+    from formation_marl.fused import numba_available
+
+    if requested == "auto":
+        return "numba" if numba_available() else "numpy"
+    if requested == "numba" and not numba_available():
+        raise ImportError("backend='numba' needs numba: pip install 'formation-marl[fast]'")
+    return requested
 
 
 def label_by_paper_rule(
@@ -50,6 +155,12 @@ class FormationSimulator:
         num_envs: ``B``, at least 1.
         config: an :class:`EnvConfig`.
         autoreset: reset finished environments inside :meth:`step` (see module doc).
+
+    Attributes:
+        backend: ``"numba"`` or ``"numpy"``, the path that runs (see module doc).
+        observations: the current observations ``(B, N, obs_dim)``.
+        expert_cache: with ``reward="imitation"``, the clipped expert action ``(B, N, 2)``
+            (Frenet frame) at the current state, used by the next step's reward.
     """
 
     def __init__(self, num_envs: int, config: EnvConfig, autoreset: bool = True):
@@ -73,10 +184,23 @@ class FormationSimulator:
         self.steps = np.zeros(self.num_envs, dtype=np.int64)
         self.rng = np.random.default_rng()
         self.observations = np.zeros((self.num_envs, self.num_agents, self.layout.size), dtype=self.dtype)
-        self.geometry: Optional[Geometry] = None
+        self.expert_cache = np.zeros(shape, dtype=self.dtype)
+        self._geometry: Optional[Geometry] = None
+        self._errors: Infos = {}
+        self._bounds: Tuple[np.ndarray, np.ndarray] = (
+            np.zeros((self.num_envs, self.num_agents), dtype=bool),
+            np.zeros(self.num_envs, dtype=bool),
+        )
         self.target_state: Tuple[np.ndarray, np.ndarray, np.ndarray] = (
             np.zeros((self.num_envs, 2)),
         ) * 3
+        self._static_target: Optional[Tuple[np.ndarray, np.ndarray, np.ndarray]] = None
+        self.backend = resolve_backend(config.backend)
+        self._kernels = None
+        if self.backend == "numba":
+            from formation_marl.fused import FusedKernels
+
+            self._kernels = FusedKernels(self)
         self._has_reset = False
 
     # ------------------------------------------------------------------ state
@@ -85,22 +209,62 @@ class FormationSimulator:
         """Simulated time of each environment, ``steps * dt``, shape ``(B,)``."""
         return self.steps * self.config.dt
 
+    @property
+    def geometry(self) -> Geometry:
+        """Geometry of the current state (computed on first use after a change on the numba path)."""
+        if self._geometry is None:
+            target_position, target_velocity, _ = self.target_state
+            self._geometry = compute_geometry(self.positions, self.velocities, target_position, target_velocity)
+        return self._geometry
+
     def _target_at(self, times: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-        position, velocity, acceleration = self.config.target_trajectory.evaluate(times)
-        return (
+        trajectory = self.config.target_trajectory
+        static = isinstance(trajectory, StaticTarget)
+        if static and self._static_target is not None and self._static_target[0].shape[0] == len(times):
+            # A static target's state does not depend on time: evaluate it once (read-only arrays).
+            return self._static_target
+        position, velocity, acceleration = trajectory.evaluate(times)
+        state = (
             np.asarray(position, dtype=self.dtype),
             np.asarray(velocity, dtype=self.dtype),
             np.asarray(acceleration, dtype=self.dtype),
         )
+        if static and len(times) == self.num_envs:
+            for array in state:
+                array.setflags(write=False)
+            self._static_target = state
+        return state
 
     def _refresh(self) -> None:
-        """Geometry and observations of the current state, computed once per step."""
+        """Geometry, observations, errors and bounds of the current state, once per change."""
         self.target_state = self._target_at(self.time)
-        target_position, target_velocity, target_acceleration = self.target_state
-        self.geometry = compute_geometry(self.positions, self.velocities, target_position, target_velocity)
+        if self._kernels is not None:
+            observations, errors, out_of_bounds, non_finite = self._kernels.refresh()
+            self._store(observations, errors, out_of_bounds, non_finite)
+            return
+        self._geometry = None
+        geometry = self.geometry
+        observations = np.empty((self.num_envs, self.num_agents, self.layout.size), dtype=self.dtype)
         build_observations(
-            self.layout, self.geometry, target_acceleration, self.radii, self.gaps, self.omega, self.observations
+            self.layout, geometry, self.target_state[2], self.radii, self.gaps, self.omega, observations
         )
+        self.observations = observations
+        self._errors = self._errors_of(geometry)
+        out_of_bounds = geometry.distance > self.config.bound
+        non_finite = ~(np.isfinite(self.positions).all(axis=(1, 2)) & np.isfinite(self.velocities).all(axis=(1, 2)))
+        self._bounds = (out_of_bounds, non_finite)
+        if self.config.reward == "imitation":
+            self.expert_cache = self.clip_actions(expert_action(observations, self.layout, self.expert_gains))
+
+    def _store(
+        self, observations: np.ndarray, errors: np.ndarray, out_of_bounds: np.ndarray, non_finite: np.ndarray
+    ) -> None:
+        from formation_marl.fused import errors_dict
+
+        self.observations = observations
+        self._errors = errors_dict(errors)
+        self._bounds = (out_of_bounds, non_finite)
+        self._geometry = None
 
     # ------------------------------------------------------------------ reset
     def reset(
@@ -120,10 +284,12 @@ class FormationSimulator:
         if seed is not None:
             if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
                 raise TypeError(f"seed must be an integer or None, got {seed!r}")
+            if seed < 0:
+                raise ValueError(f"seed must be >= 0, got {seed!r}")
             self.rng = np.random.default_rng(int(seed))
         self.reset_envs(np.ones(self.num_envs, dtype=bool), options)
         self._has_reset = True
-        return self.observations.copy(), self._error_infos()
+        return self.observations, self._error_infos()
 
     def reset_envs(self, env_mask: np.ndarray, options: Optional[Mapping[str, Any]] = None) -> None:
         """Reset the environments where ``env_mask`` (B,) is true; the others are untouched."""
@@ -133,6 +299,8 @@ class FormationSimulator:
         count = int(env_mask.sum())
         if count == 0:
             return
+        if options is not None and not isinstance(options, Mapping):
+            raise TypeError(f"reset options must be a dict or None, got {options!r}")
         options = dict(options or {})
         unknown = sorted(set(options) - {"positions", "velocities"})
         if unknown:
@@ -162,8 +330,18 @@ class FormationSimulator:
         self.velocities[env_mask] = velocities
         self.steps[env_mask] = 0
         self._refresh()
+        if "positions" in options:
+            too_large = self._non_finite_outputs() & env_mask
+            if too_large.any():
+                env = int(np.flatnonzero(too_large)[0])
+                raise ValueError(
+                    f"reset options['positions'] / ['velocities']: the start of env {env} is too large to "
+                    "represent: its observations or errors overflow (not finite)"
+                )
 
     def _explicit_start(self, name: str, value: Any, count: int) -> np.ndarray:
+        if isinstance(value, (np.ndarray, np.generic)) and np.iscomplexobj(value):
+            raise TypeError(f"reset options[{name!r}] must be real, got a complex array")
         try:
             array = np.array(value, dtype=np.float64)
         except (TypeError, ValueError):
@@ -200,20 +378,22 @@ class FormationSimulator:
     # ------------------------------------------------------------------ step
     def clip_actions(self, actions: np.ndarray) -> np.ndarray:
         """Component-wise clip to ``[-max_acceleration, max_acceleration]`` (documented)."""
-        limit = self.config.max_acceleration
-        return np.clip(actions, -limit, limit)
+        return clip_acceleration(actions, self.config.max_acceleration)
 
     def validate_actions(self, actions: Any) -> np.ndarray:
         """Actions as a ``(B, N, 2)`` array; ``ValueError`` naming the agent when not finite."""
         expected = (self.num_envs, self.num_agents, 2)
+        if isinstance(actions, (np.ndarray, np.generic)) and np.iscomplexobj(actions):
+            raise TypeError(f"actions must be real, got a complex array of shape {np.shape(actions)}")
         try:
             array = np.asarray(actions, dtype=self.dtype)
         except (TypeError, ValueError):
             raise ValueError(f"actions must be a numeric array of shape {expected}, got {actions!r}") from None
         if array.shape != expected:
             raise ValueError(f"actions must have shape {expected}, got {array.shape}")
-        finite = np.isfinite(array).all(axis=-1)
-        if not finite.all():
+        # One reduction on the common path; the agent is located only when something is wrong.
+        if not np.isfinite(array).all():
+            finite = np.isfinite(array).all(axis=-1)
             env, agent = (int(i) for i in np.argwhere(~finite)[0])
             raise ValueError(
                 f"action for agent_{agent} (env {env}) must be finite, got {array[env, agent].tolist()}"
@@ -238,67 +418,120 @@ class FormationSimulator:
             observations ``(B, N, obs_dim)``, rewards ``(B, N)``, terminated ``(B,)``,
             truncated ``(B,)``, infos (arrays ``(B, N)`` of error components, see
             :meth:`_error_infos`, plus ``out_of_bounds`` ``(B, N)``, ``non_finite`` ``(B,)``
-            and, when an episode ended and ``autoreset``, ``final_observation``).
+            and, when an episode ended and ``autoreset``, ``final_observation``). The
+            arrays are new each step (not copies: see the module doc).
         """
         if not self._has_reset:
             raise RuntimeError("call reset() before step()")
-        applied = self.clip_actions(self.validate_actions(actions))
-        geometry = self.geometry
-        _, _, target_acceleration = self.target_state
-        if self.config.action_frame == "frenet":
-            frenet_actions = applied
-            world_actions = from_frenet(applied, geometry.heading)
+        actions = self.validate_actions(actions)
+        # Both backends build new arrays each step, so these stay the last finite outputs.
+        previous_observations, previous_errors = self.observations, self._errors
+        if self._kernels is not None:
+            new_target_state = self._target_at((self.steps + 1) * self.config.dt)
+            observations, errors, out_of_bounds, non_finite, rewards = self._kernels.step(actions, new_target_state)
+            self.steps += 1
+            self.target_state = new_target_state
+            self._store(observations, errors, out_of_bounds, non_finite)
         else:
-            world_actions = applied
-            frenet_actions = to_frenet(applied, geometry.heading)
-        if self.config.reward == "imitation":
-            expert = self.clip_actions(expert_action(self.observations, self.layout, self.expert_gains))
-            imitation_error = np.sum((frenet_actions - expert) ** 2, axis=-1)
-        # Effort is measured against the acceleration that holds the desired formation
-        # (target acceleration plus centripetal Ω²ρ), so it vanishes at the formation.
-        holding = target_acceleration[:, None, :] - self.omega**2 * geometry.relative_position
-        excess_effort = np.sum((world_actions - holding) ** 2, axis=-1)
-
-        dt = self.config.dt
-        self.positions += self.velocities * dt + world_actions * (0.5 * dt * dt)
-        self.velocities += world_actions * dt
-        self.steps += 1
-        self._refresh()
-
+            rewards = self._numpy_step(actions)
+        out_of_bounds, non_finite = self._bounds
+        if self._kernels is None:
+            # The fused kernel checks its outputs and floors its rewards as it writes them.
+            non_finite = non_finite | self._non_finite_outputs()
+            rewards = floor_reward(np.where(non_finite[:, None], MIN_REWARD, rewards))
+        if non_finite.any():
+            self._keep_last_finite(non_finite, previous_observations, previous_errors)
         infos = self._error_infos()
-        if self.config.reward == "imitation":
-            rewards = -imitation_error
-        else:
-            config = self.config
-            rewards = -(
-                config.radial_weight * infos["radial_error"] ** 2
-                + config.gap_weight * 0.5 * (infos["gap_error"] ** 2 + infos["prev_gap_error"] ** 2)
-                + config.rate_weight * infos["rate_error"] ** 2
-                + config.effort_weight * excess_effort
-            )
-            if config.reward == "team":
-                rewards = np.broadcast_to(rewards.mean(axis=1, keepdims=True), rewards.shape).copy()
-
-        out_of_bounds = self.geometry.distance > self.config.bound
-        non_finite = ~(np.isfinite(self.positions).all(axis=(1, 2)) & np.isfinite(self.velocities).all(axis=(1, 2)))
         terminated = out_of_bounds.any(axis=1) | non_finite
         truncated = (self.steps >= self.config.max_steps) & ~terminated
         infos["out_of_bounds"] = out_of_bounds
         infos["non_finite"] = non_finite
-        observations = self.observations.copy()
+        observations = self.observations
         done = terminated | truncated
         if self.autoreset and done.any():
-            infos["final_observation"] = observations.copy()
+            # The reset builds new observation arrays, so the finished ones need no copy.
+            infos["final_observation"] = observations
             self.reset_envs(done)
-            observations[done] = self.observations[done]
+            observations = self.observations
         return observations, rewards, terminated, truncated, infos
+
+    def _numpy_step(self, actions: np.ndarray) -> np.ndarray:
+        """The numpy path of :meth:`step`: integrate, refresh, and return rewards ``(B, N)``."""
+        applied = self.clip_actions(actions)
+        geometry = self.geometry
+        cos, sin = geometry.heading[..., 0], geometry.heading[..., 1]
+        first, second = applied[..., 0], applied[..., 1]
+        if self.config.action_frame == "frenet":
+            radial, tangential = first, second
+            world_x, world_y = world_components(cos, sin, first, second)
+        else:
+            world_x, world_y = first, second
+            radial, tangential = frenet_components(cos, sin, first, second)
+        config = self.config
+        if config.reward == "imitation":
+            expert = self.expert_cache
+            imitation_error = (radial - expert[..., 0]) ** 2 + (tangential - expert[..., 1]) ** 2
+        else:
+            target_acceleration = self.target_state[2][:, None, :]
+            relative_position = geometry.relative_position
+            effort = excess_effort(
+                world_x,
+                world_y,
+                holding_acceleration(target_acceleration[..., 0], self.omega, relative_position[..., 0]),
+                holding_acceleration(target_acceleration[..., 1], self.omega, relative_position[..., 1]),
+            )
+        world_actions = np.stack([world_x, world_y], axis=-1)
+        self.positions[...], self.velocities[...] = zero_order_hold(
+            self.positions, self.velocities, world_actions, config.dt
+        )
+        self.steps += 1
+        self._refresh()
+        if config.reward == "imitation":
+            return -imitation_error
+        errors = self._errors
+        rewards = local_reward(
+            errors["radial_error"],
+            errors["gap_error"],
+            errors["prev_gap_error"],
+            errors["rate_error"],
+            effort,
+            config.radial_weight,
+            config.gap_weight,
+            config.rate_weight,
+            config.effort_weight,
+        )
+        if config.reward == "team":
+            rewards = np.broadcast_to(rewards.mean(axis=1, keepdims=True), rewards.shape).copy()
+        return rewards
+
+    def _non_finite_outputs(self) -> np.ndarray:
+        """``(B,)``: true where the current observations or error components are not finite.
+
+        One sum per array on the common path (NaN and inf propagate through it); only when a
+        sum is not finite (which a finite overflow can also cause) is each env checked."""
+        bad = np.zeros(self.num_envs, dtype=bool)
+        with np.errstate(over="ignore", invalid="ignore"):
+            for array in (self.observations, *self._errors.values()):
+                if not np.isfinite(array.sum()):
+                    bad |= ~np.isfinite(array.reshape(self.num_envs, -1)).all(axis=1)
+        return bad
+
+    def _keep_last_finite(self, envs: np.ndarray, observations: np.ndarray, errors: Infos) -> None:
+        """Where ``envs`` (B,), put back the last finite ``observations`` and ``errors`` (see
+        :data:`MIN_REWARD` for the rule); the state arrays keep their overflowed values."""
+        self.observations[envs] = observations[envs]
+        for key, value in self._errors.items():
+            value[envs] = errors[key][envs]
 
     def _error_infos(self) -> Infos:
         """Per-agent formation errors ``(B, N)``: ``radial_error = ρ - R``,
         ``gap_error = α̂_i - d_i``, ``prev_gap_error = α̂_{i-} - d_{i-}``,
-        ``rate_error = dα/dt - Ω``, ``speed_error = |v̄| - |R Ω|``."""
-        geometry = self.geometry
-        relative_speed = np.hypot(geometry.relative_velocity[..., 0], geometry.relative_velocity[..., 1])
+        ``rate_error = dα/dt - Ω``, ``speed_error = |v̄| - |R Ω|`` (a new dict of the
+        current state's arrays)."""
+        return dict(self._errors)
+
+    def _errors_of(self, geometry: Geometry) -> Infos:
+        relative_speed = vector_norm(geometry.relative_velocity[..., 0], geometry.relative_velocity[..., 1])
         return {
             "radial_error": geometry.distance - self.radii,
             "gap_error": geometry.gap_next - self.gaps,

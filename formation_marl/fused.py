@@ -1,0 +1,410 @@
+"""The compiled path: one fused numba kernel per step for physics, Frenet features,
+observations, errors, rewards and (for the imitation reward) the expert.
+
+No formula is written here. The per-element formulas are the functions of
+:mod:`formation_marl.geometry` (:func:`~formation_marl.geometry.frenet_heading`,
+:func:`~formation_marl.geometry.wrap_angle_difference`, ...), :mod:`formation_marl.controller`
+(:func:`~formation_marl.controller.limit_cycle_components`) and
+:mod:`formation_marl.simulator` (:func:`~formation_marl.simulator.zero_order_hold`,
+:func:`~formation_marl.simulator.local_reward`, ...), which the numpy path calls on arrays;
+this module compiles the *same function objects* with ``numba.njit`` and only adds the
+loops over environments and agents and the ring-neighbour indexing (``(i ± 1) mod N``,
+which the numpy path writes with ``np.roll``). ``tests/test_fast_path.py`` checks that both
+paths agree to 1e-12 in float64.
+
+numba is optional (the ``fast`` extra). :func:`numba_available` says whether it imports;
+the simulator picks this path with ``backend="auto"`` (the default) or ``"numba"``, and the
+numpy path with ``backend="numpy"`` or the environment variable
+``FORMATION_MARL_BACKEND=numpy``.
+
+Environments are independent, so the loop over them runs in parallel threads
+(``numba.prange``) from :data:`PARALLEL_MIN_ENVS` environments up; below that a serial
+loop avoids the thread pool's start-up cost (PettingZoo runs at ``B = 1``).
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Dict, Optional, Tuple
+
+import numpy as np
+
+from formation_marl.controller import limit_cycle_components
+from formation_marl.geometry import (
+    angular_rate_of,
+    frenet_components,
+    frenet_heading,
+    vector_norm,
+    world_components,
+    wrap_angle_difference,
+)
+from formation_marl.observation import OBSERVATION_FIELDS, WORLD_HEADING_FIELD, ObservationLayout
+from formation_marl.simulator import (
+    MIN_REWARD,
+    clip_acceleration,
+    excess_effort,
+    floor_reward,
+    holding_acceleration,
+    local_reward,
+    zero_order_hold,
+)
+
+if TYPE_CHECKING:  # pragma: no cover
+    from formation_marl.simulator import FormationSimulator
+
+try:
+    import numba
+
+    _NUMBA_IMPORT_ERROR: Optional[ImportError] = None
+except ImportError as error:  # numba is an optional extra
+    numba = None
+    _NUMBA_IMPORT_ERROR = error
+
+__all__ = ["numba_available", "FusedKernels", "PARALLEL_MIN_ENVS", "REWARD_CODES"]
+
+# Below this many environments the serial kernel is faster than starting the thread pool.
+PARALLEL_MIN_ENVS = 64
+
+# Reward modes as integers for the kernel.
+REWARD_CODES = {"local": 0, "team": 1, "imitation": 2}
+
+# Columns of the per-agent scratch array (B, N, WORK_COLUMNS) of the refresh.
+_REL_X, _REL_Y, _VEL_X, _VEL_Y, _DISTANCE, _COS, _SIN, _ANGLE, _RATE = range(9)
+WORK_COLUMNS = 9
+
+# Observation fields the kernel writes, in the order of its `offsets` argument; offsets
+# come from the layout by name, so the kernel holds no magic indices.
+KERNEL_FIELDS: Tuple[str, ...] = tuple(name for name, _, _ in OBSERVATION_FIELDS)
+
+
+def numba_available() -> bool:
+    """Whether numba imports (install the ``fast`` extra to get it)."""
+    return numba is not None
+
+
+def layout_offsets(layout: ObservationLayout) -> Tuple[np.ndarray, int]:
+    """Start index of each of :data:`KERNEL_FIELDS` in ``layout`` and that of
+    ``world_heading`` (-1 when absent). ``ValueError`` when the layout has fields the
+    kernel does not write."""
+    slices = layout.slices
+    expected = set(KERNEL_FIELDS) | {WORLD_HEADING_FIELD[0]}
+    unknown = sorted(set(slices) - expected)
+    missing = sorted(set(KERNEL_FIELDS) - set(slices))
+    if unknown or missing:
+        raise ValueError(f"fused kernel: layout fields unknown {unknown}, missing {missing}")
+    offsets = np.array([slices[name].start for name in KERNEL_FIELDS], dtype=np.int64)
+    heading = slices[WORLD_HEADING_FIELD[0]].start if WORLD_HEADING_FIELD[0] in slices else -1
+    return offsets, heading
+
+
+if numba is not None:
+    _jit = numba.njit(cache=True, inline="always")
+    _frenet_heading = _jit(frenet_heading)
+    _angular_rate_of = _jit(angular_rate_of)
+    _wrap_angle_difference = _jit(wrap_angle_difference)
+    _vector_norm = _jit(vector_norm)
+    _frenet_components = _jit(frenet_components)
+    _world_components = _jit(world_components)
+    _limit_cycle_components = _jit(limit_cycle_components)
+    _zero_order_hold = _jit(zero_order_hold)
+    _holding_acceleration = _jit(holding_acceleration)
+    _excess_effort = _jit(excess_effort)
+    _local_reward = _jit(local_reward)
+    _clip_acceleration = _jit(clip_acceleration)
+    _floor_reward = _jit(floor_reward)
+
+    @numba.njit(cache=True)
+    def _geometry_env(env, positions, velocities, target_position, target_velocity, work, non_finite):
+        """First pass of a refresh for environment ``env``: relative state, distance, heading
+        and angular rate of each agent into the ``work`` planes ``(WORK_COLUMNS, B, N)``."""
+        finite = True
+        for agent in range(positions.shape[1]):
+            rel_x = positions[env, agent, 0] - target_position[env, 0]
+            rel_y = positions[env, agent, 1] - target_position[env, 1]
+            vel_x = velocities[env, agent, 0] - target_velocity[env, 0]
+            vel_y = velocities[env, agent, 1] - target_velocity[env, 1]
+            finite = finite and np.isfinite(positions[env, agent, 0]) and np.isfinite(positions[env, agent, 1])
+            finite = finite and np.isfinite(velocities[env, agent, 0]) and np.isfinite(velocities[env, agent, 1])
+            distance = _vector_norm(rel_x, rel_y)
+            cos, sin, safe_distance = _frenet_heading(rel_x, rel_y, distance)
+            work[_REL_X, env, agent] = rel_x
+            work[_REL_Y, env, agent] = rel_y
+            work[_VEL_X, env, agent] = vel_x
+            work[_VEL_Y, env, agent] = vel_y
+            work[_DISTANCE, env, agent] = distance
+            work[_COS, env, agent] = cos
+            work[_SIN, env, agent] = sin
+            work[_RATE, env, agent] = _angular_rate_of(rel_x, rel_y, vel_x, vel_y, safe_distance)
+        non_finite[env] = not finite
+
+    @numba.njit(cache=True)
+    def _features_env(
+        env, target_acceleration, radii, gaps, omega, offsets, heading_offset, bound, gains, limit, with_expert,
+        work, observations, errors, expert, out_of_bounds, non_finite,
+    ):  # fmt: skip
+        """Second pass, once the angles are in ``work``: observations ``(N, obs_dim)``, errors
+        ``(5, N)``, bounds and (if asked) the clipped expert of environment ``env``; marks
+        ``non_finite[env]`` when an output overflowed."""
+        num_agents = observations.shape[1]
+        acceleration_x = target_acceleration[env, 0]
+        acceleration_y = target_acceleration[env, 1]
+        # Sum of (value - value) over every output: 0 when all are finite, NaN otherwise
+        # (an overflow of a finite state); cheaper than a test per value.
+        check = 0.0
+        for agent in range(num_agents):
+            successor = (agent + 1) % num_agents
+            predecessor = (agent - 1 + num_agents) % num_agents
+            cos, sin, distance = work[_COS, env, agent], work[_SIN, env, agent], work[_DISTANCE, env, agent]
+            angle, rate = work[_ANGLE, env, agent], work[_RATE, env, agent]
+            rel_x, rel_y = work[_REL_X, env, agent], work[_REL_Y, env, agent]
+            vel_x, vel_y = work[_VEL_X, env, agent], work[_VEL_Y, env, agent]
+            gap_next = _wrap_angle_difference(work[_ANGLE, env, successor] - angle)
+            gap_prev = _wrap_angle_difference(angle - work[_ANGLE, env, predecessor])
+            gap_rate_next = work[_RATE, env, successor] - rate
+            gap_rate_prev = rate - work[_RATE, env, predecessor]
+            radial_velocity, tangential_velocity = _frenet_components(cos, sin, vel_x, vel_y)
+            acceleration_radial, acceleration_tangential = _frenet_components(cos, sin, acceleration_x, acceleration_y)
+            radius, gap, previous_gap = radii[agent], gaps[agent], gaps[predecessor]
+            observations[env, agent, offsets[0]] = distance
+            observations[env, agent, offsets[1]] = radial_velocity
+            observations[env, agent, offsets[1] + 1] = tangential_velocity
+            observations[env, agent, offsets[2]] = acceleration_radial
+            observations[env, agent, offsets[2] + 1] = acceleration_tangential
+            # next_position, next_velocity (fields 3, 4), prev_position, prev_velocity (5, 6),
+            # each relative to the agent.
+            for field, other in ((3, successor), (5, predecessor)):
+                along, across = _frenet_components(
+                    cos, sin, work[_REL_X, env, other] - rel_x, work[_REL_Y, env, other] - rel_y
+                )
+                observations[env, agent, offsets[field]] = along
+                observations[env, agent, offsets[field] + 1] = across
+                along, across = _frenet_components(
+                    cos, sin, work[_VEL_X, env, other] - vel_x, work[_VEL_Y, env, other] - vel_y
+                )
+                observations[env, agent, offsets[field + 1]] = along
+                observations[env, agent, offsets[field + 1] + 1] = across
+            observations[env, agent, offsets[7]] = radius
+            observations[env, agent, offsets[8]] = gap
+            observations[env, agent, offsets[9]] = previous_gap
+            observations[env, agent, offsets[10]] = omega
+            observations[env, agent, offsets[11]] = gap_next
+            observations[env, agent, offsets[12]] = gap_prev
+            observations[env, agent, offsets[13]] = gap_rate_next
+            observations[env, agent, offsets[14]] = gap_rate_prev
+            observations[env, agent, offsets[15]] = distance - radius
+            observations[env, agent, offsets[16]] = rate
+            if heading_offset >= 0:
+                observations[env, agent, heading_offset] = cos
+                observations[env, agent, heading_offset + 1] = sin
+            errors[0, env, agent] = distance - radius
+            errors[1, env, agent] = gap_next - gap
+            errors[2, env, agent] = gap_prev - previous_gap
+            errors[3, env, agent] = rate - omega
+            errors[4, env, agent] = _vector_norm(vel_x, vel_y) - np.abs(radius * omega)
+            out_of_bounds[env, agent] = distance > bound
+            for column in range(observations.shape[2]):
+                value = observations[env, agent, column]
+                check += value - value
+            for row in range(5):
+                value = errors[row, env, agent]
+                check += value - value
+            if with_expert:
+                # From the observation values as stored (their dtype), as the numpy path does.
+                obs = observations[env, agent]
+                radial, tangential = _limit_cycle_components(
+                    obs[offsets[0]], obs[offsets[1]], obs[offsets[1] + 1], obs[offsets[2]], obs[offsets[2] + 1],
+                    obs[offsets[7]], obs[offsets[8]], obs[offsets[9]], obs[offsets[10]], obs[offsets[11]],
+                    obs[offsets[12]], obs[offsets[13]], obs[offsets[14]], gains[0], gains[1], gains[2], gains[3],
+                )  # fmt: skip
+                expert[env, agent, 0] = _clip_acceleration(radial, limit)
+                expert[env, agent, 1] = _clip_acceleration(tangential, limit)
+        if not np.isfinite(check):
+            non_finite[env] = True
+
+    @numba.njit(cache=True)
+    def _step_env(
+        env, positions, velocities, actions, frenet_actions, limit, dt, old_target_position,
+        old_target_acceleration, omega, reward_code, expert, rewards,
+    ):  # fmt: skip
+        """Apply clipped actions of environment ``env`` over one period (exact ZOH); leave the
+        step's effort term (or the imitation error) in ``rewards[env]`` for :func:`_finish_env`."""
+        for agent in range(positions.shape[1]):
+            rel_x = positions[env, agent, 0] - old_target_position[env, 0]
+            rel_y = positions[env, agent, 1] - old_target_position[env, 1]
+            cos, sin, _ = _frenet_heading(rel_x, rel_y, _vector_norm(rel_x, rel_y))
+            first = _clip_acceleration(actions[env, agent, 0], limit)
+            second = _clip_acceleration(actions[env, agent, 1], limit)
+            if frenet_actions:
+                radial, tangential = first, second
+                world_x, world_y = _world_components(cos, sin, first, second)
+            else:
+                world_x, world_y = first, second
+                radial, tangential = _frenet_components(cos, sin, first, second)
+            if reward_code == 2:
+                rewards[env, agent] = (radial - expert[env, agent, 0]) ** 2 + (tangential - expert[env, agent, 1]) ** 2
+            else:
+                holding_x = _holding_acceleration(old_target_acceleration[env, 0], omega, rel_x)
+                holding_y = _holding_acceleration(old_target_acceleration[env, 1], omega, rel_y)
+                rewards[env, agent] = _excess_effort(world_x, world_y, holding_x, holding_y)
+            position, velocity = _zero_order_hold(positions[env, agent, 0], velocities[env, agent, 0], world_x, dt)
+            positions[env, agent, 0] = position
+            velocities[env, agent, 0] = velocity
+            position, velocity = _zero_order_hold(positions[env, agent, 1], velocities[env, agent, 1], world_y, dt)
+            positions[env, agent, 1] = position
+            velocities[env, agent, 1] = velocity
+
+    @numba.njit(cache=True)
+    def _finish_env(env, reward_code, weights, errors, non_finite, rewards):
+        """Turn the step's effort term (or imitation error) into the reward of ``env``, floored
+        at ``MIN_REWARD`` (all of it where the env is not finite)."""
+        num_agents = rewards.shape[1]
+        if non_finite[env]:
+            for agent in range(num_agents):
+                rewards[env, agent] = MIN_REWARD
+            return
+        if reward_code == 2:
+            for agent in range(num_agents):
+                rewards[env, agent] = _floor_reward(-rewards[env, agent])
+            return
+        total = 0.0
+        for agent in range(num_agents):
+            reward = _local_reward(
+                errors[0, env, agent], errors[1, env, agent], errors[2, env, agent], errors[3, env, agent],
+                rewards[env, agent], weights[0], weights[1], weights[2], weights[3],
+            )  # fmt: skip
+            rewards[env, agent] = _floor_reward(reward)
+            total += reward
+        if reward_code == 1:
+            mean = _floor_reward(total / num_agents)
+            for agent in range(num_agents):
+                rewards[env, agent] = mean
+
+    def _make_loops(parallel: bool):
+        loop_range = numba.prange if parallel else range
+
+        def first_pass(
+            with_step, positions, velocities, actions, frenet_actions, limit, dt, old_target_position,
+            old_target_acceleration, omega, reward_code, expert, rewards, target_position, target_velocity, work,
+            non_finite,
+        ):  # fmt: skip
+            for env in loop_range(positions.shape[0]):
+                if with_step:
+                    _step_env(
+                        env, positions, velocities, actions, frenet_actions, limit, dt, old_target_position,
+                        old_target_acceleration, omega, reward_code, expert, rewards,
+                    )  # fmt: skip
+                _geometry_env(env, positions, velocities, target_position, target_velocity, work, non_finite)
+
+        def second_pass(
+            with_finish, target_acceleration, radii, gaps, omega, offsets, heading_offset, bound, gains, limit,
+            with_expert, work, observations, errors, expert, out_of_bounds, non_finite, reward_code, weights,
+            rewards,
+        ):  # fmt: skip
+            for env in loop_range(observations.shape[0]):
+                _features_env(
+                    env, target_acceleration, radii, gaps, omega, offsets, heading_offset, bound, gains, limit,
+                    with_expert, work, observations, errors, expert, out_of_bounds, non_finite,
+                )  # fmt: skip
+                if with_finish:
+                    _finish_env(env, reward_code, weights, errors, non_finite, rewards)
+
+        # Distinct names keep numba's on-disk cache entries of the two variants apart.
+        suffix = "parallel" if parallel else "serial"
+        first_pass.__name__ = first_pass.__qualname__ = f"first_pass_{suffix}"
+        second_pass.__name__ = second_pass.__qualname__ = f"second_pass_{suffix}"
+        jit = numba.njit(cache=True, parallel=parallel)
+        return jit(first_pass), jit(second_pass)
+
+    _SERIAL = _make_loops(parallel=False)
+    _PARALLEL = _make_loops(parallel=True)
+
+
+class FusedKernels:
+    """The compiled step and refresh of one simulator (its constants bound once).
+
+    Args:
+        simulator: the :class:`~formation_marl.simulator.FormationSimulator` it serves.
+    """
+
+    def __init__(self, simulator: FormationSimulator):
+        if numba is None:
+            raise ImportError(
+                "backend='numba' needs numba: pip install 'formation-marl[fast]'"
+            ) from _NUMBA_IMPORT_ERROR
+        config = simulator.config
+        self.offsets, self.heading_offset = layout_offsets(simulator.layout)
+        gains = simulator.expert_gains
+        self.gains = np.array([gains.lam1, gains.lam2, gains.mu, gains.sigma])
+        self.weights = np.array([config.radial_weight, config.gap_weight, config.rate_weight, config.effort_weight])
+        self.reward_code = REWARD_CODES[config.reward]
+        self.with_expert = config.reward == "imitation"
+        self.frenet_actions = config.action_frame == "frenet"
+        self.observation_size = simulator.layout.size
+        self.work = np.empty((WORK_COLUMNS, simulator.num_envs, simulator.num_agents))
+        self.first_pass, self.second_pass = _PARALLEL if simulator.num_envs >= PARALLEL_MIN_ENVS else _SERIAL
+        self.simulator = simulator
+        # Stand-ins for the step-only arguments of a refresh.
+        self._no_actions = np.zeros((1, 1, 2), dtype=simulator.dtype)
+        self._no_rewards = np.zeros((1, 1), dtype=simulator.dtype)
+
+    def _outputs(self) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        simulator = self.simulator
+        shape = (simulator.num_envs, simulator.num_agents)
+        return (
+            np.empty(shape + (self.observation_size,), dtype=simulator.dtype),
+            np.empty((5,) + shape, dtype=simulator.dtype),
+            np.empty(shape, dtype=bool),
+            np.empty(simulator.num_envs, dtype=bool),
+        )
+
+    def _run(
+        self,
+        actions: Optional[np.ndarray],
+        new_target_state: Tuple[np.ndarray, np.ndarray, np.ndarray],
+        rewards: np.ndarray,
+    ) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        simulator = self.simulator
+        config = simulator.config
+        with_step = actions is not None
+        observations, errors, out_of_bounds, non_finite = self._outputs()
+        old_position, _, old_acceleration = simulator.target_state
+        position, velocity, acceleration = new_target_state
+        work = self.work
+        self.first_pass(
+            with_step, simulator.positions, simulator.velocities, actions if with_step else self._no_actions,
+            self.frenet_actions, config.max_acceleration, config.dt, old_position, old_acceleration,
+            simulator.omega, self.reward_code, simulator.expert_cache, rewards, position, velocity, work, non_finite,
+        )  # fmt: skip
+        # numpy's arctan2 is vectorised (SIMD), several times faster than the scalar libm
+        # call a compiled loop makes, and it is the very function the numpy path uses.
+        np.arctan2(work[_REL_Y], work[_REL_X], out=work[_ANGLE])
+        self.second_pass(
+            with_step, acceleration, simulator.radii, simulator.gaps, simulator.omega, self.offsets,
+            self.heading_offset, config.bound, self.gains, config.max_acceleration, self.with_expert, work,
+            observations, errors, simulator.expert_cache, out_of_bounds, non_finite, self.reward_code, self.weights,
+            rewards,
+        )  # fmt: skip
+        return observations, errors, out_of_bounds, non_finite
+
+    def refresh(self) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Observations ``(B, N, obs_dim)``, errors ``(5, B, N)``, out_of_bounds ``(B, N)`` and
+        non_finite ``(B,)`` of the simulator's current state (new arrays); fills its expert cache."""
+        return self._run(None, self.simulator.target_state, self._no_rewards)
+
+    def step(
+        self, actions: np.ndarray, new_target_state: Tuple[np.ndarray, np.ndarray, np.ndarray]
+    ) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Advance the simulator's state in place by one period with validated ``actions``
+        ``(B, N, 2)``; returns observations, errors, out_of_bounds, non_finite (as
+        :meth:`refresh`, of the new state) and rewards ``(B, N)``."""
+        simulator = self.simulator
+        rewards = np.empty((simulator.num_envs, simulator.num_agents), dtype=simulator.dtype)
+        observations, errors, out_of_bounds, non_finite = self._run(actions, new_target_state, rewards)
+        return observations, errors, out_of_bounds, non_finite, rewards
+
+
+def errors_dict(errors: np.ndarray) -> Dict[str, np.ndarray]:
+    """The error rows of a kernel's ``(5, B, N)`` array under the simulator's info names."""
+    return dict(zip(ERROR_NAMES, errors))
+
+
+ERROR_NAMES = ("radial_error", "gap_error", "prev_gap_error", "rate_error", "speed_error")

@@ -1,0 +1,165 @@
+"""The fused numba kernel against the numpy fallback, float32 against float64, and the
+batched env against the PettingZoo env (one physics path)."""
+
+import numpy as np
+import pytest
+
+import formation_marl as fm
+from baselines.policies import LimitCycleExpert
+from formation_marl import fused
+from formation_marl.simulator import BACKEND_VARIABLE, FormationSimulator, resolve_backend
+
+pytest.importorskip("numba")
+
+# float64: the two paths share every formula; only libm rounding and the order of a
+# team reward's sum may differ.
+FLOAT64_TOLERANCE = 1e-12
+# float32 against float64 over FLOAT32_STEPS steps (documented in docs/performance.md).
+FLOAT32_STEPS = 50
+FLOAT32_TOLERANCE = 2e-4
+
+
+def run(backend, steps=40, num_envs=3, seed=0, policy="random", **config):
+    """Observations, rewards, flags and infos of `steps` steps, stacked."""
+    env = fm.batched_env(num_envs, backend=backend, **config)
+    assert env.backend == backend
+    observations, _ = env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    expert = LimitCycleExpert(env)
+    record = {"observations": [observations.copy()], "rewards": [], "terminated": [], "truncated": [], "state": []}
+    for _ in range(steps):
+        if policy == "random":
+            actions = rng.uniform(-25.0, 25.0, size=(num_envs, env.num_agents, 2))  # some clipped
+        else:
+            actions = expert.act(observations)
+        observations, rewards, terminated, truncated, infos = env.step(actions)
+        record["observations"].append(observations.copy())
+        record["rewards"].append(rewards)
+        record["terminated"].append(terminated)
+        record["truncated"].append(truncated)
+        record["state"].append(np.concatenate([env.positions, env.velocities], axis=-1))
+        for key in ("radial_error", "gap_error", "prev_gap_error", "rate_error", "speed_error", "out_of_bounds"):
+            record.setdefault(key, []).append(infos[key])
+        if "final_observation" in infos:
+            record.setdefault("final_observation", []).append(infos["final_observation"])
+    return {key: np.stack(value) for key, value in record.items()}
+
+
+def assert_runs_agree(first, second, tolerance):
+    assert first.keys() == second.keys()
+    for key in first:
+        if first[key].dtype == bool:
+            np.testing.assert_array_equal(first[key], second[key], err_msg=key)
+        else:
+            scale = 1.0 + np.abs(first[key]).max()
+            np.testing.assert_allclose(first[key], second[key], rtol=0, atol=tolerance * scale, err_msg=key)
+
+
+@pytest.mark.parametrize(
+    "config",
+    [
+        dict(formation="paper-1", target="static"),
+        dict(formation="paper-2", target="circle", reward="team", max_steps=15),
+        dict(formation="paper-3", target="figure-eight", action_frame="world", reward="imitation"),
+        dict(formation="paper-2", target="constant-velocity", action_frame="world", bound=4.0),
+    ],
+)
+@pytest.mark.parametrize("policy", ["random", "expert"])
+def test_numba_and_numpy_paths_agree_in_float64(config, policy):
+    numba_run = run("numba", policy=policy, **config)
+    numpy_run = run("numpy", policy=policy, **config)
+    assert_runs_agree(numba_run, numpy_run, FLOAT64_TOLERANCE)
+
+
+def test_parallel_and_serial_kernels_agree():
+    num_envs = fused.PARALLEL_MIN_ENVS
+    parallel = fm.batched_env(num_envs, formation="paper-2", target="circle")
+    serial = fm.batched_env(num_envs, formation="paper-2", target="circle")
+    assert parallel._kernels.first_pass is fused._PARALLEL[0]
+    serial._kernels.first_pass, serial._kernels.second_pass = fused._SERIAL
+    parallel.reset(seed=3)
+    serial.reset(seed=3)
+    actions = np.random.default_rng(3).uniform(-3.0, 3.0, size=(num_envs, 6, 2))
+    for _ in range(5):
+        first = parallel.step(actions)
+        second = serial.step(actions)
+        for a, b in zip(first[:4], second[:4]):
+            np.testing.assert_array_equal(a, b)
+
+
+def test_float32_agrees_with_float64_within_the_stated_tolerance():
+    config = dict(formation="paper-2", target="circle")
+    wide = run("numba", steps=FLOAT32_STEPS, policy="expert", **config)
+    narrow = run("numba", steps=FLOAT32_STEPS, policy="expert", dtype="float32", **config)
+    assert narrow["observations"].dtype == np.float32 and narrow["rewards"].dtype == np.float32
+    assert_runs_agree(wide, narrow, FLOAT32_TOLERANCE)
+    numpy_narrow = run("numpy", steps=FLOAT32_STEPS, policy="expert", dtype="float32", **config)
+    assert_runs_agree(narrow, numpy_narrow, FLOAT32_TOLERANCE)
+
+
+def test_non_finite_outputs_are_caught_by_both_paths():
+    # A finite state whose observations and rewards overflow on the next step.
+    results = []
+    for backend in ("numba", "numpy"):
+        env = fm.batched_env(2, backend=backend, bound=1e308)
+        env.reset(seed=0)
+        env.velocities[1] = 1e300  # one env blows up, the other does not
+        env._refresh()
+        observations, rewards, terminated, _, infos = env.step(np.zeros((2, 6, 2)))
+        results.append((observations, rewards, terminated, infos["non_finite"]))
+        assert np.all(np.isfinite(observations)) and np.all(np.isfinite(rewards))
+    for first, second in zip(*results):
+        np.testing.assert_array_equal(first, second)
+    np.testing.assert_array_equal(results[0][3], [False, True])
+
+
+def test_batched_env_equals_the_pettingzoo_env_step_by_step():
+    config = dict(formation="paper-2", target="circle", max_steps=30)
+    parallel = fm.parallel_env(**config)
+    batched = fm.batched_env(1, **config)
+    observations, _ = parallel.reset(seed=42)
+    batched_observations, _ = batched.reset(seed=42)
+    expert = LimitCycleExpert(parallel)
+    for _ in range(30):
+        for i, agent in enumerate(parallel.possible_agents):
+            np.testing.assert_array_equal(observations[agent], batched_observations[0, i])
+        actions = expert.act(observations)
+        observations, rewards, terminated, truncated, infos = parallel.step(actions)
+        batch = np.stack([actions[agent] for agent in parallel.possible_agents])[None]
+        batched_observations, batched_rewards, batched_terminated, batched_truncated, batched_infos = batched.step(
+            batch
+        )
+        for i, agent in enumerate(parallel.possible_agents):
+            assert rewards[agent] == batched_rewards[0, i]
+            assert terminated[agent] == batched_terminated[0] and truncated[agent] == batched_truncated[0]
+            assert infos[agent]["radial_error"] == batched_infos["radial_error"][0, i]
+        if truncated["agent_0"]:
+            # The batched env auto-resets; compare the last observation of the episode.
+            batched_observations = batched_infos["final_observation"]
+    assert truncated["agent_0"] and parallel.agents == []
+
+
+def test_backend_selection(monkeypatch):
+    assert fm.batched_env(1).backend == "numba"
+    assert fm.batched_env(1, backend="numpy").backend == "numpy"
+    monkeypatch.setenv(BACKEND_VARIABLE, "numpy")
+    assert fm.batched_env(1).backend == "numpy"
+    assert fm.batched_env(1, backend="numba").backend == "numba"  # an explicit choice wins
+    monkeypatch.setenv(BACKEND_VARIABLE, "fortran")
+    with pytest.raises(ValueError, match=BACKEND_VARIABLE):
+        fm.batched_env(1)
+    monkeypatch.delenv(BACKEND_VARIABLE)
+    with pytest.raises(ValueError, match="backend"):
+        fm.batched_env(1, backend="cuda")
+    monkeypatch.setattr(fused, "numba", None)
+    assert resolve_backend("auto") == "numpy"
+    with pytest.raises(ImportError, match="fast"):
+        resolve_backend("numba")
+    with pytest.raises(ImportError, match="fast"):
+        FormationSimulator(1, fm.EnvConfig(backend="numba"))
+
+
+def test_kernel_refuses_a_layout_it_does_not_write():
+    layout = fm.ObservationLayout(fm.ObservationLayout.for_action_frame("frenet").fields + (("extra", 1, "?"),))
+    with pytest.raises(ValueError, match="extra"):
+        fused.layout_offsets(layout)
