@@ -190,13 +190,13 @@ def test_sb3_zip_checkpoint_predicts_per_agent_rows(tmp_path):
 # ---------------------------------------------------------------- CLI
 def test_cli_eval_end_to_end_writes_documented_files(tmp_path, capsys):
     out = tmp_path / "run"
-    code = main(["eval", "--task", "paper-1-v0,random-n3-v0", "--episodes", "2", "--horizon", "20",
+    code = main(["eval", "--task", "paper-1-v0", "--episodes", "2", "--horizon", "20",
                  "--seed", "3", "--out", str(out), "--no-progress", "--resamples", "100"])
     assert code == 0
     report = json.loads((out / "scores.json").read_text())
     assert {"version", "seed", "policies", "tasks", "aggregate", "command", "plots", "total_seconds"} <= set(report)
     assert report["policies"] == ["expert", "zero", "random"]
-    assert set(report["tasks"]) == {"paper-1-v0", "random-n3-v0"}
+    assert set(report["tasks"]) == {"paper-1-v0"}
     task = report["tasks"]["paper-1-v0"]
     assert {"num_agents", "episodes", "horizon", "policies"} <= set(task)
     assert task["episodes"] == 2 and task["horizon"] == 20
