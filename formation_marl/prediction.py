@@ -1,0 +1,219 @@
+"""Half-period state prediction for a sampled-data version of the paper's law.
+
+The environment holds each action for a control period ``dt`` (zero-order hold). Holding
+``u(x(t))`` for the whole period makes the sampled closed loop differ from the paper's
+continuous one at first order in ``dt``: a circling agent's centripetal acceleration,
+fixed in a frame that keeps turning, lags by about half a period and leaves a steady
+radial error proportional to ``dt``. Evaluating the law at the state predicted half a
+period ahead is the midpoint rule for ``∫ u dt`` over the period, so the remaining error
+is of second order.
+
+Everything here uses one agent's local observation only (the layout of
+:mod:`formation_marl.observation`) and is expressed in that agent's Frenet-Serret frame:
+
+* the agent predicts itself exactly for the double integrator under its own held action
+  ``u``: ``p̄' = p̄ + v̄ h + (u - a0) h²/2``, ``v̄' = v̄ + (u - a0) h``;
+* the target keeps its current acceleration ``a0`` (the agent sees no jerk);
+* each ring neighbour keeps its current polar rates about the target: ``ρ' = ρ + ρ̇ h``,
+  ``α' = α + α̇ h``, with unchanged ``ρ̇`` and ``α̇`` (exact on the desired formation).
+
+Arrays have shape ``(..., obs_dim)`` for observations, ``(..., 2)`` for vectors and
+``(...)`` for scalars, with any leading batch shape.
+"""
+
+from __future__ import annotations
+
+from typing import Tuple
+
+import numpy as np
+
+from formation_marl.controller import ExpertGains, expert_action
+from formation_marl.geometry import wrap_gap
+from formation_marl.observation import ObservationLayout
+
+__all__ = ["rotate", "predict_observations", "predictive_expert_action"]
+
+# Fields the prediction must be able to rebuild; other layouts cannot be predicted.
+_REQUIRED_FIELDS = (
+    "target_distance",
+    "target_velocity",
+    "target_acceleration",
+    "next_position",
+    "next_velocity",
+    "prev_position",
+    "prev_velocity",
+    "gap_next",
+    "gap_prev",
+    "gap_rate_next",
+    "gap_rate_prev",
+    "radial_error",
+    "angular_rate",
+)
+
+
+def rotate(vectors: np.ndarray, angle: np.ndarray) -> np.ndarray:
+    """Rotate vectors ``(..., 2)`` counter-clockwise by ``angle`` ``(...)`` radians."""
+    cos, sin = np.cos(angle), np.sin(angle)
+    x, y = vectors[..., 0], vectors[..., 1]
+    return np.stack([cos * x - sin * y, sin * x + cos * y], axis=-1)
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1]
+
+
+def _predict_neighbour(
+    own_position: np.ndarray, own_velocity: np.ndarray, offset: np.ndarray, velocity_offset: np.ndarray, horizon: float
+) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A neighbour continuing its polar motion about the target.
+
+    Args:
+        own_position, own_velocity: the observing agent's ``p̄``, ``v̄`` ``(..., 2)`` (current frame).
+        offset, velocity_offset: the neighbour relative to the agent, ``(..., 2)``.
+        horizon: prediction time ``h``.
+
+    Returns:
+        the neighbour's predicted ``p̄`` and ``v̄`` ``(..., 2)`` in the current frame, and its
+        (unchanged) angular rate ``(...)``, which is also its angle increment divided by ``h``.
+    """
+    position = own_position + offset
+    velocity = own_velocity + velocity_offset
+    distance = np.hypot(position[..., 0], position[..., 1])
+    at_target = distance == 0.0
+    safe = np.where(at_target, 1.0, distance)
+    radial_unit = np.where(at_target[..., None], np.array([1.0, 0.0]), position / safe[..., None])
+    radial_speed = _dot(velocity, radial_unit)
+    angular_rate = np.where(at_target, 0.0, _cross(position, velocity) / (safe * safe))
+    # A neighbour heading into the target within h would get a negative radius; the polar
+    # model is meaningless there, so the radius stops at the target.
+    new_distance = np.maximum(distance + radial_speed * horizon, 0.0)
+    turn = angular_rate * horizon
+    new_radial = rotate(radial_unit, turn)
+    new_tangential = np.stack([-new_radial[..., 1], new_radial[..., 0]], axis=-1)
+    new_position = new_distance[..., None] * new_radial
+    new_velocity = radial_speed[..., None] * new_radial + (new_distance * angular_rate)[..., None] * new_tangential
+    return new_position, new_velocity, angular_rate
+
+
+def predict_observations(
+    observations: np.ndarray, layout: ObservationLayout, own_acceleration: np.ndarray, horizon: float
+) -> Tuple[np.ndarray, np.ndarray]:
+    """Each agent's observation predicted ``horizon`` ahead, from that observation alone.
+
+    Args:
+        observations: ``(..., layout.size)`` local observations at time ``t``.
+        layout: their layout.
+        own_acceleration: ``u`` ``(..., 2)``, the agent's acceleration held over the horizon,
+            in its Frenet frame at time ``t``.
+        horizon: ``h >= 0``.
+
+    Returns:
+        ``(predicted, turn)``: the predicted observations ``(..., layout.size)``, expressed in
+        the agent's Frenet frame at ``t + h`` like a real observation would be, and ``turn``
+        ``(...)``, the angle by which that frame is rotated from the frame at ``t`` (rotate a
+        vector by ``turn`` to take it from the predicted frame back to the current one).
+    """
+    if not np.isfinite(horizon) or horizon < 0.0:
+        raise ValueError(f"horizon must be a finite number >= 0, got {horizon!r}")
+    missing = [name for name in _REQUIRED_FIELDS if name not in layout.slices]
+    if missing:
+        raise ValueError(f"layout lacks observation field(s) {missing} needed for prediction")
+    if observations.shape[-1] != layout.size:
+        raise ValueError(f"observations must have last dimension {layout.size}, got shape {observations.shape}")
+    if own_acceleration.shape != observations.shape[:-1] + (2,):
+        raise ValueError(
+            f"own_acceleration must have shape {observations.shape[:-1] + (2,)}, got {own_acceleration.shape}"
+        )
+    slices = layout.slices  # a property that rebuilds its dict: read it once
+
+    def field(values: np.ndarray, name: str) -> np.ndarray:
+        part = values[..., slices[name]]
+        return part[..., 0] if part.shape[-1] == 1 else part
+
+    distance = field(observations, "target_distance")
+    own_position = np.stack([distance, np.zeros_like(distance)], axis=-1)
+    own_velocity = field(observations, "target_velocity")
+    target_acceleration = field(observations, "target_acceleration")
+
+    relative_acceleration = own_acceleration - target_acceleration
+    new_position = own_position + own_velocity * horizon + relative_acceleration * (0.5 * horizon * horizon)
+    new_velocity = own_velocity + relative_acceleration * horizon
+    turn = np.arctan2(_cross(own_position, new_position), _dot(own_position, new_position))
+    new_distance = np.hypot(new_position[..., 0], new_position[..., 1])
+    safe_distance = np.where(new_distance == 0.0, 1.0, new_distance)
+    new_rate = np.where(new_distance == 0.0, 0.0, _cross(new_position, new_velocity) / (safe_distance * safe_distance))
+
+    next_position, next_velocity, next_rate = _predict_neighbour(
+        own_position, own_velocity, field(observations, "next_position"), field(observations, "next_velocity"), horizon
+    )
+    prev_position, prev_velocity, prev_rate = _predict_neighbour(
+        own_position, own_velocity, field(observations, "prev_position"), field(observations, "prev_velocity"), horizon
+    )
+
+    def in_new_frame(vectors: np.ndarray) -> np.ndarray:
+        return rotate(vectors, -turn)
+
+    predicted = np.array(observations, dtype=np.result_type(observations.dtype, np.float64), copy=True)
+
+    def put(name: str, value: np.ndarray) -> None:
+        predicted[..., slices[name]] = value if value.ndim == predicted.ndim else value[..., None]
+
+    put("target_distance", new_distance)
+    put("target_velocity", in_new_frame(new_velocity))
+    put("target_acceleration", in_new_frame(target_acceleration))
+    put("next_position", in_new_frame(next_position - new_position))
+    put("next_velocity", in_new_frame(next_velocity - new_velocity))
+    put("prev_position", in_new_frame(prev_position - new_position))
+    put("prev_velocity", in_new_frame(prev_velocity - new_velocity))
+    # Gaps advance by the difference of angle increments, not by recomputed angles, so a
+    # gap close to 0 or 2π wraps exactly as the environment would wrap it.
+    put("gap_next", wrap_gap(field(observations, "gap_next") + next_rate * horizon - turn))
+    put("gap_prev", wrap_gap(field(observations, "gap_prev") + turn - prev_rate * horizon))
+    put("gap_rate_next", next_rate - new_rate)
+    put("gap_rate_prev", new_rate - prev_rate)
+    put("radial_error", new_distance - field(observations, "desired_radius"))
+    put("angular_rate", new_rate)
+    if "world_heading" in slices:
+        put("world_heading", rotate(field(observations, "world_heading"), turn))
+    return predicted.astype(observations.dtype, copy=False), turn
+
+
+def predictive_expert_action(
+    observations: np.ndarray,
+    layout: ObservationLayout,
+    gains: ExpertGains,
+    dt: float,
+    iterations: int = 3,
+) -> np.ndarray:
+    """The paper's law evaluated at the state predicted half a control period ahead.
+
+    The agent's own prediction depends on the action it is choosing, so the action is a
+    fixed point, found by iteration: start from the plain law, predict ``dt/2`` ahead under
+    the current guess, evaluate the law there (the one implementation,
+    :func:`formation_marl.controller.expert_action`), rotate it back to the current Frenet
+    frame, repeat. Each iteration multiplies the fixed-point error by ``O(dt²)``.
+
+    Args:
+        observations: ``(..., layout.size)``.
+        layout: their layout.
+        gains: controller gains.
+        dt: the control period over which the action will be held.
+        iterations: fixed-point iterations (>= 1).
+
+    Returns:
+        Frenet-frame accelerations at time ``t``, shape ``(..., 2)``.
+    """
+    if isinstance(dt, bool) or not isinstance(dt, (int, float, np.integer, np.floating)) or not np.isfinite(dt) or dt <= 0:
+        raise ValueError(f"dt must be a finite number > 0, got {dt!r}")
+    if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) or iterations < 1:
+        raise ValueError(f"iterations must be an integer >= 1, got {iterations!r}")
+    horizon = 0.5 * float(dt)
+    action = expert_action(observations, layout, gains)
+    for _ in range(int(iterations)):
+        predicted, turn = predict_observations(observations, layout, action, horizon)
+        action = rotate(expert_action(predicted, layout, gains), turn)
+    return action
