@@ -214,9 +214,12 @@ def animate_episode(
     episode: int = 0,
     max_frames: int = 60,
     fps: int = 15,
-    trail: int = 40,
+    trail_steps: int = 80,
 ) -> List[str]:
     """The plane panel of ``episode`` as ``path`` (``.gif``), plus an ``.mp4`` next to it when ffmpeg exists.
+
+    ``max_frames`` frames evenly spaced over the episode; each agent trails its last
+    ``trail_steps`` recorded positions.
 
     Returns:
         the written paths.
@@ -240,11 +243,10 @@ def animate_episode(
     star = axes.scatter([targets[0, 0]], [targets[0, 1]], marker="*", color="k", s=120, zorder=4)
     axes.set_aspect("equal")
     label = axes.set_title("")
-    stride = max(1, int(np.ceil(positions.shape[0] / len(frames))))
 
     def draw(frame: int):
         center = targets[frame]
-        start = max(0, frame - trail * stride)
+        start = max(0, frame - trail_steps)
         for agent, line in enumerate(trails):
             line.set_data(positions[start : frame + 1, agent, 0], positions[start : frame + 1, agent, 1])
         dots.set_offsets(positions[frame])
