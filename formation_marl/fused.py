@@ -18,13 +18,13 @@ numpy path with ``backend="numpy"`` or the environment variable
 ``FORMATION_MARL_BACKEND=numpy``.
 
 Environments are independent, so the loop over them runs in parallel threads
-(``numba.prange``) from :data:`PARALLEL_MIN_ENVS` environments up; below that a serial
-loop avoids the thread pool's start-up cost (PettingZoo runs at ``B = 1``).
+(``numba.prange``) from :data:`PARALLEL_MIN_AGENTS` agents in all up; below that (and at
+``B = 1``, where PettingZoo runs) a serial loop avoids waking the thread pool.
 """
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Dict, Optional, Tuple
+from typing import TYPE_CHECKING, Optional, Tuple
 
 import numpy as np
 
@@ -59,10 +59,11 @@ except ImportError as error:  # numba is an optional extra
     numba = None
     _NUMBA_IMPORT_ERROR = error
 
-__all__ = ["numba_available", "FusedKernels", "PARALLEL_MIN_ENVS", "REWARD_CODES"]
+__all__ = ["numba_available", "FusedKernels", "PARALLEL_MIN_AGENTS", "REWARD_CODES"]
 
-# Below this many environments the serial kernel is faster than starting the thread pool.
-PARALLEL_MIN_ENVS = 64
+# Below this many agents in all (or with one environment) the serial kernel is faster
+# than waking the thread pool; threads split the environments, never one environment.
+PARALLEL_MIN_AGENTS = 384
 
 # Reward modes as integers for the kernel.
 REWARD_CODES = {"local": 0, "team": 1, "imitation": 2}
@@ -71,9 +72,29 @@ REWARD_CODES = {"local": 0, "team": 1, "imitation": 2}
 _REL_X, _REL_Y, _VEL_X, _VEL_Y, _DISTANCE, _COS, _SIN, _ANGLE, _RATE = range(9)
 WORK_COLUMNS = 9
 
-# Observation fields the kernel writes, in the order of its `offsets` argument; offsets
-# come from the layout by name, so the kernel holds no magic indices.
+# Observation fields the kernel writes. Their start indices are read from the layout by
+# name into module constants (compile-time constants for numba, so stores need no index
+# lookups); FusedKernels checks that a simulator's layout has exactly these starts.
 KERNEL_FIELDS: Tuple[str, ...] = tuple(name for name, _, _ in OBSERVATION_FIELDS)
+_STARTS = {name: part.start for name, part in ObservationLayout.for_action_frame("world").slices.items()}
+_TARGET_DISTANCE = _STARTS["target_distance"]
+_TARGET_VELOCITY = _STARTS["target_velocity"]
+_TARGET_ACCELERATION = _STARTS["target_acceleration"]
+_NEXT_POSITION = _STARTS["next_position"]
+_NEXT_VELOCITY = _STARTS["next_velocity"]
+_PREV_POSITION = _STARTS["prev_position"]
+_PREV_VELOCITY = _STARTS["prev_velocity"]
+_DESIRED_RADIUS = _STARTS["desired_radius"]
+_DESIRED_GAP_NEXT = _STARTS["desired_gap_next"]
+_DESIRED_GAP_PREV = _STARTS["desired_gap_prev"]
+_DESIRED_RATE = _STARTS["desired_rate"]
+_GAP_NEXT = _STARTS["gap_next"]
+_GAP_PREV = _STARTS["gap_prev"]
+_GAP_RATE_NEXT = _STARTS["gap_rate_next"]
+_GAP_RATE_PREV = _STARTS["gap_rate_prev"]
+_RADIAL_ERROR = _STARTS["radial_error"]
+_ANGULAR_RATE = _STARTS["angular_rate"]
+_WORLD_HEADING = _STARTS["world_heading"]
 
 
 def numba_available() -> bool:
@@ -138,7 +159,7 @@ if numba is not None:
 
     @numba.njit(cache=True)
     def _features_env(
-        env, target_acceleration, radii, gaps, omega, offsets, heading_offset, bound, gains, limit, with_expert,
+        env, target_acceleration, radii, gaps, omega, with_heading, bound, gains, limit, with_expert,
         work, observations, errors, expert, out_of_bounds, non_finite,
     ):  # fmt: skip
         """Second pass, once the angles are in ``work``: observations ``(N, obs_dim)``, errors
@@ -164,37 +185,40 @@ if numba is not None:
             radial_velocity, tangential_velocity = _frenet_components(cos, sin, vel_x, vel_y)
             acceleration_radial, acceleration_tangential = _frenet_components(cos, sin, acceleration_x, acceleration_y)
             radius, gap, previous_gap = radii[agent], gaps[agent], gaps[predecessor]
-            observations[env, agent, offsets[0]] = distance
-            observations[env, agent, offsets[1]] = radial_velocity
-            observations[env, agent, offsets[1] + 1] = tangential_velocity
-            observations[env, agent, offsets[2]] = acceleration_radial
-            observations[env, agent, offsets[2] + 1] = acceleration_tangential
+            observations[env, agent, _TARGET_DISTANCE] = distance
+            observations[env, agent, _TARGET_VELOCITY] = radial_velocity
+            observations[env, agent, _TARGET_VELOCITY + 1] = tangential_velocity
+            observations[env, agent, _TARGET_ACCELERATION] = acceleration_radial
+            observations[env, agent, _TARGET_ACCELERATION + 1] = acceleration_tangential
             # next_position, next_velocity (fields 3, 4), prev_position, prev_velocity (5, 6),
             # each relative to the agent.
-            for field, other in ((3, successor), (5, predecessor)):
+            for position_field, velocity_field, other in (
+                (_NEXT_POSITION, _NEXT_VELOCITY, successor),
+                (_PREV_POSITION, _PREV_VELOCITY, predecessor),
+            ):
                 along, across = _frenet_components(
                     cos, sin, work[_REL_X, env, other] - rel_x, work[_REL_Y, env, other] - rel_y
                 )
-                observations[env, agent, offsets[field]] = along
-                observations[env, agent, offsets[field] + 1] = across
+                observations[env, agent, position_field] = along
+                observations[env, agent, position_field + 1] = across
                 along, across = _frenet_components(
                     cos, sin, work[_VEL_X, env, other] - vel_x, work[_VEL_Y, env, other] - vel_y
                 )
-                observations[env, agent, offsets[field + 1]] = along
-                observations[env, agent, offsets[field + 1] + 1] = across
-            observations[env, agent, offsets[7]] = radius
-            observations[env, agent, offsets[8]] = gap
-            observations[env, agent, offsets[9]] = previous_gap
-            observations[env, agent, offsets[10]] = omega
-            observations[env, agent, offsets[11]] = gap_next
-            observations[env, agent, offsets[12]] = gap_prev
-            observations[env, agent, offsets[13]] = gap_rate_next
-            observations[env, agent, offsets[14]] = gap_rate_prev
-            observations[env, agent, offsets[15]] = distance - radius
-            observations[env, agent, offsets[16]] = rate
-            if heading_offset >= 0:
-                observations[env, agent, heading_offset] = cos
-                observations[env, agent, heading_offset + 1] = sin
+                observations[env, agent, velocity_field] = along
+                observations[env, agent, velocity_field + 1] = across
+            observations[env, agent, _DESIRED_RADIUS] = radius
+            observations[env, agent, _DESIRED_GAP_NEXT] = gap
+            observations[env, agent, _DESIRED_GAP_PREV] = previous_gap
+            observations[env, agent, _DESIRED_RATE] = omega
+            observations[env, agent, _GAP_NEXT] = gap_next
+            observations[env, agent, _GAP_PREV] = gap_prev
+            observations[env, agent, _GAP_RATE_NEXT] = gap_rate_next
+            observations[env, agent, _GAP_RATE_PREV] = gap_rate_prev
+            observations[env, agent, _RADIAL_ERROR] = distance - radius
+            observations[env, agent, _ANGULAR_RATE] = rate
+            if with_heading:
+                observations[env, agent, _WORLD_HEADING] = cos
+                observations[env, agent, _WORLD_HEADING + 1] = sin
             errors[0, env, agent] = distance - radius
             errors[1, env, agent] = gap_next - gap
             errors[2, env, agent] = gap_prev - previous_gap
@@ -211,9 +235,9 @@ if numba is not None:
                 # From the observation values as stored (their dtype), as the numpy path does.
                 obs = observations[env, agent]
                 radial, tangential = _limit_cycle_components(
-                    obs[offsets[0]], obs[offsets[1]], obs[offsets[1] + 1], obs[offsets[2]], obs[offsets[2] + 1],
-                    obs[offsets[7]], obs[offsets[8]], obs[offsets[9]], obs[offsets[10]], obs[offsets[11]],
-                    obs[offsets[12]], obs[offsets[13]], obs[offsets[14]], gains[0], gains[1], gains[2], gains[3],
+                    obs[_TARGET_DISTANCE], obs[_TARGET_VELOCITY], obs[_TARGET_VELOCITY + 1], obs[_TARGET_ACCELERATION], obs[_TARGET_ACCELERATION + 1],
+                    obs[_DESIRED_RADIUS], obs[_DESIRED_GAP_NEXT], obs[_DESIRED_GAP_PREV], obs[_DESIRED_RATE], obs[_GAP_NEXT],
+                    obs[_GAP_PREV], obs[_GAP_RATE_NEXT], obs[_GAP_RATE_PREV], gains[0], gains[1], gains[2], gains[3],
                 )  # fmt: skip
                 expert[env, agent, 0] = _clip_acceleration(radial, limit)
                 expert[env, agent, 1] = _clip_acceleration(tangential, limit)
@@ -223,10 +247,11 @@ if numba is not None:
     @numba.njit(cache=True)
     def _step_env(
         env, positions, velocities, actions, frenet_actions, limit, dt, old_target_position,
-        old_target_acceleration, omega, reward_code, expert, rewards,
+        old_target_acceleration, omega, reward_code, expert, rewards, steps,
     ):  # fmt: skip
-        """Apply clipped actions of environment ``env`` over one period (exact ZOH); leave the
+        """Count the step and apply clipped actions of environment ``env`` over one period (exact ZOH); leave the
         step's effort term (or the imitation error) in ``rewards[env]`` for :func:`_finish_env`."""
+        steps[env] += 1
         for agent in range(positions.shape[1]):
             rel_x = positions[env, agent, 0] - old_target_position[env, 0]
             rel_y = positions[env, agent, 1] - old_target_position[env, 1]
@@ -253,10 +278,17 @@ if numba is not None:
             velocities[env, agent, 1] = velocity
 
     @numba.njit(cache=True)
-    def _finish_env(env, reward_code, weights, errors, non_finite, rewards):
+    def _finish_env(
+        env, reward_code, weights, errors, non_finite, rewards, out_of_bounds, steps, max_steps, terminated, truncated
+    ):  # fmt: skip
         """Turn the step's effort term (or imitation error) into the reward of ``env``, floored
-        at ``MIN_REWARD`` (all of it where the env is not finite)."""
+        at ``MIN_REWARD`` (all of it where the env is not finite); set its episode-end flags."""
         num_agents = rewards.shape[1]
+        ended = non_finite[env]
+        for agent in range(num_agents):
+            ended = ended or out_of_bounds[env, agent]
+        terminated[env] = ended
+        truncated[env] = steps[env] >= max_steps and not ended
         if non_finite[env]:
             for agent in range(num_agents):
                 rewards[env, agent] = MIN_REWARD
@@ -283,29 +315,32 @@ if numba is not None:
 
         def first_pass(
             with_step, positions, velocities, actions, frenet_actions, limit, dt, old_target_position,
-            old_target_acceleration, omega, reward_code, expert, rewards, target_position, target_velocity, work,
-            non_finite,
+            old_target_acceleration, omega, reward_code, expert, rewards, steps, target_position, target_velocity,
+            work, non_finite,
         ):  # fmt: skip
             for env in loop_range(positions.shape[0]):
                 if with_step:
                     _step_env(
                         env, positions, velocities, actions, frenet_actions, limit, dt, old_target_position,
-                        old_target_acceleration, omega, reward_code, expert, rewards,
+                        old_target_acceleration, omega, reward_code, expert, rewards, steps,
                     )  # fmt: skip
                 _geometry_env(env, positions, velocities, target_position, target_velocity, work, non_finite)
 
         def second_pass(
-            with_finish, target_acceleration, radii, gaps, omega, offsets, heading_offset, bound, gains, limit,
+            with_finish, target_acceleration, radii, gaps, omega, with_heading, bound, gains, limit,
             with_expert, work, observations, errors, expert, out_of_bounds, non_finite, reward_code, weights,
-            rewards,
+            rewards, steps, max_steps, terminated, truncated,
         ):  # fmt: skip
             for env in loop_range(observations.shape[0]):
                 _features_env(
-                    env, target_acceleration, radii, gaps, omega, offsets, heading_offset, bound, gains, limit,
+                    env, target_acceleration, radii, gaps, omega, with_heading, bound, gains, limit,
                     with_expert, work, observations, errors, expert, out_of_bounds, non_finite,
                 )  # fmt: skip
                 if with_finish:
-                    _finish_env(env, reward_code, weights, errors, non_finite, rewards)
+                    _finish_env(
+                        env, reward_code, weights, errors, non_finite, rewards, out_of_bounds, steps, max_steps,
+                        terminated, truncated,
+                    )  # fmt: skip
 
         # Distinct names keep numba's on-disk cache entries of the two variants apart.
         suffix = "parallel" if parallel else "serial"
@@ -331,7 +366,11 @@ class FusedKernels:
                 "backend='numba' needs numba: pip install 'formation-marl[fast]'"
             ) from _NUMBA_IMPORT_ERROR
         config = simulator.config
-        self.offsets, self.heading_offset = layout_offsets(simulator.layout)
+        offsets, heading_offset = layout_offsets(simulator.layout)
+        expected = [_STARTS[name] for name in KERNEL_FIELDS]
+        if offsets.tolist() != expected or heading_offset not in (-1, _WORLD_HEADING):
+            raise ValueError(f"fused kernel: layout starts {offsets.tolist()} (heading {heading_offset}), expected {expected}")
+        self.with_heading = heading_offset >= 0
         gains = simulator.expert_gains
         self.gains = np.array([gains.lam1, gains.lam2, gains.mu, gains.sigma])
         self.weights = np.array([config.radial_weight, config.gap_weight, config.rate_weight, config.effort_weight])
@@ -340,71 +379,56 @@ class FusedKernels:
         self.frenet_actions = config.action_frame == "frenet"
         self.observation_size = simulator.layout.size
         self.work = np.empty((WORK_COLUMNS, simulator.num_envs, simulator.num_agents))
-        self.first_pass, self.second_pass = _PARALLEL if simulator.num_envs >= PARALLEL_MIN_ENVS else _SERIAL
+        parallel = simulator.num_envs >= 2 and simulator.num_envs * simulator.num_agents >= PARALLEL_MIN_AGENTS
+        self.first_pass, self.second_pass = _PARALLEL if parallel else _SERIAL
         self.simulator = simulator
-        # Stand-ins for the step-only arguments of a refresh.
+        # Stand-in for the step-only actions of a refresh.
         self._no_actions = np.zeros((1, 1, 2), dtype=simulator.dtype)
-        self._no_rewards = np.zeros((1, 1), dtype=simulator.dtype)
-
-    def _outputs(self) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        simulator = self.simulator
-        shape = (simulator.num_envs, simulator.num_agents)
-        return (
-            np.empty(shape + (self.observation_size,), dtype=simulator.dtype),
-            np.empty((5,) + shape, dtype=simulator.dtype),
-            np.empty(shape, dtype=bool),
-            np.empty(simulator.num_envs, dtype=bool),
-        )
 
     def _run(
-        self,
-        actions: Optional[np.ndarray],
-        new_target_state: Tuple[np.ndarray, np.ndarray, np.ndarray],
-        rewards: np.ndarray,
-    ) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        self, actions: Optional[np.ndarray], new_target_state: Tuple[np.ndarray, np.ndarray, np.ndarray]
+    ) -> Tuple[np.ndarray, ...]:
         simulator = self.simulator
         config = simulator.config
         with_step = actions is not None
-        observations, errors, out_of_bounds, non_finite = self._outputs()
+        shape = (simulator.num_envs, simulator.num_agents)
+        # New arrays every call (see the simulator's module doc); errors and rewards share one
+        # block and the flags another, to keep allocations few at small B.
+        observations = np.empty(shape + (self.observation_size,), dtype=simulator.dtype)
+        values = np.empty((6,) + shape, dtype=simulator.dtype)
+        errors, rewards = values[:5], values[5]
+        out_of_bounds = np.empty(shape, dtype=bool)
+        non_finite, terminated, truncated = np.empty((3, simulator.num_envs), dtype=bool)
         old_position, _, old_acceleration = simulator.target_state
         position, velocity, acceleration = new_target_state
         work = self.work
         self.first_pass(
             with_step, simulator.positions, simulator.velocities, actions if with_step else self._no_actions,
             self.frenet_actions, config.max_acceleration, config.dt, old_position, old_acceleration,
-            simulator.omega, self.reward_code, simulator.expert_cache, rewards, position, velocity, work, non_finite,
+            simulator.omega, self.reward_code, simulator.expert_cache, rewards, simulator.steps, position, velocity,
+            work, non_finite,
         )  # fmt: skip
         # numpy's arctan2 is vectorised (SIMD), several times faster than the scalar libm
         # call a compiled loop makes, and it is the very function the numpy path uses.
         np.arctan2(work[_REL_Y], work[_REL_X], out=work[_ANGLE])
         self.second_pass(
-            with_step, acceleration, simulator.radii, simulator.gaps, simulator.omega, self.offsets,
-            self.heading_offset, config.bound, self.gains, config.max_acceleration, self.with_expert, work,
+            with_step, acceleration, simulator.radii, simulator.gaps, simulator.omega, self.with_heading,
+            config.bound, self.gains, config.max_acceleration, self.with_expert, work,
             observations, errors, simulator.expert_cache, out_of_bounds, non_finite, self.reward_code, self.weights,
-            rewards,
+            rewards, simulator.steps, config.max_steps, terminated, truncated,
         )  # fmt: skip
-        return observations, errors, out_of_bounds, non_finite
+        return observations, errors, out_of_bounds, non_finite, rewards, terminated, truncated
 
     def refresh(self) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Observations ``(B, N, obs_dim)``, errors ``(5, B, N)``, out_of_bounds ``(B, N)`` and
         non_finite ``(B,)`` of the simulator's current state (new arrays); fills its expert cache."""
-        return self._run(None, self.simulator.target_state, self._no_rewards)
+        return self._run(None, self.simulator.target_state)[:4]
 
     def step(
         self, actions: np.ndarray, new_target_state: Tuple[np.ndarray, np.ndarray, np.ndarray]
-    ) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Advance the simulator's state in place by one period with validated ``actions``
-        ``(B, N, 2)``; returns observations, errors, out_of_bounds, non_finite (as
-        :meth:`refresh`, of the new state) and rewards ``(B, N)``."""
-        simulator = self.simulator
-        rewards = np.empty((simulator.num_envs, simulator.num_agents), dtype=simulator.dtype)
-        observations, errors, out_of_bounds, non_finite = self._run(actions, new_target_state, rewards)
-        return observations, errors, out_of_bounds, non_finite, rewards
-
-
-def errors_dict(errors: np.ndarray) -> Dict[str, np.ndarray]:
-    """The error rows of a kernel's ``(5, B, N)`` array under the simulator's info names."""
-    return dict(zip(ERROR_NAMES, errors))
-
-
-ERROR_NAMES = ("radial_error", "gap_error", "prev_gap_error", "rate_error", "speed_error")
+    ) -> Tuple[np.ndarray, ...]:
+        """Count the step and advance the simulator's state in place by one period with
+        validated ``actions`` ``(B, N, 2)``. Returns observations, errors, out_of_bounds,
+        non_finite (as :meth:`refresh`, of the new state), rewards ``(B, N)``, terminated and
+        truncated ``(B,)``."""
+        return self._run(actions, new_target_state)

@@ -121,55 +121,77 @@ class FormationParallelEnv(ParallelEnv):
             raise RuntimeError("the episode is over: call reset() before step()")
         if not isinstance(actions, Mapping):
             raise TypeError(f"actions must be a dict {{agent: action of shape (2,)}}, got {type(actions).__name__}")
-        missing = [agent for agent in self.agents if agent not in actions]
-        if missing:
-            raise ValueError(f"actions are missing for agent(s) {missing}")
-        extra = [agent for agent in actions if agent not in self.agents]
-        if extra:
-            raise ValueError(f"actions given for unknown or finished agent(s) {extra}")
-        batch = np.empty((1, len(self.possible_agents), 2), dtype=self.simulator.dtype)
-        for agent, action in actions.items():
-            if np.iscomplexobj(action):
-                raise TypeError(f"action for {agent} must be real, got {action!r}")
-            try:
-                array = np.asarray(action, dtype=np.float64)
-            except (TypeError, ValueError):
-                raise ValueError(f"action for {agent} must be a numeric array of shape (2,), got {action!r}") from None
-            if array.shape != (2,):
-                raise ValueError(f"action for {agent} must have shape (2,), got {array.shape}")
-            if not np.all(np.isfinite(array)):
-                raise ValueError(f"action for {agent} must be finite, got {array.tolist()}")
-            batch[0, self._agent_index[agent]] = array
+        if actions.keys() != set(self.agents):  # one set comparison on the common path
+            missing = [agent for agent in self.agents if agent not in actions]
+            if missing:
+                raise ValueError(f"actions are missing for agent(s) {missing}")
+            extra = [agent for agent in actions if agent not in self.agents]
+            if extra:
+                raise ValueError(f"actions given for unknown or finished agent(s) {extra}")
+        # One conversion for the common case; the per-agent checks below name the bad agent.
+        batch = self._fast_batch(actions)
+        if batch is None:
+            batch = np.empty((1, len(self.possible_agents), 2), dtype=self.simulator.dtype)
+            for agent, action in actions.items():
+                # Only arrays: a list with a complex entry fails the float conversion below.
+                if isinstance(action, (np.ndarray, np.generic)) and np.iscomplexobj(action):
+                    raise TypeError(f"action for {agent} must be real, got {action!r}")
+                try:
+                    array = np.asarray(action, dtype=np.float64)
+                except (TypeError, ValueError):
+                    raise ValueError(f"action for {agent} must be a numeric array of shape (2,), got {action!r}") from None
+                if array.shape != (2,):
+                    raise ValueError(f"action for {agent} must have shape (2,), got {array.shape}")
+                if not np.all(np.isfinite(array)):
+                    raise ValueError(f"action for {agent} must be finite, got {array.tolist()}")
+                batch[0, self._agent_index[agent]] = array
         observations, rewards, terminated, truncated, infos = self.simulator.step(batch)
         agent_infos = self._agent_infos(infos)
         if terminated[0]:
             reason = "non_finite" if infos["non_finite"][0] else "out_of_bounds"
             for agent in self.agents:
                 agent_infos[agent]["termination"] = reason
+        ended, timed_out = bool(terminated[0]), bool(truncated[0])
         result = (
             self._per_agent(observations[0]),
-            {agent: float(rewards[0, i]) for i, agent in enumerate(self.possible_agents)},
-            {agent: bool(terminated[0]) for agent in self.possible_agents},
-            {agent: bool(truncated[0]) for agent in self.possible_agents},
+            dict(zip(self.possible_agents, rewards[0].tolist())),
+            dict.fromkeys(self.possible_agents, ended),
+            dict.fromkeys(self.possible_agents, timed_out),
             agent_infos,
         )
-        if terminated[0] or truncated[0]:
+        if ended or timed_out:
             self.agents = []
         self._record_frame()
         if self.render_mode == "human":
             self.render()
         return result
 
+    def _fast_batch(self, actions: Mapping[str, Any]) -> Optional[np.ndarray]:
+        """All agents' actions as one real, finite ``(1, N, 2)`` array, or ``None`` when any
+        action needs the per-agent checks (which name the agent in their error)."""
+        if len(actions) != len(self.possible_agents):
+            return None
+        try:
+            stacked = np.array([actions[agent] for agent in self.possible_agents])
+        except (KeyError, TypeError, ValueError):
+            return None
+        if stacked.dtype.kind not in "biuf" or stacked.shape != (len(self.possible_agents), 2):
+            return None
+        if not np.isfinite(stacked).all():
+            return None
+        return stacked.astype(self.simulator.dtype, copy=False)[None]
+
     def _per_agent(self, observations: np.ndarray) -> Dict[str, np.ndarray]:
-        return {agent: observations[i] for i, agent in enumerate(self.possible_agents)}
+        return dict(zip(self.possible_agents, observations))
 
     def _agent_infos(self, infos: Dict[str, Any]) -> Dict[str, dict]:
         keys = ("radial_error", "gap_error", "prev_gap_error", "rate_error", "speed_error")
-        result = {}
-        for i, agent in enumerate(self.possible_agents):
-            result[agent] = {key: float(infos[key][0, i]) for key in keys}
-            if "out_of_bounds" in infos:
-                result[agent]["out_of_bounds"] = bool(infos["out_of_bounds"][0, i])
+        # Columns as Python lists: one conversion per key, not one per agent and key.
+        columns = [infos[key][0].tolist() for key in keys]
+        result = {agent: dict(zip(keys, values)) for agent, values in zip(self.possible_agents, zip(*columns))}
+        if "out_of_bounds" in infos:
+            for agent, flag in zip(self.possible_agents, infos["out_of_bounds"][0].tolist()):
+                result[agent]["out_of_bounds"] = flag
         return result
 
     # ----------------------------------------------------------------- rendering

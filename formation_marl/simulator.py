@@ -65,6 +65,9 @@ __all__ = [
 
 Infos = Dict[str, Any]
 
+# Names of the error components, in the order of the fused kernel's error rows.
+ERROR_NAMES = ("radial_error", "gap_error", "prev_gap_error", "rate_error", "speed_error")
+
 # Non-finite values never leave the simulator. A step that makes an env's state,
 # observations or error components non-finite (overflow from a huge dt, huge actions or an
 # extreme start) terminates that env with ``infos["non_finite"]``; its returned observation
@@ -259,10 +262,8 @@ class FormationSimulator:
     def _store(
         self, observations: np.ndarray, errors: np.ndarray, out_of_bounds: np.ndarray, non_finite: np.ndarray
     ) -> None:
-        from formation_marl.fused import errors_dict
-
         self.observations = observations
-        self._errors = errors_dict(errors)
+        self._errors = dict(zip(ERROR_NAMES, errors))
         self._bounds = (out_of_bounds, non_finite)
         self._geometry = None
 
@@ -427,23 +428,24 @@ class FormationSimulator:
         # Both backends build new arrays each step, so these stay the last finite outputs.
         previous_observations, previous_errors = self.observations, self._errors
         if self._kernels is not None:
+            # The fused kernel also counts the step, checks its outputs, floors its rewards
+            # and sets the episode-end flags as it writes them.
             new_target_state = self._target_at((self.steps + 1) * self.config.dt)
-            observations, errors, out_of_bounds, non_finite, rewards = self._kernels.step(actions, new_target_state)
-            self.steps += 1
+            observations, errors, out_of_bounds, non_finite, rewards, terminated, truncated = self._kernels.step(
+                actions, new_target_state
+            )
             self.target_state = new_target_state
             self._store(observations, errors, out_of_bounds, non_finite)
         else:
             rewards = self._numpy_step(actions)
-        out_of_bounds, non_finite = self._bounds
-        if self._kernels is None:
-            # The fused kernel checks its outputs and floors its rewards as it writes them.
+            out_of_bounds, non_finite = self._bounds
             non_finite = non_finite | self._non_finite_outputs()
             rewards = floor_reward(np.where(non_finite[:, None], MIN_REWARD, rewards))
+            terminated = out_of_bounds.any(axis=1) | non_finite
+            truncated = (self.steps >= self.config.max_steps) & ~terminated
         if non_finite.any():
             self._keep_last_finite(non_finite, previous_observations, previous_errors)
         infos = self._error_infos()
-        terminated = out_of_bounds.any(axis=1) | non_finite
-        truncated = (self.steps >= self.config.max_steps) & ~terminated
         infos["out_of_bounds"] = out_of_bounds
         infos["non_finite"] = non_finite
         observations = self.observations

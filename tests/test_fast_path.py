@@ -72,7 +72,7 @@ def test_numba_and_numpy_paths_agree_in_float64(config, policy):
 
 
 def test_parallel_and_serial_kernels_agree():
-    num_envs = fused.PARALLEL_MIN_ENVS
+    num_envs = fused.PARALLEL_MIN_AGENTS // 6
     parallel = fm.batched_env(num_envs, formation="paper-2", target="circle")
     serial = fm.batched_env(num_envs, formation="paper-2", target="circle")
     assert parallel._kernels.first_pass is fused._PARALLEL[0]
