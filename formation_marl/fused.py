@@ -143,8 +143,8 @@ if numba is not None:
             rel_y = positions[env, agent, 1] - target_position[env, 1]
             vel_x = velocities[env, agent, 0] - target_velocity[env, 0]
             vel_y = velocities[env, agent, 1] - target_velocity[env, 1]
-            finite = finite and np.isfinite(positions[env, agent, 0]) and np.isfinite(positions[env, agent, 1])
-            finite = finite and np.isfinite(velocities[env, agent, 0]) and np.isfinite(velocities[env, agent, 1])
+            finite &= np.isfinite(positions[env, agent, 0]) & np.isfinite(positions[env, agent, 1])
+            finite &= np.isfinite(velocities[env, agent, 0]) & np.isfinite(velocities[env, agent, 1])
             distance = _vector_norm(rel_x, rel_y)
             cos, sin, safe_distance = _frenet_heading(rel_x, rel_y, distance)
             work[_REL_X, env, agent] = rel_x
@@ -168,9 +168,9 @@ if numba is not None:
         num_agents = observations.shape[1]
         acceleration_x = target_acceleration[env, 0]
         acceleration_y = target_acceleration[env, 1]
-        # Sum of (value - value) over every output: 0 when all are finite, NaN otherwise
-        # (an overflow of a finite state); cheaper than a test per value.
-        check = 0.0
+        # Whether every output is finite (a finite state can overflow). A running AND of
+        # comparisons, not a floating-point sum, so no long chain of additions.
+        finite = True
         for agent in range(num_agents):
             successor = (agent + 1) % num_agents
             predecessor = (agent - 1 + num_agents) % num_agents
@@ -226,11 +226,9 @@ if numba is not None:
             errors[4, env, agent] = _vector_norm(vel_x, vel_y) - np.abs(radius * omega)
             out_of_bounds[env, agent] = distance > bound
             for column in range(observations.shape[2]):
-                value = observations[env, agent, column]
-                check += value - value
+                finite &= np.isfinite(observations[env, agent, column])
             for row in range(5):
-                value = errors[row, env, agent]
-                check += value - value
+                finite &= np.isfinite(errors[row, env, agent])
             if with_expert:
                 # From the observation values as stored (their dtype), as the numpy path does.
                 obs = observations[env, agent]
@@ -241,21 +239,22 @@ if numba is not None:
                 )  # fmt: skip
                 expert[env, agent, 0] = _clip_acceleration(radial, limit)
                 expert[env, agent, 1] = _clip_acceleration(tangential, limit)
-        if not np.isfinite(check):
+        if not finite:
             non_finite[env] = True
 
     @numba.njit(cache=True)
     def _step_env(
         env, positions, velocities, actions, frenet_actions, limit, dt, old_target_position,
-        old_target_acceleration, omega, reward_code, expert, rewards, steps,
+        old_target_acceleration, omega, reward_code, expert, rewards, steps, work,
     ):  # fmt: skip
-        """Count the step and apply clipped actions of environment ``env`` over one period (exact ZOH); leave the
-        step's effort term (or the imitation error) in ``rewards[env]`` for :func:`_finish_env`."""
+        """Count the step and apply clipped actions of environment ``env`` over one period
+        (exact ZOH); leave the step's effort term (or the imitation error) in ``rewards[env]``
+        for :func:`_finish_env`. The heading and relative position of the current state are
+        those its refresh left in ``work`` (the numpy path uses its cached geometry alike)."""
         steps[env] += 1
         for agent in range(positions.shape[1]):
-            rel_x = positions[env, agent, 0] - old_target_position[env, 0]
-            rel_y = positions[env, agent, 1] - old_target_position[env, 1]
-            cos, sin, _ = _frenet_heading(rel_x, rel_y, _vector_norm(rel_x, rel_y))
+            rel_x, rel_y = work[_REL_X, env, agent], work[_REL_Y, env, agent]
+            cos, sin = work[_COS, env, agent], work[_SIN, env, agent]
             first = _clip_acceleration(actions[env, agent, 0], limit)
             second = _clip_acceleration(actions[env, agent, 1], limit)
             if frenet_actions:
@@ -322,7 +321,7 @@ if numba is not None:
                 if with_step:
                     _step_env(
                         env, positions, velocities, actions, frenet_actions, limit, dt, old_target_position,
-                        old_target_acceleration, omega, reward_code, expert, rewards, steps,
+                        old_target_acceleration, omega, reward_code, expert, rewards, steps, work,
                     )  # fmt: skip
                 _geometry_env(env, positions, velocities, target_position, target_velocity, work, non_finite)
 
