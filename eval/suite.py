@@ -67,6 +67,12 @@ class EvalTask:
         tolerance: convergence threshold on the formation error.
         safety_radius: pairs of agents closer than this count as a collision.
         description: one line for tables.
+        start_spread: ``None`` draws starts anywhere in the spawn annulus (the paper's random
+            initial states); a number ``s`` in (0, 1) draws them near the formation instead:
+            agent ``i`` at its desired slot angle (the whole ring turned by a random angle)
+            moved by up to ``s · min(d_i, d_{i-}) / 2`` in angle and ``s · R_i`` in radius, so the
+            ring order is the desired one (used by the scale tasks, where a random ring of
+            hundreds of agents would only measure how often the expert's ring winds).
     """
 
     task_id: str
@@ -77,10 +83,13 @@ class EvalTask:
     tolerance: float = 0.1
     safety_radius: float = 0.05
     description: str = ""
+    start_spread: float | None = None
     seed: int = field(init=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "seed", SEED_OFFSET + zlib.crc32(self.task_id.encode()))
+        if self.start_spread is not None and not 0.0 < self.start_spread < 1.0:
+            raise ValueError(f"EvalTask.start_spread must be None or in (0, 1), got {self.start_spread!r}")
 
     def env_config(self, horizon: int | None = None) -> EnvConfig:
         """The environment configuration, truncating episodes at ``horizon`` (default: the task's)."""
@@ -110,12 +119,24 @@ class EvalTask:
         target_position, target_velocity, _ = config.target_trajectory.evaluate(np.zeros(1))
         positions = np.empty((count, num_agents, 2))
         velocities = np.empty((count, num_agents, 2))
+        spec = config.spec
+        slot_angles = np.concatenate([[0.0], np.cumsum(spec.d[:-1])])
+        angular_room = 0.5 * np.minimum(spec.d, np.roll(spec.d, 1))
         for episode in range(count):
             rng = np.random.default_rng([self.seed, episode])
-            radius = np.sqrt(rng.uniform(low * low, high * high, size=num_agents))
-            angle = rng.uniform(0.0, 2.0 * math.pi, size=num_agents)
+            if self.start_spread is None:
+                radius = np.sqrt(rng.uniform(low * low, high * high, size=num_agents))
+                angle = rng.uniform(0.0, 2.0 * math.pi, size=num_agents)
+            else:
+                spread = self.start_spread
+                radius = spec.R * (1.0 + rng.uniform(-spread, spread, size=num_agents))
+                angle = rng.uniform(0.0, 2.0 * math.pi) + slot_angles
+                angle = angle + spread * angular_room * rng.uniform(-1.0, 1.0, size=num_agents)
             relative = radius[:, None] * np.stack([np.cos(angle), np.sin(angle)], axis=-1)
             relative_velocity = rng.uniform(-speed, speed, size=(num_agents, 2))
+            if self.start_spread is not None:
+                # Near the formation the agents also move nearly as the formation does.
+                relative_velocity = relative_velocity + spec.omega * np.stack([-relative[:, 1], relative[:, 0]], axis=-1)
             order = label_by_paper_rule(relative[None], rng)[0]
             positions[episode] = relative[order] + target_position[0]
             velocities[episode] = relative_velocity[order] + target_velocity[0]
@@ -180,10 +201,11 @@ def _build_tasks() -> Dict[str, EvalTask]:
             EvalTask(
                 f"scale-n{num_agents}-v0",
                 "scale",
-                {"formation": spec, "target": "static", "spawn_radius": (0.5, 4.0)},
+                {"formation": spec, "target": "static", "initial_speed": 0.05},
                 episodes=episodes,
                 safety_radius=0.01,
-                description=f"regular {num_agents}-gon R=2, Ω=0.5, static target",
+                start_spread=0.5,
+                description=f"regular {num_agents}-gon R=2, Ω=0.5, static target, starts near the ring",
             )
         )
     return {task.task_id: task for task in tasks}
