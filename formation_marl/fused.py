@@ -39,6 +39,7 @@ from formation_marl.geometry import (
 )
 from formation_marl.observation import OBSERVATION_FIELDS, WORLD_HEADING_FIELD, ObservationLayout
 from formation_marl.simulator import (
+    ERROR_NAMES,
     MIN_REWARD,
     clip_acceleration,
     excess_effort,
@@ -95,6 +96,25 @@ _GAP_RATE_PREV = _STARTS["gap_rate_prev"]
 _RADIAL_ERROR = _STARTS["radial_error"]
 _ANGULAR_RATE = _STARTS["angular_rate"]
 _WORLD_HEADING = _STARTS["world_heading"]
+
+
+# Planes of B·N values (the work planes, the error and reward rows) start this many bytes
+# apart modulo a 4 KiB page. When B·N is a multiple of 512 (B = 1,024, 4,096, ...) whole
+# planes would start at the same offset in a page, map to the same L1 cache sets and evict
+# one another at every agent (measured: 10x slower at B = 4,096); 448 spreads nine planes.
+PLANE_SKEW_BYTES = 448
+PAGE_BYTES = 4096
+
+
+def padded_planes(count: int, num_envs: int, num_agents: int, dtype: np.dtype) -> np.ndarray:
+    """An uninitialised ``(count, B, N)`` array whose planes are each C-contiguous and start
+    :data:`PLANE_SKEW_BYTES` apart modulo a page (see there)."""
+    itemsize = np.dtype(dtype).itemsize
+    plane_bytes = num_envs * num_agents * itemsize
+    stride_bytes = -(-plane_bytes // PAGE_BYTES) * PAGE_BYTES + PLANE_SKEW_BYTES
+    stride = stride_bytes // itemsize
+    flat = np.empty(count * stride, dtype=dtype)
+    return flat.reshape(count, stride)[:, : num_envs * num_agents].reshape(count, num_envs, num_agents)
 
 
 def numba_available() -> bool:
@@ -315,9 +335,10 @@ if numba is not None:
         def first_pass(
             with_step, positions, velocities, actions, frenet_actions, limit, dt, old_target_position,
             old_target_acceleration, omega, reward_code, expert, rewards, steps, target_position, target_velocity,
-            work, non_finite,
+            work, non_finite, envs,
         ):  # fmt: skip
-            for env in loop_range(positions.shape[0]):
+            for position in loop_range(envs.shape[0]):
+                env = envs[position]
                 if with_step:
                     _step_env(
                         env, positions, velocities, actions, frenet_actions, limit, dt, old_target_position,
@@ -328,9 +349,10 @@ if numba is not None:
         def second_pass(
             with_finish, target_acceleration, radii, gaps, omega, with_heading, bound, gains, limit,
             with_expert, work, observations, errors, expert, out_of_bounds, non_finite, reward_code, weights,
-            rewards, steps, max_steps, terminated, truncated,
+            rewards, steps, max_steps, terminated, truncated, envs,
         ):  # fmt: skip
-            for env in loop_range(observations.shape[0]):
+            for position in loop_range(envs.shape[0]):
+                env = envs[position]
                 _features_env(
                     env, target_acceleration, radii, gaps, omega, with_heading, bound, gains, limit,
                     with_expert, work, observations, errors, expert, out_of_bounds, non_finite,
@@ -377,15 +399,19 @@ class FusedKernels:
         self.with_expert = config.reward == "imitation"
         self.frenet_actions = config.action_frame == "frenet"
         self.observation_size = simulator.layout.size
-        self.work = np.empty((WORK_COLUMNS, simulator.num_envs, simulator.num_agents))
+        self.work = padded_planes(WORK_COLUMNS, simulator.num_envs, simulator.num_agents, np.float64)
         parallel = simulator.num_envs >= 2 and simulator.num_envs * simulator.num_agents >= PARALLEL_MIN_AGENTS
         self.first_pass, self.second_pass = _PARALLEL if parallel else _SERIAL
         self.simulator = simulator
+        self.all_envs = np.arange(simulator.num_envs)
         # Stand-in for the step-only actions of a refresh.
         self._no_actions = np.zeros((1, 1, 2), dtype=simulator.dtype)
 
     def _run(
-        self, actions: Optional[np.ndarray], new_target_state: Tuple[np.ndarray, np.ndarray, np.ndarray]
+        self,
+        actions: Optional[np.ndarray],
+        new_target_state: Tuple[np.ndarray, np.ndarray, np.ndarray],
+        envs: Optional[np.ndarray] = None,
     ) -> Tuple[np.ndarray, ...]:
         simulator = self.simulator
         config = simulator.config
@@ -393,11 +419,22 @@ class FusedKernels:
         shape = (simulator.num_envs, simulator.num_agents)
         # New arrays every call (see the simulator's module doc); errors and rewards share one
         # block and the flags another, to keep allocations few at small B.
-        observations = np.empty(shape + (self.observation_size,), dtype=simulator.dtype)
-        values = np.empty((6,) + shape, dtype=simulator.dtype)
+        values = padded_planes(6, simulator.num_envs, simulator.num_agents, simulator.dtype)
         errors, rewards = values[:5], values[5]
-        out_of_bounds = np.empty(shape, dtype=bool)
         non_finite, terminated, truncated = np.empty((3, simulator.num_envs), dtype=bool)
+        if envs is None:
+            envs = self.all_envs
+            observations = np.empty(shape + (self.observation_size,), dtype=simulator.dtype)
+            out_of_bounds = np.empty(shape, dtype=bool)
+        else:
+            # A refresh of some environments (a reset): the others keep their current outputs.
+            observations = simulator.observations.copy()
+            current_errors = simulator._errors
+            for row, name in enumerate(ERROR_NAMES):
+                errors[row] = current_errors[name]
+            current_bounds, current_non_finite = simulator._bounds
+            out_of_bounds = current_bounds.copy()
+            non_finite[:] = current_non_finite
         old_position, _, old_acceleration = simulator.target_state
         position, velocity, acceleration = new_target_state
         work = self.work
@@ -405,7 +442,7 @@ class FusedKernels:
             with_step, simulator.positions, simulator.velocities, actions if with_step else self._no_actions,
             self.frenet_actions, config.max_acceleration, config.dt, old_position, old_acceleration,
             simulator.omega, self.reward_code, simulator.expert_cache, rewards, simulator.steps, position, velocity,
-            work, non_finite,
+            work, non_finite, envs,
         )  # fmt: skip
         # numpy's arctan2 is vectorised (SIMD), several times faster than the scalar libm
         # call a compiled loop makes, and it is the very function the numpy path uses.
@@ -414,14 +451,19 @@ class FusedKernels:
             with_step, acceleration, simulator.radii, simulator.gaps, simulator.omega, self.with_heading,
             config.bound, self.gains, config.max_acceleration, self.with_expert, work,
             observations, errors, simulator.expert_cache, out_of_bounds, non_finite, self.reward_code, self.weights,
-            rewards, simulator.steps, config.max_steps, terminated, truncated,
+            rewards, simulator.steps, config.max_steps, terminated, truncated, envs,
         )  # fmt: skip
         return observations, errors, out_of_bounds, non_finite, rewards, terminated, truncated
 
-    def refresh(self) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def refresh(self, env_mask: Optional[np.ndarray] = None) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Observations ``(B, N, obs_dim)``, errors ``(5, B, N)``, out_of_bounds ``(B, N)`` and
-        non_finite ``(B,)`` of the simulator's current state (new arrays); fills its expert cache."""
-        return self._run(None, self.simulator.target_state)[:4]
+        non_finite ``(B,)`` of the simulator's current state (new arrays); fills its expert
+        cache. With ``env_mask`` ``(B,)``, only those environments are recomputed; the other
+        rows are copies of the simulator's current outputs."""
+        # Before the first refresh there are no current outputs to keep.
+        if env_mask is None or env_mask.all() or not self.simulator._errors:
+            return self._run(None, self.simulator.target_state)[:4]
+        return self._run(None, self.simulator.target_state, np.flatnonzero(env_mask))[:4]
 
     def step(
         self, actions: np.ndarray, new_target_state: Tuple[np.ndarray, np.ndarray, np.ndarray]

@@ -238,11 +238,13 @@ class FormationSimulator:
             self._static_target = state
         return state
 
-    def _refresh(self) -> None:
-        """Geometry, observations, errors and bounds of the current state, once per change."""
+    def _refresh(self, env_mask: Optional[np.ndarray] = None) -> None:
+        """Geometry, observations, errors and bounds of the current state, once per change
+        (new arrays). ``env_mask`` ``(B,)`` says which environments changed: the fused kernel
+        recomputes only those, the numpy path all of them."""
         self.target_state = self._target_at(self.time)
         if self._kernels is not None:
-            observations, errors, out_of_bounds, non_finite = self._kernels.refresh()
+            observations, errors, out_of_bounds, non_finite = self._kernels.refresh(env_mask)
             self._store(observations, errors, out_of_bounds, non_finite)
             return
         self._geometry = None
@@ -330,7 +332,7 @@ class FormationSimulator:
         self.positions[env_mask] = positions
         self.velocities[env_mask] = velocities
         self.steps[env_mask] = 0
-        self._refresh()
+        self._refresh(env_mask)
         if "positions" in options:
             too_large = self._non_finite_outputs() & env_mask
             if too_large.any():
