@@ -12,7 +12,6 @@ import numpy as np
 
 from formation_marl.controller import ExpertGains, expert_action
 from formation_marl.geometry import from_frenet
-from formation_marl.observation import ObservationLayout
 from formation_marl.prediction import predictive_expert_action
 
 __all__ = ["Policy", "LimitCycleExpert", "ZeroPolicy", "RandomPolicy"]
@@ -34,6 +33,22 @@ def _env_parts(env: Any):
     return simulator.layout, simulator.config.action_frame, simulator.config.max_acceleration
 
 
+def _checked_observations(observations: Any, size: Optional[int]) -> np.ndarray:
+    """``observations`` as a numeric array ``(..., size)``, or a clear error naming them.
+
+    ``size`` is the env's observation size; ``None`` (a policy built without an env)
+    checks only that the input is a numeric array with at least one dimension.
+    """
+    array = np.asarray(observations)
+    if array.dtype.kind not in "biuf":
+        raise TypeError(f"observations must be a numeric array (..., obs_dim), got {observations!r:.100}")
+    if array.ndim < 1:
+        raise ValueError(f"observations must have shape (..., obs_dim), got a scalar {observations!r:.100}")
+    if size is not None and array.shape[-1] != size:
+        raise ValueError(f"observations must have last dimension {size}, got shape {array.shape}")
+    return array
+
+
 class _ArrayPolicy:
     """Dispatches dicts and arrays to :meth:`act_array`."""
 
@@ -42,10 +57,14 @@ class _ArrayPolicy:
             if not observations:
                 return {}
             agents = list(observations)
-            stacked = np.stack([np.asarray(observations[agent]) for agent in agents])
+            try:
+                stacked = np.stack([np.asarray(observations[agent]) for agent in agents])
+            except ValueError as error:
+                shapes = {agent: np.shape(observations[agent]) for agent in agents}
+                raise ValueError(f"observations of all agents must have the same shape, got {shapes}") from error
             actions = self.act_array(stacked)
             return {agent: actions[i] for i, agent in enumerate(agents)}
-        return self.act_array(np.asarray(observations))
+        return self.act_array(observations)
 
     def act_array(self, observations: np.ndarray) -> np.ndarray:
         raise NotImplementedError
@@ -91,15 +110,18 @@ class LimitCycleExpert(_ArrayPolicy):
         self.dt = float(getattr(base, "simulator", base).config.dt)
 
     def act_array(self, observations: np.ndarray) -> np.ndarray:
-        if observations.shape[-1] != self.layout.size:
-            raise ValueError(
-                f"observations must have last dimension {self.layout.size}, got shape {observations.shape}"
-            )
+        observations = _checked_observations(observations, self.layout.size)
         if self.predictive:
             actions = predictive_expert_action(observations, self.layout, self.gains, self.dt, self.iterations)
         else:
             actions = expert_action(observations, self.layout, self.gains)
         if self.action_frame == "world":
+            if self.clip:
+                # σ < -1 makes the radial term ±inf at ρ = 0. Rotating inf gives inf * 0 = NaN,
+                # which no clip repairs, so saturate infinite Frenet components first; the clip
+                # below stays component-wise in the world (action) frame, as the env's does.
+                limit = self.max_acceleration
+                actions = np.where(np.isinf(actions), np.copysign(limit, actions), actions)
             actions = from_frenet(actions, self.layout.get(observations, "world_heading"))
         if self.clip:
             actions = np.clip(actions, -self.max_acceleration, self.max_acceleration)
@@ -107,12 +129,13 @@ class LimitCycleExpert(_ArrayPolicy):
 
 
 class ZeroPolicy(_ArrayPolicy):
-    """Always zero acceleration."""
+    """Always zero acceleration. With an env, observations are checked against its layout."""
 
     def __init__(self, env: Optional[Any] = None):
-        pass
+        self.size = None if env is None else _env_parts(env)[0].size
 
     def act_array(self, observations: np.ndarray) -> np.ndarray:
+        observations = _checked_observations(observations, self.size)
         return np.zeros(observations.shape[:-1] + (2,), dtype=observations.dtype)
 
 
@@ -120,9 +143,11 @@ class RandomPolicy(_ArrayPolicy):
     """Uniform random accelerations in the action box, from its own seeded generator."""
 
     def __init__(self, env: Any, seed: Optional[int] = None):
-        _, _, self.max_acceleration = _env_parts(env)
+        layout, _, self.max_acceleration = _env_parts(env)
+        self.size = layout.size
         self.rng = np.random.default_rng(seed)
 
     def act_array(self, observations: np.ndarray) -> np.ndarray:
+        observations = _checked_observations(observations, self.size)
         limit = self.max_acceleration
         return self.rng.uniform(-limit, limit, size=observations.shape[:-1] + (2,))

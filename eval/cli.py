@@ -25,6 +25,9 @@ USAGE = """usage: formation-marl {eval,tasks,paper,analyze} [options]
 Run `formation-marl COMMAND --help` for a command's options."""
 
 DEFAULT_POLICIES = ("expert", "zero", "random")
+# Starts per task are simulated as one batch, so memory grows with --episodes; far above any
+# useful bootstrap sample, this cap turns a typo (10**12) into a usage error, not a MemoryError.
+MAX_EPISODES = 10_000
 REFERENCE_POLICIES = ("expert", "zero")
 
 
@@ -42,9 +45,9 @@ def _eval_parser() -> argparse.ArgumentParser:
         "--task", action="append", metavar="TASK",
         help="task id (e.g. paper-1-v0) or suite (default, paper, moving, random, scale, all); repeatable",
     )
-    parser.add_argument("--episodes", type=int, default=None, metavar="K", help="starts per task (default: the task's)")
+    parser.add_argument("--episodes", type=int, default=None, metavar="K", help=f"starts per task, at most {MAX_EPISODES} (default: the task's)")
     parser.add_argument("--horizon", type=int, default=None, metavar="STEPS", help="steps per episode (default: the task's)")
-    parser.add_argument("--seed", type=int, default=0, metavar="S", help="seeds the random policy and the bootstrap")
+    parser.add_argument("--seed", type=int, default=0, metavar="S", help="seeds the random policy and the bootstrap (>= 0)")
     parser.add_argument("--out", default="results/eval", metavar="DIR", help="output folder (default results/eval)")
     parser.add_argument("--resamples", type=int, default=2000, help="bootstrap resamples (default 2000)")
     parser.add_argument("--no-plots", action="store_true", help="write only scores.json and scores.md")
@@ -58,6 +61,26 @@ def _file_label(policy: str) -> str:
     is_path = os.sep in policy or policy.endswith((".pt", ".zip"))
     base = os.path.splitext(os.path.basename(policy))[0] if is_path else policy
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", base)
+
+
+def _unwritable_folder(path: str) -> Optional[str]:
+    """Why ``path`` cannot be (or become) an output folder, or ``None`` when it can.
+
+    Checked before any rollout, so a bad ``--out`` fails in a second, not after the run.
+    """
+    if not path:
+        return "must name a folder, got ''"
+    existing = os.path.abspath(path)
+    while not os.path.exists(existing):
+        parent = os.path.dirname(existing)
+        if parent == existing:
+            break
+        existing = parent
+    if not os.path.isdir(existing):
+        if existing == os.path.abspath(path):
+            return f"{path!r} exists and is not a folder"
+        return f"cannot create folder {path!r}: {existing!r} is not a folder"
+    return None
 
 
 def _error(message: str) -> int:
@@ -76,6 +99,13 @@ def run_eval(argv: Sequence[str]) -> int:
         value = getattr(args, name)
         if value is not None and value < 1:
             parser.error(f"argument --{name}: must be >= 1, got {value}")
+    if args.episodes is not None and args.episodes > MAX_EPISODES:
+        parser.error(f"argument --episodes: must be <= {MAX_EPISODES}, got {args.episodes}")
+    if args.seed < 0:
+        parser.error(f"argument --seed: must be >= 0, got {args.seed}")
+    out_problem = _unwritable_folder(args.out)
+    if out_problem:
+        parser.error(f"argument --out: {out_problem}")
     try:
         tasks = resolve_tasks(args.task or ["default"])
     except UnknownTaskError as error:

@@ -24,6 +24,7 @@ import numpy as np
 
 import formation_marl as fm
 from baselines import LimitCycleExpert
+from eval.scores import atomic_write_text
 
 __all__ = ["ExampleResult", "simulate_example", "winding_number", "main"]
 
@@ -176,14 +177,6 @@ def _save_atomically(figure, path: str) -> None:
         raise
 
 
-def _write_text_atomically(path: str, text: str) -> None:
-    directory = os.path.dirname(os.path.abspath(path))
-    handle, temporary = tempfile.mkstemp(dir=directory)
-    with os.fdopen(handle, "w") as file:
-        file.write(text)
-    os.replace(temporary, path)
-
-
 def markdown_table(summaries: Sequence[Dict[str, float]]) -> str:
     rows = [
         "| task | dt | reached / episodes | max radial error | max gap error | max rate error | max speed error | min pair distance |",
@@ -211,8 +204,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     args = parser.parse_args(argv)
     if args.episodes < 1:
         parser.error(f"--episodes must be >= 1, got {args.episodes}")
-    if args.horizon <= 0 or any(dt <= 0 for dt in args.dt):
-        parser.error(f"--horizon and --dt must be > 0, got horizon={args.horizon}, dt={args.dt}")
+    if not (math.isfinite(args.horizon) and args.horizon > 0) or not all(math.isfinite(dt) and dt > 0 for dt in args.dt):
+        parser.error(f"--horizon and --dt must be > 0 and finite, got horizon={args.horizon}, dt={args.dt}")
     os.makedirs(args.out, exist_ok=True)
     started = time.perf_counter()
     summaries = []
@@ -223,8 +216,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             summaries.append(result.summary())
             plot_example(result, spec, os.path.join(args.out, f"{task}_dt{dt}.png"))
     table = markdown_table(summaries)
-    _write_text_atomically(os.path.join(args.out, "final_errors.md"), table + "\n")
-    _write_text_atomically(os.path.join(args.out, "final_errors.json"), json.dumps(summaries, indent=2) + "\n")
+    atomic_write_text(os.path.join(args.out, "final_errors.md"), table + "\n")
+    atomic_write_text(os.path.join(args.out, "final_errors.json"), json.dumps(summaries, indent=2) + "\n")
     print(table)
     print(f"\nwrote figures and final_errors.md/json to {args.out} in {time.perf_counter() - started:.1f} s")
     return 0

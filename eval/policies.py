@@ -23,7 +23,9 @@ Checkpoint files (loaded by path):
 
 from __future__ import annotations
 
+import math
 import os
+import tempfile
 from typing import Any, Dict, Optional, Sequence
 
 import numpy as np
@@ -55,6 +57,10 @@ class ScaledPolicy:
     """``factor`` times the actions of ``base`` (``factor = 0.5`` halves the expert)."""
 
     def __init__(self, base: Policy, factor: float):
+        if isinstance(factor, (bool, np.bool_)) or not isinstance(factor, (int, float, np.integer, np.floating)):
+            raise TypeError(f"ScaledPolicy factor must be a number, got {factor!r}")
+        if not math.isfinite(factor):
+            raise ValueError(f"ScaledPolicy factor must be finite, got {factor!r}")
         self.base = base
         self.factor = float(factor)
 
@@ -98,9 +104,40 @@ def save_mlp_checkpoint(
         "obs_std": None if obs_std is None else np.asarray(obs_std, dtype=np.float64).tolist(),
     }
     payload = {"format": MLP_FORMAT, "state_dict": model.state_dict(), "config": config, "extra": extra or {}}
-    temporary = f"{path}.tmp"
-    torch.save(payload, temporary)
-    os.replace(temporary, path)
+    # A unique temporary name in the target's folder: concurrent writers never share it, and
+    # os.replace within one file system is atomic, so readers see the old or the new file.
+    directory = os.path.dirname(os.path.abspath(path))
+    handle, temporary = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=os.path.basename(path))
+    os.close(handle)
+    try:
+        torch.save(payload, temporary)
+        os.replace(temporary, path)
+    except BaseException:
+        if os.path.exists(temporary):
+            os.remove(temporary)
+        raise
+
+
+def _is_integer(value: Any) -> bool:
+    return not isinstance(value, (bool, np.bool_)) and isinstance(value, (int, np.integer))
+
+
+def _statistic(path: str, config: Dict[str, Any], name: str, obs_dim: int) -> Optional[np.ndarray]:
+    """``config[name]`` (``obs_mean`` or ``obs_std``) as a finite ``(obs_dim,)`` array, or ``None``."""
+    value = config.get(name)
+    if value is None:
+        return None
+    try:
+        array = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise PolicyLoadError(f"cannot load policy from {path}: config {name} must be a list of numbers, got {value!r:.100}") from None
+    if array.shape != (obs_dim,):
+        raise PolicyLoadError(
+            f"cannot load policy from {path}: config {name} must have shape ({obs_dim},), got {array.shape}"
+        )
+    if not np.all(np.isfinite(array)):
+        raise PolicyLoadError(f"cannot load policy from {path}: config {name} must be finite, got {array.tolist()}")
+    return array
 
 
 class TorchMLPPolicy:
@@ -121,19 +158,40 @@ class TorchMLPPolicy:
                 f"(expected a dict with format={MLP_FORMAT!r}, 'state_dict' and 'config')"
             )
         config = payload.get("config", {})
-        if int(config.get("obs_dim", -1)) != obs_dim:
+        if not isinstance(config, dict):
+            raise PolicyLoadError(f"cannot load policy from {path}: config must be a dict, got {config!r:.100}")
+        checkpoint_dim = config.get("obs_dim")
+        if not _is_integer(checkpoint_dim):
+            raise PolicyLoadError(f"cannot load policy from {path}: config obs_dim must be an integer, got {checkpoint_dim!r}")
+        if checkpoint_dim != obs_dim:
             raise PolicyLoadError(
-                f"cannot load policy from {path}: it expects observations of size {config.get('obs_dim')}, "
+                f"cannot load policy from {path}: it expects observations of size {checkpoint_dim}, "
                 f"the task has {obs_dim}"
             )
-        self.network = build_mlp(obs_dim, config.get("hidden_sizes", []), config.get("activation", "tanh"))
+        hidden_sizes = config.get("hidden_sizes", [])
+        if not isinstance(hidden_sizes, (list, tuple)) or not all(_is_integer(size) and size >= 1 for size in hidden_sizes):
+            raise PolicyLoadError(
+                f"cannot load policy from {path}: config hidden_sizes must be a list of integers >= 1, got {hidden_sizes!r:.100}"
+            )
+        activation = config.get("activation", "tanh")
+        if activation not in ACTIVATIONS:
+            raise PolicyLoadError(
+                f"cannot load policy from {path}: config activation must be one of {list(ACTIVATIONS)}, got {activation!r}"
+            )
+        obs_mean = _statistic(path, config, "obs_mean", obs_dim)
+        obs_std = _statistic(path, config, "obs_std", obs_dim)
+        if (obs_mean is None) != (obs_std is None):
+            raise PolicyLoadError(f"cannot load policy from {path}: config needs both obs_mean and obs_std, or neither")
+        if obs_std is not None and np.any(obs_std < 0):
+            raise PolicyLoadError(f"cannot load policy from {path}: config obs_std must be >= 0, got {obs_std.tolist()}")
+        self.network = build_mlp(obs_dim, hidden_sizes, activation)
         try:
             self.network.load_state_dict(payload["state_dict"])
         except RuntimeError as error:
             raise PolicyLoadError(f"cannot load policy from {path}: state_dict does not match its config: {error}") from None
         self.network.eval()
-        self.obs_mean = None if config.get("obs_mean") is None else np.asarray(config["obs_mean"], dtype=np.float64)
-        self.obs_std = None if config.get("obs_std") is None else np.asarray(config["obs_std"], dtype=np.float64)
+        self.obs_mean = obs_mean
+        self.obs_std = obs_std
         self.torch = torch
 
     def act(self, observations: np.ndarray) -> np.ndarray:
@@ -199,6 +257,8 @@ def make_policy(name_or_path: str, simulator: Any, seed: Optional[int] = None) -
             factor = float(text)
         except ValueError:
             raise PolicyLoadError(f"scaled-expert needs a number after ':', got {text!r}") from None
+        if not math.isfinite(factor):
+            raise PolicyLoadError(f"scaled-expert needs a finite number after ':', got {text!r}")
         return ScaledPolicy(LimitCycleExpert(simulator), factor)
     looks_like_path = os.sep in name_or_path or name_or_path.endswith((".pt", ".zip"))
     if not looks_like_path:

@@ -355,10 +355,16 @@ def _json_safe(value: Any) -> Any:
 
 
 def write_report(report: Mapping[str, Any], out_dir: str) -> Dict[str, str]:
-    """Write ``scores.json`` and ``scores.md`` into ``out_dir`` atomically; returns their paths."""
+    """Write ``scores.json`` and ``scores.md`` into ``out_dir`` atomically; returns their paths.
+
+    Both texts are rendered before either file is replaced, so a report that cannot be
+    serialised or rendered leaves the previous pair untouched.
+    """
     json_path = os.path.join(out_dir, "scores.json")
-    report = _json_safe(report)
     markdown_path = os.path.join(out_dir, "scores.md")
-    atomic_write_text(json_path, json.dumps(report, indent=2, allow_nan=False) + "\n")
-    atomic_write_text(markdown_path, markdown_report(report))
+    report = _json_safe(report)
+    json_text = json.dumps(report, indent=2, allow_nan=False) + "\n"
+    markdown_text = markdown_report(report)
+    atomic_write_text(json_path, json_text)
+    atomic_write_text(markdown_path, markdown_text)
     return {"json": json_path, "markdown": markdown_path}

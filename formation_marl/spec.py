@@ -124,8 +124,14 @@ class FormationSpec:
     def regular_polygon(cls, num_agents: int, radius: float = 1.0, omega: float = 0.0) -> FormationSpec:
         """``num_agents`` agents on one circle of ``radius`` with equal gaps 2π/N."""
         num_agents = _check_count(num_agents)
+        if isinstance(radius, (bool, np.bool_, str, bytes)):
+            raise TypeError(f"FormationSpec.regular_polygon radius must be a number, got {radius!r}")
+        try:
+            radius = float(radius)
+        except (TypeError, ValueError) as error:
+            raise TypeError(f"FormationSpec.regular_polygon radius must be a number, got {radius!r}") from error
         return cls(
-            R=np.full(num_agents, float(radius)),
+            R=np.full(num_agents, radius),
             d=np.full(num_agents, TWO_PI / num_agents),
             omega=omega,
             name=f"polygon-{num_agents}",
@@ -155,7 +161,12 @@ class FormationSpec:
         point's distance to the target and ``d`` the angle to the next point. Two points on
         one ray would need a zero gap, which is not admissible.
         """
-        array = np.array(points, dtype=np.float64)
+        try:
+            array = np.array(points, dtype=np.float64)
+        except (TypeError, ValueError) as error:
+            raise TypeError(
+                f"FormationSpec.from_points points must be an (N, 2) array of numbers, got {points!r:.200}"
+            ) from error
         if array.ndim != 2 or array.shape[1] != 2:
             raise ValueError(f"FormationSpec.from_points points must have shape (N, 2), got {array.shape}")
         if not np.all(np.isfinite(array)):

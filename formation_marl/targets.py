@@ -119,7 +119,12 @@ class CallableTarget(Target):
             )
         arrays = []
         for name, value in zip(("position", "velocity", "acceleration"), result):
-            array = np.asarray(value, dtype=np.float64)
+            try:
+                array = np.asarray(value, dtype=np.float64)
+            except (TypeError, ValueError) as error:
+                raise ValueError(
+                    f"target: {name} must be a pair of numbers, got {value!r:.100} at t={time}"
+                ) from error
             if array.shape != (2,):
                 raise ValueError(f"target: {name} must have shape (2,), got {array.shape} at t={time}")
             if not np.all(np.isfinite(array)):

@@ -3,8 +3,8 @@ empty and huge values, gives a clear error that names the field (the exact fragm
 asserted). Cases already covered in test_spec.py, test_simulator.py, test_pettingzoo.py and
 test_eval.py are not repeated here.
 
-Cases marked ``xfail(strict=True)`` are known unclear errors in files owned elsewhere; each
-reason says what the fix is. They turn into failures (XPASS) once fixed, so the marker goes.
+A known unclear error is marked ``xfail(strict=True)`` with a reason that says the fix; it
+turns into a failure (XPASS) once fixed, so the marker goes. None is open at present.
 """
 
 from __future__ import annotations
@@ -78,15 +78,11 @@ def test_formation_spec_bad_input(call, error, fragment):
     raises(error, fragment, call)
 
 
-@pytest.mark.xfail(strict=True, reason="spec.py: np.array(points) raises numpy's 'could not convert string "
-                   "to float' / 'inhomogeneous shape'; wrap it like _as_vector does, naming from_points points")
 @pytest.mark.parametrize("points", ["ab", [[1, 0], [1]]], ids=["string", "ragged"])
 def test_from_points_names_the_field_for_non_numeric_points(points):
     raises((TypeError, ValueError), "FormationSpec.from_points points", lambda: FormationSpec.from_points(points))
 
 
-@pytest.mark.xfail(strict=True, reason="spec.py: regular_polygon calls float(radius) unguarded: "
-                   "'could not convert string to float: x'")
 def test_regular_polygon_names_the_radius():
     raises((TypeError, ValueError), "radius", lambda: FormationSpec.regular_polygon(3, radius="x"))
 
@@ -283,8 +279,6 @@ def test_target_callables_returning_garbage(trajectory, error, fragment):
     raises(error, fragment, run)
 
 
-@pytest.mark.xfail(strict=True, reason="targets.py: np.asarray(value, dtype=float64) in CallableTarget._call_checked "
-                   "raises numpy's 'could not convert string to float'; catch it and name the component and t")
 def test_target_callable_returning_strings_names_the_component():
     raises(ValueError, "target: position", lambda: fm.batched_env(1, target=lambda t: ("ab", zeros(), zeros())).reset())
 
@@ -334,15 +328,11 @@ def test_policies_need_a_formation_env():
     raises(TypeError, "expected a formation-marl environment, got 3", lambda: RandomPolicy(3))
 
 
-@pytest.mark.xfail(strict=True, reason="baselines/policies.py: act() on a scalar, a string or None dies with "
-                   "IndexError 'tuple index out of range'; check ndim >= 1 and a numeric dtype first")
 @pytest.mark.parametrize("observations", [np.float64(1.0), "abc", None], ids=["scalar", "string", "None"])
 def test_expert_act_names_non_array_input(simulator, observations):
     raises((TypeError, ValueError), "observations", lambda: LimitCycleExpert(simulator).act(observations))
 
 
-@pytest.mark.xfail(strict=True, reason="baselines/policies.py: RandomPolicy/ZeroPolicy never check the observation "
-                   "size, so a wrong-size batch silently gets actions; check it against the env's layout")
 def test_random_policy_rejects_wrong_observation_size(simulator):
     raises(ValueError, "observations must have last dimension", lambda: RandomPolicy(simulator).act(np.zeros((2, 6, 5))))
 
@@ -408,22 +398,16 @@ def test_cli_checkpoint_paths_exit_2(capsys, tmp_path):
 
 
 CLI_FINDINGS = [
-    (["eval", "--seed", "-1"], "--seed", "numpy's 'expected non-negative integer' ValueError escapes"),
-    (["eval", "--policy", "scaled-expert:nan"], "scaled-expert", "a NaN factor reaches the env: 'action ... must be finite'"),
-    (["eval", "--policy", "scaled-expert:inf"], "scaled-expert", "an inf factor reaches the env"),
-    (["eval", "--episodes", "1000000000000"], "--episodes", "MemoryError while building the starts"),
-    (["paper", "--dt", "nan"], "--dt", "'cannot convert float NaN to integer' escapes"),
+    (["eval", "--seed", "-1"], "argument --seed: must be >= 0, got -1"),
+    (["eval", "--policy", "scaled-expert:nan"], "scaled-expert needs a finite number after ':', got 'nan'"),
+    (["eval", "--policy", "scaled-expert:inf"], "scaled-expert needs a finite number after ':', got 'inf'"),
+    (["eval", "--episodes", "1000000000000"], "argument --episodes: must be <= 10000, got 1000000000000"),
+    (["paper", "--dt", "nan"], "--horizon and --dt must be > 0 and finite"),
 ]
 
 
-@pytest.mark.parametrize(
-    "argv, flag",
-    [pytest.param(argv, flag, marks=pytest.mark.xfail(strict=True, raises=(ValueError, MemoryError, AssertionError),
-                                                      reason=f"eval: {reason}"))
-     for argv, flag, reason in CLI_FINDINGS],
-    ids=[" ".join(case[0]) for case in CLI_FINDINGS],
-)
-def test_cli_known_unclear_errors(argv, flag, capsys, tmp_path):
+@pytest.mark.parametrize("argv, fragment", CLI_FINDINGS, ids=[" ".join(case[0]) for case in CLI_FINDINGS])
+def test_cli_numeric_edge_values_exit_2_naming_the_flag(argv, fragment, capsys, tmp_path):
     extra = [] if argv[0] == "paper" else [a for a in QUICK if a not in argv[1:]]
     if "--episodes" in argv:
         extra = ["--task", "paper-1-v0", "--horizon", "2", "--no-plots", "--no-progress"]
@@ -431,16 +415,18 @@ def test_cli_known_unclear_errors(argv, flag, capsys, tmp_path):
         extra = QUICK
     out = ["--out", str(tmp_path / "out")]
     code, error = run_cli(argv + extra + out, capsys)
-    assert code == 2 and flag in error
+    assert code == 2 and fragment in error
+    assert "Traceback" not in error
 
 
-@pytest.mark.xfail(strict=True, raises=(FileExistsError, NotADirectoryError, AssertionError),
-                   reason="eval/cli.py: --out naming an existing file raises FileExistsError from os.makedirs")
 def test_cli_out_naming_a_file_is_a_usage_error(capsys, tmp_path):
     existing = tmp_path / "afile"
     existing.write_text("x")
     code, error = run_cli(["eval", *QUICK, "--out", str(existing)], capsys)
-    assert code == 2 and "--out" in error
+    assert code == 2 and "argument --out" in error and "is not a folder" in error
+    code, error = run_cli(["eval", *QUICK, "--out", str(existing / "below")], capsys)
+    assert code == 2 and "argument --out: cannot create folder" in error
+    assert existing.read_text() == "x"
 
 
 # ---------------------------------------------------------------- checkpoints for the eval policy loader
@@ -487,10 +473,6 @@ def test_foreign_checkpoints_have_clear_errors(tmp_path, simulator):
     raises(PolicyLoadError, "not a Stable-Baselines3 PPO model", lambda: make_policy(str(foreign_zip), simulator))
 
 
-@pytest.mark.xfail(strict=True,
-                   reason="eval/policies.py: TorchMLPPolicy does not validate config values: obs_dim='x' raises a "
-                   "bare int() ValueError, and NaN or wrong-length obs_mean/obs_std load fine and fail or give "
-                   "NaN actions at act(); validate them at load with PolicyLoadError")
 @pytest.mark.parametrize("case", ["obs_dim string", "nan std", "short mean"])
 def test_checkpoint_config_values_are_validated_on_load(tmp_path, simulator, case):
     import torch
@@ -561,9 +543,6 @@ def test_non_finite_report_values_are_written_as_strict_json_null(tmp_path):
         None, None, 1.5]
 
 
-@pytest.mark.xfail(strict=True, reason="eval/scores.py: write_report replaces scores.json before it renders "
-                   "scores.md, so a report that fails to render leaves a new json next to the old md; render "
-                   "both texts first, then write")
 def test_report_that_fails_to_render_keeps_both_previous_files(tmp_path):
     write_report(EMPTY_REPORT, str(tmp_path))
     before = (tmp_path / "scores.json").read_text()
@@ -597,9 +576,6 @@ def test_interrupted_checkpoint_save_leaves_the_previous_checkpoint(tmp_path, si
     assert make_policy(path, simulator).act(np.zeros((1, obs_dim))).shape == (1, 2)
 
 
-@pytest.mark.xfail(strict=True, reason="eval/policies.py: save_mlp_checkpoint leaves '<path>.tmp' behind when the "
-                   "write fails (and two writers share that one name); use tempfile.mkstemp and remove it on error, "
-                   "as atomic_write_text does")
 def test_interrupted_checkpoint_save_leaves_no_temporary_file(tmp_path, simulator, checkpoint, monkeypatch):
     path, _ = checkpoint
     obs_dim = simulator.layout.size

@@ -85,14 +85,14 @@ def test_clipped_expert_saturates_at_the_target_for_sigma_below_minus_one(backen
     assert_all_finite(observations, rewards, infos)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="baselines.LimitCycleExpert clips after rotating to the world frame: inf * 0 = NaN in "
-    "from_frenet, and np.clip keeps NaN. Fix: clip the Frenet action before rotating.",
-)
 def test_clipped_world_frame_expert_is_finite_at_the_target_for_sigma_below_minus_one():
     env, observations = land_on_target(None, "world")
-    assert np.isfinite(LimitCycleExpert(env, sigma=-2.0).act(observations)).all()
+    # Agent 0's documented heading at ρ = 0 is the world x-axis, so the saturated radial
+    # component lands on world x, as in the Frenet-frame test above.
+    clipped = LimitCycleExpert(env, sigma=-2.0).act(observations)
+    assert np.isfinite(clipped).all() and clipped[0, 0, 0] == env.config.max_acceleration
+    observations, rewards, _, _, infos = env.step(clipped)
+    assert_all_finite(observations, rewards, infos)
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
