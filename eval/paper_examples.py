@@ -1,44 +1,46 @@
 """The paper's three examples simulated with the limit-cycle expert (``formation-marl paper``).
 
-For each example: ``episodes`` seeded random starts, the expert in the loop for
-``horizon`` time units, a figure with the panels of the paper's Fig. 2 (trajectories,
-distance to the target, neighbour-gap errors, pairwise distances), and a table of the
-final errors. A start that ends with the neighbour gaps summing to 4π instead of 2π (an
-agent overtook its neighbour on the way in: the law's "wound" equilibrium, see
-docs/environment.md) is counted separately from those that reached the formation.
+For each example: the first ``episodes`` held-out starts of the suite task ``paper-K-v0``
+(so these numbers and ``formation-marl eval`` share their starts), the expert in the loop
+for ``horizon`` time units, a figure with the panels of the paper's Fig. 2
+(:func:`eval.plots.plot_episode`), and a table of the final errors. A start that ends with
+the neighbour gaps summing to 4π instead of 2π (an agent overtook its neighbour on the way
+in: the law's "wound" equilibrium, see docs/environment.md) is counted separately from
+those that reached the formation.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
 import sys
-import tempfile
 import time
 from dataclasses import dataclass
-from typing import Dict, List, Optional, Sequence
+from typing import Dict, Optional, Sequence
 
 import numpy as np
 
 import formation_marl as fm
 from baselines import LimitCycleExpert
+from eval.plots import plot_episode
+from eval.rollout import Trajectory, rollout
 from eval.scores import atomic_write_text
+from eval.suite import get_task
+from formation_marl.metrics import formation_errors, minimum_distance, winding_number
 
-__all__ = ["ExampleResult", "simulate_example", "winding_number", "main"]
-
-
-def winding_number(gaps: np.ndarray) -> np.ndarray:
-    """How many times the ring of neighbour gaps ``(..., N)`` wraps the target (1 at the formation)."""
-    return np.rint(gaps.sum(axis=-1) / (2 * math.pi)).astype(int)
+__all__ = ["ExampleResult", "simulate_example", "main"]
 
 
 @dataclass
 class ExampleResult:
     """Final errors of one example over its episodes, measured over the last ``tail`` time units.
 
-    Arrays are ``(episodes,)``: the maximum over agents and over the tail window.
+    Error arrays are ``(episodes,)``: the maximum of the absolute error over agents and over
+    the tail window; ``winding`` is the final winding number, ``min_pair_distance`` the
+    smallest distance between two agents over the episode.
     """
 
     task: str
@@ -49,7 +51,7 @@ class ExampleResult:
     speed_error: np.ndarray
     winding: np.ndarray
     min_pair_distance: np.ndarray
-    trajectory: Dict[str, np.ndarray]
+    trajectory: Trajectory
 
     @property
     def reached(self) -> np.ndarray:
@@ -57,8 +59,10 @@ class ExampleResult:
 
     def summary(self) -> Dict[str, float]:
         ok = self.reached
+
         def worst(values: np.ndarray) -> float:
             return float(values[ok].max()) if ok.any() else float("nan")
+
         return {
             "task": self.task,
             "dt": self.dt,
@@ -74,107 +78,45 @@ class ExampleResult:
 
 
 def simulate_example(
-    task: str, episodes: int = 16, dt: float = 0.02, horizon: float = 80.0, tail: float = 10.0, seed: int = 0,
+    task: str, episodes: int = 16, dt: float = 0.02, horizon: float = 80.0, tail: float = 10.0,
     progress: bool = True,
 ) -> ExampleResult:
-    """Run the expert on ``episodes`` random starts of a paper task (``paper-1/2/3``)."""
+    """Run the expert on the first ``episodes`` held-out starts of a paper task (``paper-1/2/3``)."""
     if task not in fm.PAPER_TASKS:
         raise ValueError(f"task: unknown paper example {task!r}; known: {sorted(fm.PAPER_TASKS)}")
     steps = int(round(horizon / dt))
-    tail_steps = max(1, int(round(tail / dt)))
-    env = fm.FormationSimulator(
-        episodes, fm.EnvConfig(dt=dt, max_steps=steps + 1, **fm.PAPER_TASKS[task]), autoreset=False
-    )
-    observations, _ = env.reset(seed=seed)
-    expert = LimitCycleExpert(env)
-    shape = (episodes, env.num_agents)
-    worst = {key: np.zeros(episodes) for key in ("radial_error", "gap_error", "rate_error", "speed_error")}
-    min_pair = np.full(episodes, np.inf)
-    record_every = max(1, steps // 800)
-    recorded: Dict[str, List[np.ndarray]] = {"time": [], "positions": [], "target": [], "distance": [], "gap_error": []}
-    iterator = range(steps)
+    tail_steps = max(1, min(steps, int(round(tail / dt))))
+    suite_task = get_task(f"{task}-v0")
+    suite_task = dataclasses.replace(suite_task, config=dict(suite_task.config, dt=dt), horizon=steps)
+    bar = None
     if progress:
         from tqdm import tqdm
 
-        iterator = tqdm(iterator, desc=f"{task} dt={dt}", leave=False, mininterval=0.5)
-    for step in iterator:
-        observations, _, _, _, infos = env.step(expert.act(observations))
-        if step >= steps - tail_steps:
-            for key in worst:
-                worst[key] = np.maximum(worst[key], np.abs(infos[key]).max(axis=1))
-        difference = env.positions[:, :, None, :] - env.positions[:, None, :, :]
-        distance = np.hypot(difference[..., 0], difference[..., 1])
-        distance[:, np.arange(shape[1]), np.arange(shape[1])] = np.inf
-        min_pair = np.minimum(min_pair, distance.min(axis=(1, 2)))
-        if step % record_every == 0 or step == steps - 1:
-            recorded["time"].append(env.time[0:1].copy())
-            recorded["positions"].append(env.positions[0].copy())
-            recorded["target"].append(env.target_state[0][0].copy())
-            recorded["distance"].append(env.geometry.distance[0].copy())
-            recorded["gap_error"].append(infos["gap_error"][0].copy())
-    trajectory = {key: np.array(value) for key, value in recorded.items()}
-    trajectory["time"] = trajectory["time"][:, 0]
-    return ExampleResult(
-        task=task, dt=dt, winding=winding_number(env.geometry.gap_next), min_pair_distance=min_pair,
-        trajectory=trajectory, **worst,
+        bar = tqdm(total=steps, desc=f"{task} dt={dt}", leave=False, mininterval=0.5)
+    try:
+        trajectory = rollout(suite_task, LimitCycleExpert, episodes=episodes, progress=bar.update if bar else None)
+    finally:
+        if bar is not None:
+            bar.close()
+    spec = suite_task.spec
+    errors = formation_errors(
+        trajectory.positions, trajectory.velocities, trajectory.target_positions, trajectory.target_velocities, spec
     )
 
+    def tail_worst(values: np.ndarray) -> np.ndarray:
+        return np.abs(values[-tail_steps:]).max(axis=(0, 2))
 
-def plot_example(result: ExampleResult, spec: fm.FormationSpec, path: str) -> None:
-    """The panels of the paper's Fig. 2 for episode 0 of ``result``, written as a PNG."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    trajectory = result.trajectory
-    positions, target, time_axis = trajectory["positions"], trajectory["target"], trajectory["time"]
-    figure, axes = plt.subplots(1, 4, figsize=(18, 4.2))
-    colors = plt.get_cmap("tab10")(np.arange(spec.num_agents) % 10)
-    ax = axes[0]
-    ax.plot(target[:, 0], target[:, 1], "k--", linewidth=1, label="target")
-    for agent in range(spec.num_agents):
-        ax.plot(positions[:, agent, 0], positions[:, agent, 1], color=colors[agent], linewidth=0.9)
-        ax.plot(*positions[0, agent], "o", color=colors[agent], markersize=4)
-        ax.plot(*positions[-1, agent], "s", color=colors[agent], markersize=6)
-    ax.set_aspect("equal")
-    ax.set_title("trajectories (o start, ■ end)")
-    ax.set_xlabel("x")
-    ax.set_ylabel("y")
-    ax = axes[1]
-    for agent in range(spec.num_agents):
-        ax.plot(time_axis, trajectory["distance"][:, agent], color=colors[agent], linewidth=1)
-        ax.axhline(spec.R[agent], color=colors[agent], linestyle=":", linewidth=0.8)
-    ax.set_title("distance to target ρ_i (dotted: R_i)")
-    ax.set_xlabel("t")
-    ax = axes[2]
-    for agent in range(spec.num_agents):
-        ax.plot(time_axis, trajectory["gap_error"][:, agent], color=colors[agent], linewidth=1)
-    ax.set_title("gap error α̂_i − d_i")
-    ax.set_xlabel("t")
-    ax = axes[3]
-    difference = positions[:, :, None, :] - positions[:, None, :, :]
-    pair = np.hypot(difference[..., 0], difference[..., 1])
-    upper = np.triu_indices(spec.num_agents, k=1)
-    ax.plot(time_axis, pair[:, upper[0], upper[1]], linewidth=0.8)
-    ax.set_title("pairwise distances |p_i − p_j|")
-    ax.set_xlabel("t")
-    figure.suptitle(f"{result.task}: N={spec.num_agents}, Ω={spec.omega}, dt={result.dt} (episode 0)")
-    figure.tight_layout()
-    _save_atomically(figure, path)
-    plt.close(figure)
-
-
-def _save_atomically(figure, path: str) -> None:
-    directory = os.path.dirname(os.path.abspath(path))
-    handle, temporary = tempfile.mkstemp(suffix=".png", dir=directory)
-    os.close(handle)
-    try:
-        figure.savefig(temporary, dpi=110)
-        os.replace(temporary, path)
-    except BaseException:
-        os.unlink(temporary)
-        raise
+    return ExampleResult(
+        task=task,
+        dt=dt,
+        radial_error=tail_worst(errors.radial),
+        gap_error=tail_worst(errors.gap),
+        rate_error=tail_worst(errors.rate),
+        speed_error=tail_worst(errors.speed),
+        winding=winding_number(errors.gap_next[-1]),
+        min_pair_distance=minimum_distance(trajectory.positions).min(axis=0),
+        trajectory=trajectory,
+    )
 
 
 def markdown_table(summaries: Sequence[Dict[str, float]]) -> str:
@@ -195,10 +137,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         prog="formation-marl paper", description="Simulate the paper's three examples with the limit-cycle expert."
     )
     parser.add_argument("--out", default="results/paper", help="output folder for figures and the table")
-    parser.add_argument("--episodes", type=int, default=16, help="random starts per example")
+    parser.add_argument("--episodes", type=int, default=16, help="held-out starts per example (the first K of the suite task)")
     parser.add_argument("--dt", type=float, nargs="+", default=[0.02], help="control period(s)")
     parser.add_argument("--horizon", type=float, default=80.0, help="simulated time per episode")
-    parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--tasks", nargs="+", default=sorted(fm.PAPER_TASKS), choices=sorted(fm.PAPER_TASKS))
     parser.add_argument("--no-progress", action="store_true", help="hide progress bars")
     args = parser.parse_args(argv)
@@ -212,9 +153,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     for task in args.tasks:
         spec = fm.make_formation(fm.PAPER_TASKS[task]["formation"])
         for dt in args.dt:
-            result = simulate_example(task, args.episodes, dt, args.horizon, seed=args.seed, progress=not args.no_progress)
+            result = simulate_example(task, args.episodes, dt, args.horizon, progress=not args.no_progress)
             summaries.append(result.summary())
-            plot_example(result, spec, os.path.join(args.out, f"{task}_dt{dt}.png"))
+            title = f"{task}: N={spec.num_agents}, Ω={spec.omega:g}, dt={dt} (episode 0)"
+            plot_episode(result.trajectory, spec, os.path.join(args.out, f"{task}_dt{dt}.png"), title=title)
     table = markdown_table(summaries)
     atomic_write_text(os.path.join(args.out, "final_errors.md"), table + "\n")
     atomic_write_text(os.path.join(args.out, "final_errors.json"), json.dumps(summaries, indent=2) + "\n")

@@ -17,7 +17,7 @@ TOLERANCES = {
 @pytest.mark.parametrize("task", sorted(TOLERANCES))
 def test_paper_example_converges_under_the_expert(task):
     radial, gap, rate = TOLERANCES[task]
-    result = simulate_example(task, episodes=24, dt=0.02, horizon=60.0, tail=5.0, seed=3, progress=False)
+    result = simulate_example(task, episodes=24, dt=0.02, horizon=60.0, tail=5.0, progress=False)
     reached = result.reached
     # Most starts reach the formation; the others end in the law's wound equilibrium,
     # where the gaps wind twice around the target (sum 4π): never anything else.
