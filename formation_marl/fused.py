@@ -412,6 +412,7 @@ class FusedKernels:
         actions: Optional[np.ndarray],
         new_target_state: Tuple[np.ndarray, np.ndarray, np.ndarray],
         envs: Optional[np.ndarray] = None,
+        in_place: bool = False,
     ) -> Tuple[np.ndarray, ...]:
         simulator = self.simulator
         config = simulator.config
@@ -428,7 +429,7 @@ class FusedKernels:
             out_of_bounds = np.empty(shape, dtype=bool)
         else:
             # A refresh of some environments (a reset): the others keep their current outputs.
-            observations = simulator.observations.copy()
+            observations = simulator.observations if in_place else simulator.observations.copy()
             current_errors = simulator._errors
             for row, name in enumerate(ERROR_NAMES):
                 errors[row] = current_errors[name]
@@ -455,15 +456,18 @@ class FusedKernels:
         )  # fmt: skip
         return observations, errors, out_of_bounds, non_finite, rewards, terminated, truncated
 
-    def refresh(self, env_mask: Optional[np.ndarray] = None) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def refresh(
+        self, env_mask: Optional[np.ndarray] = None, in_place: bool = False
+    ) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Observations ``(B, N, obs_dim)``, errors ``(5, B, N)``, out_of_bounds ``(B, N)`` and
         non_finite ``(B,)`` of the simulator's current state (new arrays); fills its expert
         cache. With ``env_mask`` ``(B,)``, only those environments are recomputed; the other
-        rows are copies of the simulator's current outputs."""
+        rows are copies of the simulator's current outputs (``in_place``: its observation array
+        itself is written)."""
         # Before the first refresh there are no current outputs to keep.
         if env_mask is None or env_mask.all() or not self.simulator._errors:
             return self._run(None, self.simulator.target_state)[:4]
-        return self._run(None, self.simulator.target_state, np.flatnonzero(env_mask))[:4]
+        return self._run(None, self.simulator.target_state, np.flatnonzero(env_mask), in_place)[:4]
 
     def step(
         self, actions: np.ndarray, new_target_state: Tuple[np.ndarray, np.ndarray, np.ndarray]

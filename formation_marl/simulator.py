@@ -11,7 +11,7 @@ trajectory exactly: ``time = steps * dt``.
 Auto-reset rule (``autoreset=True``, the default for :func:`formation_marl.batched_env`):
 an environment whose episode ends in a ``step`` is reset in that same call; the returned
 observation row is the first of the new episode, the last observation of the finished one
-is in ``infos["final_observation"]`` (rows valid where ``terminated | truncated``), and
+is in ``infos["final_observation"]`` (rows valid where ``terminated | truncated``, zeros elsewhere), and
 rewards, flags and error infos describe the finished step.
 
 Arrays returned by :meth:`FormationSimulator.step` are new each call and not copied:
@@ -238,13 +238,13 @@ class FormationSimulator:
             self._static_target = state
         return state
 
-    def _refresh(self, env_mask: Optional[np.ndarray] = None) -> None:
+    def _refresh(self, env_mask: Optional[np.ndarray] = None, in_place: bool = False) -> None:
         """Geometry, observations, errors and bounds of the current state, once per change
         (new arrays). ``env_mask`` ``(B,)`` says which environments changed: the fused kernel
         recomputes only those, the numpy path all of them."""
         self.target_state = self._target_at(self.time)
         if self._kernels is not None:
-            observations, errors, out_of_bounds, non_finite = self._kernels.refresh(env_mask)
+            observations, errors, out_of_bounds, non_finite = self._kernels.refresh(env_mask, in_place)
             self._store(observations, errors, out_of_bounds, non_finite)
             return
         self._geometry = None
@@ -296,6 +296,12 @@ class FormationSimulator:
 
     def reset_envs(self, env_mask: np.ndarray, options: Optional[Mapping[str, Any]] = None) -> None:
         """Reset the environments where ``env_mask`` (B,) is true; the others are untouched."""
+        self._reset_envs(env_mask, options, in_place=False)
+
+    def _reset_envs(self, env_mask: np.ndarray, options: Optional[Mapping[str, Any]], in_place: bool) -> None:
+        """:meth:`reset_envs`; ``in_place`` lets the fused kernel write the new episodes' rows
+        into the current observation array (the auto-reset of :meth:`step`, whose array is
+        not yet returned) instead of a copy."""
         env_mask = np.asarray(env_mask, dtype=bool)
         if env_mask.shape != (self.num_envs,):
             raise ValueError(f"env_mask must have shape ({self.num_envs},), got {env_mask.shape}")
@@ -332,7 +338,7 @@ class FormationSimulator:
         self.positions[env_mask] = positions
         self.velocities[env_mask] = velocities
         self.steps[env_mask] = 0
-        self._refresh(env_mask)
+        self._refresh(env_mask, in_place)
         if "positions" in options:
             too_large = self._non_finite_outputs() & env_mask
             if too_large.any():
@@ -453,9 +459,12 @@ class FormationSimulator:
         observations = self.observations
         done = terminated | truncated
         if self.autoreset and done.any():
-            # The reset builds new observation arrays, so the finished ones need no copy.
-            infos["final_observation"] = observations
-            self.reset_envs(done)
+            # Only the finished rows are copied (the contract: rows valid where done; the
+            # others are zeros); the reset then writes the new episodes' rows.
+            final_observation = np.zeros_like(observations)
+            final_observation[done] = observations[done]
+            infos["final_observation"] = final_observation
+            self._reset_envs(done, None, in_place=True)
             observations = self.observations
         return observations, rewards, terminated, truncated, infos
 
