@@ -111,6 +111,9 @@ def padded_planes(count: int, num_envs: int, num_agents: int, dtype: np.dtype) -
     :data:`PLANE_SKEW_BYTES` apart modulo a page (see there)."""
     itemsize = np.dtype(dtype).itemsize
     plane_bytes = num_envs * num_agents * itemsize
+    if plane_bytes < PAGE_BYTES:
+        # Small planes share cache sets with nothing much; skip the reshapes (small B).
+        return np.empty((count, num_envs, num_agents), dtype=dtype)
     stride_bytes = -(-plane_bytes // PAGE_BYTES) * PAGE_BYTES + PLANE_SKEW_BYTES
     stride = stride_bytes // itemsize
     flat = np.empty(count * stride, dtype=dtype)

@@ -145,7 +145,8 @@ class FormationParallelEnv(ParallelEnv):
                 if not np.all(np.isfinite(array)):
                     raise ValueError(f"action for {agent} must be finite, got {array.tolist()}")
                 batch[0, self._agent_index[agent]] = array
-        observations, rewards, terminated, truncated, infos = self.simulator.step(batch)
+        # The checks above are the simulator's validation (shape (1, N, 2), finite, its dtype).
+        observations, rewards, terminated, truncated, infos = self.simulator._step(batch)
         agent_infos = self._agent_infos(infos)
         if terminated[0]:
             reason = "non_finite" if infos["non_finite"][0] else "out_of_bounds"
@@ -186,13 +187,11 @@ class FormationParallelEnv(ParallelEnv):
 
     def _agent_infos(self, infos: Dict[str, Any]) -> Dict[str, dict]:
         keys = ("radial_error", "gap_error", "prev_gap_error", "rate_error", "speed_error")
+        if "out_of_bounds" in infos:
+            keys = keys + ("out_of_bounds",)
         # Columns as Python lists: one conversion per key, not one per agent and key.
         columns = [infos[key][0].tolist() for key in keys]
-        result = {agent: dict(zip(keys, values)) for agent, values in zip(self.possible_agents, zip(*columns))}
-        if "out_of_bounds" in infos:
-            for agent, flag in zip(self.possible_agents, infos["out_of_bounds"][0].tolist()):
-                result[agent]["out_of_bounds"] = flag
-        return result
+        return {agent: dict(zip(keys, values)) for agent, values in zip(self.possible_agents, zip(*columns))}
 
     # ----------------------------------------------------------------- rendering
     def _record_frame(self) -> None:

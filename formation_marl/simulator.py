@@ -432,13 +432,16 @@ class FormationSimulator:
         """
         if not self._has_reset:
             raise RuntimeError("call reset() before step()")
-        actions = self.validate_actions(actions)
+        return self._step(self.validate_actions(actions))
+
+    def _step(self, actions: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, Infos]:
+        """:meth:`step` with actions already validated (``(B, N, 2)``, finite, this dtype)."""
         # Both backends build new arrays each step, so these stay the last finite outputs.
         previous_observations, previous_errors = self.observations, self._errors
         if self._kernels is not None:
             # The fused kernel also counts the step, checks its outputs, floors its rewards
             # and sets the episode-end flags as it writes them.
-            new_target_state = self._target_at((self.steps + 1) * self.config.dt)
+            new_target_state = self._static_target or self._target_at((self.steps + 1) * self.config.dt)
             observations, errors, out_of_bounds, non_finite, rewards, terminated, truncated = self._kernels.step(
                 actions, new_target_state
             )
