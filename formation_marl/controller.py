@@ -132,7 +132,19 @@ def limit_cycle_frenet_acceleration(
 
 
 def expert_action(observations: np.ndarray, layout: ObservationLayout, gains: ExpertGains) -> np.ndarray:
-    """The paper's law from observations ``(..., layout.size)``: Frenet accelerations ``(..., 2)``."""
+    """The paper's law from observations ``(..., layout.size)``: Frenet accelerations ``(..., 2)``.
+
+    With numba (the ``fast`` extra, unless ``FORMATION_MARL_BACKEND=numpy``), a float array
+    in the standard layout goes through a compiled loop over the same
+    :func:`limit_cycle_components`; otherwise the numpy path below runs.
+    """
+    from formation_marl.fused import compiled_expert_action  # here: fused imports this module
+
+    compiled = compiled_expert_action(
+        observations, layout, np.array([gains.lam1, gains.lam2, gains.mu, gains.sigma])
+    )
+    if compiled is not None:
+        return compiled
     field = layout.get
     return limit_cycle_frenet_acceleration(
         distance=field(observations, "target_distance"),

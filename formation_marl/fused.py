@@ -24,6 +24,8 @@ Environments are independent, so the loop over them runs in parallel threads
 
 from __future__ import annotations
 
+import functools
+import os
 from typing import TYPE_CHECKING, Optional, Tuple
 
 import numpy as np
@@ -39,6 +41,7 @@ from formation_marl.geometry import (
 )
 from formation_marl.observation import OBSERVATION_FIELDS, WORLD_HEADING_FIELD, ObservationLayout
 from formation_marl.simulator import (
+    BACKEND_VARIABLE,
     ERROR_NAMES,
     MIN_REWARD,
     clip_acceleration,
@@ -60,7 +63,7 @@ except ImportError as error:  # numba is an optional extra
     numba = None
     _NUMBA_IMPORT_ERROR = error
 
-__all__ = ["numba_available", "FusedKernels", "PARALLEL_MIN_AGENTS", "REWARD_CODES"]
+__all__ = ["numba_available", "FusedKernels", "compiled_expert_action", "PARALLEL_MIN_AGENTS", "REWARD_CODES"]
 
 # Below this many agents in all (or with one environment) the serial kernel is faster
 # than waking the thread pool; threads split the environments, never one environment.
@@ -375,6 +378,56 @@ if numba is not None:
 
     _SERIAL = _make_loops(parallel=False)
     _PARALLEL = _make_loops(parallel=True)
+
+    def _make_expert(parallel: bool):
+        loop_range = numba.prange if parallel else range
+
+        def expert_rows(observations, gains, out):
+            for row in loop_range(observations.shape[0]):
+                radial, tangential = _limit_cycle_components(
+                    observations[row, _TARGET_DISTANCE], observations[row, _TARGET_VELOCITY],
+                    observations[row, _TARGET_VELOCITY + 1], observations[row, _TARGET_ACCELERATION],
+                    observations[row, _TARGET_ACCELERATION + 1], observations[row, _DESIRED_RADIUS],
+                    observations[row, _DESIRED_GAP_NEXT], observations[row, _DESIRED_GAP_PREV],
+                    observations[row, _DESIRED_RATE], observations[row, _GAP_NEXT], observations[row, _GAP_PREV],
+                    observations[row, _GAP_RATE_NEXT], observations[row, _GAP_RATE_PREV],
+                    gains[0], gains[1], gains[2], gains[3],
+                )  # fmt: skip
+                out[row, 0] = radial
+                out[row, 1] = tangential
+
+        expert_rows.__name__ = expert_rows.__qualname__ = f"expert_rows_{'parallel' if parallel else 'serial'}"
+        return numba.njit(cache=True, parallel=parallel)(expert_rows)
+
+    _EXPERT_SERIAL = _make_expert(parallel=False)
+    _EXPERT_PARALLEL = _make_expert(parallel=True)
+
+
+def compiled_expert_action(observations: np.ndarray, layout: ObservationLayout, gains: np.ndarray) -> Optional[np.ndarray]:
+    """The paper's law on observations ``(..., obs_dim)`` by the compiled loop, as
+    ``(..., 2)`` Frenet accelerations; ``None`` where that loop does not apply (numba
+    missing or turned off, a layout it does not know, not a float array), so the caller
+    runs the numpy path. ``gains`` is ``(lam1, lam2, mu, sigma)``."""
+    if numba is None or os.environ.get(BACKEND_VARIABLE) == "numpy":
+        return None
+    if not isinstance(observations, np.ndarray) or observations.dtype not in (np.float64, np.float32):
+        return None
+    if observations.ndim < 1 or observations.shape[-1] != layout.size or not _layout_is_kernel_layout(layout):
+        return None
+    rows = observations.reshape(-1, layout.size)
+    out = np.empty((rows.shape[0], 2), dtype=observations.dtype)
+    expert = _EXPERT_PARALLEL if rows.shape[0] >= PARALLEL_MIN_AGENTS else _EXPERT_SERIAL
+    expert(rows, gains, out)
+    return out.reshape(observations.shape[:-1] + (2,))
+
+
+@functools.lru_cache(maxsize=16)
+def _layout_is_kernel_layout(layout: ObservationLayout) -> bool:
+    try:
+        offsets, heading_offset = layout_offsets(layout)
+    except ValueError:
+        return False
+    return offsets.tolist() == [_STARTS[name] for name in KERNEL_FIELDS] and heading_offset in (-1, _WORLD_HEADING)
 
 
 class FusedKernels:

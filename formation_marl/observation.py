@@ -8,6 +8,7 @@ is unchanged when the whole world is rotated or translated.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Dict, Tuple
 
@@ -62,15 +63,16 @@ class ObservationLayout:
         fields = OBSERVATION_FIELDS + ((WORLD_HEADING_FIELD,) if action_frame == "world" else ())
         return cls(fields)
 
-    @property
+    @functools.cached_property
     def slices(self) -> Dict[str, slice]:
+        """Field name to slice (computed once: the layout is frozen; treat it as read-only)."""
         slices, start = {}, 0
         for name, size, _ in self.fields:
             slices[name] = slice(start, start + size)
             start += size
         return slices
 
-    @property
+    @functools.cached_property
     def size(self) -> int:
         return sum(size for _, size, _ in self.fields)
 

@@ -163,3 +163,25 @@ def test_kernel_refuses_a_layout_it_does_not_write():
     layout = fm.ObservationLayout(fm.ObservationLayout.for_action_frame("frenet").fields + (("extra", 1, "?"),))
     with pytest.raises(ValueError, match="extra"):
         fused.layout_offsets(layout)
+
+
+def test_compiled_expert_equals_the_numpy_expert(monkeypatch):
+    from formation_marl.controller import ExpertGains, expert_action
+
+    gains = ExpertGains(lam1=0.7, lam2=1.3, mu=2.0, sigma=-0.5)
+    for frame in ("frenet", "world"):
+        env = fm.batched_env(70, formation="paper-3", target="figure-eight", action_frame=frame)  # parallel loop
+        observations, _ = env.reset(seed=5)
+        for batch in (observations, observations[0], observations[0, 0], observations.astype(np.float32)):
+            compiled = fused.compiled_expert_action(batch, env.layout, np.array([0.7, 1.3, 2.0, -0.5]))
+            assert compiled is not None and compiled.shape == batch.shape[:-1] + (2,) and compiled.dtype == batch.dtype
+            monkeypatch.setenv(BACKEND_VARIABLE, "numpy")
+            reference = expert_action(batch, env.layout, gains)
+            monkeypatch.delenv(BACKEND_VARIABLE)
+            # In float32 the compiled loop rounds once at the end, numpy at every operation.
+            tolerance = FLOAT64_TOLERANCE if batch.dtype == np.float64 else 1e-5
+            np.testing.assert_allclose(compiled, reference, rtol=0, atol=tolerance * (1 + np.abs(reference).max()))
+            np.testing.assert_array_equal(expert_action(batch, env.layout, gains), compiled)
+    # Not the kernel's layout, or not a float array: the numpy path runs.
+    assert fused.compiled_expert_action(observations.tolist(), env.layout, np.ones(4)) is None
+    assert fused.compiled_expert_action(observations.astype(np.int64), env.layout, np.ones(4)) is None
