@@ -19,6 +19,13 @@ FLOAT32_STEPS = 50
 FLOAT32_TOLERANCE = 2e-4
 
 
+@pytest.fixture(autouse=True)
+def _no_backend_override(monkeypatch):
+    # These tests choose backends themselves; FORMATION_MARL_BACKEND would turn off the
+    # compiled expert inside them.
+    monkeypatch.delenv(BACKEND_VARIABLE, raising=False)
+
+
 def run(backend, steps=40, num_envs=3, seed=0, policy="random", **config):
     """Observations, rewards, flags and infos of `steps` steps, stacked."""
     env = fm.batched_env(num_envs, backend=backend, **config)
@@ -140,6 +147,7 @@ def test_batched_env_equals_the_pettingzoo_env_step_by_step():
 
 
 def test_backend_selection(monkeypatch):
+    monkeypatch.delenv(BACKEND_VARIABLE, raising=False)
     assert fm.batched_env(1).backend == "numba"
     assert fm.batched_env(1, backend="numpy").backend == "numpy"
     monkeypatch.setenv(BACKEND_VARIABLE, "numpy")
