@@ -38,11 +38,14 @@ import tracemalloc
 from dataclasses import asdict, dataclass
 from typing import Callable, Dict, List, Optional
 
-# Threads that sleep at once when idle, for every contender alike (numba's and torch's
-# OpenMP runtimes read this when they start): on a 2-core machine shared with other work,
-# the default spin-wait makes a parallel region last a scheduler time slice (measured: 5x
-# slower under load); on an idle machine it costs a few per cent. Set it to override.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+# How long idle OpenMP threads spin before they sleep, for every contender alike (numba's
+# and torch's GNU OpenMP runtimes read it when they start). Measured here at B = 4,096:
+# sleeping at once (OMP_WAIT_POLICY=PASSIVE) halves formation-marl's rate on a quiet
+# machine (a worker is woken twice per step), the default spin (300,000) loses a third,
+# and a spin long enough to bridge the Python between the kernel's two passes is fastest;
+# under heavy load from other jobs PASSIVE was best (5x the default). Set either to override.
+if "OMP_WAIT_POLICY" not in os.environ:
+    os.environ.setdefault("GOMP_SPINCOUNT", "1000000")
 
 import numpy as np  # noqa: E402
 
@@ -229,7 +232,8 @@ def main(argv: Optional[List[str]] = None) -> Dict:
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"# formation-marl throughput — backend {backend} ({threads} threads), {os.cpu_count()} CPUs, "
           f"{platform.processor() or platform.machine()}, Python {platform.python_version()}, "
-          f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}, load average at start {load:.2f}")  # fmt: skip
+          f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}, GOMP_SPINCOUNT={os.environ.get('GOMP_SPINCOUNT')}, "
+          f"load average at start {load:.2f}")  # fmt: skip
 
     large = 4096
     results: Dict[str, Optional[float]] = {}
@@ -313,6 +317,7 @@ def main(argv: Optional[List[str]] = None) -> Dict:
         "threads": threads,
         "cpus": os.cpu_count(),
         "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
+        "gomp_spincount": os.environ.get("GOMP_SPINCOUNT"),
         "load_average_at_start": load,
         "seconds": seconds,
         "repeats": repeats,
