@@ -27,8 +27,8 @@ import formation_marl as fm
 from baselines import LimitCycleExpert
 from eval.plots import plot_episode
 from eval.rollout import Trajectory, rollout
-from eval.scores import atomic_write_text
 from eval.suite import get_task
+from formation_marl.io import atomic_write_text
 from formation_marl.metrics import formation_errors, minimum_distance, winding_number
 
 __all__ = ["ExampleResult", "simulate_example", "main"]

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import tempfile
 from typing import Dict, List, Mapping, Optional
 
 import matplotlib
@@ -25,6 +24,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from eval.rollout import Trajectory  # noqa: E402
+from formation_marl.io import atomic_write  # noqa: E402
 from formation_marl.metrics import formation_errors, pairwise_distances  # noqa: E402
 from formation_marl.spec import FormationSpec  # noqa: E402
 
@@ -36,18 +36,10 @@ POLICY_COLORS = {"expert": "black", "zero": "tab:orange", "random": "tab:red"}
 
 
 def _save(figure: plt.Figure, path: str, dpi: int = 110) -> str:
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=".png")
-    os.close(handle)
     try:
-        figure.savefig(temporary, dpi=dpi, format="png")
-        os.replace(temporary, path)
+        return atomic_write(path, lambda temporary: figure.savefig(temporary, dpi=dpi, format="png"))
     finally:
         plt.close(figure)
-        if os.path.exists(temporary):
-            os.remove(temporary)
-    return path
 
 
 def _agent_colors(num_agents: int) -> np.ndarray:
@@ -260,23 +252,13 @@ def animate_episode(
 
     movie = animation.FuncAnimation(figure, draw, frames=frames, blit=False)
     written = []
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
     targets_and_writers = [(path, animation.PillowWriter(fps=fps))]
     if shutil.which("ffmpeg"):
         targets_and_writers.append((os.path.splitext(path)[0] + ".mp4", animation.FFMpegWriter(fps=fps)))
     try:
         for output, writer in targets_and_writers:
-            suffix = os.path.splitext(output)[1]
-            handle, temporary = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=suffix)
-            os.close(handle)
-            try:
-                movie.save(temporary, writer=writer)
-                os.replace(temporary, output)
-                written.append(output)
-            finally:
-                if os.path.exists(temporary):
-                    os.remove(temporary)
+            atomic_write(output, lambda temporary, writer=writer: movie.save(temporary, writer=writer))
+            written.append(output)
     finally:
         plt.close(figure)
     return written

@@ -25,12 +25,12 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 from typing import Any, Dict, Optional, Sequence
 
 import numpy as np
 
 from baselines import LimitCycleExpert, Policy, RandomPolicy, ZeroPolicy
+from formation_marl.io import atomic_write
 
 __all__ = [
     "BUILTIN_POLICIES",
@@ -104,18 +104,7 @@ def save_mlp_checkpoint(
         "obs_std": None if obs_std is None else np.asarray(obs_std, dtype=np.float64).tolist(),
     }
     payload = {"format": MLP_FORMAT, "state_dict": model.state_dict(), "config": config, "extra": extra or {}}
-    # A unique temporary name in the target's folder: concurrent writers never share it, and
-    # os.replace within one file system is atomic, so readers see the old or the new file.
-    directory = os.path.dirname(os.path.abspath(path))
-    handle, temporary = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=os.path.basename(path))
-    os.close(handle)
-    try:
-        torch.save(payload, temporary)
-        os.replace(temporary, path)
-    except BaseException:
-        if os.path.exists(temporary):
-            os.remove(temporary)
-        raise
+    atomic_write(path, lambda temporary: torch.save(payload, temporary))
 
 
 def _is_integer(value: Any) -> bool:

@@ -21,7 +21,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence
@@ -31,6 +30,7 @@ from scipy import stats
 
 from eval.rollout import Trajectory, rollout
 from eval.suite import EvalTask
+from formation_marl.io import atomic_write_text
 from formation_marl.metrics import episode_metrics, formation_error, formation_errors
 
 __all__ = [
@@ -320,21 +320,6 @@ def markdown_report(report: Mapping[str, Any]) -> str:
                 f"{summary['min_distance']:.3f} | {summary['collision_fraction']:.2f} | {summary['control_effort']:.3g} |"
             )
     return "\n".join(lines) + "\n"
-
-
-def atomic_write_text(path: str, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file in the same folder and ``os.replace``."""
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=os.path.basename(path))
-    try:
-        with os.fdopen(handle, "w", encoding="utf-8") as stream:
-            stream.write(text)
-        os.replace(temporary, path)
-    except BaseException:
-        if os.path.exists(temporary):
-            os.remove(temporary)
-        raise
 
 
 def _json_safe(value: Any) -> Any:

@@ -21,7 +21,8 @@ import formation_marl as fm
 from baselines import LimitCycleExpert, RandomPolicy
 from eval.cli import main
 from eval.policies import PolicyLoadError, build_mlp, make_policy, save_mlp_checkpoint
-from eval.scores import atomic_write_text, write_report
+from eval.scores import write_report
+from formation_marl.io import atomic_write_text
 from formation_marl.spec import FormationSpec
 from formation_marl.vec_env import sb3_vec_env
 
@@ -510,12 +511,12 @@ class FailingStream:
 
 
 def test_interrupted_atomic_write_leaves_the_previous_file(tmp_path, monkeypatch):
-    import eval.scores
+    import formation_marl.io
 
     path = tmp_path / "scores.json"
     atomic_write_text(str(path), '{"previous": true}\n')
-    real_fdopen = os.fdopen
-    monkeypatch.setattr(eval.scores.os, "fdopen", lambda *args, **kwargs: FailingStream(real_fdopen(*args, **kwargs)))
+    real_open = open
+    monkeypatch.setattr(formation_marl.io, "open", lambda *args, **kwargs: FailingStream(real_open(*args, **kwargs)), raising=False)
     with pytest.raises(OSError, match="No space left on device"):
         atomic_write_text(str(path), '{"new": "' + "x" * 1000 + '"}\n')
     assert path.read_text() == '{"previous": true}\n'
