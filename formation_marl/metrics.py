@@ -40,12 +40,13 @@ from typing import Dict, NamedTuple, Optional
 
 import numpy as np
 
-from formation_marl.geometry import TWO_PI, compute_geometry
+from formation_marl.geometry import TWO_PI, Geometry, compute_geometry, vector_norm
 from formation_marl.spec import FormationSpec
 
 __all__ = [
     "FormationErrors",
     "formation_errors",
+    "geometry_errors",
     "formation_error",
     "rate_scale",
     "convergence_time",
@@ -99,13 +100,21 @@ def formation_errors(
         target_velocities.reshape(-1, 2),
     )
     shape = leading + (num_agents,)
-    speed = np.hypot(geometry.relative_velocity[..., 0], geometry.relative_velocity[..., 1])
+    errors = geometry_errors(geometry, spec.R, spec.d, spec.omega)
+    return FormationErrors(*(component.reshape(shape) for component in errors))
+
+
+def geometry_errors(geometry: Geometry, radii: np.ndarray, gaps: np.ndarray, omega: float) -> FormationErrors:
+    """Error components of a computed :class:`~formation_marl.geometry.Geometry` ``(B, N)``
+    against the formation ``R`` (N,), ``d`` (N,), ``Ω``: the one implementation, shared by
+    the simulator's infos and these metrics."""
+    speed = vector_norm(geometry.relative_velocity[..., 0], geometry.relative_velocity[..., 1])
     return FormationErrors(
-        radial=(geometry.distance - spec.R).reshape(shape),
-        gap=(geometry.gap_next - spec.d).reshape(shape),
-        rate=(geometry.angular_rate - spec.omega).reshape(shape),
-        speed=(speed - np.abs(spec.R * spec.omega)).reshape(shape),
-        gap_next=geometry.gap_next.reshape(shape),
+        radial=geometry.distance - radii,
+        gap=geometry.gap_next - gaps,
+        rate=geometry.angular_rate - omega,
+        speed=speed - np.abs(radii * omega),
+        gap_next=geometry.gap_next,
     )
 
 

@@ -43,10 +43,10 @@ from formation_marl.geometry import (
     compute_geometry,
     frenet_components,
     from_frenet,
-    vector_norm,
     world_components,
     wrap_gap,
 )
+from formation_marl.metrics import geometry_errors
 from formation_marl.observation import ObservationLayout, build_observations
 from formation_marl.targets import StaticTarget
 
@@ -547,13 +547,13 @@ class FormationSimulator:
         return dict(self._errors)
 
     def _errors_of(self, geometry: Geometry) -> Infos:
-        relative_speed = vector_norm(geometry.relative_velocity[..., 0], geometry.relative_velocity[..., 1])
+        errors = geometry_errors(geometry, self.radii, self.gaps, self.omega)
         return {
-            "radial_error": geometry.distance - self.radii,
-            "gap_error": geometry.gap_next - self.gaps,
-            "prev_gap_error": geometry.gap_prev - self.previous_gaps,
-            "rate_error": geometry.angular_rate - self.omega,
-            "speed_error": relative_speed - np.abs(self.radii * self.omega),
+            "radial_error": errors.radial,
+            "gap_error": errors.gap,
+            "prev_gap_error": np.roll(errors.gap, 1, axis=-1),
+            "rate_error": errors.rate,
+            "speed_error": errors.speed,
         }
 
     # ------------------------------------------------------------------ state for critics
