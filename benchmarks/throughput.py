@@ -36,7 +36,7 @@ import sys
 import time
 import tracemalloc
 from dataclasses import asdict, dataclass
-from typing import Callable, Dict, List, Optional
+from typing import Any, Callable, Dict, List, Optional
 
 # How long idle OpenMP threads spin before they sleep, for every contender alike (numba's
 # and torch's GNU OpenMP runtimes read it when they start). Measured here at B = 4,096:
@@ -97,13 +97,14 @@ def best_rate(step: Callable[[], None], envs_per_call: int, seconds: float, repe
 
 
 # ----------------------------------------------------------------------------- formation-marl
-def formation_parallel_env(seconds: float, repeats: int, backend: str = "auto") -> float:
-    env = fm.parallel_env(formation="paper-1", backend=backend)
+def parallel_api_rate(env: Any, seconds: float, repeats: int) -> float:
+    """Env-steps/s of a PettingZoo ParallelEnv stepped with dicts of random actions from a
+    pre-drawn pool (the same loop for formation-marl and its peers)."""
     env.reset(seed=0)
     rng = np.random.default_rng(0)
-    space = env.action_space("agent_0")
+    spaces = {agent: env.action_space(agent) for agent in env.possible_agents}
     pool = [
-        {agent: rng.uniform(space.low, space.high).astype(space.dtype) for agent in env.possible_agents}
+        {agent: rng.uniform(space.low, space.high).astype(space.dtype) for agent, space in spaces.items()}
         for _ in range(ACTION_POOL)
     ]
     counter = [0]
@@ -115,6 +116,10 @@ def formation_parallel_env(seconds: float, repeats: int, backend: str = "auto") 
             env.reset()
 
     return best_rate(step, 1, seconds, repeats)
+
+
+def formation_parallel_env(seconds: float, repeats: int, backend: str = "auto") -> float:
+    return parallel_api_rate(fm.parallel_env(formation="paper-1", backend=backend), seconds, repeats)
 
 
 def formation_batched(num_envs: int, num_agents: int, seconds: float, repeats: int, expert: bool = False,
@@ -162,22 +167,7 @@ def mpe2_simple_formation(seconds: float, repeats: int) -> Optional[float]:
     except ImportError:
         return None
     env = simple_formation_v1.parallel_env(N=6, continuous_actions=True, max_cycles=1000)
-    env.reset(seed=0)
-    rng = np.random.default_rng(0)
-    spaces = {agent: env.action_space(agent) for agent in env.possible_agents}
-    pool = [
-        {agent: rng.uniform(space.low, space.high).astype(space.dtype) for agent, space in spaces.items()}
-        for _ in range(ACTION_POOL)
-    ]
-    counter = [0]
-
-    def step() -> None:
-        counter[0] += 1
-        env.step(pool[counter[0] % ACTION_POOL])
-        if not env.agents:
-            env.reset()
-
-    return best_rate(step, 1, seconds, repeats)
+    return parallel_api_rate(env, seconds, repeats)
 
 
 def vmas_scenario(scenario: str, num_envs: int, seconds: float, repeats: int, **kwargs) -> Optional[float]:
