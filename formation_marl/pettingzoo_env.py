@@ -41,7 +41,7 @@ from pettingzoo import ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec
 
 from formation_marl.config import EnvConfig
-from formation_marl.simulator import FormationSimulator
+from formation_marl.simulator import FormationSimulator, as_real_array
 
 __all__ = ["FormationParallelEnv", "parallel_env", "env", "raw_env"]
 
@@ -133,13 +133,7 @@ class FormationParallelEnv(ParallelEnv):
         if batch is None:
             batch = np.empty((1, len(self.possible_agents), 2), dtype=self.simulator.dtype)
             for agent, action in actions.items():
-                # Only arrays: a list with a complex entry fails the float conversion below.
-                if isinstance(action, (np.ndarray, np.generic)) and np.iscomplexobj(action):
-                    raise TypeError(f"action for {agent} must be real, got {action!r}")
-                try:
-                    array = np.asarray(action, dtype=np.float64)
-                except (TypeError, ValueError):
-                    raise ValueError(f"action for {agent} must be a numeric array of shape (2,), got {action!r}") from None
+                array = as_real_array(action, f"action for {agent}", expected="a numeric array of shape (2,)")
                 if array.shape != (2,):
                     raise ValueError(f"action for {agent} must have shape (2,), got {array.shape}")
                 if not np.all(np.isfinite(array)):

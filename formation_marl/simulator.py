@@ -140,6 +140,17 @@ def resolve_backend(requested: str) -> str:
     return requested
 
 
+def as_real_array(value: Any, what: str, dtype: Any = np.float64, expected: str = "a numeric array") -> np.ndarray:
+    """``value`` as a real array of ``dtype``; ``TypeError`` for complex input (numpy would drop
+    the imaginary part silently) and ``ValueError`` for non-numeric input, both naming ``what``."""
+    if isinstance(value, (np.ndarray, np.generic)) and np.iscomplexobj(value):
+        raise TypeError(f"{what} must be real, got a complex array of shape {np.shape(value)}")
+    try:
+        return np.asarray(value, dtype=dtype)
+    except (TypeError, ValueError):
+        raise ValueError(f"{what} must be {expected}, got {value!r}") from None
+
+
 def label_by_paper_rule(
     relative_positions: np.ndarray, rng: np.random.Generator
 ) -> np.ndarray:
@@ -349,12 +360,7 @@ class FormationSimulator:
                 )
 
     def _explicit_start(self, name: str, value: Any, count: int) -> np.ndarray:
-        if isinstance(value, (np.ndarray, np.generic)) and np.iscomplexobj(value):
-            raise TypeError(f"reset options[{name!r}] must be real, got a complex array")
-        try:
-            array = np.array(value, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise ValueError(f"reset options[{name!r}] must be a numeric array, got {value!r}") from None
+        array = np.array(as_real_array(value, f"reset options[{name!r}]"))
         agents_shape = (self.num_agents, 2)
         if array.shape == agents_shape:
             array = np.broadcast_to(array, (count,) + agents_shape)
@@ -392,12 +398,7 @@ class FormationSimulator:
     def validate_actions(self, actions: Any) -> np.ndarray:
         """Actions as a ``(B, N, 2)`` array; ``ValueError`` naming the agent when not finite."""
         expected = (self.num_envs, self.num_agents, 2)
-        if isinstance(actions, (np.ndarray, np.generic)) and np.iscomplexobj(actions):
-            raise TypeError(f"actions must be real, got a complex array of shape {np.shape(actions)}")
-        try:
-            array = np.asarray(actions, dtype=self.dtype)
-        except (TypeError, ValueError):
-            raise ValueError(f"actions must be a numeric array of shape {expected}, got {actions!r}") from None
+        array = as_real_array(actions, "actions", self.dtype, f"a numeric array of shape {expected}")
         if array.shape != expected:
             raise ValueError(f"actions must have shape {expected}, got {array.shape}")
         # One reduction on the common path; the agent is located only when something is wrong.
