@@ -29,7 +29,7 @@ from typing import Any, Dict, List, Mapping, Sequence, Tuple
 import numpy as np
 
 from formation_marl import PAPER_TASKS, EnvConfig, FormationSimulator, FormationSpec
-from formation_marl.simulator import label_by_paper_rule
+from formation_marl.simulator import label_by_paper_rule, random_relative_start
 
 __all__ = [
     "EvalTask",
@@ -113,34 +113,38 @@ class EvalTask:
         if count < 1:
             raise ValueError(f"episodes must be >= 1, got {count}")
         config = self.env_config()
-        low, high = config.spawn_radius
         speed = config.initial_speed
         num_agents = config.num_agents
         target_position, target_velocity, _ = config.target_trajectory.evaluate(np.zeros(1))
         positions = np.empty((count, num_agents, 2))
         velocities = np.empty((count, num_agents, 2))
         spec = config.spec
-        slot_angles = np.concatenate([[0.0], np.cumsum(spec.d[:-1])])
-        angular_room = 0.5 * np.minimum(spec.d, np.roll(spec.d, 1))
         for episode in range(count):
             rng = np.random.default_rng([self.seed, episode])
             if self.start_spread is None:
-                radius = np.sqrt(rng.uniform(low * low, high * high, size=num_agents))
-                angle = rng.uniform(0.0, 2.0 * math.pi, size=num_agents)
+                relative, relative_velocity = random_relative_start(rng, 1, num_agents, config.spawn_radius, speed)
             else:
-                spread = self.start_spread
-                radius = spec.R * (1.0 + rng.uniform(-spread, spread, size=num_agents))
-                angle = rng.uniform(0.0, 2.0 * math.pi) + slot_angles
-                angle = angle + spread * angular_room * rng.uniform(-1.0, 1.0, size=num_agents)
-            relative = radius[:, None] * np.stack([np.cos(angle), np.sin(angle)], axis=-1)
-            relative_velocity = rng.uniform(-speed, speed, size=(num_agents, 2))
-            if self.start_spread is not None:
-                # Near the formation the agents also move nearly as the formation does.
-                relative_velocity = relative_velocity + spec.omega * np.stack([-relative[:, 1], relative[:, 0]], axis=-1)
-            order = label_by_paper_rule(relative[None], rng)[0]
-            positions[episode] = relative[order] + target_position[0]
-            velocities[episode] = relative_velocity[order] + target_velocity[0]
+                relative, relative_velocity = self._near_ring_start(rng, spec, speed)
+            positions[episode] = relative[0] + target_position[0]
+            velocities[episode] = relative_velocity[0] + target_velocity[0]
         return positions, velocities
+
+    def _near_ring_start(
+        self, rng: np.random.Generator, spec: FormationSpec, speed: float
+    ) -> Tuple[np.ndarray, np.ndarray]:
+        """One start near the formation (see ``start_spread``), relative to the target, ``(1, N, 2)`` each."""
+        spread = self.start_spread
+        slot_angles = np.concatenate([[0.0], np.cumsum(spec.d[:-1])])
+        angular_room = 0.5 * np.minimum(spec.d, np.roll(spec.d, 1))
+        radius = spec.R * (1.0 + rng.uniform(-spread, spread, size=spec.num_agents))
+        angle = rng.uniform(0.0, 2.0 * math.pi) + slot_angles
+        angle = angle + spread * angular_room * rng.uniform(-1.0, 1.0, size=spec.num_agents)
+        relative = radius[:, None] * np.stack([np.cos(angle), np.sin(angle)], axis=-1)
+        # Near the formation the agents also move nearly as the formation does.
+        relative_velocity = rng.uniform(-speed, speed, size=(spec.num_agents, 2))
+        relative_velocity += spec.omega * np.stack([-relative[:, 1], relative[:, 0]], axis=-1)
+        order = label_by_paper_rule(relative[None], rng)[0]
+        return relative[order][None], relative_velocity[order][None]
 
     def make_simulator(self, episodes: int | None = None, horizon: int | None = None) -> FormationSimulator:
         """A simulator of ``episodes`` environments, without auto-reset (one episode each)."""

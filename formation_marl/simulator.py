@@ -162,6 +162,28 @@ def label_by_paper_rule(
     return np.lexsort((tie_break, distance, angle), axis=-1)
 
 
+def random_relative_start(
+    rng: np.random.Generator,
+    count: int,
+    num_agents: int,
+    spawn_radius: Tuple[float, float],
+    initial_speed: float,
+) -> Tuple[np.ndarray, np.ndarray]:
+    """The random start distribution, relative to the target, ``(count, N, 2)`` each:
+    distances uniform in area in ``spawn_radius``, angles uniform, velocities uniform in
+    ``[-initial_speed, initial_speed]²``, agents labelled by :func:`label_by_paper_rule`."""
+    low, high = spawn_radius
+    shape = (count, num_agents)
+    radius = np.sqrt(rng.uniform(low * low, high * high, size=shape))
+    angle = rng.uniform(0.0, 2.0 * np.pi, size=shape)
+    relative = radius[..., None] * np.stack([np.cos(angle), np.sin(angle)], axis=-1)
+    relative_velocity = rng.uniform(-initial_speed, initial_speed, size=shape + (2,))
+    order = label_by_paper_rule(relative, rng)
+    relative = np.take_along_axis(relative, order[..., None], axis=1)
+    relative_velocity = np.take_along_axis(relative_velocity, order[..., None], axis=1)
+    return relative, relative_velocity
+
+
 class FormationSimulator:
     """``B`` batched formation environments.
 
@@ -376,16 +398,9 @@ class FormationSimulator:
     def _random_start(
         self, count: int, target_position: np.ndarray, target_velocity: np.ndarray
     ) -> Tuple[np.ndarray, np.ndarray]:
-        low, high = self.config.spawn_radius
-        shape = (count, self.num_agents)
-        radius = np.sqrt(self.rng.uniform(low * low, high * high, size=shape))
-        angle = self.rng.uniform(0.0, 2.0 * np.pi, size=shape)
-        relative = radius[..., None] * np.stack([np.cos(angle), np.sin(angle)], axis=-1)
-        speed = self.config.initial_speed
-        relative_velocity = self.rng.uniform(-speed, speed, size=shape + (2,))
-        order = label_by_paper_rule(relative, self.rng)
-        relative = np.take_along_axis(relative, order[..., None], axis=1)
-        relative_velocity = np.take_along_axis(relative_velocity, order[..., None], axis=1)
+        relative, relative_velocity = random_relative_start(
+            self.rng, count, self.num_agents, self.config.spawn_radius, self.config.initial_speed
+        )
         positions = relative + target_position[:, None, :]
         velocities = relative_velocity + target_velocity[:, None, :]
         return positions.astype(self.dtype), velocities.astype(self.dtype)
