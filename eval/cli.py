@@ -218,6 +218,15 @@ def run_tasks(argv: Sequence[str]) -> int:
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """Console entry point ``formation-marl``; returns the exit code."""
+    try:
+        return _dispatch(argv)
+    except BrokenPipeError:
+        # The reader went away (``formation-marl tasks | head``): not an error of ours.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
+
+
+def _dispatch(argv: Optional[Sequence[str]]) -> int:
     arguments = list(sys.argv[1:] if argv is None else argv)
     if not arguments or arguments[0] in ("-h", "--help"):
         print(USAGE)
