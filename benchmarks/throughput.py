@@ -97,6 +97,12 @@ def best_rate(step: Callable[[], None], envs_per_call: int, seconds: float, repe
 
 
 # ----------------------------------------------------------------------------- formation-marl
+def cost_spread(rows: List[Dict[str, Any]]) -> float:
+    """Largest over smallest cost per agent-step of a sweep (the scaling goal: within 2)."""
+    costs = [row["ns_per_agent_step"] for row in rows]
+    return max(costs) / min(costs)
+
+
 def parallel_api_rate(env: Any, seconds: float, repeats: int) -> float:
     """Env-steps/s of a PettingZoo ParallelEnv stepped with dicts of random actions from a
     pre-drawn pool (the same loop for formation-marl and its peers)."""
@@ -290,7 +296,7 @@ def main(argv: Optional[List[str]] = None) -> Dict:
     print("|---:|---:|---:|---:|")
     for row in by_agents:
         print(f"| {row['agents']} | {row['envs']} | {row['rate']:,.0f} | {row['ns_per_agent_step']:.1f} |")
-    spread = max(r["ns_per_agent_step"] for r in by_agents) / min(r["ns_per_agent_step"] for r in by_agents)
+    spread = cost_spread(by_agents)
     print(f"\nmax / min cost per agent-step over N: {spread:.2f} (goal within 2)")
     print()
     print("Cost per agent-step and peak memory against B (N = 6):")
@@ -299,7 +305,7 @@ def main(argv: Optional[List[str]] = None) -> Dict:
     print("|---:|---:|---:|---:|")
     for row in by_envs:
         print(f"| {row['envs']} | {row['rate']:,.0f} | {row['ns_per_agent_step']:.1f} | {row['bytes_per_agent']:,.0f} |")
-    spread_b = max(r["ns_per_agent_step"] for r in by_envs) / min(r["ns_per_agent_step"] for r in by_envs)
+    spread_b = cost_spread(by_envs)
     print(f"\nmax / min cost per agent-step over B: {spread_b:.2f} (goal within 2)")
 
     report = {
