@@ -19,8 +19,9 @@ import pytest
 
 import formation_marl as fm
 from baselines import LimitCycleExpert, RandomPolicy
+from baselines.checkpoints import PolicyLoadError, build_mlp, save_mlp_checkpoint
 from eval.cli import main
-from eval.policies import PolicyLoadError, build_mlp, make_policy, save_mlp_checkpoint
+from eval.policies import make_policy
 from eval.scores import write_report
 from formation_marl.io import atomic_write_text
 from formation_marl.spec import FormationSpec

@@ -7,8 +7,9 @@ import os
 import numpy as np
 import pytest
 
+from baselines.checkpoints import PolicyLoadError, build_mlp, save_mlp_checkpoint
 from eval.cli import main
-from eval.policies import PolicyLoadError, build_mlp, make_policy, save_mlp_checkpoint
+from eval.policies import make_policy
 from eval.scores import SCORE_KEYS, aggregate, build_report, evaluate_policy, interquartile_mean, normalized_scores
 from eval.suite import SUITES, TASKS, UnknownTaskError, get_task, random_formation, resolve_tasks
 
