@@ -1,4 +1,4 @@
-"""Paper-style plots (matplotlib, Agg backend, PNG) and animations (GIF; MP4 with ffmpeg).
+"""Paper-style plots (matplotlib, PNG) and animations (GIF; MP4 with ffmpeg).
 
 * :func:`plot_episode` — the panels of the paper's Fig. 2 for one episode: trajectories in
   the plane; each agent's distance to the target; the differences between the current and
@@ -8,6 +8,9 @@
 * :func:`animate_episode` — the plane panel as an animation.
 
 Every file is written to a temporary name in the target folder and moved into place.
+Importing this module leaves matplotlib's backend as the program set it; the figures are
+drawn off screen and saved, so a non-interactive backend (``MPLBACKEND=Agg``) suits scripts
+and servers without a display.
 """
 
 from __future__ import annotations
@@ -16,17 +19,13 @@ import os
 import shutil
 from typing import Dict, List, Mapping, Optional
 
-import matplotlib
+import matplotlib.pyplot as plt
+import numpy as np
 
-matplotlib.use("Agg")
-
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from eval.rollout import Trajectory  # noqa: E402
-from formation_marl.io import atomic_write  # noqa: E402
-from formation_marl.metrics import formation_errors, pairwise_distances  # noqa: E402
-from formation_marl.spec import FormationSpec  # noqa: E402
+from eval.rollout import Trajectory
+from formation_marl.io import atomic_write
+from formation_marl.metrics import formation_errors, pairwise_distances
+from formation_marl.spec import FormationSpec
 
 __all__ = ["plot_episode", "plot_error_curves", "animate_episode", "bootstrap_mean_band"]
 

@@ -4,20 +4,34 @@ Per task and evaluation start ``e`` (the same starts for every policy), with ``P
 and ``Z_e`` the episode formation errors (:func:`formation_marl.metrics.episode_metrics`,
 time-mean of ``E``) of the policy, the expert and the zero-action policy:
 
-* ratio to the expert: ``mean_e P_e / mean_e X_e`` (1 = as good as the expert, lower is better);
-* expert-normalised score per start: ``s_e = (Z_e - P_e) / (Z_e - X_e)`` — exactly 1 for the
-  expert and exactly 0 for the zero policy on every start, by construction; the task score is
-  ``mean_e s_e``. Starts where the zero policy is not worse than the expert
-  (``Z_e - X_e <= 1e-9``) have no defined score and are left out (counted in the report).
+* **score** (the headline, per start): ``s_e = log(Z_e / P_e) / log(Z_e / X_e)`` — exactly 1
+  for the expert and exactly 0 for the zero policy on every start, increasing as ``P_e``
+  falls, and equal steps for equal error ratios: halving the error adds
+  ``log 2 / log(Z_e / X_e)`` wherever it starts from. Undefined (NaN, counted as
+  ``undefined_scores``) where the zero policy is not worse than the expert
+  (``log(Z_e / X_e) <= 1e-9``) or an error is not a positive finite number (``P_e <= 0``).
+  The task score is the mean over its starts.
+* **error ratio to the expert**: the geometric mean over starts of ``P_e / X_e`` with a 95%
+  bootstrap interval (1 = the expert, lower is better), and the same of the final errors
+  (mean ``E`` over the last tenth of the steps): the **final-error ratio**, the steady-state
+  precision beside the converged fraction.
+* **linear score** (per start): ``(Z_e - P_e) / (Z_e - X_e)``, undefined where
+  ``Z_e - X_e <= 1e-9``. It saturates near 1 for any policy that converges, because the
+  zero policy drifts far away; it is reported for comparison with version-1 reports.
 
 Aggregates over tasks and starts: the mean (of per-task means, each task weighted equally)
 and the interquartile mean (IQM: mean of the middle 50% of all scores) with 95% percentile
 confidence intervals from a stratified bootstrap (starts resampled with replacement within
-each task, ``scipy.stats.bootstrap`` with one sample per task, seeded).
+each task, ``scipy.stats.bootstrap`` with one sample per task, seeded); the ratios' geometric
+mean weights every task equally too (the exponential of the mean of per-task mean logs).
+
+``scores.json`` is version :data:`REPORT_VERSION`; :func:`load_report` reads it and refuses
+other versions with :class:`ReportVersionError`.
 """
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -32,25 +46,44 @@ from eval.rollout import Trajectory, rollout
 from eval.suite import EvalTask
 from formation_marl.io import atomic_write_text
 from formation_marl.metrics import episode_metrics, formation_error, formation_errors
+from formation_marl.validation import is_integer
 
 __all__ = [
     "PolicyResult",
+    "ReportVersionError",
     "evaluate_policy",
-    "normalized_scores",
+    "log_scores",
+    "linear_scores",
+    "expert_ratios",
+    "geometric_mean",
     "interquartile_mean",
     "aggregate",
     "build_report",
     "write_report",
+    "load_report",
+    "markdown_report",
     "atomic_write_text",
+    "REPORT_VERSION",
     "SCORE_KEYS",
 ]
 
+REPORT_VERSION = 2
+# Below this the expert is no better than doing nothing on a start, and the score would
+# divide by (almost) nothing.
 DENOMINATOR_FLOOR = 1e-9
+SCORE_DEFINITION = (
+    "score = log(E_zero / E_policy) / log(E_zero / E_expert) per start (1 = expert, 0 = zero policy); "
+    "linear_score = (E_zero - E_policy) / (E_zero - E_expert); error_ratio and final_error_ratio = "
+    "geometric mean over starts of E_policy / E_expert for the time-mean and the final formation error "
+    "(docs/evaluation.md)"
+)
 SCORE_KEYS = (
     "formation_error",
     "final_error",
-    "ratio_to_expert",
-    "normalized_score",
+    "score",
+    "linear_score",
+    "error_ratio",
+    "final_error_ratio",
     "convergence_time_median",
     "converged_fraction",
     "wound_fraction",
@@ -58,7 +91,13 @@ SCORE_KEYS = (
     "collision_fraction",
     "control_effort",
     "terminated_fraction",
+    "undefined_scores",
+    "undefined_linear_scores",
 )
+
+
+class ReportVersionError(ValueError):
+    """A ``scores.json`` of another version than :data:`REPORT_VERSION` (the message names the file)."""
 
 
 @dataclass
@@ -114,14 +153,53 @@ def evaluate_policy(
     return PolicyResult(task, policy_name, metrics, step_errors, trajectory, time.perf_counter() - started)
 
 
-def normalized_scores(policy_error: np.ndarray, expert_error: np.ndarray, zero_error: np.ndarray) -> np.ndarray:
-    """Per-start score ``(Z - P) / (Z - X)``, shape ``(K,)``; NaN where ``Z - X <= 1e-9``."""
-    policy_error, expert_error, zero_error = (np.asarray(a, dtype=np.float64) for a in (policy_error, expert_error, zero_error))
+def _as_errors(*errors: Any) -> List[np.ndarray]:
+    return [np.asarray(error, dtype=np.float64) for error in errors]
+
+
+def log_scores(policy_error: Any, expert_error: Any, zero_error: Any) -> np.ndarray:
+    """Per-start score ``log(Z / P) / log(Z / X)``, shape ``(K,)``.
+
+    Args:
+        policy_error, expert_error, zero_error: ``(K,)`` episode formation errors ``P``, ``X``
+            and ``Z`` of the policy, the expert and the zero policy from the same starts.
+
+    Returns:
+        1 where ``P = X``, 0 where ``P = Z``, above 1 for a policy better than the expert; NaN
+        where ``log(Z / X) <= 1e-9`` (the expert not better than the zero policy) or any of
+        the three errors is not a positive finite number.
+    """
+    policy_error, expert_error, zero_error = _as_errors(policy_error, expert_error, zero_error)
+    scores = np.full(np.broadcast(policy_error, expert_error, zero_error).shape, np.nan)
+    policy_error, expert_error, zero_error = np.broadcast_arrays(policy_error, expert_error, zero_error)
+    positive = np.ones(scores.shape, dtype=bool)
+    for error in (policy_error, expert_error, zero_error):
+        positive &= np.isfinite(error) & (error > 0)
+    log_range = np.full(scores.shape, np.nan)
+    log_range[positive] = np.log(zero_error[positive] / expert_error[positive])
+    valid = positive & (log_range > DENOMINATOR_FLOOR)
+    scores[valid] = np.log(zero_error[valid] / policy_error[valid]) / log_range[valid]
+    return scores
+
+
+def linear_scores(policy_error: Any, expert_error: Any, zero_error: Any) -> np.ndarray:
+    """Per-start linear score ``(Z - P) / (Z - X)``, shape ``(K,)``; NaN where ``Z - X <= 1e-9``."""
+    policy_error, expert_error, zero_error = _as_errors(policy_error, expert_error, zero_error)
     denominator = zero_error - expert_error
-    valid = denominator > DENOMINATOR_FLOOR
-    scores = np.full(policy_error.shape, np.nan)
+    valid = np.isfinite(policy_error) & (denominator > DENOMINATOR_FLOOR)
+    scores = np.full(np.broadcast(policy_error, denominator).shape, np.nan)
+    policy_error, zero_error, denominator = np.broadcast_arrays(policy_error, zero_error, denominator)
     scores[valid] = (zero_error[valid] - policy_error[valid]) / denominator[valid]
     return scores
+
+
+def expert_ratios(policy_error: Any, expert_error: Any) -> np.ndarray:
+    """Per-start ``P / X``, shape ``(K,)``; NaN where either error is not a positive finite number."""
+    policy_error, expert_error = np.broadcast_arrays(*_as_errors(policy_error, expert_error))
+    valid = np.isfinite(policy_error) & np.isfinite(expert_error) & (policy_error > 0) & (expert_error > 0)
+    ratios = np.full(policy_error.shape, np.nan)
+    ratios[valid] = policy_error[valid] / expert_error[valid]
+    return ratios
 
 
 def interquartile_mean(values: np.ndarray, axis: int = -1) -> np.ndarray:
@@ -129,11 +207,31 @@ def interquartile_mean(values: np.ndarray, axis: int = -1) -> np.ndarray:
     return stats.trim_mean(values, 0.25, axis=axis)
 
 
+def _mean_of_task_means(*task_samples: np.ndarray, axis: int = -1) -> np.ndarray:
+    return np.mean([np.mean(sample, axis=axis) for sample in task_samples], axis=0)
+
+
+def _pooled_iqm(*task_samples: np.ndarray, axis: int = -1) -> np.ndarray:
+    return interquartile_mean(np.concatenate(task_samples, axis=axis), axis=axis)
+
+
+def _strata(values_by_task: Mapping[str, Any]) -> List[np.ndarray]:
+    """The finite values of each task, tasks without any left out."""
+    samples = [np.asarray(values, dtype=np.float64).ravel() for values in values_by_task.values()]
+    samples = [sample[np.isfinite(sample)] for sample in samples]
+    return [sample for sample in samples if sample.size]
+
+
 def _interval(samples: Sequence[np.ndarray], statistic: Callable, seed: int, resamples: int) -> Dict[str, float]:
+    """``statistic`` of the task samples and its 95% percentile interval (stratified bootstrap)."""
+    if not samples:
+        return {"value": math.nan, "ci_low": math.nan, "ci_high": math.nan}
     value = float(statistic(*samples, axis=-1))
     if all(np.ptp(sample) == 0 for sample in samples):
-        # Constant scores (the expert's 1, the zero policy's 0): the interval is the point.
+        # Constant values (the expert's score 1 and ratio 1, the zero policy's 0): the interval is the point.
         return {"value": value, "ci_low": value, "ci_high": value}
+    # scipy's bootstrap needs >= 2 observations per sample; a single start is repeated (no spread).
+    samples = [sample if sample.size > 1 else np.repeat(sample, 2) for sample in samples]
     result = stats.bootstrap(
         tuple(samples),
         statistic,
@@ -147,7 +245,7 @@ def _interval(samples: Sequence[np.ndarray], statistic: Callable, seed: int, res
     return {"value": value, "ci_low": float(interval.low), "ci_high": float(interval.high)}
 
 
-def aggregate(scores_by_task: Mapping[str, np.ndarray], seed: int = 0, resamples: int = 2000) -> Dict[str, Dict[str, float]]:
+def aggregate(scores_by_task: Mapping[str, Any], seed: int = 0, resamples: int = 2000) -> Dict[str, Any]:
     """IQM and mean of per-start scores over tasks, with 95% stratified bootstrap intervals.
 
     Args:
@@ -158,56 +256,97 @@ def aggregate(scores_by_task: Mapping[str, np.ndarray], seed: int = 0, resamples
         ``{"iqm": {"value", "ci_low", "ci_high"}, "mean": {...}, "num_scores": n}``; the mean
         weights every task equally (mean of task means).
     """
-    samples = [np.asarray(s, dtype=np.float64)[np.isfinite(s)] for s in scores_by_task.values()]
-    samples = [s for s in samples if s.size]
-    if not samples:
-        nan = {"value": math.nan, "ci_low": math.nan, "ci_high": math.nan}
-        return {"iqm": dict(nan), "mean": dict(nan), "num_scores": 0}
-    # scipy's bootstrap needs >= 2 observations per sample; a single start is repeated (no spread).
-    samples = [s if s.size > 1 else np.repeat(s, 2) for s in samples]
-
-    def pooled_iqm(*task_samples: np.ndarray, axis: int = -1) -> np.ndarray:
-        return interquartile_mean(np.concatenate(task_samples, axis=axis), axis=axis)
-
-    def mean_of_task_means(*task_samples: np.ndarray, axis: int = -1) -> np.ndarray:
-        return np.mean([np.mean(s, axis=axis) for s in task_samples], axis=0)
-
+    samples = _strata(scores_by_task)
     return {
-        "iqm": _interval(samples, pooled_iqm, seed, resamples),
-        "mean": _interval(samples, mean_of_task_means, seed + 1, resamples),
-        "num_scores": int(sum(s.size for s in samples)),
+        "iqm": _interval(samples, _pooled_iqm, seed, resamples),
+        "mean": _interval(samples, _mean_of_task_means, seed + 1, resamples),
+        "num_scores": int(sum(sample.size for sample in samples)),
     }
 
 
-def _finite_or_none(value: float) -> Optional[float]:
+def geometric_mean(ratios_by_task: Mapping[str, Any], seed: int = 0, resamples: int = 2000) -> Dict[str, Any]:
+    """Geometric mean of per-start ratios with its 95% stratified bootstrap interval.
+
+    Args:
+        ratios_by_task: task id → ratios ``(K_task,)`` (one task for a task's own mean);
+            entries that are not positive finite numbers are dropped.
+        seed: seeds the bootstrap; resamples: bootstrap resamples.
+
+    Returns:
+        ``{"value", "ci_low", "ci_high", "count"}``: ``exp`` of the mean over tasks of the mean
+        log ratio over each task's starts (every task weighted equally) and its interval; NaN
+        with ``count`` 0 when no ratio is defined.
+    """
+    with np.errstate(divide="ignore", invalid="ignore"):
+        # log gives -inf or NaN for the ratios that are not positive; _strata drops them.
+        samples = _strata(
+            {task_id: np.log(np.asarray(ratios, dtype=np.float64)) for task_id, ratios in ratios_by_task.items()}
+        )
+    interval = _interval(samples, _mean_of_task_means, seed, resamples)
+    # exp is increasing, so the exponentials of the log interval's ends bound the geometric mean.
+    result: Dict[str, Any] = {
+        key: math.exp(value) if math.isfinite(value) else math.nan for key, value in interval.items()
+    }
+    result["count"] = int(sum(sample.size for sample in samples))
+    return result
+
+
+def _finite_or_none(value: Optional[float]) -> Optional[float]:
     return None if value is None or not math.isfinite(value) else float(value)
 
 
-def _policy_summary(result: PolicyResult, expert: PolicyResult, zero: PolicyResult) -> Dict[str, Any]:
+def _finite_mean(values: np.ndarray) -> Optional[float]:
+    finite = values[np.isfinite(values)]
+    return float(np.mean(finite)) if finite.size else None
+
+
+def _per_start(result: PolicyResult, expert: PolicyResult, zero: PolicyResult) -> Dict[str, np.ndarray]:
+    """Per-start scores and ratios of one policy on one task, each ``(K,)``."""
+    policy_error, expert_error, zero_error = (r.metrics["formation_error"] for r in (result, expert, zero))
+    return {
+        "score": log_scores(policy_error, expert_error, zero_error),
+        "linear_score": linear_scores(policy_error, expert_error, zero_error),
+        "error_ratio": expert_ratios(policy_error, expert_error),
+        "final_error_ratio": expert_ratios(result.metrics["final_error"], expert.metrics["final_error"]),
+    }
+
+
+def _column(per_start_by_task: Mapping[str, Mapping[str, np.ndarray]], key: str) -> Dict[str, np.ndarray]:
+    """Task id → the per-start values of ``key``."""
+    return {task_id: per_start[key] for task_id, per_start in per_start_by_task.items()}
+
+
+def _policy_summary(
+    per_start: Mapping[str, np.ndarray], result: PolicyResult, seed: int, resamples: int
+) -> Dict[str, Any]:
     metrics = result.metrics
-    scores = normalized_scores(metrics["formation_error"], expert.metrics["formation_error"], zero.metrics["formation_error"])
+    task_id = result.task.task_id
     convergence = metrics["convergence_time"]
     converged = np.isfinite(convergence)
-    expert_mean = float(np.mean(expert.metrics["formation_error"]))
     return {
         "formation_error": float(np.mean(metrics["formation_error"])),
         "final_error": float(np.mean(metrics["final_error"])),
-        "ratio_to_expert": _finite_or_none(float(np.mean(metrics["formation_error"])) / expert_mean)
-        if expert_mean > 0
+        "score": _finite_mean(per_start["score"]),
+        "linear_score": _finite_mean(per_start["linear_score"]),
+        "error_ratio": geometric_mean({task_id: per_start["error_ratio"]}, seed, resamples),
+        "final_error_ratio": geometric_mean({task_id: per_start["final_error_ratio"]}, seed + 1, resamples),
+        "convergence_time_median": _finite_or_none(float(np.median(convergence[converged])))
+        if converged.any()
         else None,
-        "normalized_score": _finite_or_none(float(np.nanmean(scores))) if np.isfinite(scores).any() else None,
-        "convergence_time_median": _finite_or_none(float(np.median(convergence[converged]))) if converged.any() else None,
         "converged_fraction": float(converged.mean()),
         "wound_fraction": float(np.mean(metrics["winding_number"] != 1)),
         "min_distance": float(np.min(metrics["min_distance"])),
         "collision_fraction": float(np.mean(metrics["collided"])),
         "control_effort": float(np.mean(metrics["control_effort"])),
         "terminated_fraction": float(np.mean(metrics["terminated"])),
-        "undefined_scores": int(np.sum(~np.isfinite(scores))),
+        "undefined_scores": int(np.sum(~np.isfinite(per_start["score"]))),
+        "undefined_linear_scores": int(np.sum(~np.isfinite(per_start["linear_score"]))),
         "seconds": round(result.seconds, 3),
         "per_episode": {
             "formation_error": metrics["formation_error"].tolist(),
-            "normalized_score": [_finite_or_none(s) for s in scores.tolist()],
+            "final_error": metrics["final_error"].tolist(),
+            "score": [_finite_or_none(s) for s in per_start["score"].tolist()],
+            "linear_score": [_finite_or_none(s) for s in per_start["linear_score"].tolist()],
             "convergence_time": [_finite_or_none(t) for t in convergence.tolist()],
             "min_distance": metrics["min_distance"].tolist(),
             "winding_number": metrics["winding_number"].tolist(),
@@ -222,7 +361,7 @@ def build_report(
     resamples: int = 2000,
     extra: Optional[Mapping[str, Any]] = None,
 ) -> Dict[str, Any]:
-    """The ``scores.json`` document.
+    """The ``scores.json`` document (version :data:`REPORT_VERSION`).
 
     Args:
         results: task id → policy name → result; every task must include ``expert`` and ``zero``.
@@ -230,45 +369,51 @@ def build_report(
         seed: seeds the bootstrap.
 
     Returns:
-        ``{"version", "score_definition", "seed", "tasks": {task: {"num_agents", "episodes",
-        "horizon", "description", "policies": {policy: summary}}}, "aggregate": {policy:
-        {"iqm", "mean", "num_scores", "ratio_to_expert_median"}}, ...extra}``; summaries have
-        the keys of :data:`SCORE_KEYS` (plus ``per_episode``).
+        ``{"version", "score_definition", "seed", "bootstrap_resamples", "policies", "tasks":
+        {task: {"description", "family", "num_agents", "episodes", "horizon", "dt", "policies":
+        {policy: summary}}}, "aggregate": {policy: {"iqm", "mean", "num_scores",
+        "undefined_scores", "error_ratio", "final_error_ratio", "converged_fraction",
+        "linear_score": {"iqm", "mean", "num_scores"}}}, ...extra}``; summaries have the keys
+        of :data:`SCORE_KEYS` (plus ``seconds`` and ``per_episode``). ``iqm`` and ``mean`` are
+        ``{"value", "ci_low", "ci_high"}``, the ratios the same plus ``count``.
     """
     tasks: Dict[str, Any] = {}
-    scores_by_policy: Dict[str, Dict[str, np.ndarray]] = {name: {} for name in policies}
-    ratios_by_policy: Dict[str, List[float]] = {name: [] for name in policies}
+    per_start_by_policy: Dict[str, Dict[str, Dict[str, np.ndarray]]] = {name: {} for name in policies}
     for task_id, by_policy in results.items():
         expert, zero = by_policy["expert"], by_policy["zero"]
         summaries = {}
         for name in policies:
-            summary = _policy_summary(by_policy[name], expert, zero)
-            summaries[name] = summary
-            scores_by_policy[name][task_id] = np.array(
-                [np.nan if s is None else s for s in summary["per_episode"]["normalized_score"]]
-            )
-            if summary["ratio_to_expert"] is not None:
-                ratios_by_policy[name].append(summary["ratio_to_expert"])
-        any_result = expert
+            per_start = _per_start(by_policy[name], expert, zero)
+            per_start_by_policy[name][task_id] = per_start
+            summaries[name] = _policy_summary(per_start, by_policy[name], seed, resamples)
         tasks[task_id] = {
-            "description": any_result.task.description,
-            "family": any_result.task.family,
-            "num_agents": any_result.task.num_agents,
-            "episodes": int(any_result.step_errors.shape[1]),
-            "horizon": int(any_result.step_errors.shape[0] - 1),
-            "dt": any_result.trajectory.dt,
+            "description": expert.task.description,
+            "family": expert.task.family,
+            "num_agents": expert.task.num_agents,
+            "episodes": int(expert.step_errors.shape[1]),
+            "horizon": int(expert.step_errors.shape[0] - 1),
+            "dt": expert.trajectory.dt,
             "policies": summaries,
         }
     aggregates = {}
     for index, name in enumerate(policies):
-        summary = aggregate(scores_by_policy[name], seed=seed + 10 * index, resamples=resamples)
-        ratios = ratios_by_policy[name]
-        summary["ratio_to_expert_median"] = float(np.median(ratios)) if ratios else None
+        by_task = per_start_by_policy[name]
+        policy_seed = seed + 10 * index
+        column = functools.partial(_column, by_task)
+        summary = aggregate(column("score"), seed=policy_seed, resamples=resamples)
+        summary["undefined_scores"] = int(sum(task["policies"][name]["undefined_scores"] for task in tasks.values()))
+        summary["error_ratio"] = geometric_mean(column("error_ratio"), seed=policy_seed + 2, resamples=resamples)
+        summary["final_error_ratio"] = geometric_mean(
+            column("final_error_ratio"), seed=policy_seed + 3, resamples=resamples
+        )
+        summary["converged_fraction"] = (
+            float(np.mean([task["policies"][name]["converged_fraction"] for task in tasks.values()])) if tasks else None
+        )
+        summary["linear_score"] = aggregate(column("linear_score"), seed=policy_seed + 4, resamples=resamples)
         aggregates[name] = summary
     report = {
-        "version": 1,
-        "score_definition": "normalized_score = (E_zero - E_policy) / (E_zero - E_expert) per start; "
-        "E = time-mean formation error (docs/evaluation.md)",
+        "version": REPORT_VERSION,
+        "score_definition": SCORE_DEFINITION,
         "seed": seed,
         "bootstrap_resamples": resamples,
         "policies": list(policies),
@@ -279,14 +424,14 @@ def build_report(
     return report
 
 
-def _format_interval(entry: Mapping[str, float]) -> str:
+def _format_interval(entry: Mapping[str, Optional[float]], digits: int = 3) -> str:
     if entry["value"] is None or not math.isfinite(entry["value"]):
         return "n/a"
-    return f"{entry['value']:.3f} [{entry['ci_low']:.3f}, {entry['ci_high']:.3f}]"
+    return f"{entry['value']:.{digits}f} [{entry['ci_low']:.{digits}f}, {entry['ci_high']:.{digits}f}]"
 
 
 def _format_number(value: Optional[float], digits: int = 3) -> str:
-    return "n/a" if value is None else f"{value:.{digits}f}"
+    return "n/a" if value is None or not math.isfinite(value) else f"{value:.{digits}f}"
 
 
 def markdown_report(report: Mapping[str, Any]) -> str:
@@ -294,28 +439,35 @@ def markdown_report(report: Mapping[str, Any]) -> str:
     lines = [
         "# formation-marl evaluation",
         "",
-        "Expert-normalised score: 0 = zero-action policy, 1 = limit-cycle expert, per start; "
-        "IQM and mean over tasks x starts with 95% stratified bootstrap CIs.",
+        "Score log(E_zero / E) / log(E_zero / E_expert) per start: 0 = zero-action policy, 1 = limit-cycle "
+        "expert, equal steps for equal error ratios; IQM and mean over tasks x starts with 95% stratified "
+        "bootstrap CIs. Error ratios: geometric mean over starts of E / E_expert (time-mean and final "
+        "formation error). Linear score: (E_zero - E) / (E_zero - E_expert).",
         "",
-        "| policy | IQM score [95% CI] | mean score [95% CI] | median error ratio to expert | scores |",
-        "|---|---|---|---|---|",
+        "| policy | IQM score [95% CI] | mean score [95% CI] | error ratio to expert [95% CI] | "
+        "final-error ratio to expert [95% CI] | converged | IQM linear score | scores | undefined |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for name, entry in report["aggregate"].items():
         lines.append(
             f"| {name} | {_format_interval(entry['iqm'])} | {_format_interval(entry['mean'])} | "
-            f"{_format_number(entry['ratio_to_expert_median'])} | {entry['num_scores']} |"
+            f"{_format_interval(entry['error_ratio'], 2)} | {_format_interval(entry['final_error_ratio'], 2)} | "
+            f"{_format_number(entry['converged_fraction'], 2)} | {_format_number(entry['linear_score']['iqm']['value'])} | "
+            f"{entry['num_scores']} | {entry['undefined_scores']} |"
         )
     lines += [
         "",
-        "| task | N | policy | formation error | ratio to expert | score | converged | wound | "
-        "min distance | collisions | effort |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| task | N | policy | formation error | error ratio | final-error ratio | score | linear score | "
+        "converged | wound | min distance | collisions | effort |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for task_id, task in report["tasks"].items():
         for name, summary in task["policies"].items():
             lines.append(
                 f"| {task_id} | {task['num_agents']} | {name} | {summary['formation_error']:.4f} | "
-                f"{_format_number(summary['ratio_to_expert'], 2)} | {_format_number(summary['normalized_score'])} | "
+                f"{_format_number(summary['error_ratio']['value'], 2)} | "
+                f"{_format_number(summary['final_error_ratio']['value'], 2)} | "
+                f"{_format_number(summary['score'])} | {_format_number(summary['linear_score'])} | "
                 f"{summary['converged_fraction']:.2f} | {summary['wound_fraction']:.2f} | "
                 f"{summary['min_distance']:.3f} | {summary['collision_fraction']:.2f} | {summary['control_effort']:.3g} |"
             )
@@ -353,3 +505,35 @@ def write_report(report: Mapping[str, Any], out_dir: str) -> Dict[str, str]:
     atomic_write_text(json_path, json_text)
     atomic_write_text(markdown_path, markdown_text)
     return {"json": json_path, "markdown": markdown_path}
+
+
+def load_report(path: str) -> Dict[str, Any]:
+    """Read a ``scores.json`` written by :func:`write_report`.
+
+    Raises:
+        ReportVersionError: the file is not a version-:data:`REPORT_VERSION` report; the
+            message names the file and its version. A version-1 report's headline is the
+            linear score: its ``normalized_score`` values and its aggregate ``iqm`` / ``mean``
+            are this version's ``linear_score`` (docs/evaluation.md); rerun
+            ``formation-marl eval`` for the log-scale score and the error ratios.
+        ValueError: the file is not JSON.
+    """
+    with open(path, encoding="utf-8") as stream:
+        try:
+            report = json.load(stream)
+        except json.JSONDecodeError as error:
+            raise ValueError(f"{path}: not a scores.json report (invalid JSON: {error})") from None
+    version = report.get("version") if isinstance(report, dict) else None
+    if not is_integer(version):
+        raise ReportVersionError(f"{path}: not a scores.json report (no integer 'version', got {version!r})")
+    if version != REPORT_VERSION:
+        hint = (
+            "its headline is the linear score (E_zero - E) / (E_zero - E_expert), this version's "
+            "'linear_score'; rerun `formation-marl eval` for the log-scale score"
+            if version == 1
+            else "written by another release of formation-marl"
+        )
+        raise ReportVersionError(
+            f"{path}: scores.json version {version}, this reader reads version {REPORT_VERSION} ({hint})"
+        )
+    return report
