@@ -29,7 +29,7 @@ from typing import Any, Dict, List, Mapping, Sequence, Tuple
 import numpy as np
 
 from formation_marl import PAPER_TASKS, EnvConfig, FormationSimulator, FormationSpec
-from formation_marl.simulator import label_by_paper_rule, random_relative_start
+from formation_marl.starts import label_by_paper_rule, random_relative_start
 
 __all__ = [
     "EvalTask",

@@ -14,9 +14,10 @@ rotations: in agent i's Frenet-Serret frame, where ``p̄_i = (ρ_i, 0)`` and
     u_r = E_i ρ_i - v_r - v_t + a0_r
     u_t = Γ_i ρ_i + v_r - v_t + a0_t
 
-This module is the one implementation of that formula: :func:`limit_cycle_components` is
-arithmetic only, so the numpy path calls it on arrays and :mod:`formation_marl.fused`
-compiles the same function object with numba.
+The formula itself is written once, per element, as
+:func:`formation_marl.formulas.limit_cycle_components` (arithmetic only: the numpy path
+calls it on arrays and :mod:`formation_marl.fused` compiles the same function object with
+numba); this module holds the gains and the law on observations.
 """
 
 from __future__ import annotations
@@ -25,7 +26,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from formation_marl.backend import numba_enabled
+from formation_marl.formulas import EXPERT_INPUTS, limit_cycle_components
+from formation_marl.fused import compiled_expert_action
 from formation_marl.observation import ObservationLayout
+from formation_marl.validation import is_real_number
 
 __all__ = ["ExpertGains", "limit_cycle_components", "limit_cycle_frenet_acceleration", "expert_action"]
 
@@ -45,7 +50,7 @@ class ExpertGains:
     def __post_init__(self) -> None:
         for name in ("lam1", "lam2", "mu", "sigma"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+            if not is_real_number(value):
                 raise TypeError(f"expert gain {name} must be a number, got {value!r}")
             if not np.isfinite(value):
                 raise ValueError(f"expert gain {name} must be finite, got {value!r}")
@@ -53,41 +58,6 @@ class ExpertGains:
         for name in ("lam1", "lam2", "mu"):
             if getattr(self, name) <= 0.0:
                 raise ValueError(f"expert gain {name} must be > 0, got {getattr(self, name)!r}")
-
-
-def limit_cycle_components(
-    distance,
-    radial_velocity,
-    tangential_velocity,
-    target_acceleration_radial,
-    target_acceleration_tangential,
-    desired_radius,
-    desired_gap_next,
-    desired_gap_prev,
-    desired_rate,
-    gap_next,
-    gap_prev,
-    gap_rate_next,
-    gap_rate_prev,
-    lam1,
-    lam2,
-    mu,
-    sigma,
-):
-    """The paper's Frenet-frame acceleration ``(radial, tangential)`` from scalars or
-    same-shaped arrays (elementwise). ``E ρ`` is evaluated as
-    ``-μ (ρ - R) ρ^(σ+1) - Ω(Ω-1) ρ``, which stays finite at ``ρ = 0`` for ``σ >= -1``."""
-    omega = desired_rate
-    weight_sum = desired_gap_next + desired_gap_prev
-    layout_term = (
-        desired_gap_prev * (lam1 * gap_next + lam2 * gap_rate_next)
-        - desired_gap_next * (lam1 * gap_prev + lam2 * gap_rate_prev)
-    ) / weight_sum
-    gamma = omega + layout_term
-    e_times_rho = -mu * (distance - desired_radius) * distance ** (sigma + 1.0) - omega * (omega - 1.0) * distance
-    radial = e_times_rho - radial_velocity - tangential_velocity + target_acceleration_radial
-    tangential = gamma * distance + radial_velocity - tangential_velocity + target_acceleration_tangential
-    return radial, tangential
 
 
 def limit_cycle_frenet_acceleration(
@@ -135,28 +105,16 @@ def expert_action(observations: np.ndarray, layout: ObservationLayout, gains: Ex
     """The paper's law from observations ``(..., layout.size)``: Frenet accelerations ``(..., 2)``.
 
     With numba (the ``fast`` extra, unless ``FORMATION_MARL_BACKEND=numpy``), a float array
-    in the standard layout goes through a compiled loop over the same
-    :func:`limit_cycle_components`; otherwise the numpy path below runs.
+    goes through a compiled loop over the same :func:`limit_cycle_components`; otherwise
+    the numpy path below runs. Both read the fields of
+    :data:`formation_marl.formulas.EXPERT_INPUTS` by name from ``layout``.
     """
-    from formation_marl.fused import compiled_expert_action  # here: fused imports this module
-
-    compiled = compiled_expert_action(
-        observations, layout, np.array([gains.lam1, gains.lam2, gains.mu, gains.sigma])
-    )
-    if compiled is not None:
-        return compiled
-    field = layout.get
-    return limit_cycle_frenet_acceleration(
-        distance=field(observations, "target_distance"),
-        relative_velocity=field(observations, "target_velocity"),
-        target_acceleration=field(observations, "target_acceleration"),
-        desired_radius=field(observations, "desired_radius"),
-        desired_gap_next=field(observations, "desired_gap_next"),
-        desired_gap_prev=field(observations, "desired_gap_prev"),
-        desired_rate=field(observations, "desired_rate"),
-        gap_next=field(observations, "gap_next"),
-        gap_prev=field(observations, "gap_prev"),
-        gap_rate_next=field(observations, "gap_rate_next"),
-        gap_rate_prev=field(observations, "gap_rate_prev"),
-        gains=gains,
-    )
+    if numba_enabled():
+        compiled = compiled_expert_action(
+            observations, layout, np.array([gains.lam1, gains.lam2, gains.mu, gains.sigma])
+        )
+        if compiled is not None:
+            return compiled
+    inputs = [observations[..., column] for column in layout.columns(EXPERT_INPUTS)]
+    radial, tangential = limit_cycle_components(*inputs, gains.lam1, gains.lam2, gains.mu, gains.sigma)
+    return np.stack([radial, tangential], axis=-1)

@@ -40,6 +40,7 @@ from typing import Dict, NamedTuple, Optional
 
 import numpy as np
 
+from formation_marl.formulas import error_components
 from formation_marl.geometry import TWO_PI, Geometry, compute_geometry, vector_norm
 from formation_marl.spec import FormationSpec
 
@@ -106,16 +107,14 @@ def formation_errors(
 
 def geometry_errors(geometry: Geometry, radii: np.ndarray, gaps: np.ndarray, omega: float) -> FormationErrors:
     """Error components of a computed :class:`~formation_marl.geometry.Geometry` ``(B, N)``
-    against the formation ``R`` (N,), ``d`` (N,), ``Ω``: the one implementation, shared by
-    the simulator's infos and these metrics."""
+    against the formation ``R`` (N,), ``d`` (N,), ``Ω``, by
+    :func:`formation_marl.formulas.error_components`, the formula the simulator's infos use."""
     speed = vector_norm(geometry.relative_velocity[..., 0], geometry.relative_velocity[..., 1])
-    return FormationErrors(
-        radial=geometry.distance - radii,
-        gap=geometry.gap_next - gaps,
-        rate=geometry.angular_rate - omega,
-        speed=speed - np.abs(radii * omega),
-        gap_next=geometry.gap_next,
-    )
+    radial, gap, _, rate, speed_error = error_components(
+        geometry.distance, radii, geometry.gap_next, gaps, geometry.gap_prev, np.roll(gaps, 1),
+        geometry.angular_rate, omega, speed,
+    )  # fmt: skip
+    return FormationErrors(radial=radial, gap=gap, rate=rate, speed=speed_error, gap_next=geometry.gap_next)
 
 
 def rate_scale(spec: FormationSpec) -> float:

@@ -14,7 +14,8 @@ from typing import Dict, Tuple
 
 import numpy as np
 
-from formation_marl.geometry import Geometry, to_frenet
+from formation_marl.formulas import local_observation
+from formation_marl.geometry import Geometry
 
 __all__ = ["ObservationLayout", "OBSERVATION_FIELDS", "WORLD_HEADING_FIELD", "build_observations"]
 
@@ -76,6 +77,19 @@ class ObservationLayout:
     def size(self) -> int:
         return sum(size for _, size, _ in self.fields)
 
+    @functools.cached_property
+    def local_columns(self) -> np.ndarray:
+        """The column of each value of :func:`formation_marl.formulas.local_observation`
+        (the fields of :data:`OBSERVATION_FIELDS`, flattened in their order), ``int64``."""
+        return np.array(
+            [self[name].start + offset for name, size, _ in OBSERVATION_FIELDS for offset in range(size)],
+            dtype=np.int64,
+        )
+
+    def columns(self, fields: Tuple[Tuple[str, int], ...]) -> np.ndarray:
+        """The column of each ``(field, component)`` of ``fields``, ``int64``."""
+        return np.array([self[name].start + component for name, component in fields], dtype=np.int64)
+
     def __getitem__(self, name: str) -> slice:
         try:
             return self.slices[name]
@@ -105,7 +119,8 @@ def build_observations(
     omega: float,
     out: np.ndarray,
 ) -> np.ndarray:
-    """Fill ``out`` (B, N, layout.size) with every agent's local observation.
+    """Fill ``out`` (B, N, layout.size) with every agent's local observation
+    (:func:`formation_marl.formulas.local_observation` on arrays, ring neighbours by ``np.roll``).
 
     Args:
         geometry: from :func:`formation_marl.geometry.compute_geometry`.
@@ -113,29 +128,41 @@ def build_observations(
         radii, gaps: the formation's ``R`` and ``d``, shape ``(N,)``.
     """
     heading = geometry.heading
+    cos, sin = heading[..., 0], heading[..., 1]
     positions = geometry.relative_position
     velocities = geometry.relative_velocity
-    slices = layout.slices
-
-    def put(name: str, value: np.ndarray) -> None:
-        out[..., slices[name]] = value if value.ndim == out.ndim else value[..., None]
-
-    put("target_distance", geometry.distance)
-    put("target_velocity", to_frenet(velocities, heading))
-    put("target_acceleration", to_frenet(np.broadcast_to(target_acceleration[:, None, :], heading.shape), heading))
-    for prefix, shift in (("next", -1), ("prev", 1)):
-        put(f"{prefix}_position", to_frenet(np.roll(positions, shift, axis=1) - positions, heading))
-        put(f"{prefix}_velocity", to_frenet(np.roll(velocities, shift, axis=1) - velocities, heading))
-    put("desired_radius", np.broadcast_to(radii, geometry.distance.shape))
-    put("desired_gap_next", np.broadcast_to(gaps, geometry.distance.shape))
-    put("desired_gap_prev", np.broadcast_to(np.roll(gaps, 1), geometry.distance.shape))
-    put("desired_rate", np.full(geometry.distance.shape, omega))
-    put("gap_next", geometry.gap_next)
-    put("gap_prev", geometry.gap_prev)
-    put("gap_rate_next", geometry.gap_rate_next)
-    put("gap_rate_prev", geometry.gap_rate_prev)
-    put("radial_error", geometry.distance - radii)
-    put("angular_rate", geometry.angular_rate)
-    if "world_heading" in slices:
-        put("world_heading", heading)
+    next_offset = np.roll(positions, -1, axis=1) - positions
+    next_velocity = np.roll(velocities, -1, axis=1) - velocities
+    prev_offset = np.roll(positions, 1, axis=1) - positions
+    prev_velocity = np.roll(velocities, 1, axis=1) - velocities
+    values = local_observation(
+        cos,
+        sin,
+        geometry.distance,
+        velocities[..., 0],
+        velocities[..., 1],
+        target_acceleration[:, None, 0],
+        target_acceleration[:, None, 1],
+        next_offset[..., 0],
+        next_offset[..., 1],
+        next_velocity[..., 0],
+        next_velocity[..., 1],
+        prev_offset[..., 0],
+        prev_offset[..., 1],
+        prev_velocity[..., 0],
+        prev_velocity[..., 1],
+        radii,
+        gaps,
+        np.roll(gaps, 1),
+        omega,
+        geometry.gap_next,
+        geometry.gap_prev,
+        geometry.gap_rate_next,
+        geometry.gap_rate_prev,
+        geometry.angular_rate,
+    )
+    for column, value in zip(layout.local_columns, values):
+        out[..., column] = value
+    if WORLD_HEADING_FIELD[0] in layout.slices:
+        out[..., layout[WORLD_HEADING_FIELD[0]]] = heading
     return out

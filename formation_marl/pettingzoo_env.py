@@ -41,7 +41,8 @@ from pettingzoo import ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec
 
 from formation_marl.config import EnvConfig
-from formation_marl.simulator import FormationSimulator, as_real_array
+from formation_marl.simulator import FormationSimulator
+from formation_marl.validation import as_real_array
 
 __all__ = ["FormationParallelEnv", "parallel_env", "env", "raw_env"]
 
@@ -140,7 +141,7 @@ class FormationParallelEnv(ParallelEnv):
                     raise ValueError(f"action for {agent} must be finite, got {array.tolist()}")
                 batch[0, self._agent_index[agent]] = array
         # The checks above are the simulator's validation (shape (1, N, 2), finite, its dtype).
-        observations, rewards, terminated, truncated, infos = self.simulator._step(batch)
+        observations, rewards, terminated, truncated, infos = self.simulator.step_validated(batch)
         agent_infos = self._agent_infos(infos)
         if terminated[0]:
             reason = "non_finite" if infos["non_finite"][0] else "out_of_bounds"

@@ -18,43 +18,61 @@ Arrays returned by :meth:`FormationSimulator.step` are new each call and not cop
 the returned observations are ``simulator.observations`` until the next step or reset
 (the simulator never reads them back; the imitation reward uses its own expert cache).
 
-Two backends run the same formulas (see :mod:`formation_marl.fused`): ``"numba"``, one
-fused compiled kernel per step, and ``"numpy"``, the array fallback. ``backend="auto"``
-(the default) takes numba when it imports, unless the environment variable
-``FORMATION_MARL_BACKEND=numpy`` forces the fallback; ``simulator.backend`` says which runs.
+Two backends run the same formulas (:mod:`formation_marl.formulas`): ``"numba"``, one
+fused compiled kernel per step (:mod:`formation_marl.fused`), and ``"numpy"``, the array
+fallback. ``backend="auto"`` (the default) takes numba when it imports, unless the
+environment variable ``FORMATION_MARL_BACKEND=numpy`` forces the fallback
+(:func:`formation_marl.backend.resolve_backend`); ``simulator.backend`` says which runs.
 
-The per-element formulas of the dynamics and rewards (:func:`zero_order_hold`,
-:func:`holding_acceleration`, :func:`excess_effort`, :func:`local_reward`,
-:func:`clip_acceleration`) are arithmetic only, so numba compiles these same functions.
+Start sampling and labelling are in :mod:`formation_marl.starts`, input checks in
+:mod:`formation_marl.validation`.
 """
 
 from __future__ import annotations
 
-import os
 import warnings
 from typing import Any, Dict, Mapping, Optional, Tuple
 
 import numpy as np
 
+from formation_marl.backend import BACKEND_VARIABLE, resolve_backend
 from formation_marl.config import EnvConfig
 from formation_marl.controller import ExpertGains, expert_action
+from formation_marl.formulas import (
+    ERROR_NAMES,
+    MIN_REWARD,
+    clip_acceleration,
+    error_components,
+    excess_effort,
+    floor_reward,
+    holding_acceleration,
+    imitation_error,
+    local_reward,
+    zero_order_hold,
+)
+from formation_marl.fused import FusedKernels, KernelOutputs
 from formation_marl.geometry import (
     Geometry,
     compute_geometry,
     frenet_components,
     from_frenet,
+    vector_norm,
     world_components,
-    wrap_gap,
 )
-from formation_marl.metrics import geometry_errors
 from formation_marl.observation import ObservationLayout, build_observations
+from formation_marl.starts import label_by_paper_rule, random_relative_start
 from formation_marl.targets import StaticTarget
+from formation_marl.validation import as_real_array, is_integer
 
 __all__ = [
     "FormationSimulator",
-    "label_by_paper_rule",
-    "resolve_backend",
+    "ERROR_NAMES",
+    "MIN_REWARD",
+    # Defined in formation_marl.backend, .formulas and .starts; importable from here too.
     "BACKEND_VARIABLE",
+    "resolve_backend",
+    "label_by_paper_rule",
+    "random_relative_start",
     "zero_order_hold",
     "holding_acceleration",
     "excess_effort",
@@ -64,124 +82,6 @@ __all__ = [
 ]
 
 Infos = Dict[str, Any]
-
-# Names of the error components, in the order of the fused kernel's error rows.
-ERROR_NAMES = ("radial_error", "gap_error", "prev_gap_error", "rate_error", "speed_error")
-
-# Non-finite values never leave the simulator. A step that makes an env's state,
-# observations or error components non-finite (overflow from a huge dt, huge actions or an
-# extreme start) terminates that env with ``infos["non_finite"]``; its returned observation
-# and error components are the last finite ones (those the action was chosen from), and each
-# of its agents gets MIN_REWARD. Every reward is floored at MIN_REWARD, which is finite in
-# float32 (SB3 casts rewards to float32), so the worst outcome is never better than a blow-up.
-# A power of two (about -1.27e30), so that it is the same number in float32 and float64.
-MIN_REWARD = -(2.0**100)
-
-# Environment variable that overrides backend="auto": "numpy" forces the fallback.
-BACKEND_VARIABLE = "FORMATION_MARL_BACKEND"
-
-
-def zero_order_hold(position, velocity, acceleration, dt):
-    """Exact double-integrator update over ``dt`` with ``acceleration`` held (floats or arrays):
-    ``(p + v dt + u dt²/2, v + u dt)``."""
-    return position + (velocity * dt + acceleration * (0.5 * dt * dt)), velocity + acceleration * dt
-
-
-def holding_acceleration(target_acceleration, omega, relative_position):
-    """One component of the acceleration that holds the desired formation, ``a0 - Ω² p̄``
-    (target acceleration plus the centripetal term), against which effort is measured."""
-    return target_acceleration - omega * omega * relative_position
-
-
-def excess_effort(acceleration_x, acceleration_y, holding_x, holding_y):
-    """``|u - u_hold|²`` from world-frame components (floats or arrays)."""
-    return (acceleration_x - holding_x) ** 2 + (acceleration_y - holding_y) ** 2
-
-
-def local_reward(
-    radial_error, gap_error, prev_gap_error, rate_error, effort, radial_weight, gap_weight, rate_weight, effort_weight
-):
-    """An agent's local reward: minus the weighted squared errors and excess effort (floats or arrays)."""
-    return -(
-        radial_weight * radial_error**2
-        + gap_weight * 0.5 * (gap_error**2 + prev_gap_error**2)
-        + rate_weight * rate_error**2
-        + effort_weight * effort
-    )
-
-
-def floor_reward(reward):
-    """``reward`` floored at :data:`MIN_REWARD` (``fmax``: a NaN becomes ``MIN_REWARD`` too)."""
-    return np.fmax(reward, MIN_REWARD)
-
-
-def clip_acceleration(value, limit):
-    """Component-wise clip to ``[-limit, limit]`` (the documented action clipping)."""
-    return np.minimum(np.maximum(value, -limit), limit)
-
-
-def resolve_backend(requested: str) -> str:
-    """The backend that runs for ``requested`` (``"auto"``, ``"numba"`` or ``"numpy"``).
-
-    ``"auto"`` is ``"numba"`` when numba imports, unless ``FORMATION_MARL_BACKEND`` says
-    otherwise; ``"numba"`` without numba is an ``ImportError``.
-    """
-    if requested == "auto":
-        override = os.environ.get(BACKEND_VARIABLE, "auto")
-        if override not in ("auto", "numba", "numpy"):
-            raise ValueError(f"{BACKEND_VARIABLE} must be 'auto', 'numba' or 'numpy', got {override!r}")
-        requested = override
-    from formation_marl.fused import numba_available
-
-    if requested == "auto":
-        return "numba" if numba_available() else "numpy"
-    if requested == "numba" and not numba_available():
-        raise ImportError("backend='numba' needs numba: pip install 'formation-marl[fast]'")
-    return requested
-
-
-def as_real_array(value: Any, what: str, dtype: Any = np.float64, expected: str = "a numeric array") -> np.ndarray:
-    """``value`` as a real array of ``dtype``; ``TypeError`` for complex input (numpy would drop
-    the imaginary part silently) and ``ValueError`` for non-numeric input, both naming ``what``."""
-    if isinstance(value, (np.ndarray, np.generic)) and np.iscomplexobj(value):
-        raise TypeError(f"{what} must be real, got a complex array of shape {np.shape(value)}")
-    try:
-        return np.asarray(value, dtype=dtype)
-    except (TypeError, ValueError):
-        raise ValueError(f"{what} must be {expected}, got {value!r}") from None
-
-
-def label_by_paper_rule(
-    relative_positions: np.ndarray, rng: np.random.Generator
-) -> np.ndarray:
-    """The paper's labelling: an index array ``(B, N)`` ordering agents counter-clockwise by
-    angle in ``[0, 2π)`` about the target, ties by distance, remaining ties at random."""
-    angle = wrap_gap(np.arctan2(relative_positions[..., 1], relative_positions[..., 0]))
-    distance = np.hypot(relative_positions[..., 0], relative_positions[..., 1])
-    tie_break = rng.random(angle.shape)
-    return np.lexsort((tie_break, distance, angle), axis=-1)
-
-
-def random_relative_start(
-    rng: np.random.Generator,
-    count: int,
-    num_agents: int,
-    spawn_radius: Tuple[float, float],
-    initial_speed: float,
-) -> Tuple[np.ndarray, np.ndarray]:
-    """The random start distribution, relative to the target, ``(count, N, 2)`` each:
-    distances uniform in area in ``spawn_radius``, angles uniform, velocities uniform in
-    ``[-initial_speed, initial_speed]²``, agents labelled by :func:`label_by_paper_rule`."""
-    low, high = spawn_radius
-    shape = (count, num_agents)
-    radius = np.sqrt(rng.uniform(low * low, high * high, size=shape))
-    angle = rng.uniform(0.0, 2.0 * np.pi, size=shape)
-    relative = radius[..., None] * np.stack([np.cos(angle), np.sin(angle)], axis=-1)
-    relative_velocity = rng.uniform(-initial_speed, initial_speed, size=shape + (2,))
-    order = label_by_paper_rule(relative, rng)
-    relative = np.take_along_axis(relative, order[..., None], axis=1)
-    relative_velocity = np.take_along_axis(relative_velocity, order[..., None], axis=1)
-    return relative, relative_velocity
 
 
 class FormationSimulator:
@@ -200,7 +100,7 @@ class FormationSimulator:
     """
 
     def __init__(self, num_envs: int, config: EnvConfig, autoreset: bool = True):
-        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
+        if not is_integer(num_envs) or num_envs < 1:
             raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
         self.config = config
         self.num_envs = int(num_envs)
@@ -232,11 +132,12 @@ class FormationSimulator:
         ) * 3
         self._static_target: Optional[Tuple[np.ndarray, np.ndarray, np.ndarray]] = None
         self.backend = resolve_backend(config.backend)
-        self._kernels = None
+        self._kernels: Optional[FusedKernels] = None
         if self.backend == "numba":
-            from formation_marl.fused import FusedKernels
-
-            self._kernels = FusedKernels(self)
+            gains = self.expert_gains
+            self._kernels = FusedKernels(
+                config, self.num_envs, self.layout, (gains.lam1, gains.lam2, gains.mu, gains.sigma), self.radii, self.gaps
+            )
         self._has_reset = False
 
     # ------------------------------------------------------------------ state
@@ -277,8 +178,16 @@ class FormationSimulator:
         recomputes only those, the numpy path all of them."""
         self.target_state = self._target_at(self.time)
         if self._kernels is not None:
-            observations, errors, out_of_bounds, non_finite = self._kernels.refresh(env_mask, in_place)
-            self._store(observations, errors, out_of_bounds, non_finite)
+            # Before the first refresh there are no current outputs to keep.
+            current = None
+            if self._errors:
+                errors = tuple(self._errors[name] for name in ERROR_NAMES)
+                current = (self.observations, errors, *self._bounds)
+            outputs = self._kernels.refresh(
+                self.positions, self.velocities, self.steps, self.expert_cache, self.target_state, env_mask, current,
+                in_place,
+            )  # fmt: skip
+            self._store(outputs)
             return
         self._geometry = None
         geometry = self.geometry
@@ -294,12 +203,10 @@ class FormationSimulator:
         if self.config.reward == "imitation":
             self.expert_cache = self.clip_actions(expert_action(observations, self.layout, self.expert_gains))
 
-    def _store(
-        self, observations: np.ndarray, errors: np.ndarray, out_of_bounds: np.ndarray, non_finite: np.ndarray
-    ) -> None:
-        self.observations = observations
-        self._errors = dict(zip(ERROR_NAMES, errors))
-        self._bounds = (out_of_bounds, non_finite)
+    def _store(self, outputs: KernelOutputs) -> None:
+        self.observations = outputs.observations
+        self._errors = dict(zip(ERROR_NAMES, outputs.errors))
+        self._bounds = (outputs.out_of_bounds, outputs.non_finite)
         self._geometry = None
 
     # ------------------------------------------------------------------ reset
@@ -318,7 +225,7 @@ class FormationSimulator:
             observations ``(B, N, obs_dim)`` (a copy) and infos (error components).
         """
         if seed is not None:
-            if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+            if not is_integer(seed):
                 raise TypeError(f"seed must be an integer or None, got {seed!r}")
             if seed < 0:
                 raise ValueError(f"seed must be >= 0, got {seed!r}")
@@ -448,21 +355,26 @@ class FormationSimulator:
         """
         if not self._has_reset:
             raise RuntimeError("call reset() before step()")
-        return self._step(self.validate_actions(actions))
+        return self.step_validated(self.validate_actions(actions))
 
-    def _step(self, actions: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, Infos]:
-        """:meth:`step` with actions already validated (``(B, N, 2)``, finite, this dtype)."""
+    def step_validated(self, actions: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, Infos]:
+        """:meth:`step` with actions that the caller has validated as :meth:`validate_actions`
+        does (shape ``(B, N, 2)``, finite, this dtype): for adapters that check their own
+        input format and name the agent in their errors."""
         # Both backends build new arrays each step, so these stay the last finite outputs.
         previous_observations, previous_errors = self.observations, self._errors
         if self._kernels is not None:
             # The fused kernel also counts the step, checks its outputs, floors its rewards
             # and sets the episode-end flags as it writes them.
             new_target_state = self._static_target or self._target_at((self.steps + 1) * self.config.dt)
-            observations, errors, out_of_bounds, non_finite, rewards, terminated, truncated = self._kernels.step(
-                actions, new_target_state
-            )
+            outputs = self._kernels.step(
+                self.positions, self.velocities, self.steps, self.expert_cache, actions, self.target_state,
+                new_target_state,
+            )  # fmt: skip
             self.target_state = new_target_state
-            self._store(observations, errors, out_of_bounds, non_finite)
+            self._store(outputs)
+            out_of_bounds, non_finite = outputs.out_of_bounds, outputs.non_finite
+            rewards, terminated, truncated = outputs.rewards, outputs.terminated, outputs.truncated
         else:
             rewards = self._numpy_step(actions)
             out_of_bounds, non_finite = self._bounds
@@ -502,7 +414,7 @@ class FormationSimulator:
         config = self.config
         if config.reward == "imitation":
             expert = self.expert_cache
-            imitation_error = (radial - expert[..., 0]) ** 2 + (tangential - expert[..., 1]) ** 2
+            imitation = imitation_error(radial, tangential, expert[..., 0], expert[..., 1])
         else:
             target_acceleration = self.target_state[2][:, None, :]
             relative_position = geometry.relative_position
@@ -519,7 +431,7 @@ class FormationSimulator:
         self.steps += 1
         self._refresh()
         if config.reward == "imitation":
-            return -imitation_error
+            return -imitation
         errors = self._errors
         rewards = local_reward(
             errors["radial_error"],
@@ -563,14 +475,12 @@ class FormationSimulator:
         return dict(self._errors)
 
     def _errors_of(self, geometry: Geometry) -> Infos:
-        errors = geometry_errors(geometry, self.radii, self.gaps, self.omega)
-        return {
-            "radial_error": errors.radial,
-            "gap_error": errors.gap,
-            "prev_gap_error": np.roll(errors.gap, 1, axis=-1),
-            "rate_error": errors.rate,
-            "speed_error": errors.speed,
-        }
+        speed = vector_norm(geometry.relative_velocity[..., 0], geometry.relative_velocity[..., 1])
+        components = error_components(
+            geometry.distance, self.radii, geometry.gap_next, self.gaps, geometry.gap_prev, self.previous_gaps,
+            geometry.angular_rate, self.omega, speed,
+        )  # fmt: skip
+        return dict(zip(ERROR_NAMES, components))
 
     # ------------------------------------------------------------------ state for critics
     @property

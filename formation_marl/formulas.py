@@ -1,0 +1,239 @@
+"""The per-step formulas of the environment, per element: dynamics, the paper's law, error
+components, the local observation and the rewards, with their constants.
+
+This module sits just above :mod:`formation_marl.geometry` (the Frenet rotation) and below
+everything else: the simulator, both backends and the controller import it. Every function
+here is arithmetic on floats or same-shaped arrays (elementwise), so the numpy path of the
+simulator calls it on arrays and :mod:`formation_marl.fused` compiles the very same
+function objects with numba: one implementation of each formula for both backends.
+
+Ring neighbours are inputs here (the successor's and predecessor's values), never
+indexing: the numpy path shifts arrays with ``np.roll``, the compiled path indexes
+``(i ± 1) mod N``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from formation_marl.geometry import frenet_components
+
+__all__ = [
+    "ERROR_NAMES",
+    "MIN_REWARD",
+    "REWARD_CODES",
+    "LOCAL_REWARD",
+    "TEAM_REWARD",
+    "IMITATION_REWARD",
+    "zero_order_hold",
+    "holding_acceleration",
+    "excess_effort",
+    "imitation_error",
+    "local_reward",
+    "floor_reward",
+    "clip_acceleration",
+    "error_components",
+    "local_observation",
+    "limit_cycle_components",
+    "EXPERT_INPUTS",
+]
+
+# Names of the per-agent error components, in the order :func:`error_components` returns them.
+ERROR_NAMES = ("radial_error", "gap_error", "prev_gap_error", "rate_error", "speed_error")
+
+# Non-finite values never leave the simulator. A step that makes an env's state,
+# observations or error components non-finite (overflow from a huge dt, huge actions or an
+# extreme start) terminates that env with ``infos["non_finite"]``; its returned observation
+# and error components are the last finite ones (those the action was chosen from), and each
+# of its agents gets MIN_REWARD. Every reward is floored at MIN_REWARD, which is finite in
+# float32 (SB3 casts rewards to float32), so the worst outcome is never better than a blow-up.
+# A power of two (about -1.27e30), so that it is the same number in float32 and float64.
+MIN_REWARD = -(2.0**100)
+
+# Reward modes as integers, for the compiled kernel (module constants are compile-time
+# constants there).
+REWARD_CODES = {"local": 0, "team": 1, "imitation": 2}
+LOCAL_REWARD = REWARD_CODES["local"]
+TEAM_REWARD = REWARD_CODES["team"]
+IMITATION_REWARD = REWARD_CODES["imitation"]
+
+
+def zero_order_hold(position, velocity, acceleration, dt):
+    """Exact double-integrator update over ``dt`` with ``acceleration`` held (floats or arrays):
+    ``(p + v dt + u dt²/2, v + u dt)``."""
+    return position + (velocity * dt + acceleration * (0.5 * dt * dt)), velocity + acceleration * dt
+
+
+def holding_acceleration(target_acceleration, omega, relative_position):
+    """One component of the acceleration that holds the desired formation, ``a0 - Ω² p̄``
+    (target acceleration plus the centripetal term), against which effort is measured."""
+    return target_acceleration - omega * omega * relative_position
+
+
+def excess_effort(acceleration_x, acceleration_y, holding_x, holding_y):
+    """``|u - u_hold|²`` from world-frame components (floats or arrays)."""
+    return (acceleration_x - holding_x) ** 2 + (acceleration_y - holding_y) ** 2
+
+
+def imitation_error(radial, tangential, expert_radial, expert_tangential):
+    """``|u - u_expert|²`` from Frenet-frame components (floats or arrays); the imitation
+    reward is its negative."""
+    return (radial - expert_radial) ** 2 + (tangential - expert_tangential) ** 2
+
+
+def local_reward(
+    radial_error, gap_error, prev_gap_error, rate_error, effort, radial_weight, gap_weight, rate_weight, effort_weight
+):
+    """An agent's local reward: minus the weighted squared errors and excess effort (floats or arrays)."""
+    return -(
+        radial_weight * radial_error**2
+        + gap_weight * 0.5 * (gap_error**2 + prev_gap_error**2)
+        + rate_weight * rate_error**2
+        + effort_weight * effort
+    )
+
+
+def floor_reward(reward):
+    """``reward`` floored at :data:`MIN_REWARD` (``fmax``: a NaN becomes ``MIN_REWARD`` too)."""
+    return np.fmax(reward, MIN_REWARD)
+
+
+def clip_acceleration(value, limit):
+    """Component-wise clip to ``[-limit, limit]`` (the documented action clipping)."""
+    return np.minimum(np.maximum(value, -limit), limit)
+
+
+def error_components(distance, radius, gap_next, gap, gap_prev, previous_gap, angular_rate, omega, speed):
+    """An agent's error components, in the order of :data:`ERROR_NAMES`: ``ρ - R``,
+    ``α̂_i - d_i``, ``α̂_{i-} - d_{i-}``, ``dα/dt - Ω`` and ``|v̄| - |R Ω|``."""
+    return (
+        distance - radius,
+        gap_next - gap,
+        gap_prev - previous_gap,
+        angular_rate - omega,
+        speed - np.abs(radius * omega),
+    )
+
+
+def local_observation(
+    cos,
+    sin,
+    distance,
+    velocity_x,
+    velocity_y,
+    target_acceleration_x,
+    target_acceleration_y,
+    next_offset_x,
+    next_offset_y,
+    next_velocity_x,
+    next_velocity_y,
+    prev_offset_x,
+    prev_offset_y,
+    prev_velocity_x,
+    prev_velocity_y,
+    radius,
+    gap,
+    previous_gap,
+    omega,
+    gap_next,
+    gap_prev,
+    gap_rate_next,
+    gap_rate_prev,
+    angular_rate,
+):
+    """An agent's local observation, the fields of
+    :data:`formation_marl.observation.OBSERVATION_FIELDS` flattened in their order.
+
+    ``(cos, sin)`` is the agent's Frenet heading and ``distance`` its ρ; ``velocity`` is
+    ``v̄``, the ``next_*`` / ``prev_*`` offsets and velocities are the successor's and
+    predecessor's relative to the agent, all world-frame components; ``radius``, ``gap`` and
+    ``previous_gap`` are ``R_i``, ``d_i``, ``d_{i-}``.
+    """
+    radial_velocity, tangential_velocity = frenet_components(cos, sin, velocity_x, velocity_y)
+    acceleration_radial, acceleration_tangential = frenet_components(
+        cos, sin, target_acceleration_x, target_acceleration_y
+    )
+    next_along, next_across = frenet_components(cos, sin, next_offset_x, next_offset_y)
+    next_velocity_along, next_velocity_across = frenet_components(cos, sin, next_velocity_x, next_velocity_y)
+    prev_along, prev_across = frenet_components(cos, sin, prev_offset_x, prev_offset_y)
+    prev_velocity_along, prev_velocity_across = frenet_components(cos, sin, prev_velocity_x, prev_velocity_y)
+    return (
+        distance,
+        radial_velocity,
+        tangential_velocity,
+        acceleration_radial,
+        acceleration_tangential,
+        next_along,
+        next_across,
+        next_velocity_along,
+        next_velocity_across,
+        prev_along,
+        prev_across,
+        prev_velocity_along,
+        prev_velocity_across,
+        radius,
+        gap,
+        previous_gap,
+        omega,
+        gap_next,
+        gap_prev,
+        gap_rate_next,
+        gap_rate_prev,
+        distance - radius,
+        angular_rate,
+    )
+
+
+# The observation fields that :func:`limit_cycle_components` reads, ``(field, component)`` in
+# the order of its arguments: the paper's law needs nothing else of an observation.
+EXPERT_INPUTS = (
+    ("target_distance", 0),
+    ("target_velocity", 0),
+    ("target_velocity", 1),
+    ("target_acceleration", 0),
+    ("target_acceleration", 1),
+    ("desired_radius", 0),
+    ("desired_gap_next", 0),
+    ("desired_gap_prev", 0),
+    ("desired_rate", 0),
+    ("gap_next", 0),
+    ("gap_prev", 0),
+    ("gap_rate_next", 0),
+    ("gap_rate_prev", 0),
+)
+
+
+def limit_cycle_components(
+    distance,
+    radial_velocity,
+    tangential_velocity,
+    target_acceleration_radial,
+    target_acceleration_tangential,
+    desired_radius,
+    desired_gap_next,
+    desired_gap_prev,
+    desired_rate,
+    gap_next,
+    gap_prev,
+    gap_rate_next,
+    gap_rate_prev,
+    lam1,
+    lam2,
+    mu,
+    sigma,
+):
+    """The paper's law (see :mod:`formation_marl.controller`): the Frenet-frame acceleration
+    ``(radial, tangential)`` from scalars or same-shaped arrays (elementwise). ``E ρ`` is
+    evaluated as ``-μ (ρ - R) ρ^(σ+1) - Ω(Ω-1) ρ``, which stays finite at ``ρ = 0`` for
+    ``σ >= -1``."""
+    omega = desired_rate
+    weight_sum = desired_gap_next + desired_gap_prev
+    layout_term = (
+        desired_gap_prev * (lam1 * gap_next + lam2 * gap_rate_next)
+        - desired_gap_next * (lam1 * gap_prev + lam2 * gap_rate_prev)
+    ) / weight_sum
+    gamma = omega + layout_term
+    e_times_rho = -mu * (distance - desired_radius) * distance ** (sigma + 1.0) - omega * (omega - 1.0) * distance
+    radial = e_times_rho - radial_velocity - tangential_velocity + target_acceleration_radial
+    tangential = gamma * distance + radial_velocity - tangential_velocity + target_acceleration_tangential
+    return radial, tangential
