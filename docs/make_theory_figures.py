@@ -26,7 +26,7 @@ sys.path.insert(0, str(ROOT))
 
 import formation_marl as fm  # noqa: E402
 from baselines import LimitCycleExpert  # noqa: E402
-from formation_marl import analysis  # noqa: E402
+from formation_marl import theory  # noqa: E402
 
 FIGURES = ROOT / "docs" / "figures"
 
@@ -44,8 +44,8 @@ def steady_error_figure(dts: np.ndarray, warmup_time: float, measure_time: float
     settings = dict(task="paper-2", num_envs=4, warmup_time=warmup_time, measure_time=measure_time, start="formation")
     rows = []
     for dt in dts:
-        plain_result = analysis.steady_radial_error(plain, float(dt), **settings)
-        predictive_result = analysis.steady_radial_error(predictive, float(dt), **settings)
+        plain_result = theory.steady_radial_error(plain, float(dt), **settings)
+        predictive_result = theory.steady_radial_error(predictive, float(dt), **settings)
         rows.append((dt, plain_result.rms, predictive_result.rms))
         print(
             f"dt={dt:<7g} plain rms {plain_result.rms:.3e}  predictive rms {predictive_result.rms:.3e}  "
@@ -76,7 +76,7 @@ def random_start_table(num_envs: int, warmup_time: float) -> None:
     """The headline number: dt = 0.1, paper-2, seeded random starts, wound envs left out."""
     settings = dict(task="paper-2", num_envs=num_envs, seed=0, warmup_time=warmup_time, measure_time=10.0)
     for name, make in (("plain", plain), ("predictive", predictive)):
-        result = analysis.steady_radial_error(make, 0.1, **settings)
+        result = theory.steady_radial_error(make, 0.1, **settings)
         print(
             f"random starts, dt=0.1, {name:>10}: rms {result.rms:.3e}, max {result.max_abs:.3e}, "
             f"kept {result.kept}/{result.num_envs}, wound {result.wound}, other {result.other}"
@@ -89,12 +89,12 @@ def convergence_figure(duration: float) -> None:
     columns = {"gap model Φ(d)": [], "single agent (cubic)": [], "full linearisation": [], "measured": []}
     for name in names:
         spec = fm.FORMATION_PRESETS[name]
-        columns["gap model Φ(d)"].append(analysis.layout_decay_rate(spec.d))
+        columns["gap model Φ(d)"].append(theory.layout_decay_rate(spec.d))
         columns["single agent (cubic)"].append(
-            min(-np.roots(analysis.single_agent_characteristic_polynomial(r, spec.omega)).real.max() for r in spec.R)
+            min(-np.roots(theory.single_agent_characteristic_polynomial(r, spec.omega)).real.max() for r in spec.R)
         )
-        columns["full linearisation"].append(analysis.decay_rate(np.linalg.eigvals(analysis.formation_jacobian(spec))))
-        columns["measured"].append(analysis.measured_decay_rate(spec, duration=duration, floor=1e-10))
+        columns["full linearisation"].append(theory.decay_rate(np.linalg.eigvals(theory.formation_jacobian(spec))))
+        columns["measured"].append(theory.measured_decay_rate(spec, duration=duration, floor=1e-10))
         print(name, " ".join(f"{key}: {values[-1]:.4f}" for key, values in columns.items()))
     figure, axes = plt.subplots(figsize=(6.5, 4.0))
     width = 0.2

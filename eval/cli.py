@@ -1,4 +1,5 @@
-"""The ``formation-marl`` command: ``eval``, ``tasks``, ``paper`` and ``analyze`` subcommands.
+"""The ``formation-marl eval`` and ``formation-marl tasks`` commands (dispatched by
+:mod:`formation_marl_cli.main`).
 
 ``formation-marl eval`` with no options scores the bundled baselines (expert, zero, random)
 on the default suite; ``--policy`` takes a built-in name or a checkpoint path (repeatable),
@@ -14,15 +15,6 @@ import re
 import sys
 import time
 from typing import Dict, List, Optional, Sequence
-
-USAGE = """usage: formation-marl {eval,tasks,paper,analyze} [options]
-
-  eval      score policies against the expert on the task suite (scores.json, scores.md, plots)
-  tasks     list the evaluation tasks and suites
-  paper     simulate the paper's three examples with the expert (figures + final-error table)
-  analyze   the paper's theory for a formation: eigenvalues, convergence rates, stability
-
-Run `formation-marl COMMAND --help` for a command's options."""
 
 DEFAULT_POLICIES = ("expert", "zero", "random")
 # Starts per task are simulated as one batch, so memory grows with --episodes; far above any
@@ -214,46 +206,3 @@ def run_tasks(argv: Sequence[str]) -> int:
         print(f"| {task.task_id} | {task.family} | {task.num_agents} | {task.horizon} | {task.episodes} | {task.description} |")
     print("\nsuites: " + "; ".join(f"{name} ({len(ids)} tasks)" for name, ids in SUITES.items()))
     return 0
-
-
-def main(argv: Optional[Sequence[str]] = None) -> int:
-    """Console entry point ``formation-marl``; returns the exit code."""
-    try:
-        return _dispatch(argv)
-    except BrokenPipeError:
-        # The reader went away (``formation-marl tasks | head``): not an error of ours.
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        return 0
-
-
-def _dispatch(argv: Optional[Sequence[str]]) -> int:
-    arguments = list(sys.argv[1:] if argv is None else argv)
-    if not arguments or arguments[0] in ("-h", "--help"):
-        print(USAGE)
-        return 0 if arguments else 2
-    command, rest = arguments[0], arguments[1:]
-    if command == "eval":
-        return run_eval(rest)
-    if command == "tasks":
-        return run_tasks(rest)
-    if command == "paper":
-        from eval.paper_examples import main as run_paper
-
-        return run_paper(rest)
-    if command == "analyze":
-        try:
-            from formation_marl.analysis import main as run_analysis
-        except ImportError as error:
-            print(
-                f"formation-marl analyze: error: formation_marl.analysis is not available ({error}); "
-                "it is being written (see the analysis issue)",
-                file=sys.stderr,
-            )
-            return 2
-        return run_analysis(rest)
-    print(f"formation-marl: unknown command {command!r}\n\n{USAGE}", file=sys.stderr)
-    return 2
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,4 +1,4 @@
-"""Theory tools against the paper's closed-form results (formation_marl.analysis)."""
+"""Theory tools against the paper's closed-form results (formation_marl.theory)."""
 
 import math
 
@@ -8,8 +8,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import formation_marl as fm
-from formation_marl import analysis
+from formation_marl import theory
 from formation_marl.controller import ExpertGains
+from formation_marl_cli.analyze import run_analyze
 
 TWO_PI = 2 * math.pi
 
@@ -40,13 +41,13 @@ def test_ring_laplacian_matches_the_paper_printed_n4_matrix():
             [-d4 / (d1 + d4), 0.0, -d4 / (d4 + d3), d1 / (d1 + d4) + d3 / (d4 + d3)],
         ]
     )
-    np.testing.assert_allclose(analysis.ring_laplacian([d1, d2, d3, d4]), printed, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(theory.ring_laplacian([d1, d2, d3, d4]), printed, rtol=0, atol=1e-15)
 
 
 @settings(max_examples=60, deadline=None)
 @given(admissible_gaps())
 def test_laplacian_lemma_over_random_admissible_gaps(gaps):
-    laplacian = analysis.ring_laplacian(gaps)
+    laplacian = theory.ring_laplacian(gaps)
     count = gaps.size
     # General solver on purpose: realness is part of what the lemma claims.
     eigenvalues = np.linalg.eigvals(laplacian)
@@ -61,48 +62,48 @@ def test_laplacian_lemma_over_random_admissible_gaps(gaps):
     diagonal = np.diag(gaps)
     np.testing.assert_allclose(np.linalg.inv(diagonal) @ laplacian @ diagonal, laplacian.T, atol=1e-12)
     np.testing.assert_allclose(laplacian @ gaps, 0.0, atol=1e-12)
-    np.testing.assert_allclose(analysis.laplacian_eigenvalues(gaps), eta, atol=1e-9)
+    np.testing.assert_allclose(theory.laplacian_eigenvalues(gaps), eta, atol=1e-9)
 
 
 def test_ring_laplacian_rejects_bad_gaps():
     with pytest.raises(ValueError, match="d must be finite and > 0"):
-        analysis.ring_laplacian([1.0, -1.0, 2.0])
+        theory.ring_laplacian([1.0, -1.0, 2.0])
     with pytest.raises(ValueError, match="at least 2"):
-        analysis.ring_laplacian([TWO_PI])
+        theory.ring_laplacian([TWO_PI])
 
 
 # ---------------------------------------------------------------------------- Φ(d)
 @settings(max_examples=40, deadline=None)
 @given(admissible_gaps(), st.floats(0.1, 5.0), st.floats(0.1, 5.0))
 def test_layout_eigenvalues_follow_the_paper_formula(gaps, lam1, lam2):
-    eta = np.sort(np.linalg.eigvals(analysis.ring_laplacian(gaps)).real)
+    eta = np.sort(np.linalg.eigvals(theory.ring_laplacian(gaps)).real)
     damping = lam2 * eta + 1.0
     root = np.sqrt((damping**2 - 4 * lam1 * eta).astype(complex))
     formula = np.concatenate([(-damping + root) / 2, (-damping - root) / 2])
-    numeric = np.linalg.eigvals(analysis.layout_matrix(gaps, lam1, lam2))
+    numeric = np.linalg.eigvals(theory.layout_matrix(gaps, lam1, lam2))
     # Double roots (discriminant zero) are defective: the numeric error is ~sqrt(eps).
     assert match_as_multisets(numeric, formula, tol=1e-5)
-    assert match_as_multisets(analysis.layout_eigenvalues_closed_form(gaps, lam1, lam2), formula, tol=1e-6)
+    assert match_as_multisets(theory.layout_eigenvalues_closed_form(gaps, lam1, lam2), formula, tol=1e-6)
     # Exactly one zero eigenvalue, every other one in the open left half plane.
     by_size = numeric[np.argsort(np.abs(numeric))]
     assert abs(by_size[0]) < 1e-8 and by_size[1:].real.max() < 0
     # Over every nonzero eigenvalue the rate is capped by ζ = -1, the second root of η = 0.
-    rate = analysis.layout_decay_rate(gaps, lam1, lam2)
+    rate = theory.layout_decay_rate(gaps, lam1, lam2)
     assert min(rate, 1.0) == pytest.approx(-by_size[1:].real.max(), abs=1e-5)
     # Gap errors live in {1ᵀα̂ = 0, 1ᵀ dα̂/dt = 0}, invariant because 1ᵀ L = 0; restricted
     # to it, Φ has exactly the eigenvalues of the nonzero η, whose slowest gives the rate.
     count = gaps.size
     basis = np.linalg.svd(np.ones((1, count)))[2][1:].T  # orthonormal basis of 1-perp, (N, N-1)
     block = np.kron(np.eye(2), basis)
-    restricted = block.T @ analysis.layout_matrix(gaps, lam1, lam2) @ block
+    restricted = block.T @ theory.layout_matrix(gaps, lam1, lam2) @ block
     assert rate == pytest.approx(-np.linalg.eigvals(restricted).real.max(), abs=1e-5)
 
 
 def test_layout_matrix_block_structure():
     gaps = fm.FORMATION_PRESETS["paper-3"].d
-    matrix = analysis.layout_matrix(gaps, 2.0, 3.0)
+    matrix = theory.layout_matrix(gaps, 2.0, 3.0)
     count = gaps.size
-    laplacian = analysis.ring_laplacian(gaps)
+    laplacian = theory.ring_laplacian(gaps)
     np.testing.assert_array_equal(matrix[:count, :count], 0.0)
     np.testing.assert_array_equal(matrix[:count, count:], np.eye(count))
     np.testing.assert_allclose(matrix[count:, :count], -2.0 * laplacian)
@@ -112,7 +113,7 @@ def test_layout_matrix_block_structure():
 def test_equal_gaps_have_the_cycle_spectrum():
     # Equal gaps make L the ring graph's Laplacian over 2, with η_k = 1 - cos(2πk/N).
     count = 7
-    eta = analysis.laplacian_eigenvalues(np.full(count, TWO_PI / count))
+    eta = theory.laplacian_eigenvalues(np.full(count, TWO_PI / count))
     expected = np.sort(1 - np.cos(TWO_PI * np.arange(count) / count))
     np.testing.assert_allclose(eta, expected, atol=1e-12)
 
@@ -124,13 +125,13 @@ def test_equal_gaps_have_the_cycle_spectrum():
 )
 def test_characteristic_polynomial_matches_numerical_linearisation(radius, omega, mu, sigma):
     gains = ExpertGains(mu=mu, sigma=sigma)
-    jacobian = analysis.single_agent_jacobian(radius, omega, gains)
+    jacobian = theory.single_agent_jacobian(radius, omega, gains)
     eigenvalues = np.linalg.eigvals(jacobian)
     by_size = eigenvalues[np.argsort(np.abs(eigenvalues))]
     assert abs(by_size[0]) < 1e-6, "the phase on the circle is a zero eigenvalue"
     stiffness = mu * radius ** (sigma + 1)
     coefficients = [1.0, 2.0, (2 * omega - 1) ** 2 + 1 + stiffness, stiffness]
-    np.testing.assert_allclose(analysis.single_agent_characteristic_polynomial(radius, omega, mu, sigma), coefficients)
+    np.testing.assert_allclose(theory.single_agent_characteristic_polynomial(radius, omega, mu, sigma), coefficients)
     assert match_as_multisets(by_size[1:], np.roots(coefficients), tol=1e-6)
     # Coefficients of the Jacobian without its zero root, compared directly.
     np.testing.assert_allclose(np.poly(by_size[1:]).real, coefficients, atol=1e-6)
@@ -139,9 +140,9 @@ def test_characteristic_polynomial_matches_numerical_linearisation(radius, omega
 def test_cartesian_linearisation_keeps_the_cubic_at_omega_zero():
     # The paper's Ω = 0 polynomial (λ+1)(λ²+λ+μR^(σ+1)) comes from polar coordinates,
     # singular at rest; in Cartesian coordinates the Ω ≠ 0 cubic holds at Ω = 0 as well.
-    eigenvalues = np.linalg.eigvals(analysis.single_agent_jacobian(1.3, 0.0, ExpertGains(mu=2.0, sigma=0.0)))
+    eigenvalues = np.linalg.eigvals(theory.single_agent_jacobian(1.3, 0.0, ExpertGains(mu=2.0, sigma=0.0)))
     nonzero = eigenvalues[np.argsort(np.abs(eigenvalues))][1:]
-    assert match_as_multisets(nonzero, np.roots(analysis.single_agent_characteristic_polynomial(1.3, 0.0, 2.0, 0.0)), 1e-6)
+    assert match_as_multisets(nonzero, np.roots(theory.single_agent_characteristic_polynomial(1.3, 0.0, 2.0, 0.0)), 1e-6)
 
 
 def test_routh_hurwitz_agrees_with_the_roots():
@@ -149,74 +150,74 @@ def test_routh_hurwitz_agrees_with_the_roots():
     for _ in range(200):
         degree = int(rng.integers(2, 6))
         coefficients = np.concatenate([[1.0], rng.uniform(-1.0, 3.0, degree)])
-        verdict = analysis.routh_hurwitz(coefficients)
+        verdict = theory.routh_hurwitz(coefficients)
         right_half = int(np.sum(np.roots(coefficients).real > 0))
         assert verdict.stable == (right_half == 0 and np.roots(coefficients).real.max() < 0)
         if np.all(np.abs(verdict.first_column) > 1e-9):
             assert verdict.sign_changes == right_half
     # a1 a2 < a0 a3: the cubic criterion fails, two roots in the right half plane.
-    unstable = analysis.routh_hurwitz([1.0, 1.0, 1.0, 2.0])
+    unstable = theory.routh_hurwitz([1.0, 1.0, 1.0, 2.0])
     assert not unstable.stable and unstable.sign_changes == 2
     with pytest.raises(ValueError, match="leading"):
-        analysis.routh_hurwitz([-1.0, 1.0])
+        theory.routh_hurwitz([-1.0, 1.0])
 
 
 @pytest.mark.parametrize("name", ["paper-1", "paper-2", "paper-3"])
 def test_paper_single_agent_equilibria_pass_routh_hurwitz(name):
     spec = fm.FORMATION_PRESETS[name]
     for radius in spec.R:
-        assert analysis.routh_hurwitz(analysis.single_agent_characteristic_polynomial(radius, spec.omega)).stable
+        assert theory.routh_hurwitz(theory.single_agent_characteristic_polynomial(radius, spec.omega)).stable
 
 
 @pytest.mark.parametrize("name", ["paper-1", "paper-2", "paper-3"])
 def test_full_linearisation_has_one_zero_and_is_otherwise_stable(name):
     spec = fm.FORMATION_PRESETS[name]
-    eigenvalues = np.linalg.eigvals(analysis.formation_jacobian(spec))
+    eigenvalues = np.linalg.eigvals(theory.formation_jacobian(spec))
     by_size = eigenvalues[np.argsort(np.abs(eigenvalues))]
     assert abs(by_size[0]) < 1e-6 and abs(by_size[1]) > 1e-3
-    rate = analysis.decay_rate(eigenvalues)
+    rate = theory.decay_rate(eigenvalues)
     # Coupling of gaps and radii can only slow the loop down relative to the reduced models.
     reduced = min(
-        analysis.layout_decay_rate(spec.d),
-        min(-np.roots(analysis.single_agent_characteristic_polynomial(r, spec.omega)).real.max() for r in spec.R),
+        theory.layout_decay_rate(spec.d),
+        min(-np.roots(theory.single_agent_characteristic_polynomial(r, spec.omega)).real.max() for r in spec.R),
     )
     assert 0 < rate <= reduced + 1e-9
 
 
-def test_convergence_time():
-    assert analysis.convergence_time(0.5, 100.0) == pytest.approx(math.log(100) / 0.5)
-    assert analysis.convergence_time(-0.1) == math.inf
+def test_linear_convergence_time():
+    assert theory.linear_convergence_time(0.5, 100.0) == pytest.approx(math.log(100) / 0.5)
+    assert theory.linear_convergence_time(-0.1) == math.inf
     with pytest.raises(ValueError, match="factor"):
-        analysis.convergence_time(1.0, 0.5)
+        theory.linear_convergence_time(1.0, 0.5)
 
 
 # ---------------------------------------------------------------------------- gain tuning
 @pytest.mark.parametrize("name", ["paper-1", "paper-2", "paper-3"])
 def test_tuned_layout_gains_beat_the_default(name):
     gaps = fm.FORMATION_PRESETS[name].d
-    tuned = analysis.tune_layout_gains(gaps)
+    tuned = theory.tune_layout_gains(gaps)
     assert 0.05 <= tuned.lam1 <= 5.0 and 0.05 <= tuned.lam2 <= 5.0
-    assert tuned.decay_rate == pytest.approx(analysis.layout_decay_rate(gaps, tuned.lam1, tuned.lam2), rel=1e-9)
-    assert tuned.decay_rate > 1.5 * analysis.layout_decay_rate(gaps, 1.0, 1.0)
+    assert tuned.decay_rate == pytest.approx(theory.layout_decay_rate(gaps, tuned.lam1, tuned.lam2), rel=1e-9)
+    assert tuned.decay_rate > 1.5 * theory.layout_decay_rate(gaps, 1.0, 1.0)
     # No grid point of a finer independent search does better.
     grid = np.geomspace(0.05, 5.0, 40)
-    best = max(analysis.layout_decay_rate(gaps, a, b) for a in grid for b in grid)
+    best = max(theory.layout_decay_rate(gaps, a, b) for a in grid for b in grid)
     assert tuned.decay_rate >= best - 1e-9
 
 
 def test_tuned_gains_also_speed_up_the_full_loop_on_paper_2():
     spec = fm.FORMATION_PRESETS["paper-2"]
-    tuned = analysis.tune_layout_gains(spec.d)
-    default_rate = analysis.decay_rate(np.linalg.eigvals(analysis.formation_jacobian(spec)))
-    tuned_rate = analysis.decay_rate(
-        np.linalg.eigvals(analysis.formation_jacobian(spec, ExpertGains(lam1=tuned.lam1, lam2=tuned.lam2)))
+    tuned = theory.tune_layout_gains(spec.d)
+    default_rate = theory.decay_rate(np.linalg.eigvals(theory.formation_jacobian(spec)))
+    tuned_rate = theory.decay_rate(
+        np.linalg.eigvals(theory.formation_jacobian(spec, ExpertGains(lam1=tuned.lam1, lam2=tuned.lam2)))
     )
     assert tuned_rate > 1.2 * default_rate
 
 
 def test_tune_rejects_bad_bounds():
     with pytest.raises(ValueError, match="lam1_bounds"):
-        analysis.tune_layout_gains(np.full(4, TWO_PI / 4), lam1_bounds=(2.0, 1.0))
+        theory.tune_layout_gains(np.full(4, TWO_PI / 4), lam1_bounds=(2.0, 1.0))
 
 
 # ---------------------------------------------------------------------------- equilibria
@@ -231,33 +232,33 @@ def test_equilibrium_predicates_on_constructed_states():
     spec = fm.FORMATION_PRESETS["paper-2"]
     desired = circling_state(spec, spec.d)
     wound = circling_state(spec, 2 * spec.d)
-    assert analysis.is_desired_formation(desired, spec, tol=1e-9)
-    assert not analysis.is_wound_formation(desired, spec, tol=1e-9)
-    assert analysis.winding_number(wound) == 2
-    assert analysis.is_wound_formation(wound, spec, tol=1e-9) and not analysis.is_desired_formation(wound, spec)
+    assert theory.is_desired_formation(desired, spec, tol=1e-9)
+    assert not theory.is_wound_formation(desired, spec, tol=1e-9)
+    assert theory.state_winding_number(wound) == 2
+    assert theory.is_wound_formation(wound, spec, tol=1e-9) and not theory.is_desired_formation(wound, spec)
     moved = (desired[0] * 1.05, desired[1])
-    assert not analysis.is_desired_formation(moved, spec, tol=1e-2)
+    assert not theory.is_desired_formation(moved, spec, tol=1e-2)
     # A batch (2, N, 2) gives one answer per env.
     batch = (np.stack([desired[0], moved[0]]), np.stack([desired[1], moved[1]]))
-    np.testing.assert_array_equal(analysis.is_desired_formation(batch, spec), [True, False])
+    np.testing.assert_array_equal(theory.is_desired_formation(batch, spec), [True, False])
 
     at_target = (np.zeros((6, 2)), np.zeros((6, 2)))
-    assert analysis.is_rest_at_target(at_target) and not analysis.is_partial_collapse(at_target, spec)
+    assert theory.is_rest_at_target(at_target) and not theory.is_partial_collapse(at_target, spec)
     collapsed_positions = desired[0].copy()
     collapsed_positions[2] = 0.0
     partial = (collapsed_positions, np.zeros((6, 2)))  # Ω = 1: agents at rest rest at R
-    assert analysis.is_partial_collapse(partial, spec) and not analysis.is_rest_at_target(partial)
-    assert not analysis.is_partial_collapse((desired[0], np.zeros((6, 2))), spec)
+    assert theory.is_partial_collapse(partial, spec) and not theory.is_rest_at_target(partial)
+    assert not theory.is_partial_collapse((desired[0], np.zeros((6, 2))), spec)
 
 
 def test_rest_radius_balances_the_radial_term():
     for omega, sigma in [(-0.2, -1.0), (0.5, 0.0), (0.5, 1.0)]:
-        rho = analysis.rest_radius(1.0, omega, 1.0, sigma)
+        rho = theory.rest_radius(1.0, omega, 1.0, sigma)
         assert -(rho - 1.0) * rho**sigma - omega * (omega - 1) == pytest.approx(0.0, abs=1e-10)
-    assert analysis.rest_radius(1.0, -0.2) == pytest.approx(1.0 / 1.24)
-    assert analysis.rest_radius(0.7, 1.0) == 0.7
+    assert theory.rest_radius(1.0, -0.2) == pytest.approx(1.0 / 1.24)
+    assert theory.rest_radius(0.7, 1.0) == 0.7
     # (ρ - 1) ρ = -2 has no positive root: no agent can rest away from the target.
-    assert math.isnan(analysis.rest_radius(1.0, 2.0, 1.0, 1.0))
+    assert math.isnan(theory.rest_radius(1.0, 2.0, 1.0, 1.0))
 
 
 def test_desired_formation_is_an_equilibrium_of_the_controller():
@@ -265,7 +266,7 @@ def test_desired_formation_is_an_equilibrium_of_the_controller():
     env = fm.batched_env(1, formation=spec, target="static", dt=0.001, max_steps=10)
     positions, velocities = circling_state(spec, spec.d)
     env.reset(options={"positions": positions, "velocities": velocities})
-    assert analysis.is_desired_formation(env, spec, tol=1e-9)
+    assert theory.is_desired_formation(env, spec, tol=1e-9)
     # The law's acceleration is exactly the centripetal one that keeps the circle.
     world = fm.geometry.from_frenet(env.expert_actions(), env.geometry.heading)
     np.testing.assert_allclose(world, -spec.omega**2 * positions[None], atol=1e-12)
@@ -274,16 +275,16 @@ def test_desired_formation_is_an_equilibrium_of_the_controller():
 def test_predicates_reject_bad_input():
     spec = fm.FORMATION_PRESETS["paper-1"]
     with pytest.raises(ValueError, match="agents"):
-        analysis.is_desired_formation((np.zeros((4, 2)), np.zeros((4, 2))), spec)
+        theory.is_desired_formation((np.zeros((4, 2)), np.zeros((4, 2))), spec)
     with pytest.raises(ValueError, match="tol"):
-        analysis.is_rest_at_target((np.zeros((6, 2)), np.zeros((6, 2))), tol=-1.0)
+        theory.is_rest_at_target((np.zeros((6, 2)), np.zeros((6, 2))), tol=-1.0)
     with pytest.raises(TypeError, match="state"):
-        analysis.is_rest_at_target(42)
+        theory.is_rest_at_target(42)
 
 
 # ---------------------------------------------------------------------------- command line
 def test_analyze_cli_prints_verdicts(capsys):
-    assert analysis.main(["--formation", "paper-2"]) == 0
+    assert run_analyze(["--formation", "paper-2"]) == 0
     out = capsys.readouterr().out
     assert "slowest gap decay rate 0.5000" in out
     assert "time to shrink gap errors 100x: 9.21" in out
@@ -291,15 +292,15 @@ def test_analyze_cli_prints_verdicts(capsys):
 
 
 def test_analyze_cli_polygon_and_tuning(capsys):
-    assert analysis.main(["--formation", "polygon:5:2:0.5", "--tune"]) == 0
+    assert run_analyze(["--formation", "polygon:5:2:0.5", "--tune"]) == 0
     out = capsys.readouterr().out
     assert "N=5" in out and "tuned layout gains" in out
 
 
 def test_analyze_cli_errors(capsys):
-    assert analysis.main(["--formation", "hexagon"]) == 2
+    assert run_analyze(["--formation", "hexagon"]) == 2
     assert "unknown formation 'hexagon'" in capsys.readouterr().err
-    assert analysis.main(["--formation", "polygon:x"]) == 2
-    assert analysis.main(["--formation", "paper-1", "--lam1", "-1"]) == 2
+    assert run_analyze(["--formation", "polygon:x"]) == 2
+    assert run_analyze(["--formation", "paper-1", "--lam1", "-1"]) == 2
     assert "lam1" in capsys.readouterr().err
-    assert analysis.main([]) == 2
+    assert run_analyze([]) == 2

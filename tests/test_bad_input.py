@@ -20,12 +20,12 @@ import pytest
 import formation_marl as fm
 from baselines import LimitCycleExpert, RandomPolicy
 from baselines.checkpoints import PolicyLoadError, build_mlp, save_mlp_checkpoint
-from eval.cli import main
 from eval.policies import make_policy
 from eval.scores import write_report
 from formation_marl.io import atomic_write_text
 from formation_marl.spec import FormationSpec
 from formation_marl.vec_env import sb3_vec_env
+from formation_marl_cli.main import main
 
 PI = math.pi
 NAN, INF = float("nan"), float("inf")
@@ -339,7 +339,7 @@ def test_random_policy_rejects_wrong_observation_size(simulator):
     raises(ValueError, "observations must have last dimension", lambda: RandomPolicy(simulator).act(np.zeros((2, 6, 5))))
 
 
-# ---------------------------------------------------------------- CLI (eval/cli.py main, in process)
+# ---------------------------------------------------------------- CLI (formation_marl_cli main, in process)
 QUICK = ["--task", "paper-1-v0", "--episodes", "1", "--horizon", "2", "--no-plots", "--no-progress", "--resamples", "10"]
 
 CLI_CASES: List[Tuple[List[str], str]] = [

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from baselines.checkpoints import PolicyLoadError, build_mlp, save_mlp_checkpoint
-from eval.cli import main
 from eval.policies import make_policy
 from eval.scores import SCORE_KEYS, aggregate, build_report, evaluate_policy, interquartile_mean, normalized_scores
 from eval.suite import SUITES, TASKS, UnknownTaskError, get_task, random_formation, resolve_tasks
+from formation_marl_cli.main import main
 
 
 def run_policies(task, names, episodes=3, horizon=120):
@@ -238,19 +238,13 @@ def test_cli_bad_flag_names_the_flag(capsys):
     assert "argument --horizon: must be >= 1" in capsys.readouterr().err
 
 
-def test_cli_analyze_forwards_or_explains(capsys, monkeypatch):
-    try:
-        import formation_marl.analysis  # noqa: F401
-    except ImportError:
-        assert main(["analyze"]) == 2
-        assert "formation_marl.analysis is not available" in capsys.readouterr().err
-    else:
-        import formation_marl.analysis as analysis
+def test_cli_analyze_forwards_its_arguments(monkeypatch):
+    import formation_marl_cli.main as cli
 
-        seen = []
-        monkeypatch.setattr(analysis, "main", lambda argv: seen.append(list(argv)) or 0)
-        assert main(["analyze", "--x", "1"]) == 0
-        assert seen == [["--x", "1"]]
+    seen = []
+    monkeypatch.setattr(cli, "run_analyze", lambda argv: seen.append(list(argv)) or 0)
+    assert main(["analyze", "--x", "1"]) == 0
+    assert seen == [["--x", "1"]]
 
 
 def test_animation_writes_a_gif(tmp_path):

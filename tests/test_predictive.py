@@ -7,7 +7,7 @@ import pytest
 
 import formation_marl as fm
 from baselines import LimitCycleExpert
-from formation_marl import analysis
+from formation_marl import theory
 from formation_marl.geometry import to_frenet
 from formation_marl.prediction import predict_observations, predictive_expert_action, rotate
 from formation_marl.targets import StaticTarget
@@ -27,7 +27,7 @@ def steady_error(make_policy, dt, **kwargs):
     # the continuous limit cycle is left to settle (rate ~0.3, hence the warm-up).
     settings = dict(task="paper-2", num_envs=2, warmup_time=20.0, measure_time=5.0, start="formation")
     settings.update(kwargs)
-    result = analysis.steady_radial_error(make_policy, dt, **settings)
+    result = theory.steady_radial_error(make_policy, dt, **settings)
     assert result.kept == result.num_envs, result
     return result.rms
 
@@ -50,8 +50,8 @@ def test_predictive_is_ten_times_better_than_plain_at_dt_0_1_on_paper_2():
 @pytest.mark.slow
 def test_predictive_beats_plain_from_random_starts():
     settings = dict(task="paper-2", num_envs=64, seed=0, warmup_time=60.0, measure_time=10.0, start="random")
-    plain_result = analysis.steady_radial_error(plain, 0.1, **settings)
-    predictive_result = analysis.steady_radial_error(predictive, 0.1, **settings)
+    plain_result = theory.steady_radial_error(plain, 0.1, **settings)
+    predictive_result = theory.steady_radial_error(predictive, 0.1, **settings)
     assert plain_result.kept >= 48 and predictive_result.kept >= 48
     assert predictive_result.rms * 10 <= plain_result.rms
 
@@ -110,7 +110,7 @@ def test_prediction_is_exact_on_the_continuous_formation():
     # centripetal acceleration fixed over h.
     spec = fm.FORMATION_PRESETS["paper-2"]
     env = fm.batched_env(1, formation=spec, target="static", dt=0.001)
-    options = analysis.formation_start(env, np.array([0.4]))
+    options = theory.formation_start(env, np.array([0.4]))
     observations, _ = env.reset(options=options)
     horizon = 0.001
     predicted, turn = predict_observations(observations, env.layout, env.expert_actions(), horizon)

@@ -1,0 +1,71 @@
+"""The ``formation-marl`` command: ``eval``, ``tasks``, ``paper`` and ``analyze`` subcommands.
+
+``formation-marl eval`` scores policies against the expert on the task suite
+(:func:`eval.cli.run_eval`), ``tasks`` lists the suite (:func:`eval.cli.run_tasks`),
+``paper`` simulates the paper's three examples (:func:`eval.paper_examples.main`) and
+``analyze`` prints the paper's theory for a formation
+(:func:`formation_marl_cli.analyze.run_analyze`). Exit codes: 0 on success, 2 for a usage
+error. Plots are drawn with matplotlib's non-interactive ``Agg`` backend unless the
+``MPLBACKEND`` environment variable names another.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from typing import Optional, Sequence
+
+import matplotlib
+
+if "MPLBACKEND" not in os.environ:
+    # The commands only write image files; an interactive backend would need a display.
+    matplotlib.use("Agg")
+
+# Imported after the backend is chosen: eval's plotting modules import pyplot.
+from eval.cli import run_eval, run_tasks  # noqa: E402
+from eval.paper_examples import main as run_paper  # noqa: E402
+from formation_marl_cli.analyze import run_analyze  # noqa: E402
+
+__all__ = ["USAGE", "main"]
+
+USAGE = """usage: formation-marl {eval,tasks,paper,analyze} [options]
+
+  eval      score policies against the expert on the task suite (scores.json, scores.md, plots)
+  tasks     list the evaluation tasks and suites
+  paper     simulate the paper's three examples with the expert (figures + final-error table)
+  analyze   the paper's theory for a formation: eigenvalues, convergence rates, stability
+
+Run `formation-marl COMMAND --help` for a command's options."""
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Console entry point ``formation-marl``; ``argv`` defaults to ``sys.argv[1:]``.
+    Returns the exit code."""
+    try:
+        return _dispatch(argv)
+    except BrokenPipeError:
+        # The reader went away (``formation-marl tasks | head``): not an error of ours.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
+
+
+def _dispatch(argv: Optional[Sequence[str]]) -> int:
+    arguments = list(sys.argv[1:] if argv is None else argv)
+    if not arguments or arguments[0] in ("-h", "--help"):
+        print(USAGE)
+        return 0 if arguments else 2
+    command, rest = arguments[0], arguments[1:]
+    if command == "eval":
+        return run_eval(rest)
+    if command == "tasks":
+        return run_tasks(rest)
+    if command == "paper":
+        return run_paper(rest)
+    if command == "analyze":
+        return run_analyze(rest)
+    print(f"formation-marl: unknown command {command!r}\n\n{USAGE}", file=sys.stderr)
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
