@@ -1,8 +1,9 @@
 """The ``formation-marl eval`` and ``formation-marl tasks`` commands (dispatched by
 :mod:`formation_marl_cli.main`).
 
-``formation-marl eval`` with no options scores the bundled baselines (expert, zero, random)
-on the default suite; ``--policy`` takes a built-in name or a checkpoint path (repeatable),
+``formation-marl eval`` with no options scores the bundled baselines (expert, zero, random,
+and scaled-expert:0.5, the expert at half gain) on the default suite; ``--policy`` takes a
+built-in name or a checkpoint path (repeatable),
 ``--task`` a task id or a suite name (repeatable or comma-separated). Exit codes: 0 on
 success, 2 for a usage error (bad flag, unknown task or policy, missing or foreign checkpoint).
 """
@@ -16,7 +17,7 @@ import sys
 import time
 from typing import Dict, List, Optional, Sequence
 
-DEFAULT_POLICIES = ("expert", "zero", "random")
+DEFAULT_POLICIES = ("expert", "zero", "random", "scaled-expert:0.5")
 # Starts per task are simulated as one batch, so memory grows with --episodes; far above any
 # useful bootstrap sample, this cap turns a typo (10**12) into a usage error, not a MemoryError.
 MAX_EPISODES = 10_000
@@ -31,7 +32,7 @@ def _eval_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--policy", action="append", metavar="NAME_OR_PATH",
         help="expert, zero, random, scaled-expert:F, or a .pt / .zip checkpoint (repeatable; "
-        "default: expert, zero, random)",
+        "default: expert, zero, random, scaled-expert:0.5)",
     )
     parser.add_argument(
         "--task", action="append", metavar="TASK",

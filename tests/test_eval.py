@@ -9,7 +9,7 @@ import pytest
 
 from baselines.checkpoints import PolicyLoadError, build_mlp, save_mlp_checkpoint
 from eval.policies import make_policy
-from eval.scores import SCORE_KEYS, aggregate, build_report, evaluate_policy, interquartile_mean, normalized_scores
+from eval.scores import SCORE_KEYS, aggregate, build_report, evaluate_policy, interquartile_mean, linear_scores
 from eval.suite import SUITES, TASKS, UnknownTaskError, get_task, random_formation, resolve_tasks
 from formation_marl_cli.main import main
 
@@ -66,15 +66,15 @@ def test_unknown_task_message():
 
 
 # ---------------------------------------------------------------- scores
-def test_expert_scores_one_zero_scores_zero_and_a_half_gain_expert_lands_between():
+def test_linear_scores_expert_one_zero_zero_and_a_half_gain_expert_lands_between():
     task = get_task("paper-1-v0")
     results = run_policies(task, ["expert", "zero", "scaled-expert:0.5"], episodes=3, horizon=200)
     errors = {name: result.metrics["formation_error"] for name, result in results.items()}
-    expert_scores = normalized_scores(errors["expert"], errors["expert"], errors["zero"])
-    zero_scores = normalized_scores(errors["zero"], errors["expert"], errors["zero"])
+    expert_scores = linear_scores(errors["expert"], errors["expert"], errors["zero"])
+    zero_scores = linear_scores(errors["zero"], errors["expert"], errors["zero"])
     assert expert_scores.tolist() == [1.0] * 3
     assert zero_scores.tolist() == [0.0] * 3
-    half = normalized_scores(errors["scaled-expert:0.5"], errors["expert"], errors["zero"])
+    half = linear_scores(errors["scaled-expert:0.5"], errors["expert"], errors["zero"])
     assert 0.0 < half.mean() < 1.0
     report = build_report({task.task_id: results}, ["expert", "zero", "scaled-expert:0.5"], seed=0, resamples=200)
     assert report["aggregate"]["expert"]["iqm"] == {"value": 1.0, "ci_low": 1.0, "ci_high": 1.0}
@@ -83,7 +83,7 @@ def test_expert_scores_one_zero_scores_zero_and_a_half_gain_expert_lands_between
     assert 0.0 < half_iqm["ci_low"] <= half_iqm["value"] <= half_iqm["ci_high"] < 1.0
     summary = report["tasks"]["paper-1-v0"]["policies"]["scaled-expert:0.5"]
     assert set(SCORE_KEYS) <= set(summary)
-    assert summary["ratio_to_expert"] > 1.0
+    assert summary["error_ratio"]["value"] > 1.0
 
 
 def test_same_task_gives_identical_expert_results():
@@ -94,7 +94,7 @@ def test_same_task_gives_identical_expert_results():
 
 
 def test_undefined_scores_are_nan():
-    scores = normalized_scores(np.array([1.0, 2.0]), np.array([1.0, 3.0]), np.array([2.0, 3.0]))
+    scores = linear_scores(np.array([1.0, 2.0]), np.array([1.0, 3.0]), np.array([2.0, 3.0]))
     assert scores[0] == 1.0 and math.isnan(scores[1])
 
 
@@ -196,16 +196,19 @@ def test_cli_eval_end_to_end_writes_documented_files(tmp_path, capsys):
     assert code == 0
     report = json.loads((out / "scores.json").read_text())
     assert {"version", "seed", "policies", "tasks", "aggregate", "command", "plots", "total_seconds"} <= set(report)
-    assert report["policies"] == ["expert", "zero", "random"]
+    assert report["policies"] == ["expert", "zero", "random", "scaled-expert:0.5"]
     assert set(report["tasks"]) == {"paper-1-v0"}
     task = report["tasks"]["paper-1-v0"]
     assert {"num_agents", "episodes", "horizon", "policies"} <= set(task)
     assert task["episodes"] == 2 and task["horizon"] == 20
     assert set(SCORE_KEYS) <= set(task["policies"]["random"])
-    assert set(report["aggregate"]["random"]) >= {"iqm", "mean", "num_scores", "ratio_to_expert_median"}
+    assert set(report["aggregate"]["random"]) >= {
+        "iqm", "mean", "num_scores", "undefined_scores", "error_ratio", "final_error_ratio", "linear_score"}
+    assert report["version"] == 2
     assert report["aggregate"]["expert"]["iqm"]["value"] == 1.0
     markdown = (out / "scores.md").read_text()
     assert "| policy | IQM score [95% CI] |" in markdown and "| paper-1-v0 | 6 | random |" in markdown
+    assert "| error ratio to expert [95% CI] | final-error ratio to expert [95% CI] |" in markdown
     for plot in report["plots"]:
         assert (out / plot).stat().st_size > 1000
     assert "plots/paper-1-v0_errors.png" in report["plots"]
