@@ -221,3 +221,21 @@ def test_dependencies_point_down(package):
         if target.split(".")[0] not in allowed
     )
     assert not offending, f"{package} may import only {sorted(allowed)}:\n" + "\n".join(offending)
+
+
+def reachable_modules(graph: Mapping[str, Set[str]], start: str) -> Set[str]:
+    """Every module that importing ``start`` imports, directly or not."""
+    seen: Set[str] = set()
+    pending = [start]
+    while pending:
+        for target in graph[pending.pop()]:
+            if target not in seen:
+                seen.add(target)
+                pending.append(target)
+    return seen
+
+
+@pytest.mark.parametrize("module", ["laplacian", "polynomial", "linearisation", "equilibria", "tuning"])
+def test_closed_form_theory_never_imports_the_simulator(module):
+    reachable = reachable_modules(import_graph(ROOT, ("formation_marl",)), f"formation_marl.theory.{module}")
+    assert "formation_marl.simulator" not in reachable, sorted(reachable)
