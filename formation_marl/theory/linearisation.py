@@ -68,7 +68,7 @@ def single_agent_jacobian(
     The law is :func:`formation_marl.controller.limit_cycle_frenet_acceleration`, evaluated
     in each perturbed state's own Frenet frame and turned back to the rotating frame. Its
     eigenvalues are ``0`` (the phase on the circle) and the roots of
-    :func:`single_agent_characteristic_polynomial`.
+    :func:`~formation_marl.theory.polynomial.single_agent_characteristic_polynomial`.
     """
     R = checked_number("R", R, positive=True)
     omega = checked_number("omega", omega)

@@ -72,8 +72,9 @@ def steady_radial_error(
 
     Runs ``make_policy(simulator)`` (anything with ``act(observations (B, N, obs_dim))``)
     for ``warmup_time`` then measures ``ρ - R`` over ``measure_time``. Envs that terminate,
-    end wound around the target (:func:`state_winding_number` > 1) or with a gap more than
-    ``converged_tol`` from ``d`` are left out and counted.
+    end wound around the target
+    (:func:`~formation_marl.theory.equilibria.state_winding_number` > 1) or with a gap more
+    than ``converged_tol`` from ``d`` are left out and counted.
 
     Args:
         task: a key of :data:`formation_marl.PAPER_TASKS` or a dict of env keywords.

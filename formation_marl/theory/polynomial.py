@@ -18,7 +18,8 @@ def single_agent_characteristic_polynomial(R: float, omega: float, mu: float = 1
         λ³ + 2 λ² + [(2Ω - 1)² + 1 + μ R^(σ+1)] λ + μ R^(σ+1),   shape (4,).
 
     The paper derives it for ``Ω ≠ 0`` in polar coordinates; linearising in Cartesian
-    coordinates of a co-rotating frame (:func:`single_agent_jacobian`) gives the same
+    coordinates of a co-rotating frame
+    (:func:`~formation_marl.theory.linearisation.single_agent_jacobian`) gives the same
     polynomial also for ``Ω = 0`` (the paper's ``Ω = 0`` polynomial
     ``(λ+1)(λ²+λ+μR^(σ+1))`` comes from polar coordinates, singular at ``v̄ = 0``).
     """

@@ -30,7 +30,8 @@ def tune_layout_gains(
     lam2_bounds: Tuple[float, float] = (0.05, 5.0),
     grid_size: int = 81,
 ) -> TunedLayoutGains:
-    """``λ1, λ2`` within bounds maximising :func:`layout_decay_rate` of ``Φ(d)``.
+    """``λ1, λ2`` within bounds maximising
+    :func:`~formation_marl.theory.laplacian.layout_decay_rate` of ``Φ(d)``.
 
     The rate grows without limit with the gains (a complex pair's real part is
     ``-(λ2 η + 1)/2``), so the bounds are the real design choice: they stand for the
@@ -38,7 +39,8 @@ def tune_layout_gains(
     Nelder-Mead (on log gains, clipped to the bounds) polishes it.
 
     This tunes the reduced gap model only; the full closed loop couples gaps with the
-    radial dynamics (see :func:`formation_jacobian`), whose rate no layout gain changes.
+    radial dynamics (see :func:`~formation_marl.theory.linearisation.formation_jacobian`),
+    whose rate no layout gain changes.
     """
     for name, bounds in (("lam1_bounds", lam1_bounds), ("lam2_bounds", lam2_bounds)):
         try:
