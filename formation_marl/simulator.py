@@ -222,7 +222,9 @@ class FormationSimulator:
                 default to zero. Without positions, a random start labelled by the paper's rule.
 
         Returns:
-            observations ``(B, N, obs_dim)`` (a copy) and infos (error components).
+            observations ``(B, N, obs_dim)`` (a copy) and infos: the error components of
+            :meth:`_error_infos`, ``out_of_bounds`` ``(B, N)`` and ``non_finite`` ``(B,)``, the
+            keys :meth:`step` returns too.
         """
         if seed is not None:
             if not is_integer(seed):
@@ -232,7 +234,9 @@ class FormationSimulator:
             self.rng = np.random.default_rng(int(seed))
         self.reset_envs(np.ones(self.num_envs, dtype=bool), options)
         self._has_reset = True
-        return self.observations, self._error_infos()
+        infos = self._error_infos()
+        infos["out_of_bounds"], infos["non_finite"] = self._bounds
+        return self.observations, infos
 
     def reset_envs(self, env_mask: np.ndarray, options: Optional[Mapping[str, Any]] = None) -> None:
         """Reset the environments where ``env_mask`` (B,) is true; the others are untouched."""
