@@ -13,6 +13,7 @@ import numpy as np
 from formation_marl.controller import ExpertGains, expert_action
 from formation_marl.geometry import from_frenet
 from formation_marl.prediction import predictive_expert_action
+from formation_marl.validation import is_integer
 
 __all__ = ["Policy", "LimitCycleExpert", "ZeroPolicy", "RandomPolicy"]
 
@@ -100,7 +101,7 @@ class LimitCycleExpert(_ArrayPolicy):
         self.clip = clip
         if not isinstance(predictive, (bool, np.bool_)):
             raise TypeError(f"predictive must be a bool, got {predictive!r}")
-        if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) or iterations < 1:
+        if not is_integer(iterations) or iterations < 1:
             raise ValueError(f"iterations must be an integer >= 1, got {iterations!r}")
         self.predictive = bool(predictive)
         self.iterations = int(iterations)

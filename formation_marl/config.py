@@ -7,10 +7,9 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping, Optional, Tuple, Union
 
-import numpy as np
-
 from formation_marl.spec import FormationSpec, make_formation
 from formation_marl.targets import Target, make_target
+from formation_marl.validation import is_integer, is_real_number
 
 __all__ = ["EnvConfig", "ACTION_FRAMES", "REWARD_MODES", "RENDER_MODES"]
 
@@ -22,7 +21,7 @@ BACKENDS = ("auto", "numba", "numpy")
 
 
 def _positive(name: str, value: Any) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+    if not is_real_number(value):
         raise TypeError(f"{name} must be a number, got {value!r}")
     value = float(value)
     if not math.isfinite(value) or value <= 0.0:
@@ -31,7 +30,7 @@ def _positive(name: str, value: Any) -> float:
 
 
 def _non_negative(name: str, value: Any) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+    if not is_real_number(value):
         raise TypeError(f"{name} must be a number, got {value!r}")
     value = float(value)
     if not math.isfinite(value) or value < 0.0:
@@ -100,7 +99,7 @@ class EnvConfig:
             object.__setattr__(self, name, _positive(name, getattr(self, name)))
         for name in ("radial_weight", "gap_weight", "rate_weight", "effort_weight", "initial_speed"):
             object.__setattr__(self, name, _non_negative(name, getattr(self, name)))
-        if isinstance(self.max_steps, bool) or not isinstance(self.max_steps, (int, np.integer)):
+        if not is_integer(self.max_steps):
             raise TypeError(f"max_steps must be an integer, got {self.max_steps!r}")
         if self.max_steps < 1:
             raise ValueError(f"max_steps must be >= 1, got {self.max_steps!r}")

@@ -30,6 +30,7 @@ import numpy as np
 from formation_marl.controller import ExpertGains, expert_action
 from formation_marl.geometry import wrap_gap
 from formation_marl.observation import ObservationLayout
+from formation_marl.validation import is_integer, is_real_number
 
 __all__ = ["rotate", "predict_observations", "predictive_expert_action"]
 
@@ -207,9 +208,9 @@ def predictive_expert_action(
     Returns:
         Frenet-frame accelerations at time ``t``, shape ``(..., 2)``.
     """
-    if isinstance(dt, bool) or not isinstance(dt, (int, float, np.integer, np.floating)) or not np.isfinite(dt) or dt <= 0:
+    if not is_real_number(dt) or not np.isfinite(dt) or dt <= 0:
         raise ValueError(f"dt must be a finite number > 0, got {dt!r}")
-    if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) or iterations < 1:
+    if not is_integer(iterations) or iterations < 1:
         raise ValueError(f"iterations must be an integer >= 1, got {iterations!r}")
     horizon = 0.5 * float(dt)
     action = expert_action(observations, layout, gains)

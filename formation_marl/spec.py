@@ -14,6 +14,8 @@ from typing import Sequence
 
 import numpy as np
 
+from formation_marl.validation import is_integer
+
 __all__ = [
     "FormationSpec",
     "FORMATION_PRESETS",
@@ -180,7 +182,7 @@ class FormationSpec:
 
 
 def _check_count(num_agents: object) -> int:
-    if isinstance(num_agents, bool) or not isinstance(num_agents, (int, np.integer)):
+    if not is_integer(num_agents):
         raise TypeError(f"num_agents must be an integer, got {num_agents!r}")
     if num_agents < 2:
         raise ValueError(f"num_agents must be >= 2, got {num_agents}")

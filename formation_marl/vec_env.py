@@ -45,6 +45,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices,
 
 from formation_marl.config import EnvConfig
 from formation_marl.simulator import FormationSimulator
+from formation_marl.validation import is_integer
 
 __all__ = ["FormationVecEnv", "sb3_vec_env"]
 
@@ -129,7 +130,7 @@ class FormationVecEnv(VecEnv):
     def _rows(self, indices: VecEnvIndices) -> List[int]:
         rows = list(self._get_indices(indices))
         for row in rows:
-            if isinstance(row, bool) or not isinstance(row, (int, np.integer)) or not 0 <= row < self.num_envs:
+            if not is_integer(row) or not 0 <= row < self.num_envs:
                 raise ValueError(f"indices: row {row!r} is not in [0, {self.num_envs})")
         return rows
 
