@@ -28,12 +28,14 @@ from formation_marl_cli.analyze import run_analyze  # noqa: E402
 
 __all__ = ["USAGE", "main"]
 
-USAGE = """usage: formation-marl {eval,tasks,paper,analyze} [options]
+USAGE = """usage: formation-marl {eval,tasks,paper,analyze,dataset,train} [options]
 
   eval      score policies against the expert on the task suite (scores.json, scores.md, plots)
   tasks     list the evaluation tasks and suites
   paper     simulate the paper's three examples with the expert (figures + final-error table)
   analyze   the paper's theory for a formation: eigenvalues, convergence rates, stability
+  dataset   collect expert episodes into a data set (native HDF5 or Minari)
+  train     imitation learning of the expert: train bc|dagger, or --resume DIR
 
 Run `formation-marl COMMAND --help` for a command's options."""
 
@@ -63,6 +65,14 @@ def _dispatch(argv: Optional[Sequence[str]]) -> int:
         return run_paper(rest)
     if command == "analyze":
         return run_analyze(rest)
+    if command == "dataset":
+        from train.cli import run_dataset
+
+        return run_dataset(rest)
+    if command == "train":
+        from train.cli import run_train
+
+        return run_train(rest)
     print(f"formation-marl: unknown command {command!r}\n\n{USAGE}", file=sys.stderr)
     return 2
 

@@ -1,0 +1,161 @@
+"""Expert-labelled rollouts on the batched simulator: the data of BC data sets and DAgger rounds.
+
+One call runs the ``B`` episodes of one :class:`~train.family.TrainingScenario` together.
+At every step the expert labels the observation the agents actually saw; what the
+environment executes is the expert's action (optionally plus Gaussian noise, DART), or
+for DAgger a β-mixture of the expert and the learner. Labels are always the clean expert
+action, so noise and the learner change which states are visited, never the targets.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Callable, Optional
+
+import numpy as np
+
+from baselines import LimitCycleExpert
+from formation_marl import FormationSimulator
+from train.family import NOISE_SEED_TAG, TrainingScenario, reset_seed, scenario_starts
+
+__all__ = ["EpisodeBatch", "collect", "reference_returns"]
+
+Learner = Callable[[np.ndarray], np.ndarray]
+
+
+@dataclass
+class EpisodeBatch:
+    """``B`` recorded episodes of one scenario, ``T`` steps, ``N`` agents (Frenet-frame actions).
+
+    Attributes:
+        scenario: what was simulated.
+        observations: ``(T + 1, B, N, obs_dim)``, the start included.
+        actions: ``(T, B, N, 2)``, the clean (clipped) expert action at each observation.
+        executed_actions: ``(T, B, N, 2)``, what was sent to the environment.
+        rewards: ``(T, B, N)``.
+        terminations, truncations: ``(T, B)``, the environment's flags after each step.
+        state: ``(T + 1, B, 6N + 3)``, the centralised state (see ``FormationSimulator.global_state``).
+        lengths: ``(B,)`` steps of each episode (``T`` unless it terminated early).
+        dt: the control period.
+    """
+
+    scenario: TrainingScenario
+    observations: np.ndarray
+    actions: np.ndarray
+    executed_actions: np.ndarray
+    rewards: np.ndarray
+    terminations: np.ndarray
+    truncations: np.ndarray
+    state: np.ndarray
+    lengths: np.ndarray
+    dt: float
+
+    @property
+    def num_labels(self) -> int:
+        """Expert-labelled agent-steps: ``Σ_b lengths_b · N``."""
+        return int(self.lengths.sum()) * self.scenario.formation.num_agents
+
+    def flat(self) -> tuple[np.ndarray, np.ndarray]:
+        """The parameter-sharing view: ``(obs (M, obs_dim), action (M, 2))`` over every agent and valid step."""
+        horizon = self.actions.shape[0]
+        valid = np.arange(horizon)[:, None] < self.lengths[None, :]  # (T, B)
+        return self.observations[:-1][valid].reshape(-1, self.observations.shape[-1]), self.actions[valid].reshape(-1, 2)
+
+
+def _make_simulator(scenario: TrainingScenario, horizon: int, episodes: int, **overrides: Any) -> FormationSimulator:
+    return FormationSimulator(int(episodes), scenario.env_config(horizon, **overrides), autoreset=False)
+
+
+def _reset(simulator: FormationSimulator, scenario: TrainingScenario, seed: int, round_index: int) -> np.ndarray:
+    starts = scenario_starts(scenario, simulator.config, seed, simulator.num_envs, round_index)
+    if starts is None:
+        observations, _ = simulator.reset(seed=reset_seed(scenario, seed, round_index))
+    else:
+        observations, _ = simulator.reset(options={"positions": starts[0], "velocities": starts[1]})
+    return observations
+
+
+def collect(
+    scenario: TrainingScenario,
+    horizon: int,
+    episodes: int,
+    seed: int,
+    noise: float = 0.0,
+    round_index: int = 0,
+    learner: Optional[Learner] = None,
+    beta: float = 1.0,
+    record_state: bool = True,
+) -> EpisodeBatch:
+    """Run ``episodes`` episodes of ``horizon`` steps and label every visited observation.
+
+    Args:
+        scenario: formation, target and start distribution.
+        seed: with ``round_index``, picks the starts (and the noise and mixing draws).
+        noise: DART: the environment executes the expert's action plus ``N(0, noise²)`` per component.
+        learner: for DAgger, ``learner(obs (B, N, obs_dim)) -> (B, N, 2)``; with probability
+            ``1 - beta`` per step and episode the learner's action is executed instead of the expert's.
+        beta: the expert's share of the mixture (1: the expert alone).
+        record_state: keep the centralised state (data sets do; DAgger rounds do not need it).
+    """
+    simulator = _make_simulator(scenario, horizon, episodes)
+    expert = LimitCycleExpert(simulator)
+    rng = np.random.default_rng([NOISE_SEED_TAG, int(seed), *scenario.seed_key, int(round_index)])
+    observations = _reset(simulator, scenario, seed, round_index)
+    count, num_agents, obs_dim = observations.shape
+    record_observations = np.empty((horizon + 1, count, num_agents, obs_dim))
+    labels = np.empty((horizon, count, num_agents, 2))
+    executed = np.empty_like(labels)
+    rewards = np.zeros((horizon, count, num_agents))
+    terminations = np.zeros((horizon, count), dtype=bool)
+    truncations = np.zeros((horizon, count), dtype=bool)
+    state = np.empty((horizon + 1, count, simulator.state_size)) if record_state else np.empty((0, count, 0))
+    lengths = np.full(count, horizon, dtype=np.int64)
+    running = np.ones(count, dtype=bool)
+    record_observations[0] = observations
+    if record_state:
+        state[0] = simulator.global_state()
+    for step in range(horizon):
+        clean = expert.act(observations)
+        labels[step] = clean
+        action = clean
+        if learner is not None and beta < 1.0:
+            use_learner = rng.random(count) >= beta
+            if use_learner.any():
+                action = np.where(use_learner[:, None, None], np.asarray(learner(observations), dtype=np.float64), clean)
+        if noise > 0.0:
+            action = action + rng.normal(0.0, noise, size=action.shape)
+        action = np.where(running[:, None, None], action, 0.0)
+        executed[step] = action
+        observations, reward, terminated, truncated, _ = simulator.step(action)
+        record_observations[step + 1] = observations
+        if record_state:
+            state[step + 1] = simulator.global_state()
+        rewards[step] = np.where(running[:, None], reward, 0.0)
+        terminations[step] = terminated & running
+        truncations[step] = truncated & running
+        ended = running & terminated
+        lengths[ended] = step + 1
+        running &= ~terminated
+    return EpisodeBatch(scenario, record_observations, labels, executed, rewards, terminations, truncations,
+                        state, lengths, float(simulator.config.dt))
+
+
+def reference_returns(scenario: TrainingScenario, horizon: int, episodes: int, seed: int, round_index: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Episode returns ``(B,)`` of the zero policy and of the expert on the same starts as :func:`collect`.
+
+    An episode's return is the sum over its steps of the agents' mean reward.
+    """
+    returns = []
+    for use_expert in (False, True):
+        simulator = _make_simulator(scenario, horizon, episodes)
+        expert = LimitCycleExpert(simulator)
+        observations = _reset(simulator, scenario, seed, round_index)
+        total = np.zeros(simulator.num_envs)
+        running = np.ones(simulator.num_envs, dtype=bool)
+        for _ in range(horizon):
+            action = expert.act(observations) if use_expert else np.zeros(observations.shape[:-1] + (2,))
+            observations, reward, terminated, _, _ = simulator.step(np.where(running[:, None, None], action, 0.0))
+            total += np.where(running, reward.mean(axis=1), 0.0)
+            running &= ~terminated
+        returns.append(total)
+    return returns[0], returns[1]

@@ -1,0 +1,197 @@
+"""Training tasks: a fixed paper task, or a family of random admissible formations.
+
+A :class:`TrainingScenario` is one formation with its target and start distribution; a
+data set or a DAgger round draws ``episodes`` starts of each. Every random draw comes from
+``numpy.random.default_rng([tag, ...])`` with a tag below 1,000,000 that is neither the
+evaluation suite's formation seed (20,240,401) nor a task seed (1,000,000 + crc32 of the task
+id), so no training formation or start is drawn from a stream the held-out suite uses
+(``tests/test_datasets.py`` checks it against ``eval/suite.py``).
+
+Families (``--family``):
+
+| family | formations | targets | starts |
+|---|---|---|---|
+| ``general`` | 75%: N uniform in 3–12; 25%: N log-uniform in 13–256. Radii uniform in [0.5, 2.2] (for large N, half of the formations share one radius); gaps proportional to uniform draws in [0.5, 1.5] (half of the large-N ones regular); Ω uniform in [−1.1, 1.1] rounded to 0.05, a tenth of them 0 | static, constant velocity, circle, figure eight, in turn | N ≤ 12: the paper's random starts; N > 12: near the ring (slot angle and radius moved by a spread uniform in [0.2, 0.6], velocities ±0.05 plus the formation's motion) |
+| ``small`` | as ``general`` with N ≤ 12 only | as ``general`` | random starts |
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Dict, List, Optional, Tuple
+
+import numpy as np
+
+from formation_marl import PAPER_TASKS, EnvConfig, FormationSpec
+
+__all__ = [
+    "FAMILIES",
+    "FORMATION_SEED_TAG",
+    "START_SEED_TAG",
+    "NOISE_SEED_TAG",
+    "TRAINING_TARGETS",
+    "TrainingScenario",
+    "family_scenarios",
+    "task_scenario",
+    "resolve_task_name",
+    "scenario_starts",
+    "reset_seed",
+]
+
+# Seed tags: the first entropy word of every training generator (see module doc).
+FORMATION_SEED_TAG = 7_301
+START_SEED_TAG = 7_302
+NOISE_SEED_TAG = 7_303
+TRAINING_TARGETS = ("static", "constant-velocity", "circle", "figure-eight")
+FAMILIES = ("general", "small")
+LARGE_N_FRACTION = 0.25
+LARGE_N_RANGE = (13, 256)
+SMALL_N_RANGE = (3, 12)
+RADIUS_RANGE = (0.5, 2.2)
+OMEGA_LIMIT = 1.1
+NEAR_RING_SPREAD = (0.2, 0.6)
+NEAR_RING_SPEED = 0.05
+
+
+@dataclass(frozen=True)
+class TrainingScenario:
+    """One training formation and how its episodes start.
+
+    Attributes:
+        name: ``paper-1`` for a task, ``general/17`` for formation 17 of a family.
+        formation: the formation.
+        target: the target preset name.
+        start_spread: ``None`` for the paper's random starts; a number in (0, 1) for starts
+            near the ring (agent ``i`` at its slot angle, moved by up to ``spread ·
+            min(d_i, d_{i-}) / 2`` in angle and ``spread · R_i`` in radius).
+        initial_speed: the velocity components relative to the target (plus the formation's
+            own motion for near-ring starts) are uniform in ``[-initial_speed, initial_speed]``.
+        seed_key: the entropy words after the tag that identify this scenario's streams.
+    """
+
+    name: str
+    formation: FormationSpec
+    target: str
+    start_spread: Optional[float] = None
+    initial_speed: float = 0.5
+    seed_key: Tuple[int, ...] = ()
+
+    def env_config(self, horizon: int, **overrides: Any) -> EnvConfig:
+        """The environment configuration with episodes of ``horizon`` steps."""
+        config = {"formation": self.formation, "target": self.target, "max_steps": int(horizon),
+                  "initial_speed": self.initial_speed}
+        config.update(overrides)
+        return EnvConfig.from_kwargs(config)
+
+    def describe(self) -> Dict[str, Any]:
+        """Plain values for metadata: name, formation (R, d, Ω), target, start distribution."""
+        return {
+            "name": self.name,
+            "num_agents": self.formation.num_agents,
+            "formation": {"R": self.formation.R.tolist(), "d": self.formation.d.tolist(),
+                          "omega": float(self.formation.omega)},
+            "target": self.target,
+            "start_spread": self.start_spread,
+            "initial_speed": self.initial_speed,
+            "seed_key": list(self.seed_key),
+        }
+
+
+def resolve_task_name(name: str) -> str:
+    """``paper-1`` or ``paper-1-v0`` → ``paper-1``; ``ValueError`` listing the known tasks otherwise."""
+    base = name[:-3] if name.endswith("-v0") else name
+    if base not in PAPER_TASKS:
+        raise ValueError(f"unknown training task {name!r}; known tasks: {', '.join(PAPER_TASKS)} (or their -v0 ids)")
+    return base
+
+
+def task_scenario(name: str) -> TrainingScenario:
+    """The paper task ``name`` (``paper-1``, ``paper-2``, ``paper-3``) with the paper's random starts."""
+    base = resolve_task_name(name)
+    config = EnvConfig.from_kwargs(dict(PAPER_TASKS[base]))
+    return TrainingScenario(base, config.spec, str(PAPER_TASKS[base]["target"]), seed_key=(0,))
+
+
+def _random_formation(rng: np.random.Generator, num_agents: int, large: bool, name: str) -> FormationSpec:
+    if large and rng.random() < 0.5:
+        radii = np.full(num_agents, round(float(rng.uniform(*RADIUS_RANGE)), 3))
+    else:
+        radii = np.round(rng.uniform(*RADIUS_RANGE, size=num_agents), 3)
+    if large and rng.random() < 0.5:
+        weights = np.ones(num_agents)
+    else:
+        weights = rng.uniform(0.5, 1.5, size=num_agents)
+    gaps = 2.0 * math.pi * weights / weights.sum()
+    gaps[-1] = 2.0 * math.pi - gaps[:-1].sum()
+    omega = 0.0 if rng.random() < 0.1 else round(float(np.round(rng.uniform(-OMEGA_LIMIT, OMEGA_LIMIT) / 0.05) * 0.05), 2)
+    return FormationSpec(R=radii, d=gaps, omega=omega, name=name)
+
+
+def family_scenarios(family: str, count: int, first: int = 0) -> List[TrainingScenario]:
+    """Scenarios ``first .. first + count - 1`` of ``family`` (deterministic: scenario ``k`` is
+    the same whatever ``count``)."""
+    if family not in FAMILIES:
+        raise ValueError(f"unknown training family {family!r}; known families: {', '.join(FAMILIES)}")
+    scenarios = []
+    for index in range(first, first + count):
+        rng = np.random.default_rng([FORMATION_SEED_TAG, FAMILIES.index(family), index])
+        large = family == "general" and rng.random() < LARGE_N_FRACTION
+        if large:
+            low, high = LARGE_N_RANGE
+            num_agents = int(round(math.exp(rng.uniform(math.log(low), math.log(high)))))
+        else:
+            num_agents = int(rng.integers(SMALL_N_RANGE[0], SMALL_N_RANGE[1] + 1))
+        name = f"{family}/{index}"
+        formation = _random_formation(rng, num_agents, large, name)
+        target = TRAINING_TARGETS[index % len(TRAINING_TARGETS)]
+        if large:
+            spread = round(float(rng.uniform(*NEAR_RING_SPREAD)), 3)
+            scenarios.append(TrainingScenario(name, formation, target, spread, NEAR_RING_SPEED, (FAMILIES.index(family), index)))
+        else:
+            scenarios.append(TrainingScenario(name, formation, target, None, 0.5, (FAMILIES.index(family), index)))
+    return scenarios
+
+
+def _near_ring_relative_start(
+    rng: np.random.Generator, spec: FormationSpec, spread: float, speed: float
+) -> Tuple[np.ndarray, np.ndarray]:
+    """One start near the ring, relative to the target, ``(N, 2)`` each, in label order."""
+    slot_angles = np.concatenate([[0.0], np.cumsum(spec.d[:-1])])
+    angular_room = 0.5 * np.minimum(spec.d, np.roll(spec.d, 1))
+    radius = spec.R * (1.0 + rng.uniform(-spread, spread, size=spec.num_agents))
+    angle = rng.uniform(0.0, 2.0 * math.pi) + slot_angles
+    angle = angle + spread * angular_room * rng.uniform(-1.0, 1.0, size=spec.num_agents)
+    relative = radius[:, None] * np.stack([np.cos(angle), np.sin(angle)], axis=-1)
+    velocity = rng.uniform(-speed, speed, size=(spec.num_agents, 2))
+    velocity += spec.omega * np.stack([-relative[:, 1], relative[:, 0]], axis=-1)
+    # Label counter-clockwise from angle 0, as the paper's rule does: the slots stay in ring order.
+    order = np.argsort(np.mod(np.arctan2(relative[:, 1], relative[:, 0]), 2.0 * math.pi), kind="stable")
+    return relative[order], velocity[order]
+
+
+def scenario_starts(
+    scenario: TrainingScenario, config: EnvConfig, seed: int, episodes: int, round_index: int = 0
+) -> Optional[Tuple[np.ndarray, np.ndarray]]:
+    """World-frame starts ``(episodes, N, 2)`` (positions, velocities) for near-ring scenarios;
+    ``None`` for random-start scenarios, which the simulator draws itself from
+    :func:`reset_seed`."""
+    if scenario.start_spread is None:
+        return None
+    target_position, target_velocity, _ = config.target_trajectory.evaluate(np.zeros(1))
+    positions = np.empty((episodes, scenario.formation.num_agents, 2))
+    velocities = np.empty_like(positions)
+    for episode in range(episodes):
+        rng = np.random.default_rng([START_SEED_TAG, int(seed), *scenario.seed_key, int(round_index), episode])
+        relative, relative_velocity = _near_ring_relative_start(
+            rng, scenario.formation, scenario.start_spread, scenario.initial_speed
+        )
+        positions[episode] = relative + target_position[0]
+        velocities[episode] = relative_velocity + target_velocity[0]
+    return positions, velocities
+
+
+def reset_seed(scenario: TrainingScenario, seed: int, round_index: int = 0) -> int:
+    """The simulator's reset seed for the random starts of ``scenario`` (from the start tag's stream)."""
+    sequence = np.random.SeedSequence([START_SEED_TAG, int(seed), *scenario.seed_key, 1_000 + int(round_index)])
+    return int(sequence.generate_state(1, dtype=np.uint32)[0])

@@ -1,0 +1,493 @@
+"""Behaviour cloning and DAgger for one parameter-sharing MLP policy (torch, CPU).
+
+Both train ``obs (obs_dim,) -> Frenet-frame acceleration (2,)`` by mean-squared error
+against the expert's clean labels, shared by every agent of every formation:
+
+* **BC**: the data are expert rollouts (a data set file, or collected in memory from a task
+  or a training family, optionally with DART noise), trained for ``steps`` minibatches.
+* **DAgger**: round 0 is BC on expert rollouts; each later round ``k`` rolls out the
+  mixture that executes the expert's action with probability ``β_k = beta · beta_decay^(k-1)``
+  per step and episode and the current learner's otherwise, labels every visited state with
+  the expert, adds those rows to the data and trains ``steps_per_round`` more minibatches.
+
+A run writes into its output folder: ``config.json``, ``log.csv`` (step, round, loss,
+validation loss, learning rate, expert-labelled agent-steps so far, seconds),
+``policy.pt`` (the final policy, :mod:`baselines.checkpoints` format, with the config,
+task or family and package version in ``extra``), ``round_K.pt`` after each DAgger round,
+and ``state.pt`` (weights, optimiser, generators, step) every ``checkpoint_every`` steps so
+that ``--resume`` continues a killed run to the same final weights as an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+from baselines.checkpoints import TRAINING_CHECKPOINT, build_mlp, save_mlp_checkpoint
+from formation_marl.io import atomic_write, atomic_write_text
+from formation_marl.validation import is_integer, is_real_number
+from train.collect import collect
+from train.family import FAMILIES, TrainingScenario, family_scenarios, resolve_task_name, task_scenario
+
+__all__ = ["TrainConfig", "ConfigError", "load_config", "train", "STATE_FILE", "CONFIG_FILE", "LOG_FILE"]
+
+STATE_FILE = "state.pt"
+CONFIG_FILE = "config.json"
+LOG_FILE = "log.csv"
+DATA_FOLDER = "data"
+LOG_FIELDS = ("step", "round", "loss", "validation_loss", "learning_rate", "labels", "seconds")
+ALGORITHMS = ("bc", "dagger")
+# Validation starts come from their own round index, never used by training rounds.
+VALIDATION_ROUND = 999
+
+
+class ConfigError(ValueError):
+    """A training configuration value or file that is not valid; the message names the field."""
+
+
+@dataclass
+class TrainConfig:
+    """One imitation run. Every field can be set in a ``--config`` JSON file or by its flag."""
+
+    algorithm: str = "bc"
+    """``bc`` or ``dagger``."""
+    task: Optional[str] = None
+    """A paper task (``paper-1``, ``paper-2``, ``paper-3``, or the ``-v0`` id) to train on; or use ``family``."""
+    family: Optional[str] = None
+    """A training family (``general``, ``small``; see :mod:`train.family`) to train on."""
+    dataset: Optional[str] = None
+    """A native data set (file or folder) for BC instead of collecting; round 0 of DAgger too."""
+    formations: int = 240
+    """How many formations of the family to collect (ignored for a task)."""
+    episodes: int = 16
+    """Starts per formation with the paper's random starts (per round for DAgger)."""
+    near_ring_episodes: int = 2
+    """Starts per large-N formation (near-ring starts; each holds many agents)."""
+    horizon: int = 300
+    """Steps per collected episode."""
+    noise: float = 0.0
+    """DART: standard deviation of the Gaussian noise added to the executed expert action."""
+    seed: int = 0
+    """Seeds the starts, the noise, the network's initial weights and the minibatches."""
+    hidden_sizes: List[int] = field(default_factory=lambda: [256, 256])
+    """Widths of the MLP's hidden layers."""
+    activation: str = "tanh"
+    """``tanh`` or ``relu``."""
+    batch_size: int = 4096
+    """Rows per minibatch."""
+    learning_rate: float = 1e-3
+    """Adam's initial learning rate; it decays on a cosine to ``learning_rate · final_lr_fraction``."""
+    final_lr_fraction: float = 0.02
+    """The learning rate at the last step, as a fraction of the initial one."""
+    steps: int = 20_000
+    """Minibatch steps of BC (of DAgger's round 0)."""
+    rounds: int = 4
+    """DAgger rounds after round 0."""
+    steps_per_round: int = 4_000
+    """Minibatch steps after each DAgger round's new data."""
+    beta: float = 0.5
+    """DAgger: the expert's share of the executed actions in round 1."""
+    beta_decay: float = 0.5
+    """DAgger: ``β`` is multiplied by this each later round."""
+    round_formations: Optional[int] = None
+    """DAgger: formations rolled out per round (default: ``formations``)."""
+    checkpoint_every: int = 1_000
+    """Steps between resumable checkpoints (``state.pt``)."""
+    log_every: int = 200
+    """Steps between log rows (with a validation loss)."""
+    threads: int = 1
+    """torch CPU threads (on a shared 2-core machine one thread is several times faster than two)."""
+
+    def validate(self) -> TrainConfig:
+        """Check every field; :class:`ConfigError` naming the first bad one."""
+        if self.algorithm not in ALGORITHMS:
+            raise ConfigError(f"algorithm must be one of {list(ALGORITHMS)}, got {self.algorithm!r}")
+        sources = [name for name in ("task", "family", "dataset") if getattr(self, name) is not None]
+        if not sources:
+            raise ConfigError("give one of task, family or dataset (what to train on)")
+        if self.task is not None and self.family is not None:
+            raise ConfigError(f"give task or family, not both (got task {self.task!r} and family {self.family!r})")
+        if self.algorithm == "dagger" and self.task is None and self.family is None:
+            raise ConfigError("dagger needs a task or a family to roll the learner out on")
+        if self.task is not None:
+            try:
+                resolve_task_name(self.task)
+            except ValueError as error:
+                raise ConfigError(str(error)) from None
+        if self.family is not None and self.family not in FAMILIES:
+            raise ConfigError(f"unknown training family {self.family!r}; known families: {', '.join(FAMILIES)}")
+        for name in ("formations", "episodes", "near_ring_episodes", "horizon", "batch_size", "steps",
+                     "checkpoint_every", "log_every", "threads", "steps_per_round"):
+            value = getattr(self, name)
+            if not is_integer(value) or value < 1:
+                raise ConfigError(f"{name} must be an integer >= 1, got {value!r}")
+        for name in ("rounds", "seed"):
+            value = getattr(self, name)
+            if not is_integer(value) or value < 0:
+                raise ConfigError(f"{name} must be an integer >= 0, got {value!r}")
+        if self.round_formations is not None and (not is_integer(self.round_formations) or self.round_formations < 1):
+            raise ConfigError(f"round_formations must be an integer >= 1 or null, got {self.round_formations!r}")
+        for name, low, high in (("noise", 0.0, math.inf), ("learning_rate", 0.0, math.inf),
+                                ("final_lr_fraction", 0.0, 1.0), ("beta", 0.0, 1.0), ("beta_decay", 0.0, 1.0)):
+            value = getattr(self, name)
+            if not is_real_number(value) or not math.isfinite(value) or not low <= value <= high:
+                raise ConfigError(f"{name} must be a number in [{low}, {high}], got {value!r}")
+        if self.learning_rate <= 0.0:
+            raise ConfigError(f"learning_rate must be > 0, got {self.learning_rate!r}")
+        if not isinstance(self.hidden_sizes, (list, tuple)) or not self.hidden_sizes or not all(
+            is_integer(size) and size >= 1 for size in self.hidden_sizes
+        ):
+            raise ConfigError(f"hidden_sizes must be a non-empty list of integers >= 1, got {self.hidden_sizes!r}")
+        self.hidden_sizes = [int(size) for size in self.hidden_sizes]
+        if self.activation not in ("tanh", "relu"):
+            raise ConfigError(f"activation must be 'tanh' or 'relu', got {self.activation!r}")
+        return self
+
+    @property
+    def total_steps(self) -> int:
+        return self.steps + (self.rounds * self.steps_per_round if self.algorithm == "dagger" else 0)
+
+    def to_dict(self) -> Dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def config_fields() -> Dict[str, dataclasses.Field]:
+    return {f.name: f for f in dataclasses.fields(TrainConfig)}
+
+
+def load_config(path: str) -> Dict[str, Any]:
+    """The fields of a JSON config file; :class:`ConfigError` naming the file and an unknown key."""
+    try:
+        with open(path, encoding="utf-8") as stream:
+            values = json.load(stream)
+    except FileNotFoundError:
+        raise ConfigError(f"config file not found: {path}") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise ConfigError(f"cannot read config file {path}: {error}") from None
+    if not isinstance(values, dict):
+        raise ConfigError(f"config file {path} must hold a JSON object, got {type(values).__name__}")
+    unknown = sorted(set(values) - set(config_fields()))
+    if unknown:
+        raise ConfigError(f"config file {path}: unknown key(s) {unknown}; known keys: {sorted(config_fields())}")
+    return values
+
+
+# ---------------------------------------------------------------------------- data
+def training_scenarios(config: TrainConfig, count: Optional[int] = None, first: int = 0) -> List[TrainingScenario]:
+    if config.task is not None:
+        return [task_scenario(config.task)]
+    return family_scenarios(config.family, config.formations if count is None else count, first)
+
+
+def _episodes_for(config: TrainConfig, scenario: TrainingScenario) -> int:
+    return config.near_ring_episodes if scenario.start_spread is not None else config.episodes
+
+
+def collect_rows(
+    config: TrainConfig,
+    scenarios: Sequence[TrainingScenario],
+    round_index: int,
+    learner: Optional[Callable[[np.ndarray], np.ndarray]] = None,
+    beta: float = 1.0,
+    noise: float = 0.0,
+    progress: Any = None,
+) -> Tuple[np.ndarray, np.ndarray]:
+    """Expert-labelled rows ``(obs (M, obs_dim), label (M, 2))`` of one collection round."""
+    observations, labels = [], []
+    for scenario in scenarios:
+        batch = collect(scenario, config.horizon, _episodes_for(config, scenario), config.seed, noise=noise,
+                        round_index=round_index, learner=learner, beta=beta, record_state=False)
+        rows, targets = batch.flat()
+        observations.append(rows.astype(np.float32))
+        labels.append(targets.astype(np.float32))
+        if progress is not None:
+            progress.update(1)
+    return np.concatenate(observations), np.concatenate(labels)
+
+
+def _normaliser(observations: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    mean = observations.mean(axis=0, dtype=np.float64)
+    std = observations.std(axis=0, dtype=np.float64)
+    # A feature constant in the data (R for one formation) is centred, not blown up by 1/std.
+    std = np.where(std < 1e-6, 1.0, std)
+    return mean, std
+
+
+# ---------------------------------------------------------------------------- training
+class _Run:
+    """The mutable state of one run: network, optimiser, data, generators, progress."""
+
+    def __init__(self, config: TrainConfig, out: str):
+        import torch
+
+        self.torch = torch
+        self.config = config
+        self.out = out
+        torch.set_num_threads(config.threads)
+        torch.manual_seed(config.seed)
+        self.network = None
+        self.optimizer = None
+        self.generator = torch.Generator().manual_seed(config.seed)
+        self.step = 0
+        self.round = 0
+        self.labels = 0
+        self.seconds = 0.0
+        self.obs_mean: Optional[np.ndarray] = None
+        self.obs_std: Optional[np.ndarray] = None
+        self.observations: Optional[Any] = None
+        self.targets: Optional[Any] = None
+        self.validation: Optional[Tuple[Any, Any]] = None
+
+    # -- data
+    def set_data(self, observations: np.ndarray, labels: np.ndarray) -> None:
+        torch = self.torch
+        self.observations = torch.as_tensor(((observations - self.obs_mean) / self.obs_std).astype(np.float32))
+        self.targets = torch.as_tensor(labels.astype(np.float32))
+
+    def add_data(self, observations: np.ndarray, labels: np.ndarray) -> None:
+        torch = self.torch
+        new = torch.as_tensor(((observations - self.obs_mean) / self.obs_std).astype(np.float32))
+        self.observations = torch.cat([self.observations, new])
+        self.targets = torch.cat([self.targets, torch.as_tensor(labels.astype(np.float32))])
+
+    def build(self, obs_dim: int) -> None:
+        torch = self.torch
+        torch.manual_seed(self.config.seed)
+        self.network = build_mlp(obs_dim, self.config.hidden_sizes, self.config.activation)
+        self.optimizer = torch.optim.Adam(self.network.parameters(), lr=self.config.learning_rate)
+
+    def learning_rate(self, step: int) -> float:
+        config = self.config
+        progress = min(step / max(config.total_steps, 1), 1.0)
+        floor = config.final_lr_fraction
+        return config.learning_rate * (floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * progress)))
+
+    def policy(self, observations: np.ndarray) -> np.ndarray:
+        """The learner as a policy ``(..., obs_dim) -> (..., 2)`` (what ``policy.pt`` will compute)."""
+        torch = self.torch
+        normalised = (np.asarray(observations, dtype=np.float64) - self.obs_mean) / self.obs_std
+        with torch.no_grad():
+            return self.network(torch.as_tensor(normalised, dtype=torch.float32)).numpy().astype(np.float64)
+
+    def validation_loss(self) -> float:
+        if self.validation is None:
+            return float("nan")
+        torch = self.torch
+        with torch.no_grad():
+            rows, targets = self.validation
+            return float(torch.mean((self.network(rows) - targets) ** 2))
+
+    def train_until(self, last_step: int, stop_at_step: Optional[int], progress: Any) -> bool:
+        """Minibatch steps up to ``last_step``; ``False`` when stopped at ``stop_at_step`` first."""
+        torch = self.torch
+        config = self.config
+        count = self.observations.shape[0]
+        started = time.perf_counter() - self.seconds
+        running_loss = 0.0
+        while self.step < last_step:
+            if stop_at_step is not None and self.step >= stop_at_step:
+                return False
+            for group in self.optimizer.param_groups:
+                group["lr"] = self.learning_rate(self.step)
+            index = torch.randint(0, count, (config.batch_size,), generator=self.generator)
+            loss = torch.mean((self.network(self.observations[index]) - self.targets[index]) ** 2)
+            self.optimizer.zero_grad()
+            loss.backward()
+            self.optimizer.step()
+            self.step += 1
+            running_loss += float(loss)
+            if progress is not None:
+                progress.update(1)
+            self.seconds = time.perf_counter() - started
+            if self.step % config.log_every == 0 or self.step == last_step:
+                rows = self.step % config.log_every or config.log_every
+                self.log(running_loss / rows)
+                running_loss = 0.0
+                if progress is not None:
+                    progress.set_postfix(loss=f"{float(loss):.3g}")
+            if self.step % config.checkpoint_every == 0 or self.step == last_step:
+                self.save_state()
+        return True
+
+    # -- files
+    def log(self, loss: float) -> None:
+        path = os.path.join(self.out, LOG_FILE)
+        new = not os.path.exists(path)
+        with open(path, "a", newline="", encoding="utf-8") as stream:
+            writer = csv.writer(stream)
+            if new:
+                writer.writerow(LOG_FIELDS)
+            writer.writerow([self.step, self.round, f"{loss:.6g}", f"{self.validation_loss():.6g}",
+                             f"{self.learning_rate(self.step - 1):.6g}", self.labels, f"{self.seconds:.1f}"])
+
+    def save_state(self) -> None:
+        torch = self.torch
+        payload = {
+            "network": self.network.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "generator": self.generator.get_state(),
+            "step": self.step,
+            "round": self.round,
+            "labels": self.labels,
+            "seconds": self.seconds,
+            "obs_mean": torch.as_tensor(self.obs_mean),
+            "obs_std": torch.as_tensor(self.obs_std),
+            "config": json.dumps(self.config.to_dict()),
+        }
+        atomic_write(os.path.join(self.out, STATE_FILE), lambda temporary: torch.save(payload, temporary))
+
+    def load_state(self, obs_dim: int) -> None:
+        torch = self.torch
+        payload = torch.load(os.path.join(self.out, STATE_FILE), map_location="cpu", weights_only=True)
+        self.obs_mean = payload["obs_mean"].numpy()
+        self.obs_std = payload["obs_std"].numpy()
+        self.build(obs_dim)
+        self.network.load_state_dict(payload["network"])
+        self.optimizer.load_state_dict(payload["optimizer"])
+        self.generator.set_state(payload["generator"])
+        self.step = int(payload["step"])
+        self.round = int(payload["round"])
+        self.labels = int(payload["labels"])
+        self.seconds = float(payload["seconds"])
+        # Rows logged after the saved step are logged again by the resumed run.
+        _truncate_log(os.path.join(self.out, LOG_FILE), self.step)
+
+    def save_policy(self, name: str) -> str:
+        from formation_marl import __version__
+
+        path = os.path.join(self.out, name)
+        config = self.config
+        extra = {
+            "algorithm": config.algorithm,
+            "task": config.task,
+            "family": config.family,
+            "dataset": config.dataset,
+            "config": json.dumps(config.to_dict()),
+            "step": self.step,
+            "round": self.round,
+            "expert_labels": self.labels,
+            "train_seconds": round(self.seconds, 1),
+            "package_version": __version__,
+        }
+        save_mlp_checkpoint(path, self.network, self.observations.shape[1], config.hidden_sizes, config.activation,
+                            obs_mean=self.obs_mean, obs_std=self.obs_std, extra=extra)
+        return path
+
+
+def _truncate_log(path: str, step: int) -> None:
+    if not os.path.exists(path):
+        return
+    with open(path, newline="", encoding="utf-8") as stream:
+        rows = list(csv.reader(stream))
+    kept = [rows[0]] + [row for row in rows[1:] if row and int(row[0]) <= step] if rows else []
+    lines = "".join(",".join(row) + "\n" for row in kept)
+    atomic_write_text(path, lines)
+
+
+def _save_round_data(out: str, round_index: int, observations: np.ndarray, labels: np.ndarray) -> None:
+    path = os.path.join(out, DATA_FOLDER, f"round_{round_index}.npz")
+    atomic_write(path, lambda temporary: np.savez(temporary, observations=observations, labels=labels))
+
+
+def _load_round_data(out: str, round_index: int) -> Optional[Tuple[np.ndarray, np.ndarray]]:
+    path = os.path.join(out, DATA_FOLDER, f"round_{round_index}.npz")
+    if not os.path.exists(path):
+        return None
+    with np.load(path) as data:
+        return data["observations"], data["labels"]
+
+
+def _initial_rows(config: TrainConfig, show_progress: bool) -> Tuple[np.ndarray, np.ndarray]:
+    if config.dataset is not None:
+        from train.datasets import load_dataset
+
+        observations, labels = load_dataset(config.dataset).flat(np.float32)
+        return observations, labels
+    from tqdm import tqdm
+
+    scenarios = training_scenarios(config)
+    with tqdm(total=len(scenarios), desc="collect", unit="formation", disable=not show_progress) as bar:
+        return collect_rows(config, scenarios, 0, noise=config.noise, progress=bar)
+
+
+def _validation_rows(config: TrainConfig) -> Optional[Tuple[np.ndarray, np.ndarray]]:
+    if config.task is None and config.family is None:
+        return None
+    if config.task is not None:
+        scenarios = [task_scenario(config.task)]
+    else:
+        # Formations after the training ones: the same family, never trained on in round 0.
+        scenarios = family_scenarios(config.family, 8, first=config.formations + 10_000)
+    small = dataclasses.replace(config, episodes=2, near_ring_episodes=1)
+    return collect_rows(small, scenarios, VALIDATION_ROUND)
+
+
+def train(config: TrainConfig, out: str, resume: bool = False, stop_at_step: Optional[int] = None,
+          show_progress: bool = True) -> str:
+    """Run ``config`` into the folder ``out``; returns the path of ``policy.pt``.
+
+    Args:
+        resume: continue from ``out/state.pt`` (the config is the saved one).
+        stop_at_step: stop after this many minibatch steps without writing the final policy,
+            as a killed run would (its last ``state.pt`` is what ``resume`` continues from).
+        show_progress: tqdm progress bars.
+    """
+    from tqdm import tqdm
+
+    config.validate()
+    os.makedirs(out, exist_ok=True)
+    run = _Run(config, out)
+    if not resume:
+        atomic_write_text(os.path.join(out, CONFIG_FILE), json.dumps(config.to_dict(), indent=2) + "\n")
+    # Round 0 is collected again on resume (seeded, so the same rows); only the learner-dependent
+    # DAgger rounds are kept in out/data.
+    observations, labels = _initial_rows(config, show_progress)
+    obs_dim = observations.shape[1]
+    if resume:
+        run.load_state(obs_dim)
+    else:
+        run.obs_mean, run.obs_std = _normaliser(observations)
+        run.build(obs_dim)
+        run.labels = int(observations.shape[0])
+    run.set_data(observations, labels)
+    validation = _validation_rows(config)
+    if validation is not None:
+        torch = run.torch
+        run.validation = (torch.as_tensor(((validation[0] - run.obs_mean) / run.obs_std).astype(np.float32)),
+                          torch.as_tensor(validation[1]))
+    if config.algorithm == "dagger":
+        for round_index in range(1, run.round + 1):
+            data = _load_round_data(out, round_index)
+            if data is not None:
+                run.add_data(*data)
+    with tqdm(total=config.total_steps, initial=run.step, desc=config.algorithm, unit="step",
+              disable=not show_progress) as bar:
+        if not run.train_until(config.steps, stop_at_step, bar):
+            return ""
+        if config.algorithm == "dagger":
+            run.save_policy("round_0.pt")
+            count = config.round_formations or config.formations
+            for round_index in range(1, config.rounds + 1):
+                last = config.steps + round_index * config.steps_per_round
+                if run.round < round_index:
+                    beta = config.beta * config.beta_decay ** (round_index - 1)
+                    scenarios = training_scenarios(config, count, first=0)
+                    new_observations, new_labels = collect_rows(config, scenarios, round_index, learner=run.policy,
+                                                                beta=beta)
+                    _save_round_data(out, round_index, new_observations, new_labels)
+                    run.add_data(new_observations, new_labels)
+                    run.round = round_index
+                    run.labels += int(new_observations.shape[0])
+                    run.save_state()
+                if not run.train_until(last, stop_at_step, bar):
+                    return ""
+                run.save_policy(f"round_{round_index}.pt")
+    return run.save_policy(TRAINING_CHECKPOINT)
