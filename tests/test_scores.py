@@ -9,6 +9,9 @@ in seconds.
 import dataclasses
 import json
 import math
+import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -206,3 +209,13 @@ def test_report_round_trip_and_a_version_1_report_is_refused_naming_the_file(rep
     old.write_text("{not json")
     with pytest.raises(ValueError, match=r"old/scores\.json: not a scores\.json report \(invalid JSON"):
         load_report(str(old))
+
+
+def test_importing_the_plots_leaves_the_program_s_matplotlib_backend():
+    program = "import matplotlib; matplotlib.use('svg'); import eval.plots; print(matplotlib.get_backend())"
+    environment = {key: value for key, value in os.environ.items() if key != "MPLBACKEND"}
+    repository = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    completed = subprocess.run(
+        [sys.executable, "-c", program], capture_output=True, text=True, env=environment, cwd=repository, check=True
+    )
+    assert completed.stdout.strip() == "svg"
