@@ -1,11 +1,13 @@
-"""The ``formation-marl`` command: ``eval``, ``tasks``, ``paper`` and ``analyze`` subcommands.
+"""The ``formation-marl`` command: ``eval``, ``tasks``, ``paper``, ``analyze``, ``dataset``
+and ``train`` subcommands.
 
 ``formation-marl eval`` scores policies against the expert on the task suite
 (:func:`eval.cli.run_eval`), ``tasks`` lists the suite (:func:`eval.cli.run_tasks`),
-``paper`` simulates the paper's three examples (:func:`eval.paper_examples.main`) and
+``paper`` simulates the paper's three examples (:func:`eval.paper_examples.main`),
 ``analyze`` prints the paper's theory for a formation
-(:func:`formation_marl_cli.analyze.run_analyze`). Exit codes: 0 on success, 2 for a usage
-error. Plots are drawn with matplotlib's non-interactive ``Agg`` backend unless the
+(:func:`formation_marl_cli.analyze.run_analyze`), ``dataset`` collects expert episodes
+(:func:`train.cli.run_dataset`) and ``train`` imitation-learns the expert
+(:func:`train.cli.run_train`). Exit codes: 0 on success, 2 for a usage error. Plots are drawn with matplotlib's non-interactive ``Agg`` backend unless the
 ``MPLBACKEND`` environment variable names another.
 """
 
@@ -25,6 +27,7 @@ if "MPLBACKEND" not in os.environ:
 from eval.cli import run_eval, run_tasks  # noqa: E402
 from eval.paper_examples import main as run_paper  # noqa: E402
 from formation_marl_cli.analyze import run_analyze  # noqa: E402
+from train.cli import run_dataset, run_train  # noqa: E402
 
 __all__ = ["USAGE", "main"]
 
@@ -66,12 +69,8 @@ def _dispatch(argv: Optional[Sequence[str]]) -> int:
     if command == "analyze":
         return run_analyze(rest)
     if command == "dataset":
-        from train.cli import run_dataset
-
         return run_dataset(rest)
     if command == "train":
-        from train.cli import run_train
-
         return run_train(rest)
     print(f"formation-marl: unknown command {command!r}\n\n{USAGE}", file=sys.stderr)
     return 2
