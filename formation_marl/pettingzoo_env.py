@@ -26,6 +26,27 @@ angular-rate errors and of its excess control effort; zero at the desired format
 All agents are truncated at ``max_steps``; all are terminated when any agent is farther
 than ``bound`` from the target or the state is not finite (``infos[agent]["termination"]``).
 
+## Infos
+
+Every ``reset()`` and ``step()`` returns, for every agent, a dict with the same keys and
+the same Python scalar types (so array-based wrappers such as TorchRL's
+``PettingZooWrapper`` can build their specs from the infos of ``reset()``):
+
+| key | type | meaning |
+|---|---|---|
+| ``radial_error`` | float | ρ_i - R_i |
+| ``gap_error`` | float | α̂_i - d_i |
+| ``prev_gap_error`` | float | α̂_{i-} - d_{i-} |
+| ``rate_error`` | float | dα_i/dt - Ω |
+| ``speed_error`` | float | ‖v̄_i‖ - abs(R_i Ω) |
+| ``out_of_bounds`` | bool | this agent is farther than ``bound`` from the target |
+| ``non_finite`` | bool | the state overflowed (the same for every agent) |
+| ``termination`` | int | why the episode terminated: :class:`TerminationCause` |
+
+``termination`` codes (:class:`TerminationCause`): ``0`` not terminated (also at
+truncation and on every reset), ``1`` some agent is out of bounds, ``2`` the state is not
+finite (takes precedence over ``1``). The AEC view returns the same dicts.
+
 ## Version History
 
 * v0: initial release.
@@ -33,6 +54,7 @@ than ``bound`` from the target or the state is not finite (``infos[agent]["termi
 
 from __future__ import annotations
 
+import enum
 from typing import Any, Dict, Mapping, Optional
 
 import gymnasium
@@ -44,7 +66,20 @@ from formation_marl.config import EnvConfig
 from formation_marl.simulator import FormationSimulator
 from formation_marl.validation import as_real_array
 
-__all__ = ["FormationParallelEnv", "parallel_env", "env", "raw_env"]
+__all__ = ["FormationParallelEnv", "TerminationCause", "INFO_KEYS", "parallel_env", "env", "raw_env"]
+
+# The per-agent error components that the simulator reports, in info order.
+ERROR_INFO_KEYS = ("radial_error", "gap_error", "prev_gap_error", "rate_error", "speed_error")
+# Every per-agent info dict has exactly these keys, on reset and on every step.
+INFO_KEYS = ERROR_INFO_KEYS + ("out_of_bounds", "non_finite", "termination")
+
+
+class TerminationCause(enum.IntEnum):
+    """``infos[agent]["termination"]``: why the episode terminated (stored as a plain ``int``)."""
+
+    NOT_TERMINATED = 0
+    OUT_OF_BOUNDS = 1
+    NON_FINITE = 2
 
 
 class FormationParallelEnv(ParallelEnv):
@@ -142,11 +177,7 @@ class FormationParallelEnv(ParallelEnv):
                 batch[0, self._agent_index[agent]] = array
         # The checks above are the simulator's validation (shape (1, N, 2), finite, its dtype).
         observations, rewards, terminated, truncated, infos = self.simulator.step_validated(batch)
-        agent_infos = self._agent_infos(infos)
-        if terminated[0]:
-            reason = "non_finite" if infos["non_finite"][0] else "out_of_bounds"
-            for agent in self.agents:
-                agent_infos[agent]["termination"] = reason
+        agent_infos = self._agent_infos(infos, bool(terminated[0]))
         ended, timed_out = bool(terminated[0]), bool(truncated[0])
         result = (
             self._per_agent(observations[0]),
@@ -180,13 +211,22 @@ class FormationParallelEnv(ParallelEnv):
     def _per_agent(self, observations: np.ndarray) -> Dict[str, np.ndarray]:
         return dict(zip(self.possible_agents, observations))
 
-    def _agent_infos(self, infos: Dict[str, Any]) -> Dict[str, dict]:
-        keys = ("radial_error", "gap_error", "prev_gap_error", "rate_error", "speed_error")
-        if "out_of_bounds" in infos:
-            keys = keys + ("out_of_bounds",)
+    def _agent_infos(self, infos: Dict[str, Any], terminated: bool = False) -> Dict[str, dict]:
+        """The simulator's infos of env 0 as one dict per agent with the keys :data:`INFO_KEYS`."""
+        non_finite = bool(infos["non_finite"][0])
+        if not terminated:
+            cause = TerminationCause.NOT_TERMINATED
+        elif non_finite:
+            cause = TerminationCause.NON_FINITE
+        else:
+            cause = TerminationCause.OUT_OF_BOUNDS
         # Columns as Python lists: one conversion per key, not one per agent and key.
-        columns = [infos[key][0].tolist() for key in keys]
-        return {agent: dict(zip(keys, values)) for agent, values in zip(self.possible_agents, zip(*columns))}
+        columns = [infos[key][0].tolist() for key in ERROR_INFO_KEYS + ("out_of_bounds",)]
+        shared = {"non_finite": non_finite, "termination": int(cause)}
+        return {
+            agent: {**dict(zip(INFO_KEYS, values)), **shared}
+            for agent, values in zip(self.possible_agents, zip(*columns))
+        }
 
     # ----------------------------------------------------------------- rendering
     def _record_frame(self) -> None:

@@ -24,6 +24,7 @@ import pytest
 import formation_marl as fm
 from baselines import LimitCycleExpert
 from formation_marl.config import EnvConfig
+from formation_marl.pettingzoo_env import TerminationCause
 from formation_marl.simulator import MIN_REWARD
 from formation_marl.vec_env import sb3_vec_env
 
@@ -156,8 +157,8 @@ def test_pettingzoo_and_sb3_report_overflow_without_non_finite_values(backend):
     for agent in env.possible_agents:
         np.testing.assert_array_equal(last[agent], observations[agent])
         assert rewards[agent] == MIN_REWARD and terminations[agent] and not truncations[agent]
-        assert infos[agent]["termination"] == "non_finite"
-        assert all(np.isfinite(value) for value in infos[agent].values() if not isinstance(value, str))
+        assert infos[agent]["termination"] == TerminationCause.NON_FINITE
+        assert all(np.isfinite(value) for value in infos[agent].values())
     assert env.agents == []
     venv = sb3_vec_env(2, **config)
     venv.seed(0)
