@@ -303,7 +303,7 @@ class _Run:
             loss.backward()
             self.optimizer.step()
             self.step += 1
-            running_loss += float(loss)
+            running_loss += float(loss.detach())
             if progress is not None:
                 progress.update(1)
             self.seconds = time.perf_counter() - started
@@ -312,7 +312,7 @@ class _Run:
                 self.log(running_loss / rows)
                 running_loss = 0.0
                 if progress is not None:
-                    progress.set_postfix(loss=f"{float(loss):.3g}")
+                    progress.set_postfix(loss=f"{float(loss.detach()):.3g}")
             if self.step % config.checkpoint_every == 0 or self.step == last_step:
                 self.save_state()
         return True

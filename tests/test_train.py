@@ -1,0 +1,188 @@
+"""Behaviour cloning and DAgger: the loss falls, checkpoints reload and act identically,
+DAgger relabels the learner's states with the expert, a killed run resumes to the same
+weights, and bad flags or files exit 2 without overwriting anything."""
+
+from __future__ import annotations
+
+import csv
+import os
+from typing import Any, List, Tuple
+
+import numpy as np
+import pytest
+
+from baselines import LimitCycleExpert
+from baselines.checkpoints import TorchMLPPolicy, read_mlp_checkpoint
+from formation_marl import FormationSimulator
+from formation_marl_cli.main import main
+from train.collect import collect
+from train.datasets import NATIVE_FILE, collect_dataset, write_native
+from train.family import task_scenario
+from train.imitation import TrainConfig, train
+
+TINY = dict(task="paper-1", episodes=2, horizon=10, hidden_sizes=[16], batch_size=64, steps=30,
+            checkpoint_every=10, log_every=10, seed=3)
+
+
+def log_rows(folder: str) -> List[dict]:
+    with open(os.path.join(folder, "log.csv"), newline="") as stream:
+        return list(csv.DictReader(stream))
+
+
+def run_cli(argv: List[str], capsys: pytest.CaptureFixture) -> Tuple[Any, str]:
+    try:
+        code = main(argv)
+    except SystemExit as exit_:
+        code = exit_.code
+    return code, capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def tiny_dataset(tmp_path_factory) -> str:
+    folder = tmp_path_factory.mktemp("data")
+    dataset = collect_dataset("paper-1", [task_scenario("paper-1")], episodes=2, seed=1, horizon=10)
+    write_native(str(folder / NATIVE_FILE), dataset)
+    return str(folder)
+
+
+def test_bc_lowers_its_loss_and_its_checkpoint_acts_like_the_trained_network(tmp_path, tiny_dataset):
+    import torch
+
+    config = TrainConfig(**{**TINY, "task": None, "dataset": tiny_dataset, "steps": 100, "learning_rate": 1e-2})
+    path = train(config, str(tmp_path), show_progress=False)
+    assert path == str(tmp_path / "policy.pt")
+    rows = log_rows(str(tmp_path))
+    assert float(rows[-1]["loss"]) < 0.5 * float(rows[0]["loss"])
+    payload = read_mlp_checkpoint(path)
+    assert payload["extra"]["algorithm"] == "bc" and payload["extra"]["package_version"]
+    simulator = FormationSimulator(4, task_scenario("paper-1").env_config(10))
+    observations, _ = simulator.reset(seed=0)
+    policy = TorchMLPPolicy(path, simulator.layout.size)
+    state = torch.load(str(tmp_path / "state.pt"), weights_only=True)
+    from baselines.checkpoints import build_mlp
+
+    network = build_mlp(simulator.layout.size, [16])
+    network.load_state_dict(state["network"])
+    normalised = (observations - state["obs_mean"].numpy()) / state["obs_std"].numpy()
+    with torch.no_grad():
+        expected = network(torch.as_tensor(normalised, dtype=torch.float32)).numpy()
+    np.testing.assert_array_equal(policy.act(observations), expected.astype(np.float64))
+
+
+def test_a_dagger_round_relabels_learner_visited_states_with_the_expert():
+    scenario = task_scenario("paper-1")
+
+    def learner(observations: np.ndarray) -> np.ndarray:
+        return np.full(observations.shape[:-1] + (2,), 0.5)
+
+    batch = collect(scenario, 15, 3, seed=2, round_index=1, learner=learner, beta=0.0)
+    expert_batch = collect(scenario, 15, 3, seed=2, round_index=1)
+    # The learner drove: its actions were executed, so other states were visited ...
+    np.testing.assert_array_equal(batch.executed_actions, 0.5)
+    assert np.abs(batch.observations[5:] - expert_batch.observations[5:]).max() > 1e-3
+    # ... and every visited state carries the expert's label.
+    expert = LimitCycleExpert(FormationSimulator(1, scenario.env_config(15)))
+    np.testing.assert_allclose(batch.actions, expert.act(batch.observations[:-1]), rtol=0, atol=1e-12)
+
+
+def test_dagger_run_adds_expert_labelled_rounds(tmp_path):
+    config = TrainConfig(**{**TINY, "algorithm": "dagger", "rounds": 2, "steps_per_round": 10, "beta": 0.5})
+    train(config, str(tmp_path), show_progress=False)
+    assert sorted(name for name in os.listdir(tmp_path) if name.endswith(".pt")) == [
+        "policy.pt", "round_0.pt", "round_1.pt", "round_2.pt", "state.pt"]
+    expert = LimitCycleExpert(FormationSimulator(1, task_scenario("paper-1").env_config(10)))
+    with np.load(tmp_path / "data" / "round_1.npz") as data:
+        np.testing.assert_allclose(data["labels"], expert.act(data["observations"].astype(np.float64)), atol=1e-5)
+    labels = [int(row["labels"]) for row in log_rows(str(tmp_path))]
+    assert labels[0] == 2 * 10 * 6 and labels[-1] == 3 * labels[0]
+
+
+@pytest.mark.parametrize("algorithm, stop", [("bc", 25), ("dagger", 45)])
+def test_killed_and_resumed_run_ends_with_the_same_weights(tmp_path, algorithm, stop):
+    import torch
+
+    config = dict(TINY, algorithm=algorithm, rounds=2, steps_per_round=10)
+    train(TrainConfig(**config), str(tmp_path / "whole"), show_progress=False)
+    assert train(TrainConfig(**config), str(tmp_path / "killed"), stop_at_step=stop, show_progress=False) == ""
+    assert not (tmp_path / "killed" / "policy.pt").exists()
+    train(TrainConfig(**config), str(tmp_path / "killed"), resume=True, show_progress=False)
+    whole = read_mlp_checkpoint(str(tmp_path / "whole" / "policy.pt"))["state_dict"]
+    resumed = read_mlp_checkpoint(str(tmp_path / "killed" / "policy.pt"))["state_dict"]
+    for key in whole:
+        assert torch.equal(whole[key], resumed[key]), key
+    assert [row["step"] for row in log_rows(str(tmp_path / "killed"))] == [
+        row["step"] for row in log_rows(str(tmp_path / "whole"))]
+
+
+def tiny_flags(out: str) -> List[str]:
+    return ["--task", "paper-1", "--episodes", "2", "--horizon", "5", "--hidden-sizes", "8", "--batch-size", "16",
+            "--steps", "3", "--no-progress", "--out", out]
+
+
+@pytest.mark.parametrize("argv, fragment", [
+    (["train", "bc", "--steps", "x"], "argument --steps: invalid int value: 'x'"),
+    (["train", "bc", "--steps", "0"], "steps must be an integer >= 1, got 0"),
+    (["train", "bc", "--task", "nope"], "unknown training task 'nope'; known tasks: paper-1"),
+    (["train", "bc", "--family", "nope"], "unknown training family 'nope'; known families: general"),
+    (["train", "bc", "--noise", "nan"], "noise must be a number in [0.0, inf], got nan"),
+    (["train", "bc", "--hidden-sizes", "8,a"], "argument --hidden-sizes: expected integers separated by commas"),
+    (["train", "ppo"], "argument algorithm: invalid choice: 'ppo'"),
+    (["train", "bc", "--config", "missing.json"], "config file not found: missing.json"),
+    (["dataset", "--task", "paper-1", "--episodes", "0", "--seed", "0"], "argument --episodes: must be >= 1, got 0"),
+    (["dataset", "--task", "paper-1", "--episodes", "1", "--seed", "-1"], "argument --seed: must be >= 0, got -1"),
+    (["dataset", "--task", "paper-1", "--episodes", "1", "--seed", "0", "--noise", "-1"], "argument --noise: must be"),
+    (["dataset", "--task", "nope", "--episodes", "1", "--seed", "0"], "unknown training task 'nope'"),
+    (["dataset", "--task", "paper-1", "--family", "general", "--episodes", "1", "--seed", "0"], "not allowed with"),
+])
+def test_bad_flags_exit_2_naming_the_problem(argv, fragment, capsys, tmp_path):
+    if argv[0] == "train" and "--task" not in argv and "--family" not in argv and "ppo" not in argv:
+        argv = argv + ["--task", "paper-1"]
+    code, error = run_cli(argv + ["--out", str(tmp_path / "out")], capsys)
+    assert code == 2 and fragment in error, error
+    assert "Traceback" not in error
+    assert not (tmp_path / "out").exists()
+
+
+def test_bad_files_exit_2_naming_the_file(capsys, tmp_path):
+    config = tmp_path / "config.json"
+    config.write_text('{"steps": 3, "stepz": 4}')
+    code, error = run_cli(["train", "bc", "--config", str(config), "--task", "paper-1", "--out", str(tmp_path / "a")], capsys)
+    assert code == 2 and f"config file {config}: unknown key(s) ['stepz']" in error
+    config.write_text("{not json")
+    code, error = run_cli(["train", "bc", "--config", str(config), "--out", str(tmp_path / "a")], capsys)
+    assert code == 2 and f"cannot read config file {config}" in error
+    foreign = tmp_path / "foreign.hdf5"
+    foreign.write_bytes(b"\x89HDF\r\n" + bytes(40))
+    code, error = run_cli(["train", "bc", "--dataset", str(foreign), "--out", str(tmp_path / "b")], capsys)
+    assert code == 2 and f"cannot read data set {foreign}" in error
+    code, error = run_cli(["train", "--resume", str(tmp_path)], capsys)
+    assert code == 2 and f"cannot resume: {tmp_path} holds no state.pt" in error
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+def test_existing_outputs_are_never_overwritten_without_force(capsys, tmp_path):
+    out = str(tmp_path / "run")
+    assert run_cli(["train", "bc", *tiny_flags(out)], capsys)[0] == 0
+    before = open(os.path.join(out, "policy.pt"), "rb").read()
+    code, error = run_cli(["train", "bc", *tiny_flags(out), "--seed", "9"], capsys)
+    assert code == 2 and f"{out} already holds a training run; pass --force" in error
+    assert open(os.path.join(out, "policy.pt"), "rb").read() == before
+    assert run_cli(["train", "bc", *tiny_flags(out), "--seed", "9", "--force"], capsys)[0] == 0
+    assert open(os.path.join(out, "policy.pt"), "rb").read() != before
+    data = str(tmp_path / "data")
+    flags = ["dataset", "--task", "paper-1", "--episodes", "1", "--horizon", "3", "--seed", "0", "--out", data, "--no-progress"]
+    assert run_cli(flags, capsys)[0] == 0
+    written = open(os.path.join(data, NATIVE_FILE), "rb").read()
+    code, error = run_cli(flags[:-1] + ["--seed", "1", "--no-progress"], capsys)
+    assert code == 2 and "already exists; pass --force to overwrite it" in error
+    assert open(os.path.join(data, NATIVE_FILE), "rb").read() == written
+    assert run_cli(flags + ["--force"], capsys)[0] == 0
+
+
+def test_eval_scores_a_training_output_folder(capsys, tmp_path):
+    out = str(tmp_path / "run")
+    assert run_cli(["train", "bc", *tiny_flags(out)], capsys)[0] == 0
+    code, error = run_cli(["eval", "--policy", out, "--task", "paper-1-v0", "--episodes", "1", "--horizon", "3",
+                           "--no-plots", "--no-progress", "--out", str(tmp_path / "eval")], capsys)
+    assert code == 0, error
+    assert (tmp_path / "eval" / "scores.json").exists()
