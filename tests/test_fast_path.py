@@ -14,9 +14,12 @@ pytest.importorskip("numba")
 # float64: the two paths share every formula; only libm rounding and the order of a
 # team reward's sum may differ.
 FLOAT64_TOLERANCE = 1e-12
-# float32 against float64 over FLOAT32_STEPS steps (documented in docs/performance.md).
+# float32 against float64 over FLOAT32_STEPS steps (documented in docs/performance.md),
+# relative to 1 + max|x| of each output. Measured worst case over every output: 6.4e-7
+# (rate_error) for float32 against float64, 4.3e-7 for the numba against the numpy float32
+# path (paper-2, circle target, expert); the tolerance is about 10x that.
 FLOAT32_STEPS = 50
-FLOAT32_TOLERANCE = 2e-4
+FLOAT32_TOLERANCE = 6e-6
 
 
 @pytest.fixture(autouse=True)
