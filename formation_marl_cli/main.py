@@ -27,18 +27,20 @@ if "MPLBACKEND" not in os.environ:
 from eval.cli import run_eval, run_tasks  # noqa: E402
 from eval.paper_examples import main as run_paper  # noqa: E402
 from formation_marl_cli.analyze import run_analyze  # noqa: E402
+from formation_marl_cli.curves import run_curves  # noqa: E402
 from train.cli import run_dataset, run_train  # noqa: E402
 
 __all__ = ["USAGE", "main"]
 
-USAGE = """usage: formation-marl {eval,tasks,paper,analyze,dataset,train} [options]
+USAGE = """usage: formation-marl {eval,tasks,paper,analyze,dataset,train,curves} [options]
 
   eval      score policies against the expert on the task suite (scores.json, scores.md, plots)
   tasks     list the evaluation tasks and suites
   paper     simulate the paper's three examples with the expert (figures + final-error table)
   analyze   the paper's theory for a formation: eigenvalues, convergence rates, stability
   dataset   collect expert episodes into a data set (native HDF5 or Minari)
-  train     imitation learning of the expert: train bc|dagger, or --resume DIR
+  train     imitation learning of the expert: train bc|dagger, or --resume DIR; PPO: train ppo
+  curves    learning curves of training runs' snapshots on held-out starts (JSON, marl-eval JSON, PNG)
 
 Run `formation-marl COMMAND --help` for a command's options."""
 
@@ -72,6 +74,8 @@ def _dispatch(argv: Optional[Sequence[str]]) -> int:
         return run_dataset(rest)
     if command == "train":
         return run_train(rest)
+    if command == "curves":
+        return run_curves(rest)
     print(f"formation-marl: unknown command {command!r}\n\n{USAGE}", file=sys.stderr)
     return 2
 

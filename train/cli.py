@@ -112,7 +112,11 @@ def _clear_run(folder: str) -> None:
 
 
 def run_train(argv: Sequence[str]) -> int:
-    """``formation-marl train``; returns the exit code."""
+    """``formation-marl train``; returns the exit code (``train ppo ...`` goes to :func:`train.ppo.run_ppo`)."""
+    if list(argv)[:1] == ["ppo"]:
+        from train.ppo import run_ppo
+
+        return run_ppo(list(argv)[1:])
     from train.imitation import CONFIG_FILE, STATE_FILE, ConfigError, TrainConfig, load_config, train
 
     parser = _train_parser()
