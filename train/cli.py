@@ -117,6 +117,10 @@ def run_train(argv: Sequence[str]) -> int:
         from train.ppo import run_ppo
 
         return run_ppo(list(argv)[1:])
+    if list(argv)[:1] == ["rllib"]:
+        from train.rllib import run_rllib
+
+        return run_rllib(list(argv)[1:])
     from train.imitation import CONFIG_FILE, STATE_FILE, ConfigError, TrainConfig, load_config, train
 
     parser = _train_parser()
