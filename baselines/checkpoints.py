@@ -8,7 +8,9 @@
   acceleration and is shared by all agents. Loaded with ``torch.load(weights_only=True)``,
   so a checkpoint cannot run code.
 * ``*.zip`` — a Stable-Baselines3 PPO model, run with ``predict(obs, deterministic=True)``
-  on the ``(B·N, obs_dim)`` agent rows (parameter sharing, as in the SB3 adapter).
+  on the ``(B·N, obs_dim)`` agent rows (parameter sharing, as in the SB3 adapter), on
+  observations normalised by the ``VecNormalize`` statistics saved beside it when there are
+  any (:class:`SB3Policy`).
 """
 
 from __future__ import annotations
@@ -30,6 +32,8 @@ __all__ = [
     "read_mlp_checkpoint",
     "TorchMLPPolicy",
     "SB3Policy",
+    "VECNORMALIZE_NAMES",
+    "find_vecnormalize",
 ]
 
 MLP_FORMAT = "formation-marl-mlp-v1"
@@ -194,10 +198,75 @@ class TorchMLPPolicy:
         return actions.numpy().astype(np.float64)
 
 
-class SB3Policy:
-    """A Stable-Baselines3 PPO ``.zip`` as a policy, ``predict(obs, deterministic=True)`` per agent row."""
+# Where a model's VecNormalize statistics are looked for, beside the .zip ({stem} is its name
+# without .zip): the names SB3 users and the RL Zoo save them under.
+VECNORMALIZE_NAMES = ("{stem}_vecnormalize.pkl", "{stem}.vecnormalize.pkl", "vecnormalize.pkl", "vec_normalize.pkl")
+# Set on a saved SB3 model by train.ppo: the model was trained on normalised observations.
+NEEDS_VECNORMALIZE_ATTRIBUTE = "formation_marl_vecnormalize"
 
-    def __init__(self, path: str, obs_dim: int):
+
+def find_vecnormalize(path: str) -> Optional[str]:
+    """The ``VecNormalize`` file saved beside the SB3 model ``path`` (see ``VECNORMALIZE_NAMES``), or ``None``."""
+    import os
+
+    folder = os.path.dirname(os.path.abspath(path))
+    stem = os.path.basename(path)[: -len(".zip")] if path.endswith(".zip") else os.path.basename(path)
+    for pattern in VECNORMALIZE_NAMES:
+        candidate = os.path.join(folder, pattern.format(stem=stem))
+        if os.path.isfile(candidate):
+            return candidate
+    return None
+
+
+def _spaces_only_vec_env(observation_space: Any, action_space: Any) -> Any:
+    """A one-row VecEnv with a model's spaces, enough for SB3's ``VecNormalize.load`` to check
+    them against the statistics; it is never reset or stepped."""
+    from stable_baselines3.common.vec_env.base_vec_env import VecEnv
+
+    class SpacesOnlyVecEnv(VecEnv):
+        def reset(self) -> Any:
+            raise RuntimeError("a spaces-only VecEnv cannot be reset")
+
+        def step_async(self, actions: Any) -> None:
+            raise RuntimeError("a spaces-only VecEnv cannot be stepped")
+
+        def step_wait(self) -> Any:
+            raise RuntimeError("a spaces-only VecEnv cannot be stepped")
+
+        def close(self) -> None:
+            pass
+
+        def get_attr(self, attr_name: str, indices: Any = None) -> Any:
+            return [None]  # render_mode and the like: nothing is rendered
+
+        def set_attr(self, attr_name: str, value: Any, indices: Any = None) -> None:
+            raise AttributeError(attr_name)
+
+        def env_method(self, method_name: str, *args: Any, indices: Any = None, **kwargs: Any) -> Any:
+            raise AttributeError(method_name)
+
+        def env_is_wrapped(self, wrapper_class: Any, indices: Any = None) -> Any:
+            return [False]
+
+    return SpacesOnlyVecEnv(1, observation_space, action_space)
+
+
+class SB3Policy:
+    """A Stable-Baselines3 PPO ``.zip`` as a policy, ``predict(obs, deterministic=True)`` per agent row.
+
+    A model trained under ``VecNormalize`` needs its statistics: the file saved beside the
+    ``.zip`` (``MODEL_vecnormalize.pkl``, ``MODEL.vecnormalize.pkl``, ``vecnormalize.pkl`` or
+    ``vec_normalize.pkl`` in its folder, or ``vecnormalize=PATH``) is loaded with SB3's own
+    ``VecNormalize.load`` and applied to the observations (frozen, as at test time). A model
+    that ``formation-marl train ppo`` marked as trained on normalised observations is refused
+    with :class:`PolicyLoadError` when no statistics are there. A user's model carries no
+    such mark, so without a statistics file beside it it is run on raw observations.
+
+    Attributes:
+        model: the SB3 model; vecnormalize: the ``VecNormalize`` or ``None``; vecnormalize_path.
+    """
+
+    def __init__(self, path: str, obs_dim: int, vecnormalize: Optional[str] = None):
         try:
             from stable_baselines3 import PPO
         except ImportError:
@@ -213,9 +282,33 @@ class SB3Policy:
             raise PolicyLoadError(
                 f"cannot load policy from {path}: it expects observations of shape {shape}, the task has ({obs_dim},)"
             )
+        self.vecnormalize_path = vecnormalize if vecnormalize is not None else find_vecnormalize(path)
+        self.vecnormalize: Any = None
+        if self.vecnormalize_path is None:
+            if getattr(self.model, NEEDS_VECNORMALIZE_ATTRIBUTE, False):
+                names = ", ".join(pattern.format(stem="MODEL") for pattern in VECNORMALIZE_NAMES)
+                raise PolicyLoadError(
+                    f"cannot load policy from {path}: the model was trained on VecNormalize-normalised observations "
+                    f"and no statistics file is beside it (looked for {names}); copy the run's vecnormalize.pkl next to it"
+                )
+            return
+        from stable_baselines3.common.vec_env import VecNormalize
+
+        try:
+            self.vecnormalize = VecNormalize.load(
+                self.vecnormalize_path, _spaces_only_vec_env(self.model.observation_space, self.model.action_space)
+            )
+        except Exception as error:  # pickle, attribute and space-mismatch errors
+            raise PolicyLoadError(
+                f"cannot load the VecNormalize statistics {self.vecnormalize_path} of {path}: {type(error).__name__}: {error}"
+            ) from None
+        self.vecnormalize.training = False
+        self.vecnormalize.norm_reward = False
 
     def act(self, observations: np.ndarray) -> np.ndarray:
         observations = np.asarray(observations)
         rows = observations.reshape(-1, observations.shape[-1])
+        if self.vecnormalize is not None:
+            rows = self.vecnormalize.normalize_obs(rows)
         actions, _ = self.model.predict(rows, deterministic=True)
         return np.asarray(actions, dtype=np.float64).reshape(observations.shape[:-1] + (2,))

@@ -14,7 +14,8 @@ Names:
 Checkpoints (loaded by path; the formats are defined in :mod:`baselines.checkpoints`):
 
 * ``*.pt`` — an MLP checkpoint written by :func:`baselines.checkpoints.save_mlp_checkpoint`;
-* ``*.zip`` — a Stable-Baselines3 PPO model, run on the ``(B·N, obs_dim)`` agent rows;
+* ``*.zip`` — a Stable-Baselines3 PPO model, run on the ``(B·N, obs_dim)`` agent rows, with the
+  ``VecNormalize`` statistics saved beside it (:class:`baselines.checkpoints.SB3Policy`);
 * a folder — a training output folder (``formation-marl train``): its ``policy.pt``.
 """
 

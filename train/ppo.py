@@ -510,6 +510,14 @@ def _linear_schedule(initial: float, final_fraction: float) -> Any:
     return schedule
 
 
+def _save_model(path: str, model: Any) -> str:
+    """``model.save`` (atomically), marked as needing its ``VecNormalize`` statistics at test time."""
+    from baselines.checkpoints import NEEDS_VECNORMALIZE_ATTRIBUTE
+
+    setattr(model, NEEDS_VECNORMALIZE_ATTRIBUTE, True)
+    return atomic_write(path, lambda temporary: model.save(temporary))
+
+
 def _build_model(config: PPOConfig, normalizer: Any) -> Any:
     import torch
     from stable_baselines3 import PPO
@@ -653,7 +661,7 @@ def save_checkpoint(out: str, model: Any, run: _Run) -> None:
     if os.path.exists(state_path):
         os.remove(state_path)
     normalizer = model.get_env()
-    atomic_write(os.path.join(folder, MODEL_FILE), lambda temporary: model.save(temporary))
+    _save_model(os.path.join(folder, MODEL_FILE), model)
     atomic_write(os.path.join(folder, VECNORMALIZE_FILE), lambda temporary: normalizer.save(temporary))
     state = {
         "num_timesteps": int(model.num_timesteps),
@@ -663,6 +671,8 @@ def save_checkpoint(out: str, model: Any, run: _Run) -> None:
         "last_episode_starts": model._last_episode_starts,
         "raw_env": _raw_env(normalizer),
         "old_obs": getattr(normalizer, "old_obs", None),
+        # VecNormalize.save leaves out the running discounted returns its reward scale follows.
+        "returns": getattr(normalizer, "returns", None),
         "random": _random_states(),
     }
 
@@ -714,6 +724,8 @@ def train_ppo(config: PPOConfig, out: str, resume: bool = False, stop_at_step: O
                                        _reward_scaler(state["raw_env"], config))
         if state["old_obs"] is not None:
             normalizer.old_obs = state["old_obs"]
+        if state.get("returns") is not None:
+            normalizer.returns = state["returns"]
         model = PPO.load(os.path.join(folder, MODEL_FILE), env=normalizer, device="cpu")
         model._last_obs = state["last_obs"]
         model._last_episode_starts = state["last_episode_starts"]
@@ -741,7 +753,7 @@ def train_ppo(config: PPOConfig, out: str, resume: bool = False, stop_at_step: O
     if stop_at_step is not None and model.num_timesteps < config.timesteps:
         return os.path.join(out, TRAINING_CHECKPOINT)
     _final_log(out, model, run)
-    atomic_write(os.path.join(out, MODEL_FILE), lambda temporary: model.save(temporary))
+    _save_model(os.path.join(out, MODEL_FILE), model)
     atomic_write(os.path.join(out, VECNORMALIZE_FILE), lambda temporary: model.get_env().save(temporary))
     if config.snapshot_every > 0:
         export_policy(os.path.join(out, SNAPSHOT_FOLDER, f"step_{model.num_timesteps:010d}.pt"), model,

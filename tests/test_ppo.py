@@ -1,0 +1,205 @@
+"""PPO with parameter sharing (train/ppo.py), SB3 models in eval, and learning curves (train/curves.py)."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+
+import numpy as np
+import pytest
+
+pytest.importorskip("stable_baselines3")
+torch = pytest.importorskip("torch")
+
+import formation_marl as fm  # noqa: E402
+from baselines.checkpoints import PolicyLoadError, SB3Policy, TorchMLPPolicy, build_mlp, save_mlp_checkpoint  # noqa: E402
+from train.curves import LearningCurve, read_marl_eval, summarize, to_marl_eval  # noqa: E402
+from train.ppo import PPOConfig, run_ppo, train_ppo  # noqa: E402
+
+OBS_DIM = 23
+
+
+def small_config(**overrides):
+    values = dict(task="paper-1", timesteps=1536, num_envs=2, n_steps=32, batch_size=128, n_epochs=2,
+                  hidden_sizes=[16, 16], horizon=50, checkpoint_every=768, snapshot_every=768, seed=3)
+    values.update(overrides)
+    return PPOConfig(**values)
+
+
+def weights(path):
+    return torch.load(path, weights_only=True)["state_dict"]
+
+
+def assert_same_weights(first, second):
+    assert first.keys() == second.keys()
+    for name in first:
+        assert torch.equal(first[name], second[name]), name
+
+
+def observations(count=3, seed=11, **config):
+    simulator = fm.batched_env(count, formation=config.pop("formation", "paper-1"), **config)
+    obs, _ = simulator.reset(seed=seed)
+    return obs
+
+
+@pytest.fixture(scope="module")
+def trained_run(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("ppo") / "run")
+    train_ppo(small_config(), out, show_progress=False)
+    return out
+
+
+def test_seeded_run_is_deterministic(trained_run, tmp_path):
+    again = str(tmp_path / "again")
+    train_ppo(small_config(), again, show_progress=False)
+    assert_same_weights(weights(os.path.join(trained_run, "policy.pt")), weights(os.path.join(again, "policy.pt")))
+    other = str(tmp_path / "other")
+    train_ppo(small_config(seed=4), other, show_progress=False)
+    first, second = weights(os.path.join(trained_run, "policy.pt")), weights(os.path.join(other, "policy.pt"))
+    assert any(not torch.equal(first[name], second[name]) for name in first)
+
+
+def test_run_writes_its_files(trained_run):
+    for name in ("policy.pt", "model.zip", "vecnormalize.pkl", "config.json", "log.csv"):
+        assert os.path.isfile(os.path.join(trained_run, name)), name
+    snapshots = sorted(os.listdir(os.path.join(trained_run, "snapshots")))
+    assert snapshots[0] == "step_0000000000.pt" and len(snapshots) >= 3
+    with open(os.path.join(trained_run, "log.csv"), encoding="utf-8") as stream:
+        rows = stream.read().splitlines()
+    assert rows[0].startswith("step,") and int(rows[-1].split(",")[0]) >= 1536
+
+
+def test_exported_policy_is_the_deterministic_sb3_action_on_normalised_inputs(trained_run):
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from baselines.checkpoints import _spaces_only_vec_env
+
+    model = PPO.load(os.path.join(trained_run, "model.zip"), device="cpu")
+    normalizer = VecNormalize.load(os.path.join(trained_run, "vecnormalize.pkl"),
+                                   _spaces_only_vec_env(model.observation_space, model.action_space))
+    rows = observations(count=4).reshape(-1, OBS_DIM)
+    expected, _ = model.predict(normalizer.normalize_obs(rows), deterministic=True)
+    exported = TorchMLPPolicy(os.path.join(trained_run, "policy.pt"), OBS_DIM)
+    limit = model.action_space.high
+    np.testing.assert_allclose(np.clip(exported.act(rows), -limit, limit), expected, rtol=0, atol=1e-5)
+    # The divisor is never below the floor: a constant input (the desired radius) is not amplified.
+    assert np.all(exported.obs_std >= 1.0 - 1e-12)
+
+
+def test_eval_of_the_zip_with_its_statistics_matches_the_exported_policy(trained_run):
+    from eval.policies import make_policy
+    from eval.scores import evaluate_policy
+    from eval.suite import get_task
+
+    task = get_task("paper-1-v0")
+    zipped = evaluate_policy(task, "zip", lambda sim: make_policy(os.path.join(trained_run, "model.zip"), sim), 2, 40)
+    exported = evaluate_policy(task, "pt", lambda sim: make_policy(os.path.join(trained_run, "policy.pt"), sim), 2, 40)
+    np.testing.assert_allclose(zipped.metrics["formation_error"], exported.metrics["formation_error"], rtol=1e-5)
+    assert make_policy(os.path.join(trained_run, "model.zip"), task.make_simulator(1, 5)).vecnormalize is not None
+
+
+def test_zip_that_needs_statistics_and_has_none_is_refused(trained_run, tmp_path, capsys):
+    lonely = str(tmp_path / "lonely.zip")
+    shutil.copy(os.path.join(trained_run, "model.zip"), lonely)
+    with pytest.raises(PolicyLoadError, match="VecNormalize"):
+        SB3Policy(lonely, OBS_DIM)
+    from formation_marl_cli.main import main
+
+    assert main(["eval", "--policy", lonely, "--task", "paper-1-v0", "--episodes", "1", "--no-plots",
+                 "--out", str(tmp_path / "eval")]) == 2
+    assert "VecNormalize" in capsys.readouterr().err
+    # Beside its statistics under the name SB3 users give them, the same model loads.
+    shutil.copy(os.path.join(trained_run, "vecnormalize.pkl"), str(tmp_path / "lonely_vecnormalize.pkl"))
+    assert SB3Policy(lonely, OBS_DIM).vecnormalize is not None
+
+
+def bc_checkpoint(path, hidden_sizes=(16, 16)):
+    torch.manual_seed(0)
+    network = build_mlp(OBS_DIM, hidden_sizes, "tanh")
+    rng = np.random.default_rng(0)
+    save_mlp_checkpoint(path, network, OBS_DIM, hidden_sizes, "tanh",
+                        obs_mean=rng.normal(size=OBS_DIM), obs_std=rng.uniform(0.5, 2.0, size=OBS_DIM))
+    return TorchMLPPolicy(path, OBS_DIM)
+
+
+def test_warm_start_reproduces_the_bc_actions(tmp_path):
+    bc = bc_checkpoint(str(tmp_path / "bc.pt"))
+    out = str(tmp_path / "warm")
+    # The critic warms up for the whole run: the policy must still be the BC network at the end.
+    config = small_config(init=str(tmp_path / "bc.pt"), hidden_sizes=[8], critic_warmup_steps=10_000, init_log_std=-2.0)
+    train_ppo(config, out, show_progress=False)
+    rows = observations(count=4).reshape(-1, OBS_DIM)
+    for path in (os.path.join(out, "snapshots", "step_0000000000.pt"), os.path.join(out, "policy.pt")):
+        np.testing.assert_allclose(TorchMLPPolicy(path, OBS_DIM).act(rows), bc.act(rows), rtol=1e-5, atol=1e-5)
+    zipped = SB3Policy(os.path.join(out, "model.zip"), OBS_DIM)
+    limit = zipped.model.action_space.high
+    np.testing.assert_allclose(zipped.act(rows), np.clip(bc.act(rows), -limit, limit), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.exp(zipped.model.policy.log_std.detach().numpy()), np.exp(-2.0), rtol=1e-6)
+
+
+def test_killed_run_resumes_to_the_uninterrupted_weights(trained_run, tmp_path):
+    out = str(tmp_path / "killed")
+    train_ppo(small_config(), out, stop_at_step=1100, show_progress=False)
+    assert not os.path.exists(os.path.join(out, "policy.pt"))
+    with open(os.path.join(out, "checkpoint", "state.pkl"), "rb") as stream:
+        import pickle
+
+        assert pickle.load(stream)["num_timesteps"] == 768
+    assert run_ppo(["--resume", out, "--no-progress"]) == 0
+    assert_same_weights(weights(os.path.join(trained_run, "policy.pt")), weights(os.path.join(out, "policy.pt")))
+    with open(os.path.join(out, "log.csv"), encoding="utf-8") as stream:
+        steps = [int(line.split(",")[0]) for line in stream.read().splitlines()[1:]]
+    assert steps == sorted(set(steps)), "a resumed run logs each rollout once"
+
+
+def test_family_rows_stay_fixed_across_formation_redraws(tmp_path):
+    out = str(tmp_path / "family")
+    config = small_config(task=None, family="small", envs_per_agent_count=1, resample_every=1, timesteps=600, n_steps=8,
+                          batch_size=75, snapshot_every=0)
+    train_ppo(config, out, show_progress=False)
+    assert os.path.isfile(os.path.join(out, "policy.pt"))
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--task", "paper-9", "--out", "OUT"], "unknown training task"),
+    (["--task", "paper-1", "--family", "small", "--out", "OUT"], "exactly one of task or family"),
+    (["--task", "paper-1", "--timesteps", "0", "--out", "OUT"], "timesteps must be an integer >= 1"),
+    (["--task", "paper-1", "--init", "missing.pt", "--out", "OUT"], "BC checkpoint not found"),
+])
+def test_bad_configuration_exits_2_naming_the_field(argv, message, tmp_path, capsys):
+    argv = [str(tmp_path / "out") if value == "OUT" else value for value in argv]
+    assert run_ppo(argv) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_bad_flag_and_existing_output_exit_2(trained_run, capsys):
+    with pytest.raises(SystemExit) as stop:
+        run_ppo(["--task", "paper-1", "--timesteps", "many", "--out", "x"])
+    assert stop.value.code == 2
+    assert run_ppo(["--task", "paper-1", "--out", trained_run]) == 2
+    assert "--force" in capsys.readouterr().err
+    from train.cli import run_train
+
+    assert run_train(["ppo", "--task", "paper-1", "--out", trained_run]) == 2
+
+
+def test_marl_eval_layout_and_round_trip(tmp_path):
+    curves = []
+    for seed in range(3):
+        curve = LearningCurve("ppo", "paper-1-v0", seed)
+        for index in range(4):
+            curve.add(index * 100, index * 1.5, score=[0.1 * index + 0.01 * seed] * 8, converged=[1.0] * 8)
+        curves.append(curve)
+    data = to_marl_eval(curves)
+    run = data["formation_marl"]["paper-1-v0"]["ppo"]["seed_2"]
+    assert list(run)[-1] == "absolute_metrics" and run["step_3"]["step_count"] == 300
+    assert run["absolute_metrics"]["score"] == run["step_3"]["score"] and len(run["step_0"]["score"]) == 8
+    path = str(tmp_path / "curves.json")
+    with open(path, "w", encoding="utf-8") as stream:
+        json.dump(data, stream)
+    assert [curve.to_dict() for curve in read_marl_eval(path)] == [curve.to_dict() for curve in curves]
+    summary = summarize(curves)
+    np.testing.assert_allclose(summary.mean, [0.01, 0.11, 0.21, 0.31])
+    assert np.all(summary.low < summary.mean) and np.all(summary.high > summary.mean) and summary.seeds == 3
