@@ -56,8 +56,8 @@ from baselines.policies import LimitCycleExpert  # noqa: E402
 
 ACTION_POOL = 64  # distinct random action sets cycled through by every contender
 
-# The peers' rates stated in issue #3 (measured on a 2-core machine like this one), for a
-# second, conservative ratio when the peers run slower here than they did there.
+# Reference rates of the peers on an idle 2-core machine of this kind, for a second,
+# conservative ratio when the peers run slower in a given run than they can.
 REFERENCE_RATES = {"MPE2 simple_formation_v1 N=6": 1_700.0, "VMAS flocking N=6 B=4096": 220_000.0}
 
 
@@ -265,7 +265,7 @@ def main(argv: Optional[List[str]] = None) -> Dict:
         (f"VMAS wheel N=6 B={large}", results.get(f"VMAS wheel N=6 B={large}"), flocking, flocking_reference, "VMAS flocking B=4096"),
     ]  # fmt: skip
     print()
-    print("| contender | env-steps/s | ratio (same run) | ratio (issue's peer rate) | against |")
+    print("| contender | env-steps/s | ratio (same run) | ratio (reference peer rate) | against |")
     print("|---|---:|---:|---:|---|")
     for name, rate, peer, reference, against in rows:
         if args.no_peers and rate is None:

@@ -10,8 +10,8 @@ which the numpy path calls on arrays; this module compiles the *same function ob
 with ``numba.njit`` and only adds the loops over environments and agents and the
 ring-neighbour indexing (``(i ± 1) mod N``, which the numpy path writes with ``np.roll``).
 Observation values go to the columns the layout names
-(:attr:`~formation_marl.observation.ObservationLayout.local_columns`), never to literal
-offsets. ``tests/test_fast_path.py`` checks that both paths agree to 1e-12 in float64.
+(:attr:`~formation_marl.observation.ObservationLayout.local_columns`, read by name into
+:data:`LOCAL_COLUMNS`), never to literal offsets. ``tests/test_fast_path.py`` checks that both paths agree to 1e-12 in float64.
 
 The kernels take arrays and return arrays: :class:`FusedKernels` is built from the
 configuration and the formation, and each call receives the state arrays it advances
@@ -64,7 +64,6 @@ from formation_marl.observation import OBSERVATION_FIELDS, WORLD_HEADING_FIELD, 
 
 try:
     import numba
-    from numba import literal_unroll
 
     _NUMBA_IMPORT_ERROR: Optional[ImportError] = None
 except ImportError as error:  # numba is an optional extra
@@ -81,6 +80,15 @@ PARALLEL_MIN_AGENTS = 384
 _REL_X, _REL_Y, _VEL_X, _VEL_Y, _DISTANCE, _COS, _SIN, _ANGLE, _RATE = range(9)
 WORK_COLUMNS = 9
 ERROR_COUNT = len(ERROR_NAMES)
+
+# Column indices as module-level tuples: numba freezes global tuples into compile-time
+# constants, so the kernel's stores and loads need no index lookups (columns passed as an
+# array cost 10-20% of a step). They are read from the layout by name, and the kernels
+# refuse a layout whose columns differ (see layout_offsets).
+_FRENET_LAYOUT = ObservationLayout.for_action_frame("frenet")
+LOCAL_COLUMNS = tuple(int(column) for column in _FRENET_LAYOUT.local_columns)
+EXPERT_COLUMNS = tuple(int(column) for column in _FRENET_LAYOUT.columns(EXPERT_INPUTS))
+HEADING_COLUMN = ObservationLayout.for_action_frame("world")[WORLD_HEADING_FIELD[0]].start
 
 
 # Planes of B·N values (the work planes, the error and reward rows) start this many bytes
@@ -110,17 +118,23 @@ def numba_available() -> bool:
     return numba is not None
 
 
-def layout_offsets(layout: ObservationLayout) -> Tuple[np.ndarray, int, np.ndarray]:
-    """Where the kernel writes and reads in ``layout``: the columns of the local observation
-    values, the column of ``world_heading`` (-1 when absent) and the columns of the expert's
-    inputs. ``ValueError`` when the layout has fields the kernel does not write."""
+def layout_offsets(layout: ObservationLayout) -> Tuple[Tuple[int, ...], int, Tuple[int, ...]]:
+    """Where ``layout`` puts what the kernel writes and reads: the columns of the local
+    observation values, the column of ``world_heading`` (-1 when absent) and the columns of
+    the expert's inputs. ``ValueError`` when the layout has fields the kernel does not write."""
     present = set(layout.slices) - {WORLD_HEADING_FIELD[0]}
     written = {name for name, _, _ in OBSERVATION_FIELDS}
     unknown, missing = sorted(present - written), sorted(written - present)
     if unknown or missing:
         raise ValueError(f"fused kernel: layout fields unknown {unknown}, missing {missing}")
     heading = layout[WORLD_HEADING_FIELD[0]].start if WORLD_HEADING_FIELD[0] in layout.slices else -1
-    return layout.local_columns, heading, layout.columns(EXPERT_INPUTS)
+    local = tuple(int(column) for column in layout.local_columns)
+    return local, heading, tuple(int(column) for column in layout.columns(EXPERT_INPUTS))
+
+
+def _is_kernel_layout(offsets: Tuple[Tuple[int, ...], int, Tuple[int, ...]]) -> bool:
+    local, heading, expert = offsets
+    return local == LOCAL_COLUMNS and expert == EXPERT_COLUMNS and heading in (-1, HEADING_COLUMN)
 
 
 class KernelOutputs(NamedTuple):
@@ -173,9 +187,9 @@ if numba is not None:
     _floor_reward = _jit(floor_reward)
 
     @numba.njit(cache=True)
-    def _expert_of_row(row, expert_columns, gains):
-        """The paper's law on one observation row, its inputs read from ``expert_columns``."""
-        c = expert_columns
+    def _expert_of_row(row, gains):
+        """The paper's law on one observation row, its inputs read from :data:`EXPERT_COLUMNS`."""
+        c = EXPERT_COLUMNS
         return _limit_cycle_components(
             row[c[0]], row[c[1]], row[c[2]], row[c[3]], row[c[4]], row[c[5]], row[c[6]], row[c[7]], row[c[8]],
             row[c[9]], row[c[10]], row[c[11]], row[c[12]], gains[0], gains[1], gains[2], gains[3],
@@ -207,8 +221,8 @@ if numba is not None:
 
     @numba.njit(cache=True)
     def _features_env(
-        env, target_acceleration, radii, gaps, omega, columns, heading_column, bound, gains, limit, with_expert,
-        expert_columns, work, observations, errors, expert, out_of_bounds, non_finite,
+        env, target_acceleration, radii, gaps, omega, with_heading, bound, gains, limit, with_expert,
+        work, observations, errors, expert, out_of_bounds, non_finite,
     ):  # fmt: skip
         """Second pass, once the angles are in ``work``: observations ``(N, obs_dim)``, errors
         ``(5, N)``, bounds and (if asked) the clipped expert of environment ``env``; marks
@@ -238,20 +252,40 @@ if numba is not None:
                 radius, gap, previous_gap, omega, gap_next, gap_prev,
                 work[_RATE, env, successor] - rate, rate - work[_RATE, env, predecessor], rate,
             )  # fmt: skip
-            index = 0
-            for value in literal_unroll(values):
-                observations[env, agent, columns[index]] = value
-                index += 1
-            if heading_column >= 0:
-                observations[env, agent, heading_column] = cos
-                observations[env, agent, heading_column + 1] = sin
+            observations[env, agent, LOCAL_COLUMNS[0]] = values[0]
+            observations[env, agent, LOCAL_COLUMNS[1]] = values[1]
+            observations[env, agent, LOCAL_COLUMNS[2]] = values[2]
+            observations[env, agent, LOCAL_COLUMNS[3]] = values[3]
+            observations[env, agent, LOCAL_COLUMNS[4]] = values[4]
+            observations[env, agent, LOCAL_COLUMNS[5]] = values[5]
+            observations[env, agent, LOCAL_COLUMNS[6]] = values[6]
+            observations[env, agent, LOCAL_COLUMNS[7]] = values[7]
+            observations[env, agent, LOCAL_COLUMNS[8]] = values[8]
+            observations[env, agent, LOCAL_COLUMNS[9]] = values[9]
+            observations[env, agent, LOCAL_COLUMNS[10]] = values[10]
+            observations[env, agent, LOCAL_COLUMNS[11]] = values[11]
+            observations[env, agent, LOCAL_COLUMNS[12]] = values[12]
+            observations[env, agent, LOCAL_COLUMNS[13]] = values[13]
+            observations[env, agent, LOCAL_COLUMNS[14]] = values[14]
+            observations[env, agent, LOCAL_COLUMNS[15]] = values[15]
+            observations[env, agent, LOCAL_COLUMNS[16]] = values[16]
+            observations[env, agent, LOCAL_COLUMNS[17]] = values[17]
+            observations[env, agent, LOCAL_COLUMNS[18]] = values[18]
+            observations[env, agent, LOCAL_COLUMNS[19]] = values[19]
+            observations[env, agent, LOCAL_COLUMNS[20]] = values[20]
+            observations[env, agent, LOCAL_COLUMNS[21]] = values[21]
+            observations[env, agent, LOCAL_COLUMNS[22]] = values[22]
+            if with_heading:
+                observations[env, agent, HEADING_COLUMN] = cos
+                observations[env, agent, HEADING_COLUMN + 1] = sin
             components = _error_components(
                 distance, radius, gap_next, gap, gap_prev, previous_gap, rate, omega, _vector_norm(vel_x, vel_y)
             )
-            index = 0
-            for value in literal_unroll(components):
-                errors[index, env, agent] = value
-                index += 1
+            errors[0, env, agent] = components[0]
+            errors[1, env, agent] = components[1]
+            errors[2, env, agent] = components[2]
+            errors[3, env, agent] = components[3]
+            errors[4, env, agent] = components[4]
             out_of_bounds[env, agent] = distance > bound
             for column in range(observations.shape[2]):
                 finite &= np.isfinite(observations[env, agent, column])
@@ -259,7 +293,7 @@ if numba is not None:
                 finite &= np.isfinite(errors[row, env, agent])
             if with_expert:
                 # From the observation values as stored (their dtype), as the numpy path does.
-                radial, tangential = _expert_of_row(observations[env, agent], expert_columns, gains)
+                radial, tangential = _expert_of_row(observations[env, agent], gains)
                 expert[env, agent, 0] = _clip_acceleration(radial, limit)
                 expert[env, agent, 1] = _clip_acceleration(tangential, limit)
         if not finite:
@@ -350,15 +384,15 @@ if numba is not None:
                 _geometry_env(env, positions, velocities, target_position, target_velocity, work, non_finite)
 
         def second_pass(
-            with_finish, target_acceleration, radii, gaps, omega, columns, heading_column, bound, gains, limit,
-            with_expert, expert_columns, work, observations, errors, expert, out_of_bounds, non_finite, reward_code,
+            with_finish, target_acceleration, radii, gaps, omega, with_heading, bound, gains, limit,
+            with_expert, work, observations, errors, expert, out_of_bounds, non_finite, reward_code,
             weights, rewards, steps, max_steps, terminated, truncated, envs,
         ):  # fmt: skip
             for position in loop_range(envs.shape[0]):
                 env = envs[position]
                 _features_env(
-                    env, target_acceleration, radii, gaps, omega, columns, heading_column, bound, gains, limit,
-                    with_expert, expert_columns, work, observations, errors, expert, out_of_bounds, non_finite,
+                    env, target_acceleration, radii, gaps, omega, with_heading, bound, gains, limit,
+                    with_expert, work, observations, errors, expert, out_of_bounds, non_finite,
                 )  # fmt: skip
                 if with_finish:
                     _finish_env(
@@ -379,9 +413,9 @@ if numba is not None:
     def _make_expert(parallel: bool):
         loop_range = numba.prange if parallel else range
 
-        def expert_rows(observations, expert_columns, gains, out):
+        def expert_rows(observations, gains, out):
             for row in loop_range(observations.shape[0]):
-                radial, tangential = _expert_of_row(observations[row], expert_columns, gains)
+                radial, tangential = _expert_of_row(observations[row], gains)
                 out[row, 0] = radial
                 out[row, 1] = tangential
 
@@ -393,29 +427,28 @@ if numba is not None:
 
 
 @functools.lru_cache(maxsize=16)
-def _expert_columns(layout: ObservationLayout) -> Optional[np.ndarray]:
+def _layout_is_kernel_layout(layout: ObservationLayout) -> bool:
     try:
-        return layout.columns(EXPERT_INPUTS)
-    except KeyError:
-        return None
+        return _is_kernel_layout(layout_offsets(layout))
+    except ValueError:
+        return False
 
 
 def compiled_expert_action(observations: np.ndarray, layout: ObservationLayout, gains: np.ndarray) -> Optional[np.ndarray]:
     """The paper's law on observations ``(..., obs_dim)`` by the compiled loop, as
     ``(..., 2)`` Frenet accelerations; ``None`` where that loop does not apply (numba
-    missing, a layout without the expert's fields, not a float array), so the caller runs
+    missing, a layout other than the standard one, not a float array), so the caller runs
     the numpy path. ``gains`` is ``(lam1, lam2, mu, sigma)``."""
     if numba is None:
         return None
     if not isinstance(observations, np.ndarray) or observations.dtype not in (np.float64, np.float32):
         return None
-    columns = _expert_columns(layout)
-    if columns is None or observations.ndim < 1 or observations.shape[-1] != layout.size:
+    if observations.ndim < 1 or observations.shape[-1] != layout.size or not _layout_is_kernel_layout(layout):
         return None
     rows = observations.reshape(-1, layout.size)
     out = np.empty((rows.shape[0], 2), dtype=observations.dtype)
     expert = _EXPERT_PARALLEL if rows.shape[0] >= PARALLEL_MIN_AGENTS else _EXPERT_SERIAL
-    expert(rows, columns, gains, out)
+    expert(rows, gains, out)
     return out.reshape(observations.shape[:-1] + (2,))
 
 
@@ -446,7 +479,12 @@ class FusedKernels:
             raise ImportError(
                 "backend='numba' needs numba: pip install 'formation-marl[fast]'"
             ) from _NUMBA_IMPORT_ERROR
-        self.columns, self.heading_column, self.expert_columns = layout_offsets(layout)
+        offsets = layout_offsets(layout)
+        if not _is_kernel_layout(offsets):
+            raise ValueError(
+                f"fused kernel: layout columns {offsets}, expected {(LOCAL_COLUMNS, HEADING_COLUMN, EXPERT_COLUMNS)}"
+            )
+        self.with_heading = offsets[1] >= 0
         self.config = config
         self.num_envs, self.num_agents = int(num_envs), len(radii)
         self.dtype = np.dtype(config.dtype)
@@ -509,8 +547,8 @@ class FusedKernels:
         # call a compiled loop makes, and it is the very function the numpy path uses.
         np.arctan2(work[_REL_Y], work[_REL_X], out=work[_ANGLE])
         self.second_pass(
-            with_step, acceleration, self.radii, self.gaps, self.omega, self.columns, self.heading_column,
-            config.bound, self.gains, config.max_acceleration, self.with_expert, self.expert_columns, work,
+            with_step, acceleration, self.radii, self.gaps, self.omega, self.with_heading,
+            config.bound, self.gains, config.max_acceleration, self.with_expert, work,
             observations, errors, expert_cache, out_of_bounds, non_finite, self.reward_code, self.weights,
             rewards, steps, config.max_steps, terminated, truncated, envs,
         )  # fmt: skip
