@@ -82,11 +82,13 @@ def test_formation_spec_bad_input(call, error, fragment):
 
 @pytest.mark.parametrize("points", ["ab", [[1, 0], [1]]], ids=["string", "ragged"])
 def test_from_points_names_the_field_for_non_numeric_points(points):
-    raises((TypeError, ValueError), "FormationSpec.from_points points", lambda: FormationSpec.from_points(points))
+    message = f"FormationSpec.from_points points must be an (N, 2) array of numbers, got {points!r}"
+    raises(TypeError, message, lambda: FormationSpec.from_points(points))
 
 
 def test_regular_polygon_names_the_radius():
-    raises((TypeError, ValueError), "radius", lambda: FormationSpec.regular_polygon(3, radius="x"))
+    raises(TypeError, "FormationSpec.regular_polygon radius must be a number, got 'x'",
+           lambda: FormationSpec.regular_polygon(3, radius="x"))
 
 
 # ---------------------------------------------------------------- config keys of parallel_env / batched_env
@@ -330,9 +332,18 @@ def test_policies_need_a_formation_env():
     raises(TypeError, "expected a formation-marl environment, got 3", lambda: RandomPolicy(3))
 
 
-@pytest.mark.parametrize("observations", [np.float64(1.0), "abc", None], ids=["scalar", "string", "None"])
-def test_expert_act_names_non_array_input(simulator, observations):
-    raises((TypeError, ValueError), "observations", lambda: LimitCycleExpert(simulator).act(observations))
+@pytest.mark.parametrize(
+    "observations, error, fragment",
+    [
+        # A number is numeric but has no observation axis: a shape error.
+        (np.float64(1.0), ValueError, "observations must have shape (..., obs_dim), got a scalar"),
+        ("abc", TypeError, "observations must be a numeric array (..., obs_dim), got 'abc'"),
+        (None, TypeError, "observations must be a numeric array (..., obs_dim), got None"),
+    ],
+    ids=["scalar", "string", "None"],
+)
+def test_expert_act_names_non_array_input(simulator, observations, error, fragment):
+    raises(error, fragment, lambda: LimitCycleExpert(simulator).act(observations))
 
 
 def test_random_policy_rejects_wrong_observation_size(simulator):
@@ -489,7 +500,14 @@ def test_checkpoint_config_values_are_validated_on_load(tmp_path, simulator, cas
         save_mlp_checkpoint(path, network, obs_dim, [8], obs_mean=np.zeros(obs_dim), obs_std=np.full(obs_dim, np.nan))
     else:
         save_mlp_checkpoint(path, network, obs_dim, [8], obs_mean=np.zeros(3), obs_std=np.ones(3))
-    raises(PolicyLoadError, "cannot load policy from", lambda: make_policy(path, simulator))
+    message = {
+        "obs_dim string": f"cannot load policy from {path}: config obs_dim must be an integer, got 'x'",
+        "nan std": f"cannot load policy from {path}: config obs_std must be finite, got {[math.nan] * obs_dim}",
+        "short mean": f"cannot load policy from {path}: config obs_mean must have shape ({obs_dim},), got (3,)",
+    }[case]
+    with pytest.raises(PolicyLoadError) as raised:
+        make_policy(path, simulator)
+    assert str(raised.value) == message
 
 
 # ---------------------------------------------------------------- interrupted writes leave the previous file

@@ -3,6 +3,7 @@
 import json
 import math
 import os
+import re
 
 import numpy as np
 import pytest
@@ -129,9 +130,14 @@ def test_missing_and_foreign_checkpoints_have_clear_errors(tmp_path):
         make_policy(missing, simulator)
     foreign = tmp_path / "foreign.pt"
     foreign.write_text("not a checkpoint")
-    with pytest.raises(PolicyLoadError, match="not a torch checkpoint"):
+    # The whole message; only the name of torch's own exception type is left open.
+    with pytest.raises(PolicyLoadError, match=rf"^cannot load policy from {re.escape(str(foreign))}: not a torch checkpoint \(\w+\)$"):
         make_policy(str(foreign), simulator)
-    with pytest.raises(PolicyLoadError, match="^unknown policy 'nope'"):
+    unknown = (
+        "unknown policy 'nope'; built-in policies: expert, zero, random, scaled-expert:FACTOR, "
+        "or a path to a .pt / .zip checkpoint"
+    )
+    with pytest.raises(PolicyLoadError, match=f"^{re.escape(unknown)}$"):
         make_policy("nope", simulator)
 
 
@@ -154,8 +160,13 @@ def test_torch_mlp_checkpoint_round_trip(tmp_path):
     assert actions.shape == (2, 6, 2)
     np.testing.assert_allclose(actions, expected, rtol=1e-6)
     torch.save({"weights": 1}, str(tmp_path / "other.pt"))
-    with pytest.raises(PolicyLoadError, match="not a formation-marl MLP checkpoint"):
-        make_policy(str(tmp_path / "other.pt"), simulator)
+    other = str(tmp_path / "other.pt")
+    message = (
+        f"cannot load policy from {other}: not a formation-marl MLP checkpoint "
+        "(expected a dict with format='formation-marl-mlp-v1', 'state_dict' and 'config')"
+    )
+    with pytest.raises(PolicyLoadError, match=f"^{re.escape(message)}$"):
+        make_policy(other, simulator)
 
 
 def test_sb3_zip_checkpoint_predicts_per_agent_rows(tmp_path):
@@ -184,8 +195,11 @@ def test_sb3_zip_checkpoint_predicts_per_agent_rows(tmp_path):
     assert actions.shape == (2, 6, 2)
     np.testing.assert_allclose(actions.reshape(-1, 2), expected, rtol=1e-6)
     (tmp_path / "junk.zip").write_bytes(b"PK junk")
-    with pytest.raises(PolicyLoadError, match="not a Stable-Baselines3 PPO model"):
-        make_policy(str(tmp_path / "junk.zip"), simulator)
+    junk = str(tmp_path / "junk.zip")
+    # The whole message; inside the parentheses, SB3's own exception type and text.
+    prefix = f"cannot load policy from {junk}: not a Stable-Baselines3 PPO model ("
+    with pytest.raises(PolicyLoadError, match=rf"^{re.escape(prefix)}\w+: .+\)$"):
+        make_policy(junk, simulator)
 
 
 # ---------------------------------------------------------------- CLI

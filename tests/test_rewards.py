@@ -17,7 +17,7 @@ import pytest
 
 import formation_marl as fm
 from formation_marl.spec import FormationSpec
-from helpers import paper_world_frame_control
+from tests.helpers import paper_world_frame_control
 
 TWO_PI = 2.0 * math.pi
 # Unequal radii and gaps, Ω away from 0 and 1: a swapped R and d, a wrong neighbour or a
