@@ -32,6 +32,8 @@ __all__ = [
     "read_mlp_checkpoint",
     "TorchMLPPolicy",
     "SB3Policy",
+    "RLlibPolicy",
+    "is_rllib_checkpoint",
     "VECNORMALIZE_NAMES",
     "find_vecnormalize",
 ]
@@ -312,3 +314,68 @@ class SB3Policy:
             rows = self.vecnormalize.normalize_obs(rows)
         actions, _ = self.model.predict(rows, deterministic=True)
         return np.asarray(actions, dtype=np.float64).reshape(observations.shape[:-1] + (2,))
+
+
+# An RLlib algorithm checkpoint folder holds this file; ``formation-marl train rllib`` adds the
+# second one (normaliser, observation size, module name) so the folder can be scored alone.
+RLLIB_CHECKPOINT_MARKER = "rllib_checkpoint.json"
+RLLIB_POLICY_METADATA = "formation_marl_policy.json"
+
+
+def is_rllib_checkpoint(path: str) -> bool:
+    """``path`` is an RLlib checkpoint folder written by ``formation-marl train rllib``."""
+    import os
+
+    return os.path.isfile(os.path.join(path, RLLIB_CHECKPOINT_MARKER)) and os.path.isfile(
+        os.path.join(path, RLLIB_POLICY_METADATA))
+
+
+class RLlibPolicy:
+    """The shared policy of an RLlib checkpoint (``formation-marl train rllib``), deterministic, CPU.
+
+    Needs Ray RLlib (the ``[rllib]`` extra); without it, score the ``policy.pt`` the trainer
+    wrote beside the checkpoint, which holds the same network. Acts with the Gaussian's mean
+    on observations normalised by the statistics saved in the checkpoint.
+    """
+
+    def __init__(self, path: str, obs_dim: int):
+        import json
+        import os
+
+        import torch
+
+        try:
+            with open(os.path.join(path, RLLIB_POLICY_METADATA), encoding="utf-8") as handle:
+                metadata = json.load(handle)
+            obs_mean = np.asarray(metadata["obs_mean"], dtype=np.float64)
+            obs_std = np.asarray(metadata["obs_std"], dtype=np.float64)
+            module_id = str(metadata.get("policy_id", "shared"))
+        except (OSError, ValueError, KeyError, TypeError) as error:
+            raise PolicyLoadError(f"cannot load policy from {path}: unreadable {RLLIB_POLICY_METADATA} ({error})") from None
+        if obs_mean.shape != (obs_dim,) or obs_std.shape != (obs_dim,):
+            raise PolicyLoadError(
+                f"cannot load policy from {path}: it expects observations of size {obs_mean.size}, the task has {obs_dim}")
+        try:
+            from ray.rllib.core.rl_module.rl_module import RLModule
+        except ImportError:
+            raise PolicyLoadError(
+                f"cannot load policy from {path}: an RLlib checkpoint needs Ray RLlib (pip install -e '.[rllib]'); "
+                f"without Ray, score the {TRAINING_CHECKPOINT} of its training folder instead"
+            ) from None
+        folder = os.path.join(path, "learner_group", "learner", "rl_module", module_id)
+        try:
+            self.module = RLModule.from_checkpoint(folder)
+        except Exception as error:  # RLlib raises many types for a damaged checkpoint
+            raise PolicyLoadError(f"cannot load policy from {path}: {type(error).__name__}: {error}") from None
+        self.module.eval()
+        self.obs_mean = obs_mean
+        self.obs_std = np.maximum(obs_std, MIN_OBS_STD)
+        self.torch = torch
+
+    def act(self, observations: np.ndarray) -> np.ndarray:
+        observations = np.asarray(observations, dtype=np.float64)
+        rows = ((observations - self.obs_mean) / self.obs_std).reshape(-1, observations.shape[-1])
+        with self.torch.no_grad():
+            inputs = self.module.forward_inference({"obs": self.torch.as_tensor(rows, dtype=self.torch.float32)})
+        means = inputs["action_dist_inputs"][:, :2].numpy().astype(np.float64)
+        return means.reshape(observations.shape[:-1] + (2,))

@@ -16,7 +16,8 @@ Checkpoints (loaded by path; the formats are defined in :mod:`baselines.checkpoi
 * ``*.pt`` — an MLP checkpoint written by :func:`baselines.checkpoints.save_mlp_checkpoint`;
 * ``*.zip`` — a Stable-Baselines3 PPO model, run on the ``(B·N, obs_dim)`` agent rows, with the
   ``VecNormalize`` statistics saved beside it (:class:`baselines.checkpoints.SB3Policy`);
-* a folder — a training output folder (``formation-marl train``): its ``policy.pt``.
+* a folder — a training output folder (``formation-marl train``): its ``policy.pt``;
+* an RLlib checkpoint folder (``formation-marl train rllib``, ``RUN/checkpoint``), with Ray installed.
 """
 
 from __future__ import annotations
@@ -31,9 +32,11 @@ from baselines import LimitCycleExpert, Policy, RandomPolicy, ZeroPolicy
 from baselines.checkpoints import (
     TRAINING_CHECKPOINT,
     PolicyLoadError,
+    RLlibPolicy,
     SB3Policy,
     TorchMLPPolicy,
     build_mlp,
+    is_rllib_checkpoint,
     save_mlp_checkpoint,
 )
 from formation_marl.validation import is_real_number
@@ -105,6 +108,8 @@ def make_policy(name_or_path: str, simulator: Any, seed: Optional[int] = None) -
             f"unknown policy {name_or_path!r}; built-in policies: {', '.join(BUILTIN_POLICIES)}, "
             "scaled-expert:FACTOR, or a path to a .pt / .zip checkpoint"
         )
+    if os.path.isdir(name_or_path) and is_rllib_checkpoint(name_or_path):
+        return RLlibPolicy(name_or_path, simulator.layout.size)
     if os.path.isdir(name_or_path):
         folder_checkpoint = os.path.join(name_or_path, TRAINING_CHECKPOINT)
         if not os.path.isfile(folder_checkpoint):

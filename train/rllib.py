@@ -30,7 +30,7 @@ The output folder ``--out DIR`` holds:
 | ``checkpoint/`` | RLlib's checkpoint (``Algorithm.save_to_path``), replaced atomically every ``checkpoint_every`` iterations, with ``formation_marl_policy.json`` (normaliser, spaces) inside |
 | ``policy.pt`` | the policy in the :mod:`baselines.checkpoints` MLP format (read by ``formation-marl eval --policy DIR`` without Ray) |
 | ``snapshots/step_K.pt`` | the policy after ``K`` sampled agent-steps, for learning curves (``snapshots.json`` lists step and wall clock) |
-| ``progress.csv`` | one row per iteration: agent-steps sampled and trained, return, time, healthy and restarted env runners |
+| ``progress.csv`` | one row per iteration: agent-steps sampled (each also trained on), return, time, healthy and restarted env runners |
 | ``env_runner_pids.json`` | the process id of each env runner (refreshed every iteration) |
 
 Faults: a lost env runner is restarted (``restart_failed_env_runners``) and the run goes on;
@@ -58,7 +58,7 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
-from baselines.checkpoints import TRAINING_CHECKPOINT, build_mlp, save_mlp_checkpoint
+from baselines.checkpoints import RLLIB_POLICY_METADATA, TRAINING_CHECKPOINT, build_mlp, save_mlp_checkpoint
 from formation_marl.io import atomic_write_text
 from train.family import FAMILIES, TrainingScenario, family_scenarios, reset_seed, scenario_starts, task_scenario
 
@@ -89,9 +89,9 @@ PIDS_FILE = "env_runner_pids.json"
 SNAPSHOT_FOLDER = "snapshots"
 SNAPSHOT_INDEX = "snapshots.json"
 # Written into RLlib's checkpoint folder, so that the checkpoint alone can be evaluated.
-POLICY_METADATA_FILE = "formation_marl_policy.json"
+POLICY_METADATA_FILE = RLLIB_POLICY_METADATA
 PROGRESS_FIELDS = (
-    "iteration", "agent_steps_sampled", "agent_steps_trained", "episode_return_mean", "iteration_seconds",
+    "iteration", "agent_steps_sampled", "episode_return_mean", "iteration_seconds",
     "total_seconds", "healthy_env_runners", "env_runner_restarts",
 )
 # Start streams of this trainer: the round indices of train.family.reset_seed, far above the
@@ -271,8 +271,8 @@ def _env_settings(env_config: Mapping[str, Any]) -> Tuple[RLlibConfig, np.ndarra
     config = RLlibConfig(**env_config["run"])
     mean = np.asarray(env_config["obs_mean"], dtype=np.float64)
     std = np.asarray(env_config["obs_std"], dtype=np.float64)
-    worker = int(getattr(env_config, "worker_index", 0))
-    vector = int(getattr(env_config, "vector_index", 0))
+    worker = int(getattr(env_config, "worker_index", 0) or 0)
+    vector = int(getattr(env_config, "vector_index", 0) or 0)
     return config, mean, std, worker, vector
 
 
@@ -431,6 +431,11 @@ _make_pettingzoo_env: Any = None
 
 def make_env(env_config: Mapping[str, Any]):
     """RLlib's env creator: the ``env`` kind of the run config in ``env_config["run"]``."""
+    import torch
+
+    # The env runner's forward passes are small: torch's thread pool only spins against the
+    # other processes on the same cores (measured 10x slower sampling on a loaded 2-core machine).
+    torch.set_num_threads(1)
     batched, _, make_pettingzoo = _env_classes()
     if env_config["run"].get("env", "batched") == "pettingzoo":
         return make_pettingzoo(env_config)
@@ -467,7 +472,8 @@ def build_algorithm_config(config: RLlibConfig, obs_mean: Sequence[float], obs_s
         .env_runners(num_env_runners=config.num_env_runners, num_envs_per_env_runner=config.num_envs_per_env_runner,
                      num_cpus_per_env_runner=1, rollout_fragment_length="auto")
         .learners(num_learners=0)
-        .multi_agent(policies={POLICY_ID}, policy_mapping_fn=_map_to_shared_policy)
+        # Batches and minibatches in agent-steps, as the SB3 trainer counts them.
+        .multi_agent(policies={POLICY_ID}, policy_mapping_fn=_map_to_shared_policy, count_steps_by="agent_steps")
         .rl_module(rl_module_spec=MultiRLModuleSpec(rl_module_specs={POLICY_ID: RLModuleSpec(model_config=model_config)}))
         .training(lr=config.lr, gamma=config.gamma, lambda_=config.gae_lambda,
                   train_batch_size_per_learner=config.train_batch_size, minibatch_size=config.minibatch_size,
@@ -590,7 +596,7 @@ def _save_checkpoint(algorithm: Any, out: str, run: Mapping[str, Any], state: Ma
     previous = final + ".previous"
     shutil.rmtree(fresh, ignore_errors=True)
     algorithm.save_to_path(os.path.abspath(fresh))
-    _write_json(os.path.join(fresh, POLICY_METADATA_FILE), {**run, **state})
+    _write_json(os.path.join(fresh, POLICY_METADATA_FILE), {**run, **state, "policy_id": POLICY_ID})
     shutil.rmtree(previous, ignore_errors=True)
     if os.path.exists(final):
         os.replace(final, previous)
@@ -671,7 +677,7 @@ def train_rllib(config: RLlibConfig, out: str, address: Optional[str] = None, re
             run = json.load(handle)
     else:
         obs_mean, obs_std = measure_normalizer(config)
-        run = {"config": config.to_dict(), "obs_mean": obs_mean, "obs_std": obs_std}
+        run = {"config": config.to_dict(), "seed": config.seed, "obs_mean": obs_mean, "obs_std": obs_std}
         _write_json(os.path.join(out, CONFIG_FILE), run)
     _init_ray(address, config.num_env_runners)
     try:
@@ -707,8 +713,6 @@ def train_rllib(config: RLlibConfig, out: str, address: Optional[str] = None, re
             row = {
                 "iteration": iteration,
                 "agent_steps_sampled": _metric(result, "env_runners", "num_agent_steps_sampled_lifetime", default=0),
-                "agent_steps_trained": _metric(result, "learners", "__all_modules__",
-                                               "num_env_steps_trained_lifetime", default=""),
                 "episode_return_mean": _metric(result, "env_runners", "agent_episode_returns_mean", POLICY_ID,
                                                default=_metric(result, "env_runners", "episode_return_mean")),
                 "iteration_seconds": round(time.perf_counter() - before, 3),
@@ -725,7 +729,8 @@ def train_rllib(config: RLlibConfig, out: str, address: Optional[str] = None, re
             if iteration % config.checkpoint_every == 0 or iteration >= config.iterations:
                 module = algorithm.get_module(POLICY_ID)
                 steps = int(row["agent_steps_sampled"] or 0)
-                extra = {"iteration": iteration, "agent_steps": steps}
+                # ``step`` and ``train_seconds`` are what ``formation-marl curves`` reads from a snapshot.
+                extra = {"iteration": iteration, "step": steps, "train_seconds": round(total, 3)}
                 os.makedirs(os.path.join(out, SNAPSHOT_FOLDER), exist_ok=True)
                 snapshot = os.path.join(out, SNAPSHOT_FOLDER, f"step_{steps:010d}.pt")
                 export_policy(module, snapshot, run, extra)

@@ -1,0 +1,268 @@
+"""``formation-marl train rllib``: runs, faults, the PettingZoo wrapper's fixes, usage errors.
+
+Marked ``rllib`` (deselected by default; ``python -m pytest -m rllib`` in a venv with the
+``[rllib]`` extra). Where Ray is missing the Ray-dependent tests are skipped with the reason;
+the usage errors that are refused before Ray is imported run everywhere the marker is selected.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from typing import List
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.rllib
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# Small enough for a loaded two-core machine: 960 agent-steps an iteration, a 16-16 network.
+TINY_RUN = {"train_batch_size": 960, "minibatch_size": 480, "num_epochs": 1, "horizon": 40, "batch_formations": 4,
+            "hidden_sizes": [16, 16], "normalizer_episodes": 2}
+
+
+def _ray_available() -> bool:
+    try:
+        import ray.rllib  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+needs_ray = pytest.mark.skipif(not _ray_available(), reason="Ray RLlib is not installed (pip install -e '.[rllib]')")
+
+
+def _command(*arguments: str) -> List[str]:
+    return [sys.executable, "-m", "formation_marl_cli.main", *arguments]
+
+
+def _environment() -> dict:
+    environment = dict(os.environ, MPLBACKEND="Agg", OMP_NUM_THREADS="1", PYTHONPATH=ROOT)
+    environment.setdefault("RAY_DEDUP_LOGS", "0")
+    return environment
+
+
+def _tiny_config(tmp_path, **fields) -> str:
+    path = tmp_path / "tiny.json"
+    path.write_text(json.dumps({**TINY_RUN, **fields}))
+    return str(path)
+
+
+def _train(tmp_path, out: str, iterations: int, *extra: str, **fields) -> subprocess.Popen:
+    return subprocess.Popen(
+        _command("train", "rllib", "--task", "paper-1-v0", "--iterations", str(iterations), "--num-env-runners", "2",
+                 "--seed", "0", "--out", out, "--config", _tiny_config(tmp_path, **fields), *extra),
+        cwd=ROOT, env=_environment(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        start_new_session=True)
+
+
+def _finish(process: subprocess.Popen, timeout: float = 240) -> str:
+    try:
+        output, _ = process.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(process.pid, signal.SIGKILL)
+        output, _ = process.communicate()
+        pytest.fail(f"the run did not finish in {timeout} s:\n{output[-4000:]}")
+    return output
+
+
+def _iterations_done(out: str) -> int:
+    path = os.path.join(out, "progress.csv")
+    if not os.path.exists(path):
+        return 0
+    with open(path, encoding="utf-8") as handle:
+        return max(0, len(handle.read().strip().splitlines()) - 1)
+
+
+def _wait_for(condition, process: subprocess.Popen, timeout: float = 180) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if condition():
+            return
+        if process.poll() is not None:
+            pytest.fail(f"the run ended early (exit {process.returncode}):\n{process.stdout.read()[-4000:]}")
+        time.sleep(0.2)
+    os.killpg(process.pid, signal.SIGKILL)
+    pytest.fail("the run did not get there in time")
+
+
+# ---------------------------------------------------------------------------- runs
+@needs_ray
+def test_two_iterations_two_runners_write_checkpoints_that_eval_scores(tmp_path):
+    out = str(tmp_path / "run")
+    output = _finish(_train(tmp_path, out, 2))
+    assert "wrote" in output, output[-4000:]
+    assert os.path.isfile(os.path.join(out, "checkpoint", "rllib_checkpoint.json"))
+    assert os.path.isfile(os.path.join(out, "policy.pt"))
+    assert _iterations_done(out) == 2
+    snapshots = json.load(open(os.path.join(out, "snapshots", "snapshots.json")))
+    assert [entry["iteration"] for entry in snapshots] == [1, 2]
+    assert snapshots[1]["step"] > snapshots[0]["step"] > 0
+
+    # The .pt is the RLlib module's deterministic policy, through the shared checkpoint format.
+    from baselines.checkpoints import TorchMLPPolicy
+    from train.rllib import load_rllib_module
+
+    import torch
+
+    obs_dim = len(json.load(open(os.path.join(out, "config.json")))["obs_mean"])
+    policy = TorchMLPPolicy(os.path.join(out, "policy.pt"), obs_dim)
+    module = load_rllib_module(os.path.join(out, "checkpoint"))
+    observations = np.random.default_rng(0).normal(size=(5, policy.obs_mean.size))
+    normalised = (observations - policy.obs_mean) / policy.obs_std
+    expected = module.forward_inference({"obs": torch.as_tensor(normalised, dtype=torch.float32)})["action_dist_inputs"][:, :2]
+    np.testing.assert_allclose(policy.act(observations), expected.detach().numpy(), atol=1e-5)
+
+    for policy_path in (out, os.path.join(out, "checkpoint")):
+        scores = tmp_path / ("scores-" + os.path.basename(policy_path))
+        result = subprocess.run(
+            _command("eval", "--policy", policy_path, "--task", "paper-1-v0", "--episodes", "2", "--no-plots",
+                     "--no-progress", "--resamples", "50", "--out", str(scores)),
+            cwd=ROOT, env=_environment(), capture_output=True, text=True, timeout=180)
+        assert result.returncode == 0, result.stderr[-4000:]
+        report = json.load(open(scores / "scores.json"))
+        assert "paper-1-v0" in json.dumps(report)
+
+
+@needs_ray
+def test_a_killed_env_runner_is_restarted_and_the_run_finishes(tmp_path):
+    out = str(tmp_path / "run")
+    iterations = 6
+    process = _train(tmp_path, out, iterations)
+    _wait_for(lambda: _iterations_done(out) >= 1, process)
+    pids = json.load(open(os.path.join(out, "env_runner_pids.json")))
+    victim = pids["1"]
+    os.kill(victim, signal.SIGKILL)
+    output = _finish(process)
+    assert process.returncode == 0, output[-4000:]
+    assert _iterations_done(out) == iterations
+    assert os.path.isfile(os.path.join(out, "checkpoint", "rllib_checkpoint.json"))
+    assert os.path.isfile(os.path.join(out, "policy.pt"))
+    final_pids = json.load(open(os.path.join(out, "env_runner_pids.json")))
+    assert final_pids.get("1") not in (None, victim), (pids, final_pids, output[-3000:])
+
+
+@needs_ray
+def test_a_run_killed_whole_resumes_from_its_last_checkpoint(tmp_path):
+    out = str(tmp_path / "run")
+    iterations = 4
+    process = _train(tmp_path, out, iterations)
+    _wait_for(lambda: os.path.isfile(os.path.join(out, "checkpoint", "formation_marl_policy.json")), process)
+    os.killpg(process.pid, signal.SIGKILL)
+    process.wait()
+    state = json.load(open(os.path.join(out, "checkpoint", "formation_marl_policy.json")))
+    assert 1 <= state["iteration"] < iterations
+
+    resumed = subprocess.run(_command("train", "rllib", "--resume", out), cwd=ROOT, env=_environment(),
+                             capture_output=True, text=True, timeout=240)
+    assert resumed.returncode == 0, resumed.stdout[-3000:] + resumed.stderr[-3000:]
+    assert f"resumed {out} at iteration {state['iteration']}" in resumed.stdout
+    with open(os.path.join(out, "progress.csv"), encoding="utf-8") as handle:
+        rows = handle.read().strip().splitlines()[1:]
+    assert [int(row.split(",")[0]) for row in rows] == list(range(1, iterations + 1))
+    steps = [float(row.split(",")[1]) for row in rows]
+    assert steps == sorted(steps) and len(set(steps)) == len(steps)
+    final = json.load(open(os.path.join(out, "checkpoint", "formation_marl_policy.json")))
+    assert final["iteration"] == iterations
+
+
+# ---------------------------------------------------------------------------- the wrapper's faults
+@needs_ray
+def test_stock_wrapper_render_fails_and_ours_renders():
+    from ray.rllib.env.wrappers.pettingzoo_env import ParallelPettingZooEnv
+
+    import formation_marl as fm
+    from train.rllib import _env_classes
+
+    _, FormationPettingZooEnv, _ = _env_classes()
+    stock = ParallelPettingZooEnv(fm.parallel_env(formation="paper-1", render_mode="rgb_array"))
+    with pytest.raises(TypeError):
+        stock.render()
+    ours = FormationPettingZooEnv(fm.parallel_env(formation="paper-1", render_mode="rgb_array"), seed=0)
+    ours.reset(seed=1)
+    frame = ours.render()
+    assert isinstance(frame, np.ndarray) and frame.ndim == 3 and frame.shape[-1] == 3
+
+
+@needs_ray
+def test_stock_wrapper_starts_unseeded_and_ours_is_reproducible():
+    from ray.rllib.env.wrappers.pettingzoo_env import ParallelPettingZooEnv
+
+    import formation_marl as fm
+    from train.rllib import _env_classes
+
+    _, FormationPettingZooEnv, _ = _env_classes()
+    stock = [ParallelPettingZooEnv(fm.parallel_env(formation="paper-1")) for _ in range(2)]
+    # Built from fresh OS entropy: two wrappers start from different states.
+    assert not np.allclose(stock[0].par_env.positions, stock[1].par_env.positions)
+    ours = [FormationPettingZooEnv(fm.parallel_env(formation="paper-1"), seed=7) for _ in range(2)]
+    np.testing.assert_array_equal(ours[0].par_env.positions, ours[1].par_env.positions)
+    # A later reset without a seed continues the seeded stream, the same in both.
+    first = [env.reset()[0]["agent_0"] for env in ours]
+    np.testing.assert_array_equal(first[0], first[1])
+    assert set(ours[0].possible_agents) == {f"agent_{i}" for i in range(6)}
+
+
+@needs_ray
+def test_batched_env_reports_each_formation_until_it_ends():
+    from train.rllib import RLlibConfig, make_env, measure_normalizer
+
+    config = RLlibConfig(task="paper-1-v0", horizon=5, batch_formations=3, normalizer_episodes=1)
+    mean, std = measure_normalizer(config)
+    env = make_env({"run": config.to_dict(), "obs_mean": mean, "obs_std": std})
+    observations, _ = env.reset()
+    assert len(observations) == 18 and all(value.dtype == np.float32 for value in observations.values())
+    for step in range(5):
+        observations, rewards, terminateds, truncateds, _ = env.step({name: np.zeros(2) for name in observations})
+        assert set(rewards) == set(observations)
+    assert truncateds["__all__"] and not terminateds["__all__"] and env.agents == []
+    second, _ = env.reset()
+    assert not np.allclose(np.stack(list(second.values())), np.stack(list(observations.values())))
+
+
+# ---------------------------------------------------------------------------- usage errors
+def _run(*arguments: str, timeout: float = 60) -> subprocess.CompletedProcess:
+    return subprocess.run(_command("train", "rllib", *arguments), cwd=ROOT, env=_environment(),
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def test_unknown_task_is_a_usage_error(tmp_path):
+    result = _run("--task", "nope-v0", "--out", str(tmp_path / "run"))
+    assert result.returncode == 2
+    assert "unknown training task 'nope-v0'" in result.stderr and "paper-1" in result.stderr
+
+
+def test_zero_env_runners_is_a_usage_error(tmp_path):
+    result = _run("--task", "paper-1-v0", "--num-env-runners", "0", "--out", str(tmp_path / "run"))
+    assert result.returncode == 2
+    assert "--num-env-runners: must be >= 1, got 0" in result.stderr
+
+
+def test_unreachable_address_fails_fast(tmp_path):
+    started = time.monotonic()
+    # A port nothing listens on: refused at once (an unroutable host would time out in 3 s).
+    result = _run("--task", "paper-1-v0", "--out", str(tmp_path / "run"), "--address", "127.0.0.1:9")
+    assert result.returncode == 2
+    assert "no Ray cluster answers at 127.0.0.1:9" in result.stderr
+    assert time.monotonic() - started < 30
+
+
+def test_malformed_address_is_a_usage_error(tmp_path):
+    result = _run("--task", "paper-1-v0", "--out", str(tmp_path / "run"), "--address", "somewhere")
+    assert result.returncode == 2
+    assert "--address must be HOST:PORT" in result.stderr
+
+
+def test_check_address_times_out_on_an_unroutable_host():
+    from train.rllib import RLlibUsageError, check_address
+
+    started = time.monotonic()
+    with pytest.raises(RLlibUsageError, match="no Ray cluster answers"):
+        # TEST-NET-1 (RFC 5737): never routed, so the connection hangs until the timeout.
+        check_address("192.0.2.1:6379", timeout=1.0)
+    assert time.monotonic() - started < 5
