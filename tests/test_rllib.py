@@ -266,3 +266,10 @@ def test_check_address_times_out_on_an_unroutable_host():
         # TEST-NET-1 (RFC 5737): never routed, so the connection hangs until the timeout.
         check_address("192.0.2.1:6379", timeout=1.0)
     assert time.monotonic() - started < 5
+
+
+@pytest.mark.skipif(_ray_available(), reason="Ray RLlib is installed here: the missing-Ray message cannot show")
+def test_without_ray_the_command_says_how_to_install_it(tmp_path):
+    result = _run("--task", "paper-1-v0", "--out", str(tmp_path / "run"))
+    assert result.returncode == 2
+    assert "Ray RLlib is not installed" in result.stderr and ".[rllib]" in result.stderr

@@ -30,7 +30,7 @@ The output folder ``--out DIR`` holds:
 | ``checkpoint/`` | RLlib's checkpoint (``Algorithm.save_to_path``), replaced atomically every ``checkpoint_every`` iterations, with ``formation_marl_policy.json`` (normaliser, spaces) inside |
 | ``policy.pt`` | the policy in the :mod:`baselines.checkpoints` MLP format (read by ``formation-marl eval --policy DIR`` without Ray) |
 | ``snapshots/step_K.pt`` | the policy after ``K`` sampled agent-steps, for learning curves (``snapshots.json`` lists step and wall clock) |
-| ``progress.csv`` | one row per iteration: agent-steps sampled (each also trained on), return, time, healthy and restarted env runners |
+| ``progress.csv`` | one row per iteration: agent-steps sampled (each also trained on), return, seconds (whole iteration, sampling, learner update), healthy and restarted env runners |
 | ``env_runner_pids.json`` | the process id of each env runner (refreshed every iteration) |
 
 Faults: a lost env runner is restarted (``restart_failed_env_runners``) and the run goes on;
@@ -91,8 +91,8 @@ SNAPSHOT_INDEX = "snapshots.json"
 # Written into RLlib's checkpoint folder, so that the checkpoint alone can be evaluated.
 POLICY_METADATA_FILE = RLLIB_POLICY_METADATA
 PROGRESS_FIELDS = (
-    "iteration", "agent_steps_sampled", "episode_return_mean", "iteration_seconds",
-    "total_seconds", "healthy_env_runners", "env_runner_restarts",
+    "iteration", "agent_steps_sampled", "episode_return_mean", "iteration_seconds", "sample_seconds",
+    "learn_seconds", "total_seconds", "healthy_env_runners", "env_runner_restarts",
 )
 # Start streams of this trainer: the round indices of train.family.reset_seed, far above the
 # ones DAgger uses, and one for the normaliser's expert rollouts.
@@ -576,7 +576,7 @@ def _progress_rows(out: str) -> List[Dict[str, str]]:
 def _truncate_progress(out: str, iteration: int) -> None:
     """Drop rows after ``iteration`` (iterations a killed run did after its last checkpoint)."""
     rows = [row for row in _progress_rows(out) if int(row["iteration"]) <= iteration]
-    text = ",".join(PROGRESS_FIELDS) + "\n" + "".join(",".join(row[name] for name in PROGRESS_FIELDS) + "\n" for row in rows)
+    text = ",".join(PROGRESS_FIELDS) + "\n" + "".join(",".join(row.get(name) or "" for name in PROGRESS_FIELDS) + "\n" for row in rows)
     atomic_write_text(os.path.join(out, PROGRESS_FILE), text)
 
 
@@ -716,6 +716,8 @@ def train_rllib(config: RLlibConfig, out: str, address: Optional[str] = None, re
                 "episode_return_mean": _metric(result, "env_runners", "agent_episode_returns_mean", POLICY_ID,
                                                default=_metric(result, "env_runners", "episode_return_mean")),
                 "iteration_seconds": round(time.perf_counter() - before, 3),
+                "sample_seconds": _metric(result, "timers", "env_runner_sampling_timer"),
+                "learn_seconds": _metric(result, "timers", "learner_update_timer"),
                 "total_seconds": round(total, 3),
                 "healthy_env_runners": _metric(result, "fault_tolerance", "num_healthy_workers"),
                 "env_runner_restarts": _metric(result, "fault_tolerance", "num_remote_worker_restarts"),
