@@ -1,5 +1,10 @@
 """The registered tasks inside TorchRL's ``PettingZooWrapper`` (parallel and AEC)."""
 
+import importlib.util
+import sys
+from pathlib import Path
+
+import numpy as np
 import pettingzoo
 import pytest
 import torch
@@ -80,3 +85,78 @@ def test_aec_task_passes_torchrl_spec_check_and_rolls_through_truncation(task):
     # Agents move in label order, one a step.
     assert rollout["agent_0", "mask"].flatten().nonzero().flatten().tolist() == list(range(0, 2 * episode, 6))
     assert set(rollout["next", "agent_0", "info"].keys()) == set(INFO_KEYS)
+
+
+def load_mappo_example():
+    """``examples/torchrl_mappo.py`` as a module (examples/ is not a package)."""
+    path = Path(__file__).resolve().parents[1] / "examples" / "torchrl_mappo.py"
+    spec = importlib.util.spec_from_file_location("torchrl_mappo", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # its dataclass resolves annotations through sys.modules
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def mappo():
+    return load_mappo_example()
+
+
+def test_batched_torchrl_env_is_the_simulator_with_the_wrappers_keys(mappo):
+    config = {"formation": "paper-1", "max_steps": MAX_STEPS}
+    batched = mappo.BatchedFormationEnv(4, seed=5, **config)
+    check_env_specs(batched)
+    wrapped = wrap_parallel(TASK_IDS[0], max_steps=MAX_STEPS)
+    for spec in ("observation_spec", "full_action_spec", "full_reward_spec", "full_done_spec"):
+        keys = set(getattr(batched, spec).keys(True, True))
+        wrapper_keys = {key for key in getattr(wrapped, spec).keys(True, True) if "info" not in key}
+        assert keys == wrapper_keys, spec
+    # One formation, seeded: the same start and steps as parallel_env, in float32.
+    single = mappo.BatchedFormationEnv(1, seed=5, **config)
+    parallel = fm.parallel_env(**config)
+    observations, _ = parallel.reset(seed=5)
+    tensordict = single.reset()
+    generator = torch.Generator().manual_seed(0)
+    for _ in range(MAX_STEPS):
+        expected = torch.tensor(
+            np.stack([observations[agent] for agent in parallel.possible_agents]), dtype=torch.float32
+        )
+        assert torch.equal(tensordict["agent", "observation"][0], expected)
+        actions = torch.rand(1, 6, 2, generator=generator, dtype=torch.float64) * 4 - 2
+        tensordict["agent", "action"] = actions.float()
+        tensordict = single.step(tensordict)
+        observations, rewards, _, truncations, _ = parallel.step(
+            dict(zip(parallel.possible_agents, actions[0].float().double().numpy()))
+        )
+        expected_rewards = torch.tensor([rewards[agent] for agent in parallel.possible_agents], dtype=torch.float32)
+        assert torch.equal(tensordict["next", "agent", "reward"][0, :, 0], expected_rewards)
+        assert tensordict["next", "truncated"].item() == truncations["agent_0"]
+        tensordict = tensordict["next"]
+
+
+def test_mappo_export_reproduces_the_actors_deterministic_action(mappo, tmp_path):
+    args = mappo.parse_args(["--out", str(tmp_path / "policy.pt"), "--normaliser-steps", "64", "--num-envs", "64"])
+    normaliser = mappo.observation_statistics(args, 23)
+    env = mappo.make_env(args, normaliser)
+    actor = mappo.make_actor(env, args)
+    torch.manual_seed(1)
+    with torch.no_grad():
+        for parameter in actor.parameters():
+            parameter.normal_(0.0, 0.5)  # saturate the tanh on some steps, not only its linear part
+    mappo.export_checkpoint(actor, normaliser, 20.0, args, extra={"test": True})
+    payload = torch.load(args.out, weights_only=True)
+    assert payload["config"]["hidden_sizes"] == [64, 64, 2]
+    assert payload["config"]["obs_mean"] == pytest.approx(normaliser.loc.double().tolist())
+    assert mappo.check_checkpoint(actor, normaliser, args) < mappo.CHECKPOINT_TOLERANCE
+
+
+def test_mappo_example_trains_and_writes_a_checkpoint_that_eval_loads(mappo, tmp_path):
+    from baselines.checkpoints import TorchMLPPolicy
+
+    out = tmp_path / "policy.pt"
+    tiny = ["--frames", "256", "--num-envs", "8", "--frames-per-batch", "128", "--minibatch-size", "64"]
+    mappo.main([*tiny, "--epochs", "1", "--normaliser-steps", "64", "--out", str(out), "--seed", "3"])
+    policy = TorchMLPPolicy(str(out), 23)
+    assert policy.extra["frames"] == 256 and policy.extra["args"]["seed"] == 3
+    actions = policy.act(np.zeros((6, 23)))
+    assert actions.shape == (6, 2) and np.all(np.abs(actions) <= 20.0)
