@@ -130,6 +130,12 @@ class PPOConfig:
     """Control period of the training environments (the suite's tasks use 0.05)."""
     reward: str = "local"
     """The environment's reward: ``local`` (each agent's own errors) or ``team`` (their mean)."""
+    radial_weight: float = 1.0
+    """The reward's weight on the squared radial error."""
+    gap_weight: float = 1.0
+    """The reward's weight on the squared gap errors (to both ring neighbours)."""
+    rate_weight: float = 1.0
+    """The reward's weight on the squared angular-rate error."""
     effort_weight: float = 0.01
     """The reward's weight on the excess control effort."""
     reward_transform: str = "none"
@@ -203,7 +209,8 @@ class PPOConfig:
             value = getattr(self, name)
             if not is_integer(value) or value < 0:
                 raise PPOConfigError(f"{name} must be an integer >= 0, got {value!r}")
-        for name, low, high in (("dt", 0.0, math.inf), ("effort_weight", 0.0, math.inf), ("reward_scale", 0.0, math.inf),
+        for name, low, high in (("dt", 0.0, math.inf), ("effort_weight", 0.0, math.inf), ("radial_weight", 0.0, math.inf),
+                                ("gap_weight", 0.0, math.inf), ("rate_weight", 0.0, math.inf), ("reward_scale", 0.0, math.inf),
                                 ("init_log_std", -20.0, 5.0), ("obs_std_floor", 0.0, math.inf),
                                 ("learning_rate", 0.0, math.inf), ("final_lr_fraction", 0.0, 1.0), ("gamma", 0.0, 1.0),
                                 ("gae_lambda", 0.0, 1.0), ("clip_range", 0.0, math.inf), ("ent_coef", 0.0, math.inf),
@@ -260,7 +267,9 @@ def load_config(path: str) -> Dict[str, Any]:
 
 # ---------------------------------------------------------------------------- environments
 def _env_overrides(config: PPOConfig) -> Dict[str, Any]:
-    return {"dt": float(config.dt), "reward": config.reward, "effort_weight": float(config.effort_weight)}
+    return {"dt": float(config.dt), "reward": config.reward, "effort_weight": float(config.effort_weight),
+            "radial_weight": float(config.radial_weight), "gap_weight": float(config.gap_weight),
+            "rate_weight": float(config.rate_weight)}
 
 
 def _task_env(config: PPOConfig) -> Any:
