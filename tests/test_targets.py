@@ -133,3 +133,45 @@ def test_the_env_target_follows_the_trajectory_exactly(name):
         for part, want in zip(env.target_state, expected):
             np.testing.assert_allclose(part, want, atol=1e-13)
     assert math.isclose(env.time, 0.25)
+
+
+def test_targets_with_integer_parameters_and_times_give_float64_states():
+    integer_times = np.arange(4)
+    for target in (fm.StaticTarget(position=(1, 2)), fm.ConstantVelocityTarget(start=(1, -1), velocity=(2, 3)),
+                   fm.CircleTarget(center=(1, 1), radius=2, angular_rate=1, phase=0), fm.FigureEightTarget(2, 1, 1),
+                   make_target(lambda t: ((1, 2), (0, 0), (0, 0)))):  # fmt: skip
+        for part in target.evaluate(integer_times):
+            assert part.dtype == np.float64 and part.shape == (4, 2), target
+    position = fm.ConstantVelocityTarget(start=(1, -1), velocity=(2, 3)).evaluate(integer_times)[0]
+    np.testing.assert_array_equal(position, [[1, -1], [3, 2], [5, 5], [7, 8]])
+
+
+@pytest.mark.parametrize(
+    "returned, message",
+    [
+        (((0.0, 0.0), (0.0, 0.0)), "target: callable must return (position, velocity, acceleration), got ((0.0, 0.0), (0.0, 0.0))"),
+        (None, "target: callable must return (position, velocity, acceleration), got None"),
+        (("ab", (0.0, 0.0), (0.0, 0.0)), "target: position must be a pair of numbers, got 'ab' at t=0.5"),
+        (((0.0, 0.0), (1.0, 2.0, 3.0), (0.0, 0.0)), "target: velocity must have shape (2,), got (3,) at t=0.5"),
+        (((0.0, 0.0), (0.0, 0.0), (0.0, math.inf)), "target: acceleration must be finite, got [0.0, inf] at t=0.5"),
+        (((math.nan, 0.0), (0.0, 0.0), (0.0, 0.0)), "target: position must be finite, got [nan, 0.0] at t=0.5"),
+        (((0.0, 0.0), [[1.0], [2.0]], (0.0, 0.0)), "target: velocity must have shape (2,), got (2, 1) at t=0.5"),
+        (((0.0, 0.0), (0.0, 0.0), "xy"), "target: acceleration must be a pair of numbers, got 'xy' at t=0.5"),
+    ],
+)
+def test_callable_target_errors_name_the_component_and_the_time(returned, message):
+    target = make_target(lambda t: returned)
+    with pytest.raises(ValueError) as raised:
+        target(0.5)
+    assert str(raised.value) == message
+
+
+def test_make_target_rejects_other_objects_and_unknown_presets():
+    with pytest.raises(TypeError) as raised:
+        make_target(3)
+    assert str(raised.value) == "target must be a preset name, a Target or a callable t -> (p, v, a), got 3"
+    with pytest.raises(ValueError) as raised:
+        make_target("spiral")
+    assert str(raised.value) == (
+        "target: unknown preset 'spiral'; known presets: ['circle', 'constant-velocity', 'figure-eight', 'static']"
+    )
