@@ -514,7 +514,8 @@ def _set_policy_trainable(policy: Any, trainable: bool) -> None:
 # ---------------------------------------------------------------------------- the run
 def _linear_schedule(initial: float, final_fraction: float) -> Any:
     def schedule(progress_remaining: float) -> float:
-        return initial * (final_fraction + (1.0 - final_fraction) * progress_remaining)
+        # The last rollout may run past ``timesteps`` (SB3 collects whole rollouts): hold the final rate.
+        return initial * (final_fraction + (1.0 - final_fraction) * min(max(progress_remaining, 0.0), 1.0))
 
     return schedule
 
