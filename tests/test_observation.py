@@ -3,6 +3,7 @@ docs/environment.md, ## Observation space): vectors in the agent's Frenet frame 
 along p̄_i, y-axis 90° counter-clockwise), the formation's own parameters, gaps and rates."""
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -116,7 +117,7 @@ def test_layout_offsets_sizes_and_markdown_table():
 
 
 def test_docs_observation_table_is_the_layout_table():
-    with open("docs/environment.md", encoding="utf-8") as stream:
+    with open(Path(__file__).resolve().parents[1] / "docs" / "environment.md", encoding="utf-8") as stream:
         docs = stream.read()
     for line in ObservationLayout.for_action_frame("frenet").markdown_table().splitlines()[2:]:
         assert line in docs, line
