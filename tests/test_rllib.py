@@ -105,10 +105,10 @@ def test_two_iterations_two_runners_write_checkpoints_that_eval_scores(tmp_path)
     assert snapshots[1]["step"] > snapshots[0]["step"] > 0
 
     # The .pt is the RLlib module's deterministic policy, through the shared checkpoint format.
+    import torch
+
     from baselines.checkpoints import TorchMLPPolicy
     from train.rllib import load_rllib_module
-
-    import torch
 
     obs_dim = len(json.load(open(os.path.join(out, "config.json")))["obs_mean"])
     policy = TorchMLPPolicy(os.path.join(out, "policy.pt"), obs_dim)
@@ -217,12 +217,30 @@ def test_batched_env_reports_each_formation_until_it_ends():
     env = make_env({"run": config.to_dict(), "obs_mean": mean, "obs_std": std})
     observations, _ = env.reset()
     assert len(observations) == 18 and all(value.dtype == np.float32 for value in observations.values())
-    for step in range(5):
+    for _ in range(5):
         observations, rewards, terminateds, truncateds, _ = env.step({name: np.zeros(2) for name in observations})
         assert set(rewards) == set(observations)
     assert truncateds["__all__"] and not terminateds["__all__"] and env.agents == []
     second, _ = env.reset()
     assert not np.allclose(np.stack(list(second.values())), np.stack(list(observations.values())))
+
+
+@needs_ray
+def test_batched_env_cycles_the_family_formations():
+    from train.rllib import RLlibConfig, make_env, measure_normalizer
+
+    config = RLlibConfig(family="small", family_formations=3, horizon=2, batch_formations=2, normalizer_episodes=1)
+    mean, std = measure_normalizer(config)
+    env = make_env({"run": config.to_dict(), "obs_mean": mean, "obs_std": std})
+    sizes = [scenario.formation.num_agents for scenario in config.scenarios()]
+    seen = []
+    for _ in range(3):
+        observations, _ = env.reset()
+        seen.append(len(observations) // 2)
+        assert set(observations) <= set(env.possible_agents)
+        while env.agents:
+            observations, *_ = env.step({name: np.zeros(2) for name in env.agents})
+    assert seen == sizes
 
 
 # ---------------------------------------------------------------------------- usage errors

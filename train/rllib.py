@@ -161,7 +161,7 @@ class RLlibConfig:
     normalizer_episodes: int = 8
     """Expert episodes per training formation (at most 8 formations) that measure the observation normaliser."""
 
-    def validate(self) -> "RLlibConfig":
+    def validate(self) -> RLlibConfig:
         """Check every field; raises :class:`RLlibUsageError` naming the field and value."""
         if (self.task is None) == (self.family is None):
             raise RLlibUsageError("give exactly one of task and family")
