@@ -135,7 +135,7 @@ def tiny_flags(out: str) -> List[str]:
     (["dataset", "--task", "paper-1", "--family", "general", "--episodes", "1", "--seed", "0"], "not allowed with"),
 ])
 def test_bad_flags_exit_2_naming_the_problem(argv, fragment, capsys, tmp_path):
-    if argv[0] == "train" and "--task" not in argv and "--family" not in argv and "ppo" not in argv:
+    if argv[0] == "train" and "--task" not in argv and "--family" not in argv and "nope" not in argv:
         argv = argv + ["--task", "paper-1"]
     code, error = run_cli(argv + ["--out", str(tmp_path / "out")], capsys)
     assert code == 2 and fragment in error, error

@@ -11,7 +11,7 @@ Families (``--family``):
 
 | family | formations | targets | starts |
 |---|---|---|---|
-| ``general`` | 75%: N uniform in 3–12; 25%: N log-uniform in 13–256. Radii uniform in [0.5, 2.2] (for large N, half of the formations share one radius); gaps proportional to uniform draws in [0.5, 1.5] (half of the large-N ones regular); Ω uniform in [−1.1, 1.1] rounded to 0.05, a tenth of them 0 | static, constant velocity, circle, figure eight, in turn | N ≤ 12: the paper's random starts; N > 12: near the ring (slot angle and radius moved by a spread uniform in [0.2, 0.6], velocities ±0.05 plus the formation's motion) |
+| ``general`` | 75%: N uniform in 3–12; 25%: N log-uniform in 13–320. Radii uniform in [0.5, 2.2] (for large N, half of the formations share one radius); gaps proportional to uniform draws in [0.5, 1.5] (half of the large-N ones regular); Ω uniform in [−1.1, 1.1] rounded to 0.05, a tenth of them 0 | static, constant velocity, circle, figure eight, in turn | N ≤ 12: the paper's random starts; N > 12: near the ring (slot angle and radius moved by a spread uniform in [0.2, 0.6], velocities ±0.05 plus the formation's motion) |
 | ``small`` | as ``general`` with N ≤ 12 only | as ``general`` | random starts |
 """
 
@@ -46,7 +46,7 @@ NOISE_SEED_TAG = 7_303
 TRAINING_TARGETS = ("static", "constant-velocity", "circle", "figure-eight")
 FAMILIES = ("general", "small")
 LARGE_N_FRACTION = 0.25
-LARGE_N_RANGE = (13, 256)
+LARGE_N_RANGE = (13, 320)
 SMALL_N_RANGE = (3, 12)
 RADIUS_RANGE = (0.5, 2.2)
 OMEGA_LIMIT = 1.1

@@ -32,6 +32,7 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from baselines.checkpoints import TRAINING_CHECKPOINT, build_mlp, save_mlp_checkpoint
+from formation_marl import ObservationLayout
 from formation_marl.io import atomic_write, atomic_write_text
 from formation_marl.validation import is_integer, is_real_number
 from train.collect import collect
@@ -47,6 +48,7 @@ LOG_FIELDS = ("step", "round", "loss", "validation_loss", "learning_rate", "labe
 ALGORITHMS = ("bc", "dagger")
 # Validation starts come from their own round index, never used by training rounds.
 VALIDATION_ROUND = 999
+REFERENCE_GAP = 2.0 * math.pi / 12.0
 
 
 class ConfigError(ValueError):
@@ -99,6 +101,10 @@ class TrainConfig:
     """DAgger: ``β`` is multiplied by this each later round."""
     round_formations: Optional[int] = None
     """DAgger: formations rolled out per round (default: ``formations``)."""
+    gap_weight_power: float = 0.0
+    """Rows are drawn in proportion to ``(REFERENCE_GAP / s)^p`` (at least 1), ``s`` the agent's mean desired
+    gap ``(d_i + d_{i-}) / 2`` and ``REFERENCE_GAP = 2π/12``: ``p > 0`` spends more minibatches on large
+    formations, whose small gaps need more precise accelerations; 0 draws rows uniformly."""
     checkpoint_every: int = 1_000
     """Steps between resumable checkpoints (``state.pt``)."""
     log_every: int = 200
@@ -135,7 +141,7 @@ class TrainConfig:
                 raise ConfigError(f"{name} must be an integer >= 0, got {value!r}")
         if self.round_formations is not None and (not is_integer(self.round_formations) or self.round_formations < 1):
             raise ConfigError(f"round_formations must be an integer >= 1 or null, got {self.round_formations!r}")
-        for name, low, high in (("noise", 0.0, math.inf), ("learning_rate", 0.0, math.inf),
+        for name, low, high in (("noise", 0.0, math.inf), ("gap_weight_power", 0.0, 4.0), ("learning_rate", 0.0, math.inf),
                                 ("final_lr_fraction", 0.0, 1.0), ("beta", 0.0, 1.0), ("beta_decay", 0.0, 1.0)):
             value = getattr(self, name)
             if not is_real_number(value) or not math.isfinite(value) or not low <= value <= high:
@@ -213,6 +219,16 @@ def collect_rows(
     return np.concatenate(observations), np.concatenate(labels)
 
 
+def sampling_weights(observations: np.ndarray, power: float) -> np.ndarray:
+    """``max((REFERENCE_GAP / s)^power, 1)`` per row, ``s`` the mean of its two desired gaps (see
+    :attr:`TrainConfig.gap_weight_power`)."""
+    if power == 0:
+        return np.ones(observations.shape[0])
+    layout = ObservationLayout.for_action_frame("frenet")
+    mean_gap = 0.5 * (observations[:, layout["desired_gap_next"]][:, 0] + observations[:, layout["desired_gap_prev"]][:, 0])
+    return np.maximum((REFERENCE_GAP / mean_gap.astype(np.float64)) ** power, 1.0)
+
+
 def _normaliser(observations: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
     mean = observations.mean(axis=0, dtype=np.float64)
     std = observations.std(axis=0, dtype=np.float64)
@@ -245,18 +261,36 @@ class _Run:
         self.observations: Optional[Any] = None
         self.targets: Optional[Any] = None
         self.validation: Optional[Tuple[Any, Any]] = None
+        self.weights = np.ones(0)
+        self.cumulative_weights: Optional[Any] = None
 
     # -- data
     def set_data(self, observations: np.ndarray, labels: np.ndarray) -> None:
         torch = self.torch
         self.observations = torch.as_tensor(((observations - self.obs_mean) / self.obs_std).astype(np.float32))
         self.targets = torch.as_tensor(labels.astype(np.float32))
+        self.weights = sampling_weights(observations, self.config.gap_weight_power)
+        self._update_sampler()
 
     def add_data(self, observations: np.ndarray, labels: np.ndarray) -> None:
         torch = self.torch
         new = torch.as_tensor(((observations - self.obs_mean) / self.obs_std).astype(np.float32))
         self.observations = torch.cat([self.observations, new])
         self.targets = torch.cat([self.targets, torch.as_tensor(labels.astype(np.float32))])
+        self.weights = np.concatenate([self.weights, sampling_weights(observations, self.config.gap_weight_power)])
+        self._update_sampler()
+
+    def _update_sampler(self) -> None:
+        cumulative = np.cumsum(self.weights)
+        self.cumulative_weights = None if self.config.gap_weight_power == 0 else self.torch.as_tensor(cumulative / cumulative[-1])
+
+    def sample(self, batch_size: int) -> Any:
+        """Row indices of one minibatch: uniform, or in proportion to the rows' sampling weights."""
+        torch = self.torch
+        if self.cumulative_weights is None:
+            return torch.randint(0, self.observations.shape[0], (batch_size,), generator=self.generator)
+        uniform = torch.rand(batch_size, generator=self.generator, dtype=torch.float64)
+        return torch.searchsorted(self.cumulative_weights, uniform).clamp_(max=self.observations.shape[0] - 1)
 
     def build(self, obs_dim: int) -> None:
         torch = self.torch
@@ -289,7 +323,6 @@ class _Run:
         """Minibatch steps up to ``last_step``; ``False`` when stopped at ``stop_at_step`` first."""
         torch = self.torch
         config = self.config
-        count = self.observations.shape[0]
         started = time.perf_counter() - self.seconds
         running_loss = 0.0
         while self.step < last_step:
@@ -297,7 +330,7 @@ class _Run:
                 return False
             for group in self.optimizer.param_groups:
                 group["lr"] = self.learning_rate(self.step)
-            index = torch.randint(0, count, (config.batch_size,), generator=self.generator)
+            index = self.sample(config.batch_size)
             loss = torch.mean((self.network(self.observations[index]) - self.targets[index]) ** 2)
             self.optimizer.zero_grad()
             loss.backward()
