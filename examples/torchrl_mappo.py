@@ -25,8 +25,8 @@ env and checking the exported checkpoint against it.
 * Critic: centralised and shared (MAPPO). One ``MultiAgentMLP``
   (``centralised=True, share_params=True``) reads every agent's observation and returns
   one value per agent. It is used in training only; the checkpoint holds the actor.
-* Training: a ``Collector`` (TorchRL's synchronous single-process collector, named
-  ``SyncDataCollector`` before torchrl 0.15) gathers ``--frames-per-batch`` environment
+* Training: a ``Collector`` (TorchRL's synchronous single-process collector, formerly
+  ``SyncDataCollector``) gathers ``--frames-per-batch`` environment
   steps with the stochastic actor; ``GAE`` computes advantages and value targets
   (bootstrapping through truncation, never through termination); ``ClipPPOLoss``
   optimises actor and critic over ``--epochs`` passes of minibatches.
@@ -47,6 +47,7 @@ action (up to TorchRL's ``SafeTanh`` clamp at ``1 - eps``: about 1e-6).
 from __future__ import annotations
 
 import argparse
+import inspect
 import time
 from dataclasses import asdict, dataclass, field
 from typing import List, Optional, Tuple
@@ -72,20 +73,22 @@ from torchrl.modules import MultiAgentMLP, ProbabilisticActor, TanhNormal
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
-try:
-    from torchrl.collectors import Collector
-
-    # The policy needs no env transforms; say so, and torchrl 0.15 does not warn about it.
-    COLLECTOR_OPTIONS = {"auto_register_policy_transforms": False}
-except ImportError:  # torchrl < 0.15 names the same collector SyncDataCollector
-    from torchrl.collectors import SyncDataCollector as Collector
-
-    COLLECTOR_OPTIONS = {}
-
 import formation_marl
 from baselines.checkpoints import TorchMLPPolicy, build_mlp, save_mlp_checkpoint
 from eval.suite import get_task
 from formation_marl import EnvConfig, FormationSimulator
+
+try:
+    from torchrl.collectors import Collector
+except ImportError:  # older torchrl names the same collector SyncDataCollector only
+    from torchrl.collectors import SyncDataCollector as Collector
+
+# The policy needs no env transforms: torchrl 0.15 warns unless told so, older ones lack the option.
+COLLECTOR_OPTIONS = (
+    {"auto_register_policy_transforms": False}
+    if "auto_register_policy_transforms" in inspect.signature(Collector).parameters
+    else {}
+)
 
 ENV_APIS = ("batched", "pettingzoo")
 # The checkpoint recomputes the normaliser in float64, the actor in float32: their actions
@@ -337,10 +340,9 @@ def export_checkpoint(
     hidden_sizes = list(args.hidden_sizes) + [2]
     checkpoint_network = build_mlp(obs_dim, hidden_sizes, "tanh")
     # The shared MLP's layers are numbered as build_mlp numbers them (Linear, Tanh, ...).
-    loc_state = {name.removeprefix("params."): value for name, value in loc_network.state_dict().items()}
     state = checkpoint_network.state_dict()
-    for name, value in loc_state.items():
-        state[name] = value.detach().clone()
+    for (layer, name), value in loc_network.params.items(include_nested=True, leaves_only=True):
+        state[f"{layer}.{name}"] = value.detach().clone()
     last = f"{len(checkpoint_network) - 1}"
     state[f"{last}.weight"] = torch.eye(2) * limit
     state[f"{last}.bias"] = torch.zeros(2)
