@@ -126,7 +126,7 @@ def tiny_flags(out: str) -> List[str]:
     (["train", "bc", "--family", "nope"], "unknown training family 'nope'; known families: general"),
     (["train", "bc", "--noise", "nan"], "noise must be a number in [0.0, inf], got nan"),
     (["train", "bc", "--hidden-sizes", "8,a"], "argument --hidden-sizes: expected integers separated by commas"),
-    (["train", "ppo"], "argument algorithm: invalid choice: 'ppo'"),
+    (["train", "nope"], "argument algorithm: invalid choice: 'nope'"),
     (["train", "bc", "--config", "missing.json"], "config file not found: missing.json"),
     (["dataset", "--task", "paper-1", "--episodes", "0", "--seed", "0"], "argument --episodes: must be >= 1, got 0"),
     (["dataset", "--task", "paper-1", "--episodes", "1", "--seed", "-1"], "argument --seed: must be >= 0, got -1"),
