@@ -324,7 +324,7 @@ def plot_curves(
         for label, curves in groups.items():
             for axis, x in zip(axes, ("step", "wall_seconds")):
                 summary = summarize(curves, metric, x)
-                line, = axis.plot(summary.x, summary.mean, label=f"{label} ({summary.seeds} seeds)")
+                line, = axis.plot(summary.x, summary.mean, label=f"{label} ({summary.seeds} seed{'s' if summary.seeds != 1 else ''})")
                 axis.fill_between(summary.x, summary.low, summary.high, color=line.get_color(), alpha=0.25)
         unit = next((curve.step_unit for curves in groups.values() for curve in curves), "steps")
         axes[0].set_xlabel(unit.replace("_", " "))
