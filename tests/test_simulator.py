@@ -6,6 +6,7 @@ import pytest
 
 import formation_marl as fm
 from baselines import LimitCycleExpert
+from formation_marl.pettingzoo_env import TerminationCause
 from formation_marl.targets import CallableTarget, CircleTarget
 from tests.helpers import paper_world_frame_control, rotation
 
@@ -175,7 +176,7 @@ def test_termination_when_an_agent_leaves_the_bound():
     env.reset(options={"positions": p, "velocities": np.tile([[200.0, 0.0]], (6, 1))})
     _, _, terminated, truncated, infos = env.step({a: np.zeros(2) for a in env.agents})
     assert all(terminated.values()) and not any(truncated.values())
-    assert infos["agent_0"]["termination"] == "out_of_bounds"
+    assert infos["agent_0"]["termination"] == TerminationCause.OUT_OF_BOUNDS
     assert env.agents == []
 
 
