@@ -15,7 +15,7 @@ from typing import Any
 from formation_marl.config import EnvConfig
 from formation_marl.controller import ExpertGains, expert_action, limit_cycle_frenet_acceleration
 from formation_marl.observation import ObservationLayout
-from formation_marl.pettingzoo_env import FormationParallelEnv, env, parallel_env, raw_env
+from formation_marl.pettingzoo_env import FormationParallelEnv, TerminationCause, env, parallel_env, raw_env
 from formation_marl.simulator import FormationSimulator
 from formation_marl.spec import FORMATION_PRESETS, FormationSpec, make_formation
 from formation_marl.targets import (
@@ -40,6 +40,7 @@ __all__ = [
     "ObservationLayout",
     "PAPER_TASKS",
     "Target",
+    "TerminationCause",
     "StaticTarget",
     "ConstantVelocityTarget",
     "CircleTarget",

@@ -63,13 +63,14 @@ from pettingzoo import ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec
 
 from formation_marl.config import EnvConfig
+from formation_marl.formulas import ERROR_NAMES
 from formation_marl.simulator import FormationSimulator
 from formation_marl.validation import as_real_array
 
 __all__ = ["FormationParallelEnv", "TerminationCause", "INFO_KEYS", "parallel_env", "env", "raw_env"]
 
 # The per-agent error components that the simulator reports, in info order.
-ERROR_INFO_KEYS = ("radial_error", "gap_error", "prev_gap_error", "rate_error", "speed_error")
+ERROR_INFO_KEYS = ERROR_NAMES
 # Every per-agent info dict has exactly these keys, on reset and on every step.
 INFO_KEYS = ERROR_INFO_KEYS + ("out_of_bounds", "non_finite", "termination")
 
