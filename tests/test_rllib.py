@@ -169,6 +169,10 @@ def test_a_run_killed_whole_resumes_from_its_last_checkpoint(tmp_path):
     assert steps == sorted(steps) and len(set(steps)) == len(steps)
     final = json.load(open(os.path.join(out, "checkpoint", "formation_marl_policy.json")))
     assert final["iteration"] == iterations
+    snapshots = json.load(open(os.path.join(out, "snapshots", "snapshots.json")))
+    assert [entry["iteration"] for entry in snapshots] == list(range(1, iterations + 1))
+    assert sorted(os.listdir(os.path.join(out, "snapshots"))) == sorted(
+        [os.path.basename(entry["path"]) for entry in snapshots] + ["snapshots.json"])
 
 
 # ---------------------------------------------------------------------------- the wrapper's faults

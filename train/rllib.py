@@ -30,7 +30,7 @@ The output folder ``--out DIR`` holds:
 | ``checkpoint/`` | RLlib's checkpoint (``Algorithm.save_to_path``), replaced atomically every ``checkpoint_every`` iterations, with ``formation_marl_policy.json`` (normaliser, spaces) inside |
 | ``policy.pt`` | the policy in the :mod:`baselines.checkpoints` MLP format (read by ``formation-marl eval --policy DIR`` without Ray) |
 | ``snapshots/step_K.pt`` | the policy after ``K`` sampled agent-steps, for learning curves (``snapshots.json`` lists step and wall clock) |
-| ``progress.csv`` | one row per iteration: agent-steps sampled (each also trained on), return, seconds (whole iteration, sampling, learner update), healthy and restarted env runners |
+| ``progress.csv`` | one row per iteration: agent-steps sampled (each also trained on), the mean episode return (summed over the episode's agents), seconds (whole iteration, sampling, learner update), healthy and restarted env runners |
 | ``env_runner_pids.json`` | the process id of each env runner (refreshed every iteration) |
 
 Faults: a lost env runner is restarted (``restart_failed_env_runners``) and the run goes on;
@@ -693,6 +693,7 @@ def train_rllib(config: RLlibConfig, out: str, address: Optional[str] = None, re
             algorithm = Algorithm.from_checkpoint(os.path.abspath(checkpoint))
             elapsed_before = float(state.get("total_seconds", 0.0))
             _truncate_progress(out, algorithm.iteration)
+            _prune_snapshots(out, algorithm.iteration)
             log(f"resumed {out} at iteration {algorithm.iteration} of {config.iterations}")
         else:
             if resume:
@@ -713,8 +714,7 @@ def train_rllib(config: RLlibConfig, out: str, address: Optional[str] = None, re
             row = {
                 "iteration": iteration,
                 "agent_steps_sampled": _metric(result, "env_runners", "num_agent_steps_sampled_lifetime", default=0),
-                "episode_return_mean": _metric(result, "env_runners", "agent_episode_returns_mean", POLICY_ID,
-                                               default=_metric(result, "env_runners", "episode_return_mean")),
+                "episode_return_mean": _metric(result, "env_runners", "episode_return_mean"),
                 "iteration_seconds": round(time.perf_counter() - before, 3),
                 "sample_seconds": _metric(result, "timers", "env_runner_sampling_timer"),
                 "learn_seconds": _metric(result, "timers", "learner_update_timer"),
@@ -748,6 +748,20 @@ def train_rllib(config: RLlibConfig, out: str, address: Optional[str] = None, re
         return policy_path
     finally:
         ray.shutdown()
+
+
+def _prune_snapshots(out: str, iteration: int) -> None:
+    """Remove the snapshots a killed run wrote after its last checkpoint (``iteration``), so a
+    learning curve of the resumed run holds each iteration once."""
+    folder = os.path.join(out, SNAPSHOT_FOLDER)
+    if not os.path.isdir(folder):
+        return
+    kept = [entry for entry in _load_snapshot_index(out) if entry["iteration"] <= iteration]
+    keep = {os.path.basename(entry["path"]) for entry in kept}
+    for name in os.listdir(folder):
+        if name.endswith(".pt") and name not in keep:
+            os.remove(os.path.join(folder, name))
+    _write_json(os.path.join(folder, SNAPSHOT_INDEX), kept)
 
 
 def _load_snapshot_index(out: str) -> List[Dict[str, Any]]:
