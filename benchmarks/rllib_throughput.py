@@ -2,8 +2,9 @@
 
     flock /tmp/formation-train.lock python benchmarks/rllib_throughput.py --out benchmarks/rllib_results.json
 
-For each environment kind (``batched``: the simulator's arrays as one MultiAgentEnv;
-``pettingzoo``: ``ParallelPettingZooEnv``) and each number of env runners, one
+For each environment kind (``batched``: the simulator's arrays as one MultiAgentEnv of 8
+formations; ``pettingzoo``: one ``ParallelPettingZooEnv`` per env runner; ``pettingzoox8``:
+eight of them per env runner, RLlib's own vectorisation) and each number of env runners, one
 ``formation-marl train rllib`` run on ``--task`` (PPO, batches of ``--batch`` agent-steps,
 the same network and epochs everywhere). Reported per run, over the iterations after the
 first (which holds the env runners' start-up): agent-steps per second of whole iterations
@@ -42,8 +43,9 @@ def _uptime() -> str:
 
 def _rllib_run(task: str, env: str, runners: int, iterations: int, batch: int, minibatch: int, epochs: int,
                folder: str) -> Dict[str, Any]:
-    config = {"train_batch_size": batch, "minibatch_size": minibatch, "num_epochs": epochs, "env": env,
-              "horizon": 200, "batch_formations": 8}
+    kind, _, vector = env.partition("x")
+    config = {"train_batch_size": batch, "minibatch_size": minibatch, "num_epochs": epochs, "env": kind,
+              "horizon": 200, "batch_formations": 8, "num_envs_per_env_runner": int(vector or 1)}
     config_path = os.path.join(folder, f"{env}-{runners}.json")
     with open(config_path, "w", encoding="utf-8") as handle:
         json.dump(config, handle)
@@ -100,7 +102,8 @@ def main(argv: List[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--task", default="paper-1-v0")
     parser.add_argument("--runners", default="1,2", help="numbers of env runners, comma-separated")
-    parser.add_argument("--envs", default="batched,pettingzoo", help="environment kinds, comma-separated")
+    parser.add_argument("--envs", default="batched,pettingzoo,pettingzoox8",
+                        help="environment kinds, comma-separated; KINDxM steps M envs in each env runner")
     parser.add_argument("--iterations", type=int, default=4)
     parser.add_argument("--batch", type=int, default=4000, help="agent-steps per iteration")
     parser.add_argument("--minibatch", type=int, default=500)
