@@ -11,7 +11,7 @@ Families (``--family``):
 
 | family | formations | targets | starts |
 |---|---|---|---|
-| ``general`` | 75%: N uniform in 3–12; 25%: N log-uniform in 13–320. Radii uniform in [0.5, 2.2] (for large N, half of the formations share one radius); gaps proportional to uniform draws in [0.5, 1.5] (half of the large-N ones regular); Ω uniform in [−1.1, 1.1] rounded to 0.05, a tenth of them 0 | static, constant velocity, circle, figure eight, in turn | N ≤ 12: the paper's random starts; N > 12: near the ring (slot angle and radius moved by a spread uniform in [0.2, 0.6], velocities ±0.05 plus the formation's motion) |
+| ``general`` | 75%: N uniform in 3–12; 25%: N log-uniform in 13–320 (``max_agents``). Radii uniform in [0.5, 2.2] (for large N, half of the formations share one radius); gaps proportional to uniform draws in [0.5, 1.5] (half of the large-N ones regular); Ω uniform in [−1.1, 1.1] rounded to 0.05, a tenth of them 0 | static, constant velocity, circle, figure eight, in turn | N ≤ 12: the paper's random starts; N > 12: near the ring (slot angle and radius moved by a spread uniform in [0.2, 0.6], velocities ±0.05 plus the formation's motion) |
 | ``small`` | as ``general`` with N ≤ 12 only | as ``general`` | random starts |
 """
 
@@ -128,9 +128,9 @@ def _random_formation(rng: np.random.Generator, num_agents: int, large: bool, na
     return FormationSpec(R=radii, d=gaps, omega=omega, name=name)
 
 
-def family_scenarios(family: str, count: int, first: int = 0) -> List[TrainingScenario]:
+def family_scenarios(family: str, count: int, first: int = 0, max_agents: int = LARGE_N_RANGE[1]) -> List[TrainingScenario]:
     """Scenarios ``first .. first + count - 1`` of ``family`` (deterministic: scenario ``k`` is
-    the same whatever ``count``)."""
+    the same whatever ``count``); large formations have N log-uniform in ``13 .. max_agents``."""
     if family not in FAMILIES:
         raise ValueError(f"unknown training family {family!r}; known families: {', '.join(FAMILIES)}")
     scenarios = []
@@ -138,7 +138,7 @@ def family_scenarios(family: str, count: int, first: int = 0) -> List[TrainingSc
         rng = np.random.default_rng([FORMATION_SEED_TAG, FAMILIES.index(family), index])
         large = family == "general" and rng.random() < LARGE_N_FRACTION
         if large:
-            low, high = LARGE_N_RANGE
+            low, high = LARGE_N_RANGE[0], max_agents
             num_agents = int(round(math.exp(rng.uniform(math.log(low), math.log(high)))))
         else:
             num_agents = int(rng.integers(SMALL_N_RANGE[0], SMALL_N_RANGE[1] + 1))

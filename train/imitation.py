@@ -69,6 +69,8 @@ class TrainConfig:
     """A native data set (file or folder) for BC instead of collecting; round 0 of DAgger too."""
     formations: int = 240
     """How many formations of the family to collect (ignored for a task)."""
+    max_agents: int = 320
+    """The largest N of the family's large formations (log-uniform from 13)."""
     episodes: int = 16
     """Starts per formation with the paper's random starts (per round for DAgger)."""
     near_ring_episodes: int = 2
@@ -130,6 +132,8 @@ class TrainConfig:
                 raise ConfigError(str(error)) from None
         if self.family is not None and self.family not in FAMILIES:
             raise ConfigError(f"unknown training family {self.family!r}; known families: {', '.join(FAMILIES)}")
+        if not is_integer(self.max_agents) or self.max_agents < 13:
+            raise ConfigError(f"max_agents must be an integer >= 13, got {self.max_agents!r}")
         for name in ("formations", "episodes", "near_ring_episodes", "horizon", "batch_size", "steps",
                      "checkpoint_every", "log_every", "threads", "steps_per_round"):
             value = getattr(self, name)
@@ -190,7 +194,7 @@ def load_config(path: str) -> Dict[str, Any]:
 def training_scenarios(config: TrainConfig, count: Optional[int] = None, first: int = 0) -> List[TrainingScenario]:
     if config.task is not None:
         return [task_scenario(config.task)]
-    return family_scenarios(config.family, config.formations if count is None else count, first)
+    return family_scenarios(config.family, config.formations if count is None else count, first, config.max_agents)
 
 
 def _episodes_for(config: TrainConfig, scenario: TrainingScenario) -> int:
@@ -458,7 +462,7 @@ def _validation_rows(config: TrainConfig) -> Optional[Tuple[np.ndarray, np.ndarr
         scenarios = [task_scenario(config.task)]
     else:
         # Formations after the training ones: the same family, never trained on in round 0.
-        scenarios = family_scenarios(config.family, 8, first=config.formations + 10_000)
+        scenarios = family_scenarios(config.family, 8, first=config.formations + 10_000, max_agents=config.max_agents)
     small = dataclasses.replace(config, episodes=2, near_ring_episodes=1)
     return collect_rows(small, scenarios, VALIDATION_ROUND)
 
