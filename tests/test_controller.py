@@ -58,6 +58,18 @@ def test_limit_cycle_frenet_acceleration_is_the_papers_law_in_the_frenet_frame()
     )  # fmt: skip
     assert frenet.shape == (4, 2)
     np.testing.assert_allclose(to_world(frenet, heading), world_law(), rtol=1e-12, atol=1e-12)
+    # Any leading shape: a (2, N) batch, the second row the agents in reverse, gives (2, N, 2).
+    def both(values):
+        return np.stack([values, values[::-1]])
+
+    batched = limit_cycle_frenet_acceleration(
+        both(rho), both(velocity), both(acceleration), both(SPEC.R), both(SPEC.d), both(np.roll(SPEC.d, 1)),
+        np.full((2, 4), SPEC.omega), both(gap_next), both(np.roll(gap_next, 1)), both(gap_rate_next),
+        both(np.roll(gap_rate_next, 1)), ExpertGains(**GAINS),
+    )  # fmt: skip
+    assert batched.shape == (2, 4, 2)
+    np.testing.assert_allclose(batched[0], frenet, rtol=1e-15)
+    np.testing.assert_allclose(batched[1], frenet[::-1], rtol=1e-15)
 
 
 def test_expert_action_on_observations_uses_the_given_gains():

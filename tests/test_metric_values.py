@@ -184,7 +184,13 @@ def test_episode_metrics_defaults():
     np.testing.assert_array_equal(converged["convergence_time"], [0.0, 0.0])
     close = positions.copy()
     close[3, 1, 1] = close[3, 1, 0] + [0.04, 0.0]
+    close[2, 0, 1] = close[2, 0, 0] + [0.0, 0.5]
+    assert hand_min_distance(close).min(axis=0)[0] == pytest.approx(0.5)
     np.testing.assert_array_equal(episode_metrics(close, velocities, targets, target_velocities, actions, SPEC, DT)["collided"], [False, True])
+    # Recorded step k is at time k·dt: converging at steps 2 and 1.
+    errors = np.array([[0.9, 0.9], [0.5, 0.04], [0.04, 0.03], [0.03, 0.02], [0.02, 0.01], [0.01, 0.01], [0.01, 0.0]])
+    timed = episode_metrics(positions, velocities, targets, target_velocities, actions, SPEC, DT, step_errors=errors)
+    np.testing.assert_allclose(timed["convergence_time"], [2 * DT, DT])
 
 
 def test_episode_metrics_needs_a_step():
@@ -204,6 +210,10 @@ def test_convergence_time_edges():
     np.testing.assert_allclose(convergence_time(errors, times, 0.3), [DT, 2 * DT, 2 * DT])
     np.testing.assert_allclose(convergence_time(errors, times, 0.25), [2 * DT, 2 * DT, 2 * DT])
     np.testing.assert_array_equal(convergence_time(errors, times, 0.15), [np.nan, np.nan, np.nan])
+    # float32 errors are compared with the tolerance in float64: float32(0.1) is above 0.1.
+    narrow = np.array([[0.5], [np.float32(0.1)]], dtype=np.float32)
+    np.testing.assert_array_equal(convergence_time(narrow, times[:2], 0.1), [np.nan])
+    np.testing.assert_array_equal(convergence_time(narrow, times[:2], float(np.float32(0.1))), [DT])
     with pytest.raises(ValueError) as raised:
         convergence_time(errors, times[:4], 0.3)
     assert str(raised.value) == "times must have shape (5,), got (4,)"
@@ -231,6 +241,15 @@ def test_pair_metrics_over_leading_dimensions_and_chunks(chunk_size):
     assert full.shape == (STEPS + 1, EPISODES, AGENTS, AGENTS)
     np.testing.assert_allclose(full[2, 1, 0, 2], np.hypot(*(positions[2, 1, 0] - positions[2, 1, 2])), rtol=1e-15)
     np.testing.assert_array_equal(np.diagonal(full, axis1=-2, axis2=-1), 0.0)
+
+
+def test_collision_pairs_of_float32_positions_are_measured_in_float64():
+    # Two agents float32(0.1) apart: 0.10000000149 in float64, closer than 0.1000000018
+    # (which float32 would round to float32(0.1), and so count no collision).
+    positions = np.array([[[0.0, 0.0], [0.1, 0.0], [1.0, 1.0]]], dtype=np.float32)
+    assert float(positions[0, 1, 0]) < 0.1000000018 and np.float32(0.1000000018) == positions[0, 1, 0]
+    np.testing.assert_array_equal(collision_pairs(positions, 0.1000000018), [1])
+    np.testing.assert_array_equal(collision_pairs(positions, 0.1), [0])
 
 
 def test_control_effort_and_winding_number_shapes():

@@ -175,3 +175,12 @@ def test_make_target_rejects_other_objects_and_unknown_presets():
     assert str(raised.value) == (
         "target: unknown preset 'spiral'; known presets: ['circle', 'constant-velocity', 'figure-eight', 'static']"
     )
+
+
+@pytest.mark.parametrize("name", list(TARGETS))
+def test_float32_times_give_the_float64_states_of_the_same_times(name):
+    target = TARGETS[name]
+    narrow = TIMES.astype(np.float32)
+    for got, want in zip(target.evaluate(narrow), target.evaluate(narrow.astype(np.float64))):
+        assert got.dtype == np.float64
+        np.testing.assert_allclose(got, want, rtol=1e-15, atol=1e-15)
