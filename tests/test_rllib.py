@@ -259,6 +259,18 @@ def test_unknown_task_is_a_usage_error(tmp_path):
     assert "unknown training task 'nope-v0'" in result.stderr and "paper-1" in result.stderr
 
 
+def test_task_takes_the_suite_paper_and_moving_ids_but_not_its_held_out_formations():
+    from train.rllib import training_task_scenario
+
+    assert training_task_scenario("paper-2-v0").target == "figure-eight"
+    moving = training_task_scenario("paper-1-figure-eight-v0")
+    assert (moving.target, moving.formation.num_agents) == ("figure-eight", 6)
+    assert moving.formation == training_task_scenario("paper-1-v0").formation
+    for held_out in ("random-n8-v0", "scale-n50-v0"):
+        with pytest.raises(ValueError, match="held out"):
+            training_task_scenario(held_out)
+
+
 def test_zero_env_runners_is_a_usage_error(tmp_path):
     result = _run("--task", "paper-1-v0", "--num-env-runners", "0", "--out", str(tmp_path / "run"))
     assert result.returncode == 2

@@ -60,7 +60,15 @@ import numpy as np
 
 from baselines.checkpoints import RLLIB_POLICY_METADATA, TRAINING_CHECKPOINT, build_mlp, save_mlp_checkpoint
 from formation_marl.io import atomic_write_text
-from train.family import FAMILIES, TrainingScenario, family_scenarios, reset_seed, scenario_starts, task_scenario
+from train.family import (
+    FAMILIES,
+    TRAINING_TARGETS,
+    TrainingScenario,
+    family_scenarios,
+    reset_seed,
+    scenario_starts,
+    task_scenario,
+)
 
 __all__ = [
     "RLlibConfig",
@@ -169,7 +177,7 @@ class RLlibConfig:
             raise RLlibUsageError(f"unknown training family {self.family!r}; known families: {', '.join(FAMILIES)}")
         if self.task is not None:
             try:
-                task_scenario(self.task)
+                training_task_scenario(self.task)
             except ValueError as error:
                 raise RLlibUsageError(str(error)) from None
         if self.env not in ENV_KINDS:
@@ -206,12 +214,36 @@ class RLlibConfig:
     def scenarios(self) -> List[TrainingScenario]:
         """The training formations: the task's one, or the first ``family_formations`` of the family."""
         if self.task is not None:
-            return [task_scenario(self.task)]
+            return [training_task_scenario(self.task)]
         return family_scenarios(self.family, self.family_formations)
 
     @property
     def name(self) -> str:
         return self.task if self.task is not None else f"family-{self.family}"
+
+
+def training_task_scenario(task: str) -> TrainingScenario:
+    """The formation, target and control period of a suite task id, with the trainer's own starts.
+
+    ``paper-K-v0`` (or ``paper-K``) is paper example K; ``paper-K-TARGET-v0`` (the suite's
+    moving-target tasks, e.g. ``paper-1-figure-eight-v0``) is paper formation K with that
+    target. The suite's random and scale tasks are refused: their formations belong to the
+    evaluation, so a family is the training counterpart.
+    """
+    try:
+        return task_scenario(task)
+    except ValueError as error:
+        base = task[:-3] if task.endswith("-v0") else task
+        for target in TRAINING_TARGETS:
+            formation_name = base[: -len(target) - 1]
+            if base.endswith("-" + target) and formation_name:
+                try:
+                    paper = task_scenario(formation_name)
+                except ValueError:
+                    break
+                return TrainingScenario(base, paper.formation, target, seed_key=(1, TRAINING_TARGETS.index(target)))
+        raise ValueError(f"{error}; also paper-K-TARGET-v0 with TARGET one of {', '.join(TRAINING_TARGETS)} "
+                         "(the suite's random-* and scale-* formations are held out: train on --family)") from None
 
 
 def load_config_file(path: str) -> Dict[str, Any]:
@@ -779,7 +811,7 @@ def _parser() -> argparse.ArgumentParser:
         description="PPO with one shared policy on Ray RLlib, on this machine or a Ray cluster (--address).",
     )
     source = parser.add_mutually_exclusive_group()
-    source.add_argument("--task", help="a paper task of the suite: paper-1-v0, paper-2-v0, paper-3-v0 (or paper-1, ...)")
+    source.add_argument("--task", help="a suite task: paper-1-v0 .. paper-3-v0, or paper-K-TARGET-v0 (e.g. paper-1-figure-eight-v0)")
     source.add_argument("--family", help=f"a training family: {', '.join(FAMILIES)}")
     parser.add_argument("--iterations", type=int, metavar="K", help="PPO iterations (default 10)")
     parser.add_argument("--num-env-runners", type=int, metavar="R", help="env-runner processes (>= 1, default 2)")
