@@ -687,7 +687,9 @@ def _init_ray(address: Optional[str], num_env_runners: int) -> None:
     if address is None:
         # Logical CPUs, one per env runner and one for this process, even on a smaller machine:
         # the processes share the cores, they never wait for a free one.
-        ray.init(num_cpus=num_env_runners + 1, include_dashboard=False, logging_level="ERROR",
+        # "local": a private instance, even where `ray start` runs a cluster on this machine
+        # (a bare ray.init() would join that one).
+        ray.init(address="local", num_cpus=num_env_runners + 1, include_dashboard=False, logging_level="ERROR",
                  log_to_driver=False, configure_logging=True)
         return
     try:
