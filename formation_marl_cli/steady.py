@@ -68,8 +68,8 @@ def run_steady(argv: Sequence[str]) -> int:
         tail = slice(-window, None)
         steps, starts, agents = trajectory.positions[tail].shape[:3]
 
-        def flat(array: np.ndarray) -> np.ndarray:
-            return array.reshape((steps * starts,) + array.shape[2:])
+        def flat(array: np.ndarray, rows: int = steps * starts) -> np.ndarray:
+            return array.reshape((rows,) + array.shape[2:])
 
         geometry = compute_geometry(flat(trajectory.positions[tail]), flat(trajectory.velocities[tail]),
                                     flat(trajectory.target_positions[tail]), flat(trajectory.target_velocities[tail]))

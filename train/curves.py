@@ -162,7 +162,7 @@ class LearningCurve:
         }
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> "LearningCurve":
+    def from_dict(cls, data: Mapping[str, Any]) -> LearningCurve:
         curve = cls(str(data["algorithm"]), str(data["task"]), int(data["seed"]),
                     step_unit=str(data.get("step_unit", "agent_steps")),
                     environment=str(data.get("environment", DEFAULT_ENVIRONMENT)))

@@ -68,7 +68,13 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from baselines.checkpoints import TRAINING_CHECKPOINT, PolicyLoadError, build_mlp, read_mlp_checkpoint, save_mlp_checkpoint
+from baselines.checkpoints import (
+    TRAINING_CHECKPOINT,
+    PolicyLoadError,
+    build_mlp,
+    read_mlp_checkpoint,
+    save_mlp_checkpoint,
+)
 from formation_marl.io import atomic_write, atomic_write_text
 from formation_marl.validation import is_integer, is_real_number
 from train.family import FAMILIES, TrainingScenario, family_scenarios, reset_seed, resolve_task_name, task_scenario
@@ -187,7 +193,7 @@ class PPOConfig:
     threads: int = 1
     """torch CPU threads."""
 
-    def validate(self) -> "PPOConfig":
+    def validate(self) -> PPOConfig:
         """Check every field; :class:`PPOConfigError` naming the first bad one."""
         if (self.task is None) == (self.family is None):
             raise PPOConfigError(f"give exactly one of task or family (got task {self.task!r}, family {self.family!r})")
