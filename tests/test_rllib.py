@@ -175,6 +175,28 @@ def test_a_run_killed_whole_resumes_from_its_last_checkpoint(tmp_path):
         [os.path.basename(entry["path"]) for entry in snapshots] + ["snapshots.json"])
 
 
+@needs_ray
+def test_a_run_joins_an_existing_cluster_by_address(tmp_path):
+    """A one-machine cluster of ``ray start --head``; ``ray stop`` at the end ends every Ray
+    instance of this machine, so no other Ray run should share the machine with this test."""
+    import socket
+
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    ray = os.path.join(os.path.dirname(sys.executable), "ray")
+    started = subprocess.run([ray, "start", "--head", f"--port={port}", "--num-cpus=3", "--include-dashboard=false",
+                              "--disable-usage-stats"], env=_environment(), capture_output=True, text=True, timeout=120)
+    try:
+        assert started.returncode == 0, started.stderr[-3000:]
+        out = str(tmp_path / "run")
+        output = _finish(_train(tmp_path, out, 1, "--address", f"127.0.0.1:{port}"))
+        assert "wrote" in output, output[-4000:]
+        assert os.path.isfile(os.path.join(out, "checkpoint", "rllib_checkpoint.json"))
+    finally:
+        subprocess.run([ray, "stop"], env=_environment(), capture_output=True, timeout=120)
+
+
 # ---------------------------------------------------------------------------- the wrapper's faults
 @needs_ray
 def test_stock_wrapper_render_fails_and_ours_renders():
@@ -297,7 +319,7 @@ def test_check_address_times_out_on_an_unroutable_host():
 
     started = time.monotonic()
     with pytest.raises(RLlibUsageError, match="no Ray cluster answers"):
-        # TEST-NET-1 (RFC 5737): never routed, so the connection hangs until the timeout.
+        # TEST-NET-1 (RFC 5737): no Ray head there; the connection is refused or hangs until the timeout.
         check_address("192.0.2.1:6379", timeout=1.0)
     assert time.monotonic() - started < 5
 
