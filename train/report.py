@@ -56,7 +56,8 @@ def summarize(path: str, policy: Optional[str] = None) -> Dict[str, Any]:
 
 
 def plot_learning_curve(points: Sequence[Tuple[str, int, str]], out: str, policy: Optional[str] = None) -> str:
-    """Suite IQM score (with its 95% interval) against expert-labelled agent-steps, one line per method."""
+    """Two panels against expert-labelled agent-steps, one line per method: the suite's IQM
+    score with its 95% interval, and the mean score of the per-task means with the lowest task score."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -64,21 +65,27 @@ def plot_learning_curve(points: Sequence[Tuple[str, int, str]], out: str, policy
 
     from formation_marl.io import atomic_write
 
-    methods: Dict[str, List[Tuple[int, float, float, float]]] = {}
+    methods: Dict[str, List[Tuple[int, Dict[str, Any]]]] = {}
     for method, labels, path in points:
-        iqm = summarize(path, policy)["iqm"]
-        methods.setdefault(method, []).append((labels, iqm["value"], iqm["ci_low"], iqm["ci_high"]))
-    figure, axis = plt.subplots(figsize=(5.5, 3.6))
-    for method, rows in methods.items():
-        rows.sort()
+        methods.setdefault(method, []).append((labels, summarize(path, policy)))
+    figure, (left, right) = plt.subplots(1, 2, figsize=(10, 3.8))
+    for index, (method, rows) in enumerate(methods.items()):
+        rows.sort(key=lambda row: row[0])
+        color = f"C{index}"
         labels = [row[0] for row in rows]
-        axis.plot(labels, [row[1] for row in rows], marker="o", label=method)
-        axis.fill_between(labels, [row[2] for row in rows], [row[3] for row in rows], alpha=0.2)
-    axis.axhline(1.0, color="grey", linestyle="--", linewidth=1, label="expert")
-    axis.set_xscale("log")
-    axis.set_xlabel("expert-labelled agent-steps")
-    axis.set_ylabel("suite IQM score (log scale, 1 = expert)")
-    axis.legend()
+        left.plot(labels, [row[1]["iqm"]["value"] for row in rows], marker="o", color=color, label=method)
+        left.fill_between(labels, [row[1]["iqm"]["ci_low"] for row in rows], [row[1]["iqm"]["ci_high"] for row in rows],
+                          color=color, alpha=0.2)
+        right.plot(labels, [row[1]["mean"]["value"] for row in rows], marker="o", color=color, label=f"{method}: mean")
+        right.plot(labels, [row[1]["worst_score"] for row in rows], marker="v", linestyle=":", color=color,
+                   label=f"{method}: lowest task")
+    for axis, title in ((left, "IQM score [95% CI]"), (right, "mean score and lowest task score")):
+        axis.axhline(1.0, color="grey", linestyle="--", linewidth=1)
+        axis.set_xscale("log")
+        axis.set_xlabel("expert-labelled agent-steps")
+        axis.set_title(title)
+        axis.legend(fontsize=8)
+    left.set_ylabel("score (log scale, 1 = expert, 0 = zero action)")
     figure.tight_layout()
     atomic_write(out, lambda temporary: figure.savefig(temporary, dpi=120, format="png"))
     plt.close(figure)
@@ -96,7 +103,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     summary = commands.add_parser("summary", help="one policy's aggregate figures from a scores.json")
     summary.add_argument("report")
     summary.add_argument("--policy")
-    curve = commands.add_parser("curve", help="suite score against expert-labelled steps")
+    curve = commands.add_parser("curve", help="suite scores against expert-labelled steps")
     curve.add_argument("--point", action="append", type=_point, required=True, metavar="METHOD:LABELS:SCORES_JSON")
     curve.add_argument("--policy")
     curve.add_argument("--out", required=True)
