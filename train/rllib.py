@@ -60,6 +60,7 @@ import numpy as np
 
 from baselines.checkpoints import RLLIB_POLICY_METADATA, TRAINING_CHECKPOINT, build_mlp, save_mlp_checkpoint
 from formation_marl.io import atomic_write_text
+from formation_marl.validation import is_integer, is_real_number
 from train.family import (
     FAMILIES,
     TRAINING_TARGETS,
@@ -188,21 +189,21 @@ class RLlibConfig:
                      "horizon", "train_batch_size", "minibatch_size", "num_epochs", "checkpoint_every",
                      "normalizer_episodes"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            if not is_integer(value) or value < 1:
                 raise RLlibUsageError(f"{name} must be an integer >= 1, got {value!r}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+        if not is_integer(self.seed) or self.seed < 0:
             raise RLlibUsageError(f"seed must be an integer >= 0, got {self.seed!r}")
         if self.minibatch_size > self.train_batch_size:
             raise RLlibUsageError(
                 f"minibatch_size ({self.minibatch_size}) must not exceed train_batch_size ({self.train_batch_size})")
         if (not isinstance(self.hidden_sizes, list) or not self.hidden_sizes
-                or not all(isinstance(size, int) and not isinstance(size, bool) and size >= 1 for size in self.hidden_sizes)):
+                or not all(is_integer(size) and size >= 1 for size in self.hidden_sizes)):
             raise RLlibUsageError(f"hidden_sizes must be a non-empty list of integers >= 1, got {self.hidden_sizes!r}")
         if self.activation not in ("tanh", "relu"):
             raise RLlibUsageError(f"activation must be 'tanh' or 'relu', got {self.activation!r}")
         for name in ("lr", "gamma", "gae_lambda", "clip_param", "entropy_coeff", "vf_clip_param"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
+            if not is_real_number(value) or not math.isfinite(value) or value < 0:
                 raise RLlibUsageError(f"{name} must be a finite number >= 0, got {value!r}")
         if not 0 < self.gamma <= 1 or not 0 <= self.gae_lambda <= 1:
             raise RLlibUsageError(f"gamma must be in (0, 1] and gae_lambda in [0, 1], got {self.gamma!r}, {self.gae_lambda!r}")
