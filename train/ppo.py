@@ -30,7 +30,9 @@ clipped (``clip_obs`` is 10⁶), so the exported network sees what the SB3 model
 * ``model.zip`` and ``vecnormalize.pkl`` — the SB3 model and its ``VecNormalize``
   statistics, as SB3 users save them (``formation-marl eval --policy DIR/model.zip`` loads
   the statistics beside the model);
-* ``config.json`` — the :class:`PPOConfig`; ``log.csv`` — one row per rollout;
+* ``config.json`` — the :class:`PPOConfig`; ``log.csv`` — one row per rollout (agent-steps, the
+  environment's reward after the transform, the action noise, the PPO losses, KL and clip
+  fraction, the learning rate, training seconds);
 * ``snapshots/step_XXXXXXXXXX.pt`` — the exported policy every ``snapshot_every`` agent-steps,
   its step and training wall clock in ``extra`` (``formation-marl curves`` scores them on
   the suite's held-out starts, so the training clock holds training only);
@@ -97,7 +99,7 @@ LOG_FILE = "log.csv"
 SNAPSHOT_FOLDER = "snapshots"
 CHECKPOINT_FOLDER = "checkpoint"
 STATE_FILE = "state.pkl"
-LOG_FIELDS = ("step", "iteration", "mean_transformed_reward", "episodes", "mean_episode_error", "action_std",
+LOG_FIELDS = ("step", "iteration", "mean_transformed_reward", "episodes", "abs_radial_error_at_episode_ends", "action_std",
               "policy_loss", "value_loss", "approx_kl", "clip_fraction", "learning_rate", "seconds")
 RUN_FILES = (TRAINING_CHECKPOINT, MODEL_FILE, VECNORMALIZE_FILE, CONFIG_FILE, LOG_FILE)
 # Observations are not clipped: the exported .pt network has no clip, and the two must agree.
@@ -623,17 +625,16 @@ def _make_callback(run: _Run) -> Any:
         def _on_step(self) -> bool:
             # The environment's own reward, before the scale and the return normalisation.
             run.rewards.append(float(np.mean(self.model.get_env().get_original_reward())) / run.config.reward_scale)
-            infos = self.locals.get("infos", [])
             dones = self.locals.get("dones")
             if dones is not None and np.any(dones):
                 raw = _raw_env(self.model.get_env())
                 errors = getattr(raw, "last_infos", {})
                 if "radial_error" in errors:
                     run.episode_errors.append(float(np.mean(np.abs(errors["radial_error"]))))
-            del infos
             if run.progress is not None:
                 run.progress.n = min(self.model.num_timesteps, run.config.timesteps)
-                run.progress.refresh() if self.n_calls % 200 == 0 else None
+                if self.n_calls % 200 == 0:
+                    run.progress.refresh()
             if run.stop_at_step is not None and self.model.num_timesteps >= run.stop_at_step:
                 return False
             return True
