@@ -49,6 +49,7 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 import numpy as np
 
 from formation_marl.io import atomic_write, atomic_write_text
+from formation_marl.validation import is_integer
 
 __all__ = [
     "CURVES_FORMAT",
@@ -86,7 +87,7 @@ class CurvePoint:
     metrics: Mapping[str, Tuple[float, ...]]
 
     def __post_init__(self) -> None:
-        if isinstance(self.step, bool) or not isinstance(self.step, (int, np.integer)) or self.step < 0:
+        if not is_integer(self.step) or self.step < 0:
             raise ValueError(f"CurvePoint.step must be an integer >= 0, got {self.step!r}")
         if not math.isfinite(float(self.wall_seconds)) or self.wall_seconds < 0:
             raise ValueError(f"CurvePoint.wall_seconds must be a finite number >= 0, got {self.wall_seconds!r}")
