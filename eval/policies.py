@@ -6,6 +6,8 @@ Every policy has one method, ``act(observations (..., obs_dim)) -> actions (...,
 Names:
 
 * ``expert`` — :class:`baselines.LimitCycleExpert` (the paper's law);
+* ``predictive-expert`` — the same law evaluated half a control period ahead
+  (``LimitCycleExpert(predictive=True)``, the sampled-data expert of docs/theory.md);
 * ``zero`` — :class:`baselines.ZeroPolicy`;
 * ``random`` — :class:`baselines.RandomPolicy`, seeded;
 * ``scaled-expert:F`` — the expert's action times ``F`` (e.g. ``scaled-expert:0.5``), a
@@ -53,7 +55,7 @@ __all__ = [
     "is_builtin",
 ]
 
-BUILTIN_POLICIES = ("expert", "zero", "random")
+BUILTIN_POLICIES = ("expert", "predictive-expert", "zero", "random")
 
 
 class ScaledPolicy:
@@ -89,6 +91,8 @@ def make_policy(name_or_path: str, simulator: Any, seed: Optional[int] = None) -
     """
     if name_or_path == "expert":
         return LimitCycleExpert(simulator)
+    if name_or_path == "predictive-expert":
+        return LimitCycleExpert(simulator, predictive=True)
     if name_or_path == "zero":
         return ZeroPolicy(simulator)
     if name_or_path == "random":

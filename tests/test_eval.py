@@ -8,6 +8,8 @@ import re
 import numpy as np
 import pytest
 
+import formation_marl as fm
+from baselines import LimitCycleExpert
 from baselines.checkpoints import PolicyLoadError, build_mlp, save_mlp_checkpoint
 from eval.policies import make_policy
 from eval.scores import SCORE_KEYS, aggregate, build_report, evaluate_policy, interquartile_mean, linear_scores
@@ -134,7 +136,7 @@ def test_missing_and_foreign_checkpoints_have_clear_errors(tmp_path):
     with pytest.raises(PolicyLoadError, match=rf"^cannot load policy from {re.escape(str(foreign))}: not a torch checkpoint \(\w+\)$"):
         make_policy(str(foreign), simulator)
     unknown = (
-        "unknown policy 'nope'; built-in policies: expert, zero, random, scaled-expert:FACTOR, "
+        "unknown policy 'nope'; built-in policies: expert, predictive-expert, zero, random, scaled-expert:FACTOR, "
         "or a path to a .pt / .zip checkpoint"
     )
     with pytest.raises(PolicyLoadError, match=f"^{re.escape(unknown)}$"):
@@ -272,3 +274,13 @@ def test_animation_writes_a_gif(tmp_path):
     written = animate_episode(result.trajectory, task.spec, str(tmp_path / "movie.gif"), max_frames=4)
     assert written[0].endswith("movie.gif")
     assert (tmp_path / "movie.gif").read_bytes()[:6] in (b"GIF87a", b"GIF89a")
+
+
+def test_predictive_expert_is_the_expert_predicting_half_a_period_ahead():
+    simulator = fm.batched_env(3, formation="paper-2", target="figure-eight", dt=0.1)
+    observations, _ = simulator.reset(seed=4)
+    policy = make_policy("predictive-expert", simulator)
+    expected = LimitCycleExpert(simulator, predictive=True).act(observations)
+    np.testing.assert_array_equal(policy.act(observations), expected)
+    # At dt = 0.1 on a moving target the prediction changes the action.
+    assert np.abs(expected - LimitCycleExpert(simulator).act(observations)).max() > 1e-3
