@@ -221,14 +221,11 @@ class FormationParallelEnv(ParallelEnv):
             cause = TerminationCause.NON_FINITE
         else:
             cause = TerminationCause.OUT_OF_BOUNDS
-        per_agent_keys = ERROR_INFO_KEYS + ("out_of_bounds",)
+        count = len(self.possible_agents)
         # Columns as Python lists: one conversion per key, not one per agent and key.
-        columns = [infos[key][0].tolist() for key in per_agent_keys]
-        shared = {"non_finite": non_finite, "termination": int(cause)}
-        return {
-            agent: {**dict(zip(per_agent_keys, values)), **shared}
-            for agent, values in zip(self.possible_agents, zip(*columns))
-        }
+        columns = [infos[key][0].tolist() for key in ERROR_INFO_KEYS + ("out_of_bounds",)]
+        columns += [[non_finite] * count, [int(cause)] * count]
+        return {agent: dict(zip(INFO_KEYS, values)) for agent, values in zip(self.possible_agents, zip(*columns))}
 
     # ----------------------------------------------------------------- rendering
     def _record_frame(self) -> None:
