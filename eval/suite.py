@@ -29,7 +29,7 @@ from typing import Any, Dict, List, Mapping, Sequence, Tuple
 import numpy as np
 
 from formation_marl import PAPER_TASKS, EnvConfig, FormationSimulator, FormationSpec
-from formation_marl.starts import label_by_paper_rule, random_relative_start
+from formation_marl.starts import label_by_paper_rule, near_ring_relative_start, random_relative_start
 
 __all__ = [
     "EvalTask",
@@ -133,16 +133,7 @@ class EvalTask:
         self, rng: np.random.Generator, spec: FormationSpec, speed: float
     ) -> Tuple[np.ndarray, np.ndarray]:
         """One start near the formation (see ``start_spread``), relative to the target, ``(1, N, 2)`` each."""
-        spread = self.start_spread
-        slot_angles = np.concatenate([[0.0], np.cumsum(spec.d[:-1])])
-        angular_room = 0.5 * np.minimum(spec.d, np.roll(spec.d, 1))
-        radius = spec.R * (1.0 + rng.uniform(-spread, spread, size=spec.num_agents))
-        angle = rng.uniform(0.0, 2.0 * math.pi) + slot_angles
-        angle = angle + spread * angular_room * rng.uniform(-1.0, 1.0, size=spec.num_agents)
-        relative = radius[:, None] * np.stack([np.cos(angle), np.sin(angle)], axis=-1)
-        # Near the formation the agents also move nearly as the formation does.
-        relative_velocity = rng.uniform(-speed, speed, size=(spec.num_agents, 2))
-        relative_velocity += spec.omega * np.stack([-relative[:, 1], relative[:, 0]], axis=-1)
+        relative, relative_velocity = near_ring_relative_start(rng, spec, self.start_spread, speed)
         order = label_by_paper_rule(relative[None], rng)[0]
         return relative[order][None], relative_velocity[order][None]
 

@@ -11,8 +11,9 @@ from typing import Tuple
 import numpy as np
 
 from formation_marl.geometry import wrap_gap
+from formation_marl.spec import FormationSpec
 
-__all__ = ["label_by_paper_rule", "random_relative_start"]
+__all__ = ["label_by_paper_rule", "random_relative_start", "near_ring_relative_start"]
 
 
 def label_by_paper_rule(relative_positions: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -43,4 +44,22 @@ def random_relative_start(
     order = label_by_paper_rule(relative, rng)
     relative = np.take_along_axis(relative, order[..., None], axis=1)
     relative_velocity = np.take_along_axis(relative_velocity, order[..., None], axis=1)
+    return relative, relative_velocity
+
+
+def near_ring_relative_start(
+    rng: np.random.Generator, spec: FormationSpec, spread: float, speed: float
+) -> Tuple[np.ndarray, np.ndarray]:
+    """A start near the formation, relative to the target, ``(N, 2)`` each, in ring-slot order
+    (not yet labelled): agent ``i`` at radius ``R_i (1 ± spread)`` and at its slot angle plus
+    a common random rotation, jittered by ``spread`` times half its smaller desired gap;
+    velocities uniform in ``[-speed, speed]²`` plus the formation's own motion ``Ω × p̄``."""
+    slot_angles = np.concatenate([[0.0], np.cumsum(spec.d[:-1])])
+    angular_room = 0.5 * np.minimum(spec.d, np.roll(spec.d, 1))
+    radius = spec.R * (1.0 + rng.uniform(-spread, spread, size=spec.num_agents))
+    angle = rng.uniform(0.0, 2.0 * np.pi) + slot_angles
+    angle = angle + spread * angular_room * rng.uniform(-1.0, 1.0, size=spec.num_agents)
+    relative = radius[:, None] * np.stack([np.cos(angle), np.sin(angle)], axis=-1)
+    relative_velocity = rng.uniform(-speed, speed, size=(spec.num_agents, 2))
+    relative_velocity += spec.omega * np.stack([-relative[:, 1], relative[:, 0]], axis=-1)
     return relative, relative_velocity

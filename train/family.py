@@ -24,6 +24,7 @@ from typing import Any, Dict, List, Optional, Tuple
 import numpy as np
 
 from formation_marl import PAPER_TASKS, EnvConfig, FormationSpec
+from formation_marl.starts import near_ring_relative_start
 
 __all__ = [
     "FAMILIES",
@@ -157,14 +158,7 @@ def _near_ring_relative_start(
     rng: np.random.Generator, spec: FormationSpec, spread: float, speed: float
 ) -> Tuple[np.ndarray, np.ndarray]:
     """One start near the ring, relative to the target, ``(N, 2)`` each, in label order."""
-    slot_angles = np.concatenate([[0.0], np.cumsum(spec.d[:-1])])
-    angular_room = 0.5 * np.minimum(spec.d, np.roll(spec.d, 1))
-    radius = spec.R * (1.0 + rng.uniform(-spread, spread, size=spec.num_agents))
-    angle = rng.uniform(0.0, 2.0 * math.pi) + slot_angles
-    angle = angle + spread * angular_room * rng.uniform(-1.0, 1.0, size=spec.num_agents)
-    relative = radius[:, None] * np.stack([np.cos(angle), np.sin(angle)], axis=-1)
-    velocity = rng.uniform(-speed, speed, size=(spec.num_agents, 2))
-    velocity += spec.omega * np.stack([-relative[:, 1], relative[:, 0]], axis=-1)
+    relative, velocity = near_ring_relative_start(rng, spec, spread, speed)
     # Label counter-clockwise from angle 0, as the paper's rule does: the slots stay in ring order.
     order = np.argsort(np.mod(np.arctan2(relative[:, 1], relative[:, 0]), 2.0 * math.pi), kind="stable")
     return relative[order], velocity[order]
