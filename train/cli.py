@@ -18,13 +18,13 @@ task or family, missing or foreign file, an existing output).
 from __future__ import annotations
 
 import argparse
-import ast
 import dataclasses
-import inspect
 import os
 import shutil
 import sys
-from typing import Any, Dict, List, Optional, Sequence
+from typing import Any, Dict, Optional, Sequence
+
+from train.config_files import field_docs, flag_type
 
 __all__ = ["run_train", "run_dataset", "main"]
 
@@ -34,45 +34,6 @@ RUN_FILES = ("policy.pt", "state.pt", "config.json", "log.csv")
 def _error(command: str, message: str) -> int:
     print(f"formation-marl {command}: error: {message}", file=sys.stderr)
     return 2
-
-
-def _field_docs() -> Dict[str, str]:
-    """The docstring under each :class:`TrainConfig` field (the flags' help)."""
-    from train.imitation import TrainConfig
-
-    tree = ast.parse(inspect.getsource(TrainConfig))
-    body = tree.body[0].body
-    docs: Dict[str, str] = {}
-    for statement, following in zip(body, body[1:]):
-        if isinstance(statement, ast.AnnAssign) and isinstance(statement.target, ast.Name):
-            if isinstance(following, ast.Expr) and isinstance(following.value, ast.Constant):
-                docs[statement.target.id] = " ".join(str(following.value.value).split())
-    return docs
-
-
-def _parse_list(text: str) -> List[int]:
-    try:
-        values = [int(part) for part in text.split(",") if part.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected integers separated by commas, got {text!r}") from None
-    if not values:
-        raise argparse.ArgumentTypeError(f"expected integers separated by commas, got {text!r}")
-    return values
-
-
-def _flag_type(field: dataclasses.Field) -> Any:
-    default = field.default if field.default is not dataclasses.MISSING else field.default_factory()  # type: ignore[misc]
-    if field.name == "hidden_sizes":
-        return _parse_list
-    if isinstance(default, bool):
-        return None
-    if isinstance(default, int):
-        return int
-    if isinstance(default, float):
-        return float
-    if field.name == "round_formations":
-        return int
-    return str
 
 
 def _train_parser() -> argparse.ArgumentParser:
@@ -88,12 +49,12 @@ def _train_parser() -> argparse.ArgumentParser:
     parser.add_argument("--resume", metavar="DIR", help="continue the killed run in DIR with its saved config")
     parser.add_argument("--force", action="store_true", help="overwrite an existing run in --out")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bars")
-    docs = _field_docs()
+    docs = field_docs(TrainConfig)
     group = parser.add_argument_group("training configuration (train.imitation.TrainConfig)")
     for field in dataclasses.fields(TrainConfig):
         if field.name == "algorithm":
             continue
-        group.add_argument(f"--{field.name.replace('_', '-')}", dest=field.name, type=_flag_type(field),
+        group.add_argument(f"--{field.name.replace('_', '-')}", dest=field.name, type=flag_type(field, {"round_formations": int}),
                            default=None, help=docs.get(field.name, ""))
     return parser
 

@@ -36,6 +36,7 @@ from formation_marl import ObservationLayout
 from formation_marl.io import atomic_write, atomic_write_text
 from formation_marl.validation import is_integer, is_real_number
 from train.collect import collect
+from train.config_files import read_config_file
 from train.family import FAMILIES, TrainingScenario, family_scenarios, resolve_task_name, task_scenario
 
 __all__ = ["TrainConfig", "ConfigError", "load_config", "train", "STATE_FILE", "CONFIG_FILE", "LOG_FILE"]
@@ -169,25 +170,9 @@ class TrainConfig:
         return dataclasses.asdict(self)
 
 
-def config_fields() -> Dict[str, dataclasses.Field]:
-    return {f.name: f for f in dataclasses.fields(TrainConfig)}
-
-
 def load_config(path: str) -> Dict[str, Any]:
     """The fields of a JSON config file; :class:`ConfigError` naming the file and an unknown key."""
-    try:
-        with open(path, encoding="utf-8") as stream:
-            values = json.load(stream)
-    except FileNotFoundError:
-        raise ConfigError(f"config file not found: {path}") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
-        raise ConfigError(f"cannot read config file {path}: {error}") from None
-    if not isinstance(values, dict):
-        raise ConfigError(f"config file {path} must hold a JSON object, got {type(values).__name__}")
-    unknown = sorted(set(values) - set(config_fields()))
-    if unknown:
-        raise ConfigError(f"config file {path}: unknown key(s) {unknown}; known keys: {sorted(config_fields())}")
-    return values
+    return read_config_file(path, TrainConfig, ConfigError)
 
 
 # ---------------------------------------------------------------------------- data

@@ -53,10 +53,8 @@ PPO's first updates do not follow a random critic's advantages); the action nois
 from __future__ import annotations
 
 import argparse
-import ast
 import csv
 import dataclasses
-import inspect
 import json
 import math
 import os
@@ -79,6 +77,7 @@ from baselines.checkpoints import (
 )
 from formation_marl.io import atomic_write, atomic_write_text
 from formation_marl.validation import is_integer, is_real_number
+from train.config_files import field_docs, flag_type, read_config_file
 from train.family import FAMILIES, TrainingScenario, family_scenarios, reset_seed, resolve_task_name, task_scenario
 
 __all__ = [
@@ -252,25 +251,9 @@ class PPOConfig:
         return dataclasses.asdict(self)
 
 
-def config_fields() -> Dict[str, dataclasses.Field]:
-    return {f.name: f for f in dataclasses.fields(PPOConfig)}
-
-
 def load_config(path: str) -> Dict[str, Any]:
     """The fields of a JSON config file; :class:`PPOConfigError` naming the file and an unknown key."""
-    try:
-        with open(path, encoding="utf-8") as stream:
-            values = json.load(stream)
-    except FileNotFoundError:
-        raise PPOConfigError(f"config file not found: {path}") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
-        raise PPOConfigError(f"cannot read config file {path}: {error}") from None
-    if not isinstance(values, dict):
-        raise PPOConfigError(f"config file {path} must hold a JSON object, got {type(values).__name__}")
-    unknown = sorted(set(values) - set(config_fields()))
-    if unknown:
-        raise PPOConfigError(f"config file {path}: unknown key(s) {unknown}; known keys: {sorted(config_fields())}")
-    return values
+    return read_config_file(path, PPOConfig, PPOConfigError)
 
 
 # ---------------------------------------------------------------------------- environments
@@ -792,42 +775,6 @@ def _final_log(out: str, model: Any, run: _Run) -> None:
 
 
 # ---------------------------------------------------------------------------- command line
-def _field_docs() -> Dict[str, str]:
-    tree = ast.parse(inspect.getsource(PPOConfig))
-    body = tree.body[0].body
-    docs: Dict[str, str] = {}
-    for statement, following in zip(body, body[1:]):
-        if isinstance(statement, ast.AnnAssign) and isinstance(statement.target, ast.Name):
-            if isinstance(following, ast.Expr) and isinstance(following.value, ast.Constant):
-                docs[statement.target.id] = " ".join(str(following.value.value).split())
-    return docs
-
-
-def _parse_sizes(text: str) -> List[int]:
-    try:
-        values = [int(part) for part in text.split(",") if part.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected integers separated by commas, got {text!r}") from None
-    if not values:
-        raise argparse.ArgumentTypeError(f"expected integers separated by commas, got {text!r}")
-    return values
-
-
-def _flag_type(config_field: dataclasses.Field) -> Any:
-    if config_field.name == "hidden_sizes":
-        return _parse_sizes
-    if config_field.name == "target_kl":
-        return float
-    default = config_field.default if config_field.default is not dataclasses.MISSING else None
-    if isinstance(default, bool):
-        return None
-    if isinstance(default, int):
-        return int
-    if isinstance(default, float):
-        return float
-    return str
-
-
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="formation-marl train ppo",
@@ -838,11 +785,11 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--resume", metavar="DIR", help="continue the killed run in DIR from its last checkpoint")
     parser.add_argument("--force", action="store_true", help="overwrite an existing run in --out")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
-    docs = _field_docs()
+    docs = field_docs(PPOConfig)
     group = parser.add_argument_group("training configuration (train.ppo.PPOConfig)")
     for config_field in dataclasses.fields(PPOConfig):
         group.add_argument(f"--{config_field.name.replace('_', '-')}", dest=config_field.name,
-                           type=_flag_type(config_field), default=None, help=docs.get(config_field.name, ""))
+                           type=flag_type(config_field, {"target_kl": float}), default=None, help=docs.get(config_field.name, ""))
     return parser
 
 

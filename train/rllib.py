@@ -61,6 +61,7 @@ import numpy as np
 from baselines.checkpoints import RLLIB_POLICY_METADATA, TRAINING_CHECKPOINT, build_mlp, save_mlp_checkpoint
 from formation_marl.io import atomic_write_text
 from formation_marl.validation import is_integer, is_real_number
+from train.config_files import read_config_file
 from train.family import (
     FAMILIES,
     TRAINING_TARGETS,
@@ -249,20 +250,7 @@ def training_task_scenario(task: str) -> TrainingScenario:
 
 def load_config_file(path: str) -> Dict[str, Any]:
     """The fields of a JSON config file; unknown fields are refused."""
-    try:
-        with open(path, encoding="utf-8") as handle:
-            values = json.load(handle)
-    except OSError as error:
-        raise RLlibUsageError(f"cannot read config {path}: {error.strerror}") from None
-    except json.JSONDecodeError as error:
-        raise RLlibUsageError(f"config {path} is not JSON: {error}") from None
-    if not isinstance(values, dict):
-        raise RLlibUsageError(f"config {path} must hold a JSON object of RLlibConfig fields")
-    known = {f.name for f in dataclasses.fields(RLlibConfig)}
-    unknown = sorted(set(values) - known)
-    if unknown:
-        raise RLlibUsageError(f"config {path}: unknown field(s) {unknown}; known: {sorted(known)}")
-    return values
+    return read_config_file(path, RLlibConfig, RLlibUsageError)
 
 
 # ---------------------------------------------------------------------------- normaliser
