@@ -40,6 +40,8 @@ from typing import Any, Dict, Iterator, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from baselines import LimitCycleExpert
+from formation_marl import FormationSimulator, __version__
 from formation_marl.io import atomic_write
 from train.collect import EpisodeBatch, collect, reference_returns
 from train.family import TrainingScenario
@@ -159,9 +161,6 @@ def collect_dataset(
             the near-ring scenarios of large formations.
         progress: an optional ``tqdm`` bar, advanced by one per scenario.
     """
-    from baselines import LimitCycleExpert
-    from formation_marl import FormationSimulator, __version__
-
     collected: List[Episode] = []
     zero_returns: List[np.ndarray] = []
     expert_returns: List[np.ndarray] = []

@@ -77,6 +77,7 @@ from baselines.checkpoints import (
 )
 from formation_marl.io import atomic_write, atomic_write_text
 from formation_marl.validation import is_integer, is_real_number
+from formation_marl.vec_env import FormationVecEnv
 from train.config_files import field_docs, flag_type, read_config_file
 from train.family import FAMILIES, TrainingScenario, family_scenarios, reset_seed, resolve_task_name, task_scenario
 
@@ -264,8 +265,6 @@ def _env_overrides(config: PPOConfig) -> Dict[str, Any]:
 
 
 def _task_env(config: PPOConfig) -> Any:
-    from formation_marl.vec_env import FormationVecEnv
-
     scenario = task_scenario(config.task)
     venv = FormationVecEnv(config.num_envs, scenario.env_config(config.horizon, **_env_overrides(config)))
     venv.seed(reset_seed(scenario, config.seed))
@@ -294,8 +293,6 @@ class FamilyVecEnv(_make_vec_env_base()):  # type: ignore[misc]
     """
 
     def __init__(self, family: str, config: PPOConfig, pool_size: int = 2_000):
-        from formation_marl.vec_env import FormationVecEnv
-
         self.config = config
         pool = family_scenarios(family, pool_size, first=FAMILY_POOL_FIRST)
         self.pools: Dict[int, List[TrainingScenario]] = {}

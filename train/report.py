@@ -14,6 +14,8 @@ import statistics
 import sys
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
+from formation_marl.io import atomic_write
+
 __all__ = ["summarize", "plot_learning_curve", "main"]
 
 REFERENCE_POLICIES = ("expert", "zero")
@@ -58,12 +60,7 @@ def summarize(path: str, policy: Optional[str] = None) -> Dict[str, Any]:
 def plot_learning_curve(points: Sequence[Tuple[str, int, str]], out: str, policy: Optional[str] = None) -> str:
     """Two panels against expert-labelled agent-steps, one line per method: the suite's IQM
     score with its 95% interval, and the mean score of the per-task means with the lowest task score."""
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from formation_marl.io import atomic_write
 
     methods: Dict[str, List[Tuple[int, Dict[str, Any]]]] = {}
     for method, labels, path in points:
