@@ -10,6 +10,7 @@ its rate and memory figures (docs/reliability.md); the default suite runs 10⁵.
 from __future__ import annotations
 
 import dataclasses
+import gc
 import resource
 import time
 import tracemalloc
@@ -35,6 +36,14 @@ RSS_GROWTH_LIMIT = 32 * 1024 * 1024
 
 def max_rss_bytes() -> int:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # kilobytes on Linux
+
+
+def traced_memory() -> int:
+    """Bytes traced by ``tracemalloc`` after a full collection. The collection also empties
+    the interpreter's free lists (of tuples, floats, ...), bounded caches that fill over
+    thousands of steps and would otherwise read as growth (up to 2,000 tuples of each size)."""
+    gc.collect()
+    return tracemalloc.get_traced_memory()[0]
 
 
 def soak(
@@ -67,11 +76,11 @@ def soak(
     started = time.perf_counter()
     for step in range(steps):
         if step == warm_up:
-            traced_after_warm_up, _ = tracemalloc.get_traced_memory()
+            traced_after_warm_up = traced_memory()
             rss_after_warm_up = max_rss_bytes()
             warm_started = time.perf_counter()
         if step == half:
-            traced_at_half, _ = tracemalloc.get_traced_memory()
+            traced_at_half = traced_memory()
         actions = rng.uniform(-1.5 * limit, 1.5 * limit, size=(num_envs, NUM_AGENTS, 2))
         actions[groups == 1] = limit * rng.choice([-1.0, 1.0], size=actions[groups == 1].shape)
         actions[groups == 2] = (limit, 0.0)  # Frenet radial: straight out
@@ -98,7 +107,7 @@ def soak(
         episode_steps[done] = 0
         np.testing.assert_array_equal(env.steps, episode_steps)
     elapsed = time.perf_counter() - started
-    traced_end, _ = tracemalloc.get_traced_memory()
+    traced_end = traced_memory()
     tracemalloc.stop()
     # Every group ends episodes: terminations from the outward pushers, truncations from the expert.
     assert counts["terminated"] > 0 and counts["truncated"] > 0
