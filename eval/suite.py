@@ -21,7 +21,6 @@ agents are then labelled counter-clockwise by the paper's rule. Task seeds start
 
 from __future__ import annotations
 
-import math
 import zlib
 from dataclasses import dataclass, field
 from typing import Any, Dict, List, Mapping, Sequence, Tuple
@@ -29,6 +28,7 @@ from typing import Any, Dict, List, Mapping, Sequence, Tuple
 import numpy as np
 
 from formation_marl import PAPER_TASKS, EnvConfig, FormationSimulator, FormationSpec
+from formation_marl.spec import gaps_from_weights
 from formation_marl.starts import label_by_paper_rule, near_ring_relative_start, random_relative_start
 
 __all__ = [
@@ -153,8 +153,7 @@ def random_formation(num_agents: int, seed: int = RANDOM_FORMATION_SEED) -> Form
     rng = np.random.default_rng([seed, num_agents])
     radii = np.round(rng.uniform(0.6, 2.0, size=num_agents), 3)
     weights = rng.uniform(0.5, 1.5, size=num_agents)
-    gaps = 2.0 * math.pi * weights / weights.sum()
-    gaps[-1] = 2.0 * math.pi - gaps[:-1].sum()
+    gaps = gaps_from_weights(weights)
     omega = round(float(np.round(rng.uniform(-1.0, 1.0) / 0.05) * 0.05), 2)
     return FormationSpec(R=radii, d=gaps, omega=omega, name=f"random-n{num_agents}")
 

@@ -21,6 +21,7 @@ __all__ = [
     "FORMATION_PRESETS",
     "PAPER_3_POINTS",
     "make_formation",
+    "gaps_from_weights",
 ]
 
 TWO_PI = 2.0 * math.pi
@@ -179,6 +180,14 @@ class FormationSpec:
         radii = np.hypot(array[order, 0], array[order, 1])
         gaps = np.diff(np.concatenate([angles, [angles[0] + TWO_PI]]))
         return cls(R=radii, d=gaps, omega=omega, name="from-points")
+
+
+def gaps_from_weights(weights: np.ndarray) -> np.ndarray:
+    """Desired gaps ``d`` proportional to positive ``weights`` ``(N,)``, summing to 2π: the
+    last gap takes what rounding leaves, so that the formation is admissible."""
+    gaps = TWO_PI * weights / weights.sum()
+    gaps[-1] = TWO_PI - gaps[:-1].sum()
+    return gaps
 
 
 def _check_count(num_agents: object) -> int:

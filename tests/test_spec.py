@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from formation_marl import FORMATION_PRESETS, FormationSpec, make_formation
-from formation_marl.spec import PAPER_3_POINTS
+from formation_marl.spec import PAPER_3_POINTS, gaps_from_weights
 
 TWO_PI = 2 * math.pi
 
@@ -92,3 +92,11 @@ def test_two_points_on_one_ray_are_rejected():
 def test_unknown_preset_names_itself():
     with pytest.raises(ValueError, match=re.escape("formation: unknown preset 'paper-9'")):
         make_formation("paper-9")
+
+
+def test_gaps_from_weights_are_proportional_and_sum_to_two_pi_exactly():
+    weights = np.random.default_rng(3).uniform(0.5, 1.5, size=200)
+    gaps = gaps_from_weights(weights.copy())
+    assert math.fsum(gaps) == pytest.approx(2 * math.pi, abs=1e-12)
+    np.testing.assert_allclose(gaps / gaps[0], weights / weights[0], rtol=1e-9)
+    FormationSpec(R=np.ones(200), d=gaps)  # admissible

@@ -24,6 +24,7 @@ from typing import Any, Dict, List, Optional, Tuple
 import numpy as np
 
 from formation_marl import PAPER_TASKS, EnvConfig, FormationSpec
+from formation_marl.spec import gaps_from_weights
 from formation_marl.starts import near_ring_relative_start
 
 __all__ = [
@@ -123,8 +124,7 @@ def _random_formation(rng: np.random.Generator, num_agents: int, large: bool, na
         weights = np.ones(num_agents)
     else:
         weights = rng.uniform(0.5, 1.5, size=num_agents)
-    gaps = 2.0 * math.pi * weights / weights.sum()
-    gaps[-1] = 2.0 * math.pi - gaps[:-1].sum()
+    gaps = gaps_from_weights(weights)
     omega = 0.0 if rng.random() < 0.1 else round(float(np.round(rng.uniform(-OMEGA_LIMIT, OMEGA_LIMIT) / 0.05) * 0.05), 2)
     return FormationSpec(R=radii, d=gaps, omega=omega, name=name)
 
