@@ -99,4 +99,4 @@ def test_gaps_from_weights_are_proportional_and_sum_to_two_pi_exactly():
     gaps = gaps_from_weights(weights.copy())
     assert math.fsum(gaps) == pytest.approx(2 * math.pi, abs=1e-12)
     np.testing.assert_allclose(gaps / gaps[0], weights / weights[0], rtol=1e-9)
-    FormationSpec(R=np.ones(200), d=gaps)  # admissible
+    FormationSpec(R=np.ones(200), d=gaps, omega=0.0)  # admissible: no error
