@@ -19,6 +19,7 @@ from typing import Any, Dict, Optional, Sequence
 
 import numpy as np
 
+from baselines.normaliser import ObservationNormaliser
 from formation_marl.io import atomic_write
 from formation_marl.validation import is_integer
 
@@ -42,9 +43,6 @@ MLP_FORMAT = "formation-marl-mlp-v1"
 # The checkpoint file inside a training output folder (``formation-marl train ... --out DIR``).
 TRAINING_CHECKPOINT = "policy.pt"
 ACTIVATIONS = ("tanh", "relu")
-# The normaliser never divides by less than this: a feature constant in the training data
-# (obs_std = 0) passes through centred instead of exploding.
-MIN_OBS_STD = 1e-8
 
 
 class PolicyLoadError(ValueError):
@@ -187,14 +185,15 @@ class TorchMLPPolicy:
         self.network.eval()
         self.obs_mean = obs_mean
         self.obs_std = obs_std
+        self.normaliser = ObservationNormaliser.from_checkpoint(obs_mean, obs_std)
         extra = payload.get("extra", {})
         self.extra: Dict[str, Any] = extra if isinstance(extra, dict) else {}
         self.torch = torch
 
     def act(self, observations: np.ndarray) -> np.ndarray:
         observations = np.asarray(observations, dtype=np.float64)
-        if self.obs_mean is not None:
-            observations = (observations - self.obs_mean) / np.maximum(self.obs_std, MIN_OBS_STD)
+        if self.normaliser is not None:
+            observations = self.normaliser.apply(observations)
         with self.torch.no_grad():
             actions = self.network(self.torch.as_tensor(observations, dtype=self.torch.float32))
         return actions.numpy().astype(np.float64)
@@ -368,13 +367,12 @@ class RLlibPolicy:
         except Exception as error:  # RLlib raises many types for a damaged checkpoint
             raise PolicyLoadError(f"cannot load policy from {path}: {type(error).__name__}: {error}") from None
         self.module.eval()
-        self.obs_mean = obs_mean
-        self.obs_std = np.maximum(obs_std, MIN_OBS_STD)
+        self.normaliser = ObservationNormaliser.from_checkpoint(obs_mean, obs_std)
         self.torch = torch
 
     def act(self, observations: np.ndarray) -> np.ndarray:
         observations = np.asarray(observations, dtype=np.float64)
-        rows = ((observations - self.obs_mean) / self.obs_std).reshape(-1, observations.shape[-1])
+        rows = self.normaliser.apply(observations).reshape(-1, observations.shape[-1])
         with self.torch.no_grad():
             inputs = self.module.forward_inference({"obs": self.torch.as_tensor(rows, dtype=self.torch.float32)})
         means = inputs["action_dist_inputs"][:, :2].numpy().astype(np.float64)

@@ -24,9 +24,7 @@ from train.datasets import (
     write_native,
 )
 from train.family import (
-    FORMATION_SEED_TAG,
-    NOISE_SEED_TAG,
-    START_SEED_TAG,
+    SEED_TAGS,
     family_scenarios,
     scenario_starts,
     task_scenario,
@@ -171,8 +169,9 @@ def test_training_seeds_are_disjoint_from_the_evaluation_suite():
 
     suite_seeds = {task.seed for task in TASKS.values()} | {RANDOM_FORMATION_SEED}
     # Every training generator's first entropy word is a tag the suite never uses.
-    assert not suite_seeds & {FORMATION_SEED_TAG, START_SEED_TAG, NOISE_SEED_TAG}
-    assert max(FORMATION_SEED_TAG, START_SEED_TAG, NOISE_SEED_TAG) < min(suite_seeds)
+    assert not suite_seeds & set(SEED_TAGS.values())
+    assert max(SEED_TAGS.values()) < min(suite_seeds)
+    assert len(set(SEED_TAGS.values())) == len(SEED_TAGS)
     suite_formations = [task.spec for task in TASKS.values()] + [random_formation(n) for n in range(3, 13)]
     scenarios = family_scenarios("general", 400)
     for scenario in scenarios:

@@ -52,7 +52,9 @@ def test_bc_lowers_its_loss_and_its_checkpoint_acts_like_the_trained_network(tmp
     path = train(config, str(tmp_path), show_progress=False)
     assert path == str(tmp_path / "policy.pt")
     rows = log_rows(str(tmp_path))
-    assert float(rows[-1]["loss"]) < 0.5 * float(rows[0]["loss"])
+    assert float(rows[-1]["losses/imitation_loss"]) < 0.5 * float(rows[0]["losses/imitation_loss"])
+    # Two of the data set's episodes are held out as validation rows.
+    assert all(float(row["losses/validation_loss"]) > 0 for row in rows)
     payload = read_mlp_checkpoint(path)
     assert payload["extra"]["algorithm"] == "bc" and payload["extra"]["package_version"]
     simulator = FormationSimulator(4, task_scenario("paper-1").env_config(10))
@@ -75,14 +77,15 @@ def test_a_dagger_round_relabels_learner_visited_states_with_the_expert():
     def learner(observations: np.ndarray) -> np.ndarray:
         return np.full(observations.shape[:-1] + (2,), 0.5)
 
-    batch = collect(scenario, 15, 3, seed=2, round_index=1, learner=learner, beta=0.0)
-    expert_batch = collect(scenario, 15, 3, seed=2, round_index=1)
-    # The learner drove: its actions were executed, so other states were visited ...
-    np.testing.assert_array_equal(batch.executed_actions, 0.5)
-    assert np.abs(batch.observations[5:] - expert_batch.observations[5:]).max() > 1e-3
-    # ... and every visited state carries the expert's label.
+    episodes = collect(scenario, 15, 3, seed=2, round_index=1, learner=learner, beta=0.0)
+    expert_episodes = collect(scenario, 15, 3, seed=2, round_index=1)
     expert = LimitCycleExpert(FormationSimulator(1, scenario.env_config(15)))
-    np.testing.assert_allclose(batch.actions, expert.act(batch.observations[:-1]), rtol=0, atol=1e-12)
+    for episode, expert_episode in zip(episodes, expert_episodes):
+        # The learner drove: its actions were executed, so other states were visited ...
+        np.testing.assert_array_equal(episode.executed_actions, 0.5)
+        assert np.abs(episode.observations[5:] - expert_episode.observations[5:]).max() > 1e-3
+        # ... and every visited state carries the expert's label.
+        np.testing.assert_allclose(episode.actions, expert.act(episode.observations[:-1]), rtol=0, atol=1e-12)
 
 
 def test_dagger_run_adds_expert_labelled_rounds(tmp_path):
@@ -93,7 +96,7 @@ def test_dagger_run_adds_expert_labelled_rounds(tmp_path):
     expert = LimitCycleExpert(FormationSimulator(1, task_scenario("paper-1").env_config(10)))
     with np.load(tmp_path / "data" / "round_1.npz") as data:
         np.testing.assert_allclose(data["labels"], expert.act(data["observations"].astype(np.float64)), atol=1e-5)
-    labels = [int(row["labels"]) for row in log_rows(str(tmp_path))]
+    labels = [int(row["agent_steps"]) for row in log_rows(str(tmp_path))]
     assert labels[0] == 2 * 10 * 6 and labels[-1] == 3 * labels[0]
 
 
@@ -120,13 +123,14 @@ def tiny_flags(out: str) -> List[str]:
 
 
 @pytest.mark.parametrize("argv, fragment", [
-    (["train", "bc", "--steps", "x"], "argument --steps: invalid int value: 'x'"),
+    (["train", "bc", "--steps", "x"], "Error parsing --steps"),
     (["train", "bc", "--steps", "0"], "steps must be an integer >= 1, got 0"),
     (["train", "bc", "--task", "nope"], "unknown training task 'nope'; known tasks: paper-1"),
     (["train", "bc", "--family", "nope"], "unknown training family 'nope'; known families: general"),
     (["train", "bc", "--noise", "nan"], "noise must be a number in [0.0, inf], got nan"),
-    (["train", "bc", "--hidden-sizes", "8,a"], "argument --hidden-sizes: expected integers separated by commas"),
-    (["train", "nope"], "argument algorithm: invalid choice: 'nope'"),
+    (["train", "bc", "--hidden-sizes", "8", "a"], "Error parsing --hidden-sizes"),
+    (["train", "bc", "--stepz", "3"], "Unrecognized options: --stepz"),
+    (["train", "nope"], "unknown trainer 'nope'"),
     (["train", "bc", "--config", "missing.json"], "config file not found: missing.json"),
     (["dataset", "--task", "paper-1", "--episodes", "0", "--seed", "0"], "argument --episodes: must be >= 1, got 0"),
     (["dataset", "--task", "paper-1", "--episodes", "1", "--seed", "-1"], "argument --seed: must be >= 0, got -1"),
@@ -156,7 +160,7 @@ def test_bad_files_exit_2_naming_the_file(capsys, tmp_path):
     code, error = run_cli(["train", "bc", "--dataset", str(foreign), "--out", str(tmp_path / "b")], capsys)
     assert code == 2 and f"cannot read data set {foreign}" in error
     code, error = run_cli(["train", "--resume", str(tmp_path)], capsys)
-    assert code == 2 and f"cannot resume: {tmp_path} holds no state.pt" in error
+    assert code == 2 and f"cannot resume: {tmp_path} holds no run.json of a training run" in error
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
 
 

@@ -9,37 +9,35 @@ action, so noise and the learner change which states are visited, never the targ
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Any, Callable, Optional
+from dataclasses import dataclass, field
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
 from baselines import LimitCycleExpert
 from formation_marl import FormationSimulator
-from train.family import NOISE_SEED_TAG, TrainingScenario, reset_seed, scenario_starts
+from train.family import TrainingScenario, reset_seed, scenario_starts, seed_stream
 
-__all__ = ["EpisodeBatch", "collect", "reference_returns"]
+__all__ = ["Episode", "flat_rows", "collect", "reference_returns"]
 
 Learner = Callable[[np.ndarray], np.ndarray]
 
 
 @dataclass
-class EpisodeBatch:
-    """``B`` recorded episodes of one scenario, ``T`` steps, ``N`` agents (Frenet-frame actions).
+class Episode:
+    """One recorded episode of ``T`` steps and ``N`` agents: what data sets store and DAgger trains on.
 
     Attributes:
-        scenario: what was simulated.
-        observations: ``(T + 1, B, N, obs_dim)``, the start included.
-        actions: ``(T, B, N, 2)``, the clean (clipped) expert action at each observation.
-        executed_actions: ``(T, B, N, 2)``, what was sent to the environment.
-        rewards: ``(T, B, N)``.
-        terminations, truncations: ``(T, B)``, the environment's flags after each step.
-        state: ``(T + 1, B, 6N + 3)``, the centralised state (see ``FormationSimulator.global_state``).
-        lengths: ``(B,)`` steps of each episode (``T`` unless it terminated early).
-        dt: the control period.
+        observations: ``(T + 1, N, obs_dim)``, the start included.
+        actions: ``(T, N, 2)``, the clean (clipped) expert action at each observation: the label.
+        executed_actions: ``(T, N, 2)``, what was sent to the environment.
+        rewards: ``(T, N)``.
+        terminations, truncations: ``(T, N)``, the environment's flags after each step.
+        state: ``(T + 1, 6N + 3)``, the centralised state (see ``FormationSimulator.global_state``),
+            or ``(T + 1, 0)`` when not recorded.
+        scenario: the scenario's plain description (:meth:`TrainingScenario.describe`).
     """
 
-    scenario: TrainingScenario
     observations: np.ndarray
     actions: np.ndarray
     executed_actions: np.ndarray
@@ -47,19 +45,25 @@ class EpisodeBatch:
     terminations: np.ndarray
     truncations: np.ndarray
     state: np.ndarray
-    lengths: np.ndarray
-    dt: float
+    scenario: Dict[str, Any] = field(default_factory=dict)
 
     @property
-    def num_labels(self) -> int:
-        """Expert-labelled agent-steps: ``Σ_b lengths_b · N``."""
-        return int(self.lengths.sum()) * self.scenario.formation.num_agents
+    def num_steps(self) -> int:
+        return int(self.actions.shape[0])
 
-    def flat(self) -> tuple[np.ndarray, np.ndarray]:
-        """The parameter-sharing view: ``(obs (M, obs_dim), action (M, 2))`` over every agent and valid step."""
-        horizon = self.actions.shape[0]
-        valid = np.arange(horizon)[:, None] < self.lengths[None, :]  # (T, B)
-        return self.observations[:-1][valid].reshape(-1, self.observations.shape[-1]), self.actions[valid].reshape(-1, 2)
+    @property
+    def num_agents(self) -> int:
+        return int(self.actions.shape[1])
+
+
+def flat_rows(episodes: Sequence[Episode], dtype: Any = np.float64) -> Tuple[np.ndarray, np.ndarray]:
+    """The parameter-sharing view: ``(obs (M, obs_dim), label (M, 2))``, one row per agent and
+    step (the observation each label was computed from)."""
+    if not episodes:
+        return np.empty((0, 0), dtype=dtype), np.empty((0, 2), dtype=dtype)
+    observations = np.concatenate([e.observations[:-1].reshape(-1, e.observations.shape[-1]) for e in episodes])
+    actions = np.concatenate([e.actions.reshape(-1, 2) for e in episodes])
+    return observations.astype(dtype, copy=False), actions.astype(dtype, copy=False)
 
 
 def _make_simulator(scenario: TrainingScenario, horizon: int, episodes: int, **overrides: Any) -> FormationSimulator:
@@ -85,8 +89,9 @@ def collect(
     learner: Optional[Learner] = None,
     beta: float = 1.0,
     record_state: bool = True,
-) -> EpisodeBatch:
-    """Run ``episodes`` episodes of ``horizon`` steps and label every visited observation.
+) -> List[Episode]:
+    """Run ``episodes`` episodes of ``horizon`` steps and label every visited observation;
+    an episode that terminates early is cut at its last step.
 
     Args:
         scenario: formation, target and start distribution.
@@ -99,7 +104,7 @@ def collect(
     """
     simulator = _make_simulator(scenario, horizon, episodes)
     expert = LimitCycleExpert(simulator)
-    rng = np.random.default_rng([NOISE_SEED_TAG, int(seed), *scenario.seed_key, int(round_index)])
+    rng = seed_stream("noise", int(seed), *scenario.seed_key, int(round_index))
     observations = _reset(simulator, scenario, seed, round_index)
     count, num_agents, obs_dim = observations.shape
     record_observations = np.empty((horizon + 1, count, num_agents, obs_dim))
@@ -136,8 +141,20 @@ def collect(
         ended = running & terminated
         lengths[ended] = step + 1
         running &= ~terminated
-    return EpisodeBatch(scenario, record_observations, labels, executed, rewards, terminations, truncations,
-                        state, lengths, float(simulator.config.dt))
+    description = scenario.describe()
+    return [
+        Episode(
+            observations=record_observations[: length + 1, index],
+            actions=labels[:length, index],
+            executed_actions=executed[:length, index],
+            rewards=rewards[:length, index],
+            terminations=np.repeat(terminations[:length, index, None], num_agents, axis=1),
+            truncations=np.repeat(truncations[:length, index, None], num_agents, axis=1),
+            state=state[: length + 1, index],
+            scenario=description,
+        )
+        for index, length in enumerate(lengths.tolist())
+    ]
 
 
 def reference_returns(scenario: TrainingScenario, horizon: int, episodes: int, seed: int, round_index: int = 0) -> tuple[np.ndarray, np.ndarray]:

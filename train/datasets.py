@@ -35,15 +35,15 @@ import json
 import os
 import shutil
 import tempfile
-from dataclasses import dataclass, field
-from typing import Any, Dict, Iterator, List, Optional, Sequence, Tuple
+from dataclasses import dataclass
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
 from baselines import LimitCycleExpert
 from formation_marl import FormationSimulator, __version__
 from formation_marl.io import atomic_write
-from train.collect import EpisodeBatch, collect, reference_returns
+from train.collect import Episode, collect, flat_rows, reference_returns
 from train.family import TrainingScenario
 
 __all__ = [
@@ -51,7 +51,6 @@ __all__ = [
     "DATASET_FORMAT_VERSION",
     "NATIVE_FILE",
     "DatasetError",
-    "Episode",
     "ExpertDataset",
     "collect_dataset",
     "dataset_id",
@@ -78,28 +77,6 @@ class DatasetError(ValueError):
 
 
 @dataclass
-class Episode:
-    """One episode of ``T`` steps and ``N`` agents (shapes as in the module table)."""
-
-    observations: np.ndarray
-    actions: np.ndarray
-    executed_actions: np.ndarray
-    rewards: np.ndarray
-    terminations: np.ndarray
-    truncations: np.ndarray
-    state: np.ndarray
-    scenario: Dict[str, Any] = field(default_factory=dict)
-
-    @property
-    def num_steps(self) -> int:
-        return int(self.actions.shape[0])
-
-    @property
-    def num_agents(self) -> int:
-        return int(self.actions.shape[1])
-
-
-@dataclass
 class ExpertDataset:
     """Episodes and their metadata (see the module doc for the keys)."""
 
@@ -111,36 +88,13 @@ class ExpertDataset:
         return sum(episode.num_steps * episode.num_agents for episode in self.episodes)
 
     def flat(self, dtype: Any = np.float64) -> Tuple[np.ndarray, np.ndarray]:
-        """The parameter-sharing view: ``(obs (M, obs_dim), action (M, 2))``, one row per agent
-        and step (the observation each label was computed from), ``M`` = :attr:`num_agent_steps`."""
-        if not self.episodes:
-            return np.empty((0, 0), dtype=dtype), np.empty((0, 2), dtype=dtype)
-        observations = np.concatenate(
-            [e.observations[:-1].reshape(-1, e.observations.shape[-1]) for e in self.episodes]
-        ).astype(dtype, copy=False)
-        actions = np.concatenate([e.actions.reshape(-1, 2) for e in self.episodes]).astype(dtype, copy=False)
-        return observations, actions
+        """The parameter-sharing view of every episode (:func:`train.collect.flat_rows`)."""
+        return flat_rows(self.episodes, dtype)
 
 
 def dataset_id(name: str) -> str:
     """``formation/<name>/expert-v0`` (``name``: a task like ``paper-1`` or ``family-general``)."""
     return f"formation/{name}/expert-v0"
-
-
-def _episodes_of(batch: EpisodeBatch) -> Iterator[Episode]:
-    description = batch.scenario.describe()
-    num_agents = batch.scenario.formation.num_agents
-    for index, length in enumerate(batch.lengths.tolist()):
-        yield Episode(
-            observations=batch.observations[: length + 1, index],
-            actions=batch.actions[:length, index],
-            executed_actions=batch.executed_actions[:length, index],
-            rewards=batch.rewards[:length, index],
-            terminations=np.repeat(batch.terminations[:length, index, None], num_agents, axis=1),
-            truncations=np.repeat(batch.truncations[:length, index, None], num_agents, axis=1),
-            state=batch.state[: length + 1, index],
-            scenario=description,
-        )
 
 
 def collect_dataset(
@@ -166,8 +120,7 @@ def collect_dataset(
     expert_returns: List[np.ndarray] = []
     for scenario in scenarios:
         count = episodes if scenario.start_spread is None or near_ring_episodes is None else near_ring_episodes
-        batch = collect(scenario, horizon, count, seed, noise=noise)
-        collected.extend(_episodes_of(batch))
+        collected.extend(collect(scenario, horizon, count, seed, noise=noise))
         zero, expert = reference_returns(scenario, horizon, count, seed)
         zero_returns.append(zero)
         expert_returns.append(expert)

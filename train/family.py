@@ -29,9 +29,10 @@ from formation_marl.starts import near_ring_relative_start
 
 __all__ = [
     "FAMILIES",
-    "FORMATION_SEED_TAG",
-    "START_SEED_TAG",
-    "NOISE_SEED_TAG",
+    "SEED_TAGS",
+    "START_ROUNDS",
+    "FORMATION_BLOCKS",
+    "seed_stream",
     "TRAINING_TARGETS",
     "TrainingScenario",
     "family_scenarios",
@@ -41,10 +42,25 @@ __all__ = [
     "reset_seed",
 ]
 
-# Seed tags: the first entropy word of every training generator (see module doc).
-FORMATION_SEED_TAG = 7_301
-START_SEED_TAG = 7_302
-NOISE_SEED_TAG = 7_303
+# The named seed streams of training: the first entropy word of every training generator.
+# Each is below 1,000,000 and so apart from the evaluation suite's streams (see module doc).
+SEED_TAGS = {
+    "formations": 7_301,  # the formations of a family
+    "starts": 7_302,  # the starts of every scenario (near-ring starts and reset seeds)
+    "noise": 7_303,  # DART's action noise
+    "family_order": 7_304,  # the order in which PPO's family slots draw their formations
+}
+# Blocks of the round index of the start and noise streams (``round_index`` below): DAgger's
+# rounds count up from 0; every other consumer has a block of its own.
+START_ROUNDS = {
+    "dagger": 0,  # round k of DAgger (round 0: BC's data)
+    "validation": 999,  # the validation rows of BC and DAgger
+    "rllib_normaliser": 900_000,  # the expert episodes that fit RLlib's normaliser
+    "rllib_training": 1_000_000,  # RLlib's env runners: this times (1 + runner slot), plus the episode
+}
+# Blocks of formation indices of a family: training formations count up from 0; PPO's pool
+# and the imitation validation formations (after ``formations``) start higher up.
+FORMATION_BLOCKS = {"training": 0, "ppo_pool": 10_000, "validation_offset": 10_000}
 TRAINING_TARGETS = ("static", "constant-velocity", "circle", "figure-eight")
 FAMILIES = ("general", "small")
 LARGE_N_FRACTION = 0.25
@@ -54,6 +70,11 @@ RADIUS_RANGE = (0.5, 2.2)
 OMEGA_LIMIT = 1.1
 NEAR_RING_SPREAD = (0.2, 0.6)
 NEAR_RING_SPEED = 0.05
+
+
+def seed_stream(name: str, *words: int) -> np.random.Generator:
+    """The generator of the named stream of :data:`SEED_TAGS` keyed by ``words``."""
+    return np.random.default_rng([SEED_TAGS[name], *(int(word) for word in words)])
 
 
 @dataclass(frozen=True)
@@ -136,7 +157,7 @@ def family_scenarios(family: str, count: int, first: int = 0, max_agents: int = 
         raise ValueError(f"unknown training family {family!r}; known families: {', '.join(FAMILIES)}")
     scenarios = []
     for index in range(first, first + count):
-        rng = np.random.default_rng([FORMATION_SEED_TAG, FAMILIES.index(family), index])
+        rng = seed_stream("formations", FAMILIES.index(family), index)
         large = family == "general" and rng.random() < LARGE_N_FRACTION
         if large:
             low, high = LARGE_N_RANGE[0], max_agents
@@ -176,7 +197,7 @@ def scenario_starts(
     positions = np.empty((episodes, scenario.formation.num_agents, 2))
     velocities = np.empty_like(positions)
     for episode in range(episodes):
-        rng = np.random.default_rng([START_SEED_TAG, int(seed), *scenario.seed_key, int(round_index), episode])
+        rng = seed_stream("starts", int(seed), *scenario.seed_key, int(round_index), episode)
         relative, relative_velocity = _near_ring_relative_start(
             rng, scenario.formation, scenario.start_spread, scenario.initial_speed
         )
@@ -187,5 +208,5 @@ def scenario_starts(
 
 def reset_seed(scenario: TrainingScenario, seed: int, round_index: int = 0) -> int:
     """The simulator's reset seed for the random starts of ``scenario`` (from the start tag's stream)."""
-    sequence = np.random.SeedSequence([START_SEED_TAG, int(seed), *scenario.seed_key, 1_000 + int(round_index)])
+    sequence = np.random.SeedSequence([SEED_TAGS["starts"], int(seed), *scenario.seed_key, 1_000 + int(round_index)])
     return int(sequence.generate_state(1, dtype=np.uint32)[0])

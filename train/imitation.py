@@ -10,50 +10,62 @@ against the expert's clean labels, shared by every agent of every formation:
   per step and episode and the current learner's otherwise, labels every visited state with
   the expert, adds those rows to the data and trains ``steps_per_round`` more minibatches.
 
-A run writes into its output folder: ``config.json``, ``log.csv`` (step, round, loss,
-validation loss, learning rate, expert-labelled agent-steps so far, seconds),
-``policy.pt`` (the final policy, :mod:`baselines.checkpoints` format, with the config,
-task or family and package version in ``extra``), ``round_K.pt`` after each DAgger round,
-and ``state.pt`` (weights, optimiser, generators, step) every ``checkpoint_every`` steps so
-that ``--resume`` continues a killed run to the same final weights as an uninterrupted one.
+A run is a :mod:`train.shell` run folder. Besides the shell's ``config.json``, ``run.json``,
+``log.csv`` and ``tensorboard/`` (:mod:`train.run_logger`: ``step`` is the minibatch step,
+``agent_steps`` the expert-labelled agent-steps so far, ``losses/imitation_loss`` the mean
+training loss since the last row, ``losses/validation_loss`` the loss on rows never trained
+on, ``charts/learning_rate``), it holds ``policy.pt`` (the final policy,
+:mod:`baselines.checkpoints` format, with the config, task or family and package version in
+``extra``), ``round_K.pt`` after each DAgger round, ``data/round_K.npz`` (DAgger's
+learner-dependent rows) and ``state.pt``.
+
+Resume state (``state.pt``, every ``checkpoint_every`` steps): the network's and the
+optimiser's state, the minibatch generator's state, the step, the DAgger round, the number of
+labels, the wall clock and the normaliser. Round 0's rows are collected again from their
+seeds and later rounds' rows are read from ``data/``, so ``formation-marl train --resume``
+continues a killed run to the same final weights as an uninterrupted one (tested).
+
+Validation rows: with a task or a family, expert episodes from starts (and, for a family,
+formations) never trained on; with a data set alone, its last ``validation_episodes``
+episodes, held out of training.
 """
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import json
 import math
 import os
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
+from typing import Any, Callable, List, Optional, Sequence, Tuple
 
 import numpy as np
+from tqdm import tqdm
 
 from baselines.checkpoints import TRAINING_CHECKPOINT, build_mlp, save_mlp_checkpoint
+from baselines.normaliser import OBS_STD_FLOOR, ObservationNormaliser
 from formation_marl import ObservationLayout
-from formation_marl.io import atomic_write, atomic_write_text
 from formation_marl.validation import is_integer, is_real_number
-from train.collect import collect
-from train.config_files import read_config_file
-from train.family import FAMILIES, TrainingScenario, family_scenarios, resolve_task_name, task_scenario
+from train.collect import collect, flat_rows
+from train.datasets import DatasetError, load_dataset
+from train.family import (
+    FAMILIES,
+    FORMATION_BLOCKS,
+    START_ROUNDS,
+    TrainingScenario,
+    family_scenarios,
+    resolve_task_name,
+    task_scenario,
+)
+from train.run_logger import RunLogger
+from train.shell import ConfigError, RunFolder, Trainer
 
-__all__ = ["TrainConfig", "ConfigError", "load_config", "train", "STATE_FILE", "CONFIG_FILE", "LOG_FILE"]
+__all__ = ["TrainConfig", "train", "BC_TRAINER", "DAGGER_TRAINER", "STATE_FILE", "OUTPUTS"]
 
 STATE_FILE = "state.pt"
-CONFIG_FILE = "config.json"
-LOG_FILE = "log.csv"
 DATA_FOLDER = "data"
-LOG_FIELDS = ("step", "round", "loss", "validation_loss", "learning_rate", "labels", "seconds")
 ALGORITHMS = ("bc", "dagger")
-# Validation starts come from their own round index, never used by training rounds.
-VALIDATION_ROUND = 999
 REFERENCE_GAP = 2.0 * math.pi / 12.0
-
-
-class ConfigError(ValueError):
-    """A training configuration value or file that is not valid; the message names the field."""
 
 
 @dataclass
@@ -104,6 +116,10 @@ class TrainConfig:
     """DAgger: ``β`` is multiplied by this each later round."""
     round_formations: Optional[int] = None
     """DAgger: formations rolled out per round (default: ``formations``)."""
+    validation_episodes: int = 2
+    """With a data set alone: its last this many episodes are held out as validation rows (0: none)."""
+    obs_std_floor: float = OBS_STD_FLOOR
+    """The normaliser's floor: it divides each observation component by ``sqrt(var + floor²)``."""
     gap_weight_power: float = 0.0
     """Rows are drawn in proportion to ``(REFERENCE_GAP / s)^p`` (at least 1), ``s`` the agent's mean desired
     gap ``(d_i + d_{i-}) / 2`` and ``REFERENCE_GAP = 2π/12``: ``p > 0`` spends more minibatches on large
@@ -140,13 +156,13 @@ class TrainConfig:
             value = getattr(self, name)
             if not is_integer(value) or value < 1:
                 raise ConfigError(f"{name} must be an integer >= 1, got {value!r}")
-        for name in ("rounds", "seed"):
+        for name in ("rounds", "seed", "validation_episodes"):
             value = getattr(self, name)
             if not is_integer(value) or value < 0:
                 raise ConfigError(f"{name} must be an integer >= 0, got {value!r}")
         if self.round_formations is not None and (not is_integer(self.round_formations) or self.round_formations < 1):
             raise ConfigError(f"round_formations must be an integer >= 1 or null, got {self.round_formations!r}")
-        for name, low, high in (("noise", 0.0, math.inf), ("gap_weight_power", 0.0, 4.0), ("learning_rate", 0.0, math.inf),
+        for name, low, high in (("noise", 0.0, math.inf), ("obs_std_floor", 0.0, math.inf), ("gap_weight_power", 0.0, 4.0), ("learning_rate", 0.0, math.inf),
                                 ("final_lr_fraction", 0.0, 1.0), ("beta", 0.0, 1.0), ("beta_decay", 0.0, 1.0)):
             value = getattr(self, name)
             if not is_real_number(value) or not math.isfinite(value) or not low <= value <= high:
@@ -160,19 +176,17 @@ class TrainConfig:
         self.hidden_sizes = [int(size) for size in self.hidden_sizes]
         if self.activation not in ("tanh", "relu"):
             raise ConfigError(f"activation must be 'tanh' or 'relu', got {self.activation!r}")
+        if self.dataset is not None and self.algorithm == "bc":
+            try:
+                load_dataset(self.dataset)
+            except DatasetError as error:
+                raise ConfigError(str(error)) from None
         return self
 
     @property
     def total_steps(self) -> int:
         return self.steps + (self.rounds * self.steps_per_round if self.algorithm == "dagger" else 0)
 
-    def to_dict(self) -> Dict[str, Any]:
-        return dataclasses.asdict(self)
-
-
-def load_config(path: str) -> Dict[str, Any]:
-    """The fields of a JSON config file; :class:`ConfigError` naming the file and an unknown key."""
-    return read_config_file(path, TrainConfig, ConfigError)
 
 
 # ---------------------------------------------------------------------------- data
@@ -198,9 +212,9 @@ def collect_rows(
     """Expert-labelled rows ``(obs (M, obs_dim), label (M, 2))`` of one collection round."""
     observations, labels = [], []
     for scenario in scenarios:
-        batch = collect(scenario, config.horizon, _episodes_for(config, scenario), config.seed, noise=noise,
-                        round_index=round_index, learner=learner, beta=beta, record_state=False)
-        rows, targets = batch.flat()
+        episodes = collect(scenario, config.horizon, _episodes_for(config, scenario), config.seed, noise=noise,
+                           round_index=round_index, learner=learner, beta=beta, record_state=False)
+        rows, targets = flat_rows(episodes)
         observations.append(rows.astype(np.float32))
         labels.append(targets.astype(np.float32))
         if progress is not None:
@@ -218,24 +232,19 @@ def sampling_weights(observations: np.ndarray, power: float) -> np.ndarray:
     return np.maximum((REFERENCE_GAP / mean_gap.astype(np.float64)) ** power, 1.0)
 
 
-def _normaliser(observations: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-    mean = observations.mean(axis=0, dtype=np.float64)
-    std = observations.std(axis=0, dtype=np.float64)
-    # A feature constant in the data (R for one formation) is centred, not blown up by 1/std.
-    std = np.where(std < 1e-6, 1.0, std)
-    return mean, std
-
-
 # ---------------------------------------------------------------------------- training
-class _Run:
+LOG_COLUMNS = ("round", "losses/imitation_loss", "losses/validation_loss", "charts/learning_rate")
+
+
+class _ImitationRun:
     """The mutable state of one run: network, optimiser, data, generators, progress."""
 
-    def __init__(self, config: TrainConfig, out: str):
+    def __init__(self, config: TrainConfig, folder: RunFolder):
         import torch
 
         self.torch = torch
         self.config = config
-        self.out = out
+        self.folder = folder
         torch.set_num_threads(config.threads)
         torch.manual_seed(config.seed)
         self.network = None
@@ -245,33 +254,27 @@ class _Run:
         self.round = 0
         self.labels = 0
         self.seconds = 0.0
-        self.obs_mean: Optional[np.ndarray] = None
-        self.obs_std: Optional[np.ndarray] = None
+        self.normaliser: Optional[ObservationNormaliser] = None
         self.observations: Optional[Any] = None
         self.targets: Optional[Any] = None
         self.validation: Optional[Tuple[Any, Any]] = None
         self.weights = np.ones(0)
         self.cumulative_weights: Optional[Any] = None
+        self.logger: Optional[RunLogger] = None
 
     # -- data
-    def set_data(self, observations: np.ndarray, labels: np.ndarray) -> None:
-        torch = self.torch
-        self.observations = torch.as_tensor(((observations - self.obs_mean) / self.obs_std).astype(np.float32))
-        self.targets = torch.as_tensor(labels.astype(np.float32))
-        self.weights = sampling_weights(observations, self.config.gap_weight_power)
-        self._update_sampler()
+    def _rows(self, observations: np.ndarray) -> Any:
+        return self.torch.as_tensor(self.normaliser.apply(observations).astype(np.float32))
 
     def add_data(self, observations: np.ndarray, labels: np.ndarray) -> None:
         torch = self.torch
-        new = torch.as_tensor(((observations - self.obs_mean) / self.obs_std).astype(np.float32))
-        self.observations = torch.cat([self.observations, new])
-        self.targets = torch.cat([self.targets, torch.as_tensor(labels.astype(np.float32))])
+        new, targets = self._rows(observations), torch.as_tensor(labels.astype(np.float32))
+        first = self.observations is None
+        self.observations = new if first else torch.cat([self.observations, new])
+        self.targets = targets if first else torch.cat([self.targets, targets])
         self.weights = np.concatenate([self.weights, sampling_weights(observations, self.config.gap_weight_power)])
-        self._update_sampler()
-
-    def _update_sampler(self) -> None:
         cumulative = np.cumsum(self.weights)
-        self.cumulative_weights = None if self.config.gap_weight_power == 0 else self.torch.as_tensor(cumulative / cumulative[-1])
+        self.cumulative_weights = None if self.config.gap_weight_power == 0 else torch.as_tensor(cumulative / cumulative[-1])
 
     def sample(self, batch_size: int) -> Any:
         """Row indices of one minibatch: uniform, or in proportion to the rows' sampling weights."""
@@ -296,13 +299,12 @@ class _Run:
     def policy(self, observations: np.ndarray) -> np.ndarray:
         """The learner as a policy ``(..., obs_dim) -> (..., 2)`` (what ``policy.pt`` will compute)."""
         torch = self.torch
-        normalised = (np.asarray(observations, dtype=np.float64) - self.obs_mean) / self.obs_std
         with torch.no_grad():
-            return self.network(torch.as_tensor(normalised, dtype=torch.float32)).numpy().astype(np.float64)
+            return self.network(self._rows(observations)).numpy().astype(np.float64)
 
-    def validation_loss(self) -> float:
+    def validation_loss(self) -> Optional[float]:
         if self.validation is None:
-            return float("nan")
+            return None
         torch = self.torch
         with torch.no_grad():
             rows, targets = self.validation
@@ -331,7 +333,10 @@ class _Run:
             self.seconds = time.perf_counter() - started
             if self.step % config.log_every == 0 or self.step == last_step:
                 rows = self.step % config.log_every or config.log_every
-                self.log(running_loss / rows)
+                self.logger.log(step=self.step, agent_steps=self.labels, wall_seconds=self.seconds, round=self.round,
+                                **{"losses/imitation_loss": running_loss / rows,
+                                   "losses/validation_loss": self.validation_loss(),
+                                   "charts/learning_rate": self.learning_rate(self.step - 1)})
                 running_loss = 0.0
                 if progress is not None:
                     progress.set_postfix(loss=f"{float(loss.detach()):.3g}")
@@ -340,19 +345,9 @@ class _Run:
         return True
 
     # -- files
-    def log(self, loss: float) -> None:
-        path = os.path.join(self.out, LOG_FILE)
-        new = not os.path.exists(path)
-        with open(path, "a", newline="", encoding="utf-8") as stream:
-            writer = csv.writer(stream)
-            if new:
-                writer.writerow(LOG_FIELDS)
-            writer.writerow([self.step, self.round, f"{loss:.6g}", f"{self.validation_loss():.6g}",
-                             f"{self.learning_rate(self.step - 1):.6g}", self.labels, f"{self.seconds:.1f}"])
-
     def save_state(self) -> None:
         torch = self.torch
-        payload = {
+        self.folder.save_torch(STATE_FILE, {
             "network": self.network.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "generator": self.generator.get_state(),
@@ -360,101 +355,94 @@ class _Run:
             "round": self.round,
             "labels": self.labels,
             "seconds": self.seconds,
-            "obs_mean": torch.as_tensor(self.obs_mean),
-            "obs_std": torch.as_tensor(self.obs_std),
-            "config": json.dumps(self.config.to_dict()),
-        }
-        atomic_write(os.path.join(self.out, STATE_FILE), lambda temporary: torch.save(payload, temporary))
+            "obs_mean": torch.as_tensor(self.normaliser.mean),
+            "obs_std": torch.as_tensor(self.normaliser.divisor),
+        })
 
     def load_state(self, obs_dim: int) -> None:
-        torch = self.torch
-        payload = torch.load(os.path.join(self.out, STATE_FILE), map_location="cpu", weights_only=True)
-        self.obs_mean = payload["obs_mean"].numpy()
-        self.obs_std = payload["obs_std"].numpy()
-        self.build(obs_dim)
-        self.network.load_state_dict(payload["network"])
-        self.optimizer.load_state_dict(payload["optimizer"])
-        self.generator.set_state(payload["generator"])
+        path = self.folder.file(STATE_FILE)
+        try:
+            payload = self.torch.load(path, map_location="cpu", weights_only=True)
+            self.normaliser = ObservationNormaliser(payload["obs_mean"].numpy(), payload["obs_std"].numpy())
+            self.build(obs_dim)
+            self.network.load_state_dict(payload["network"])
+            self.optimizer.load_state_dict(payload["optimizer"])
+            self.generator.set_state(payload["generator"])
+        except FileNotFoundError:
+            raise ConfigError(f"cannot resume: {self.folder.path} holds no {STATE_FILE}") from None
+        except Exception as error:  # a damaged state.pt: torch raises many types
+            raise ConfigError(f"cannot resume from {path}: {type(error).__name__}: {error}") from None
         self.step = int(payload["step"])
         self.round = int(payload["round"])
         self.labels = int(payload["labels"])
         self.seconds = float(payload["seconds"])
-        # Rows logged after the saved step are logged again by the resumed run.
-        _truncate_log(os.path.join(self.out, LOG_FILE), self.step)
 
     def save_policy(self, name: str) -> str:
         from formation_marl import __version__
 
-        path = os.path.join(self.out, name)
         config = self.config
         extra = {
             "algorithm": config.algorithm,
             "task": config.task,
             "family": config.family,
             "dataset": config.dataset,
-            "config": json.dumps(config.to_dict()),
+            "config": dataclasses.asdict(config),
             "step": self.step,
             "round": self.round,
             "expert_labels": self.labels,
             "train_seconds": round(self.seconds, 1),
             "package_version": __version__,
         }
+        path = self.folder.file(name)
         save_mlp_checkpoint(path, self.network, self.observations.shape[1], config.hidden_sizes, config.activation,
-                            obs_mean=self.obs_mean, obs_std=self.obs_std, extra=extra)
+                            obs_mean=self.normaliser.mean, obs_std=self.normaliser.divisor, extra=extra)
         return path
 
 
-def _truncate_log(path: str, step: int) -> None:
-    if not os.path.exists(path):
-        return
-    with open(path, newline="", encoding="utf-8") as stream:
-        rows = list(csv.reader(stream))
-    kept = [rows[0]] + [row for row in rows[1:] if row and int(row[0]) <= step] if rows else []
-    lines = "".join(",".join(row) + "\n" for row in kept)
-    atomic_write_text(path, lines)
+def _round_data_path(round_index: int) -> str:
+    return os.path.join(DATA_FOLDER, f"round_{round_index}.npz")
 
 
-def _save_round_data(out: str, round_index: int, observations: np.ndarray, labels: np.ndarray) -> None:
-    path = os.path.join(out, DATA_FOLDER, f"round_{round_index}.npz")
-    atomic_write(path, lambda temporary: np.savez(temporary, observations=observations, labels=labels))
+def _save_round_data(folder: RunFolder, round_index: int, observations: np.ndarray, labels: np.ndarray) -> None:
+    folder.save(_round_data_path(round_index), lambda temporary: np.savez(temporary, observations=observations, labels=labels))
 
 
-def _load_round_data(out: str, round_index: int) -> Optional[Tuple[np.ndarray, np.ndarray]]:
-    path = os.path.join(out, DATA_FOLDER, f"round_{round_index}.npz")
+def _load_round_data(folder: RunFolder, round_index: int) -> Optional[Tuple[np.ndarray, np.ndarray]]:
+    path = folder.file(_round_data_path(round_index))
     if not os.path.exists(path):
         return None
     with np.load(path) as data:
         return data["observations"], data["labels"]
 
 
-def _initial_rows(config: TrainConfig, show_progress: bool) -> Tuple[np.ndarray, np.ndarray]:
+def _initial_rows(config: TrainConfig, show_progress: bool) -> Tuple[Tuple[np.ndarray, np.ndarray], Optional[Tuple[np.ndarray, np.ndarray]]]:
+    """Round 0's training rows, and the validation rows (``None`` when there are none)."""
     if config.dataset is not None:
-        from train.datasets import load_dataset
-
-        observations, labels = load_dataset(config.dataset).flat(np.float32)
-        return observations, labels
-    from tqdm import tqdm
-
-    scenarios = training_scenarios(config)
-    with tqdm(total=len(scenarios), desc="collect", unit="formation", disable=not show_progress) as bar:
-        return collect_rows(config, scenarios, 0, noise=config.noise, progress=bar)
-
-
-def _validation_rows(config: TrainConfig) -> Optional[Tuple[np.ndarray, np.ndarray]]:
-    if config.task is None and config.family is None:
-        return None
-    if config.task is not None:
-        scenarios = [task_scenario(config.task)]
+        episodes = load_dataset(config.dataset).episodes
+        held_out = config.validation_episodes if config.task is None and config.family is None else 0
+        held_out = min(held_out, len(episodes) - 1)
+        training = flat_rows(episodes[: len(episodes) - held_out], np.float32)
+        validation = flat_rows(episodes[len(episodes) - held_out:], np.float32) if held_out > 0 else None
     else:
+        scenarios = training_scenarios(config)
+        with tqdm(total=len(scenarios), desc="collect", unit="formation", disable=not show_progress) as bar:
+            training = collect_rows(config, scenarios, START_ROUNDS["dagger"], noise=config.noise, progress=bar)
+        validation = None
+    if config.task is not None:
+        validation_scenarios = [task_scenario(config.task)]
+    elif config.family is not None:
         # Formations after the training ones: the same family, never trained on in round 0.
-        scenarios = family_scenarios(config.family, 8, first=config.formations + 10_000, max_agents=config.max_agents)
+        first = config.formations + FORMATION_BLOCKS["validation_offset"]
+        validation_scenarios = family_scenarios(config.family, 8, first=first, max_agents=config.max_agents)
+    else:
+        return training, validation
     small = dataclasses.replace(config, episodes=2, near_ring_episodes=1)
-    return collect_rows(small, scenarios, VALIDATION_ROUND)
+    return training, collect_rows(small, validation_scenarios, START_ROUNDS["validation"])
 
 
 def train(config: TrainConfig, out: str, resume: bool = False, stop_at_step: Optional[int] = None,
           show_progress: bool = True) -> str:
-    """Run ``config`` into the folder ``out``; returns the path of ``policy.pt``.
+    """Run the validated ``config`` into the folder ``out``; returns the path of ``policy.pt``.
 
     Args:
         resume: continue from ``out/state.pt`` (the config is the saved one).
@@ -462,32 +450,34 @@ def train(config: TrainConfig, out: str, resume: bool = False, stop_at_step: Opt
             as a killed run would (its last ``state.pt`` is what ``resume`` continues from).
         show_progress: tqdm progress bars.
     """
-    from tqdm import tqdm
-
-    config.validate()
-    os.makedirs(out, exist_ok=True)
-    run = _Run(config, out)
+    folder = RunFolder(out, OUTPUTS)
     if not resume:
-        atomic_write_text(os.path.join(out, CONFIG_FILE), json.dumps(config.to_dict(), indent=2) + "\n")
+        folder.start(config.algorithm, config, [])
+    return _train(config, folder, resume, show_progress, stop_at_step)
+
+
+def _train(config: TrainConfig, folder: RunFolder, resume: bool, show_progress: bool,
+           stop_at_step: Optional[int] = None) -> str:
+    run = _ImitationRun(config, folder)
     # Round 0 is collected again on resume (seeded, so the same rows); only the learner-dependent
-    # DAgger rounds are kept in out/data.
-    observations, labels = _initial_rows(config, show_progress)
+    # DAgger rounds are kept in data/.
+    (observations, labels), validation = _initial_rows(config, show_progress)
     obs_dim = observations.shape[1]
     if resume:
         run.load_state(obs_dim)
+        print(f"resuming {folder.path} from step {run.step} of {config.total_steps} (round {run.round})")
     else:
-        run.obs_mean, run.obs_std = _normaliser(observations)
+        run.normaliser = ObservationNormaliser.fit(observations, config.obs_std_floor)
         run.build(obs_dim)
         run.labels = int(observations.shape[0])
-    run.set_data(observations, labels)
-    validation = _validation_rows(config)
+    run.add_data(observations, labels)
     if validation is not None:
-        torch = run.torch
-        run.validation = (torch.as_tensor(((validation[0] - run.obs_mean) / run.obs_std).astype(np.float32)),
-                          torch.as_tensor(validation[1]))
+        run.validation = (run._rows(validation[0]), run.torch.as_tensor(validation[1]))
+    columns = LOG_COLUMNS if validation is not None else tuple(c for c in LOG_COLUMNS if c != "losses/validation_loss")
+    run.logger = RunLogger(folder, columns, resume_step=run.step if resume else None)
     if config.algorithm == "dagger":
         for round_index in range(1, run.round + 1):
-            data = _load_round_data(out, round_index)
+            data = _load_round_data(folder, round_index)
             if data is not None:
                 run.add_data(*data)
     with tqdm(total=config.total_steps, initial=run.step, desc=config.algorithm, unit="step",
@@ -498,18 +488,28 @@ def train(config: TrainConfig, out: str, resume: bool = False, stop_at_step: Opt
             run.save_policy("round_0.pt")
             count = config.round_formations or config.formations
             for round_index in range(1, config.rounds + 1):
-                last = config.steps + round_index * config.steps_per_round
                 if run.round < round_index:
                     beta = config.beta * config.beta_decay ** (round_index - 1)
-                    scenarios = training_scenarios(config, count, first=0)
-                    new_observations, new_labels = collect_rows(config, scenarios, round_index, learner=run.policy,
-                                                                beta=beta)
-                    _save_round_data(out, round_index, new_observations, new_labels)
+                    scenarios = training_scenarios(config, count, first=FORMATION_BLOCKS["training"])
+                    new_observations, new_labels = collect_rows(config, scenarios, START_ROUNDS["dagger"] + round_index,
+                                                                learner=run.policy, beta=beta)
+                    _save_round_data(folder, round_index, new_observations, new_labels)
                     run.add_data(new_observations, new_labels)
                     run.round = round_index
                     run.labels += int(new_observations.shape[0])
                     run.save_state()
-                if not run.train_until(last, stop_at_step, bar):
+                if not run.train_until(config.steps + round_index * config.steps_per_round, stop_at_step, bar):
                     return ""
                 run.save_policy(f"round_{round_index}.pt")
+    run.logger.close()
     return run.save_policy(TRAINING_CHECKPOINT)
+
+
+def _run(config: TrainConfig, folder: RunFolder, resume: bool, show_progress: bool) -> str:
+    return _train(config, folder, resume, show_progress)
+
+
+OUTPUTS = (TRAINING_CHECKPOINT, STATE_FILE, DATA_FOLDER, "round_*.pt")
+_DESCRIPTION = "Imitation learning of the limit-cycle expert (one MLP shared by every agent): "
+BC_TRAINER = Trainer("bc", TrainConfig, _DESCRIPTION + "behaviour cloning.", _run, OUTPUTS, {"algorithm": "bc"})
+DAGGER_TRAINER = Trainer("dagger", TrainConfig, _DESCRIPTION + "DAgger.", _run, OUTPUTS, {"algorithm": "dagger"})

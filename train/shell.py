@@ -1,0 +1,286 @@
+"""The trainer shell: config files and flags, run folders, and the ``train`` command.
+
+Every trainer of ``formation-marl train`` is a :class:`Trainer`: a dataclass config whose
+fields are documented by the docstring under each, and a ``run`` function that trains into a
+:class:`RunFolder`. The shell does the rest once for all of them:
+
+* **Flags.** :func:`parse_trainer_command` turns every field of the config into a flag with
+  ``tyro`` (``--hidden-sizes 256 256``; bool fields are switches, ``--x/--no-x``; ``None`` is
+  spelled ``None``). ``--config FILE`` reads a JSON object of fields first (unknown keys are
+  refused, naming the file and the key) and the flags override it. The config is validated
+  once, after both, with the field and the value in the message.
+* **Run folder.** ``--out DIR`` is created; a folder that already holds a run is refused
+  unless ``--force`` (which removes that run's files, nothing else); ``config.json`` (the
+  resolved fields, usable again as ``--config``) and ``run.json`` (which trainer, the command
+  line, the package version) are written before training starts; every checkpoint and
+  snapshot is written atomically (:func:`formation_marl.io.atomic_write`).
+* **Resume.** ``formation-marl train --resume DIR`` reads ``run.json`` and ``config.json``
+  and hands the folder back to the same trainer, which continues from its last checkpoint
+  and says from where.
+
+Exit codes: 0 on success, 2 for a usage error (bad flag or value, unknown task, a missing or
+foreign file, an existing run without ``--force``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import fnmatch
+import json
+import os
+import shutil
+import sys
+from dataclasses import dataclass
+from typing import Any, Callable, Dict, Generic, Mapping, Optional, Sequence, Tuple, Type, TypeVar
+
+import tyro
+from typing_extensions import Annotated
+
+from formation_marl import __version__
+from formation_marl.io import atomic_write, atomic_write_text
+
+__all__ = [
+    "ConfigError",
+    "RUN_FILE",
+    "CONFIG_FILE",
+    "LOG_FILE",
+    "TENSORBOARD_FOLDER",
+    "Trainer",
+    "RunFolder",
+    "read_config_file",
+    "config_from_values",
+    "parse_trainer_command",
+    "run_trainer_command",
+    "resume_command",
+    "usage_error",
+]
+
+RUN_FILE = "run.json"
+CONFIG_FILE = "config.json"
+LOG_FILE = "log.csv"
+TENSORBOARD_FOLDER = "tensorboard"
+# Written by every run: the shell's own files; a trainer adds its outputs in Trainer.outputs.
+SHELL_OUTPUTS = (RUN_FILE, CONFIG_FILE, LOG_FILE, TENSORBOARD_FOLDER)
+
+ConfigT = TypeVar("ConfigT")
+
+
+class ConfigError(ValueError):
+    """A configuration value or file that cannot start a run; the message names the field or file."""
+
+
+@dataclass(frozen=True)
+class Trainer:
+    """One ``formation-marl train NAME`` command.
+
+    Attributes:
+        name: the command name (``bc``, ``ppo``, ...).
+        config_class: its config dataclass; ``validate()`` returns the checked config or
+            raises :class:`ConfigError` naming the field and value.
+        description: one line for ``--help``.
+        run: ``run(config, folder, resume, show_progress) -> path of policy.pt``.
+        outputs: the files and folders the trainer writes into its run folder (besides the
+            shell's), removed by ``--force``; ``*`` stands for any characters.
+        fixed: field values the command sets itself (``algorithm`` for ``bc``/``dagger``).
+    """
+
+    name: str
+    config_class: type
+    description: str
+    run: Callable[[Any, RunFolder, bool, bool], str]
+    outputs: Tuple[str, ...]
+    fixed: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+
+
+class RunFolder:
+    """The output folder of one training run (``--out DIR``).
+
+    Args:
+        path: the folder.
+        outputs: the trainer's own files and folders in it (see :attr:`Trainer.outputs`).
+    """
+
+    def __init__(self, path: str, outputs: Sequence[str] = ()):
+        self.path = path
+        self.outputs = tuple(SHELL_OUTPUTS) + tuple(outputs)
+
+    def file(self, *parts: str) -> str:
+        """The path of ``parts`` inside the folder."""
+        return os.path.join(self.path, *parts)
+
+    def _run_files(self) -> list:
+        names = os.listdir(self.path) if os.path.isdir(self.path) else []
+        return [self.file(name) for name in sorted(names) if any(fnmatch.fnmatchcase(name, p) for p in self.outputs)]
+
+    def holds_run(self) -> bool:
+        """Whether the folder already holds files of a run."""
+        return os.path.isdir(self.path) and bool(self._run_files())
+
+    def clear(self) -> None:
+        """Remove the files and folders a run writes (and nothing else the folder holds)."""
+        for path in self._run_files():
+            if os.path.isdir(path):
+                shutil.rmtree(path)
+            else:
+                os.remove(path)
+
+    def start(self, trainer: str, config: Any, command: Sequence[str]) -> None:
+        """Create the folder and write ``config.json`` and ``run.json`` (atomically)."""
+        os.makedirs(self.path, exist_ok=True)
+        atomic_write_text(self.file(CONFIG_FILE), json.dumps(dataclasses.asdict(config), indent=2) + "\n")
+        run = {"trainer": trainer, "command": ["formation-marl", "train", *command], "package_version": __version__}
+        atomic_write_text(self.file(RUN_FILE), json.dumps(run, indent=2) + "\n")
+
+    def trainer_name(self) -> str:
+        """The trainer named in ``run.json``; :class:`ConfigError` if the folder holds no run."""
+        try:
+            with open(self.file(RUN_FILE), encoding="utf-8") as stream:
+                run = json.load(stream)
+        except FileNotFoundError:
+            raise ConfigError(f"cannot resume: {self.path} holds no {RUN_FILE} of a training run") from None
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as reason:
+            raise ConfigError(f"cannot resume: cannot read {self.file(RUN_FILE)}: {reason}") from None
+        if not isinstance(run, dict) or not isinstance(run.get("trainer"), str):
+            raise ConfigError(f"cannot resume: {self.file(RUN_FILE)} names no trainer")
+        return run["trainer"]
+
+    def save(self, relative_path: str, write: Callable[[str], Any]) -> str:
+        """Write ``relative_path`` atomically with ``write(temporary_path)``; returns the path.
+        A run killed while writing leaves the previous file in place."""
+        return atomic_write(self.file(relative_path), write)
+
+    def save_json(self, relative_path: str, value: Any) -> str:
+        """Write ``value`` as JSON to ``relative_path`` atomically."""
+        return atomic_write_text(self.file(relative_path), json.dumps(value, indent=2) + "\n")
+
+    def save_torch(self, relative_path: str, payload: Any) -> str:
+        """``torch.save(payload)`` to ``relative_path`` atomically."""
+        import torch  # torch is heavy; the shell parses flags without it
+
+        return self.save(relative_path, lambda temporary: torch.save(payload, temporary))
+
+
+def read_config_file(path: str, config_class: type) -> Dict[str, Any]:
+    """The fields in the JSON config file ``path`` for ``config_class``; :class:`ConfigError`
+    naming the file when it is missing, unreadable, not a JSON object, or has a key that is
+    not a field."""
+    try:
+        with open(path, encoding="utf-8") as stream:
+            values = json.load(stream)
+    except FileNotFoundError:
+        raise ConfigError(f"config file not found: {path}") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as reason:
+        raise ConfigError(f"cannot read config file {path}: {reason}") from None
+    if not isinstance(values, dict):
+        raise ConfigError(f"config file {path} must hold a JSON object, got {type(values).__name__}")
+    known = sorted(field.name for field in dataclasses.fields(config_class))
+    unknown = sorted(set(values) - set(known))
+    if unknown:
+        raise ConfigError(f"config file {path}: unknown key(s) {unknown}; known keys: {known}")
+    return values
+
+
+def config_from_values(config_class: Type[ConfigT], values: Mapping[str, Any]) -> ConfigT:
+    """``config_class(**values).validate()``: the one place a config is checked."""
+    try:
+        config = config_class(**values)
+    except TypeError as error:
+        raise ConfigError(str(error)) from None
+    return config.validate()  # type: ignore[attr-defined]
+
+
+@dataclass
+class _Command(Generic[ConfigT]):
+    settings: Annotated[ConfigT, tyro.conf.arg(name="")]
+    out: Optional[str] = None
+    """The run folder (created; an existing run in it needs --force)."""
+    config: Optional[str] = None
+    """A JSON file of the fields below; flags given here override it."""
+    force: bool = False
+    """Replace the run already in --out (its files only)."""
+    progress: bool = True
+    """Show progress bars."""
+
+
+def parse_trainer_command(trainer: Trainer, argv: Sequence[str]) -> Tuple[Any, str, bool, bool]:
+    """``(config, out, force, show_progress)`` from a trainer's command line; the config is
+    validated. ``SystemExit`` (code 2) for a bad flag, :class:`ConfigError` for a bad value."""
+    arguments = list(argv)
+    config_path = _option_value(arguments, "--config")
+    values: Dict[str, Any] = {}
+    if config_path is not None:
+        values = read_config_file(config_path, trainer.config_class)
+    values.update(trainer.fixed)
+    try:
+        default = trainer.config_class(**values)
+    except TypeError as error:
+        raise ConfigError(f"config file {config_path}: {error}") from None
+    command = tyro.cli(
+        _Command[trainer.config_class],  # type: ignore[name-defined]
+        args=arguments,
+        default=_Command(settings=default),
+        prog=f"formation-marl train {trainer.name}",
+        description=trainer.description,
+    )
+    settings = dataclasses.replace(command.settings, **trainer.fixed)
+    if command.out is None:
+        raise ConfigError("--out DIR is required (the run folder)")
+    return settings.validate(), command.out, command.force, command.progress
+
+
+def _option_value(arguments: Sequence[str], name: str) -> Optional[str]:
+    for index, argument in enumerate(arguments):
+        if argument == name and index + 1 < len(arguments):
+            return arguments[index + 1]
+        if argument.startswith(name + "="):
+            return argument[len(name) + 1:]
+    return None
+
+
+def usage_error(command: str, message: str) -> int:
+    """Print ``formation-marl COMMAND: error: MESSAGE`` to stderr; returns the exit code 2."""
+    print(f"formation-marl {command}: error: {message}", file=sys.stderr)
+    return 2
+
+
+def run_trainer_command(trainer: Trainer, argv: Sequence[str]) -> int:
+    """``formation-marl train NAME ...``; returns the exit code."""
+    command = f"train {trainer.name}"
+    try:
+        config, out, force, show_progress = parse_trainer_command(trainer, argv)
+    except ConfigError as error:
+        return usage_error(command, str(error))
+    if os.path.exists(out) and not os.path.isdir(out):
+        return usage_error(command, f"--out {out!r} exists and is not a folder")
+    folder = RunFolder(out, trainer.outputs)
+    if folder.holds_run():
+        if not force:
+            return usage_error(command, f"{out} already holds a training run; pass --force to replace it "
+                                   f"or `formation-marl train --resume {out}` to continue it")
+        folder.clear()
+    folder.start(trainer.name, config, [trainer.name, *argv])
+    try:
+        path = trainer.run(config, folder, False, show_progress)
+    except ConfigError as error:
+        return usage_error(command, str(error))
+    print(f"wrote {path}")
+    return 0
+
+
+def resume_command(load_trainer: Callable[[str], Trainer], known: Sequence[str], path: str, show_progress: bool) -> int:
+    """``formation-marl train --resume DIR``: continue the run in ``DIR`` with its own trainer
+    and config; returns the exit code."""
+    if not os.path.isdir(path):
+        return usage_error("train", f"cannot resume: {path} is not a folder")
+    probe = RunFolder(path)
+    try:
+        name = probe.trainer_name()
+        if name not in known:
+            raise ConfigError(f"cannot resume: {probe.file(RUN_FILE)} names trainer {name!r}; known: {list(known)}")
+        trainer = load_trainer(name)
+        config = config_from_values(trainer.config_class, read_config_file(probe.file(CONFIG_FILE), trainer.config_class))
+        result = trainer.run(config, RunFolder(path, trainer.outputs), True, show_progress)
+    except ConfigError as error:
+        return usage_error("train", str(error))
+    print(f"wrote {result}")
+    return 0
