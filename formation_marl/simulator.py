@@ -154,6 +154,42 @@ class FormationSimulator:
             self._geometry = compute_geometry(self.positions, self.velocities, target_position, target_velocity)
         return self._geometry
 
+    def get_state(self) -> Dict[str, Any]:
+        """Everything that the next steps depend on, as plain arrays (copies): ``positions``,
+        ``velocities`` ``(B, N, 2)``, ``steps`` ``(B,)``, the generator's ``rng`` state, and the
+        current ``observations``, ``expert_cache``, ``errors`` and ``bounds``, so that a
+        simulator given it by :meth:`set_state` continues bit for bit (a training run's resume)."""
+        return {
+            "positions": self.positions.copy(),
+            "velocities": self.velocities.copy(),
+            "steps": self.steps.copy(),
+            "rng": self.rng.bit_generator.state,
+            "observations": np.array(self.observations),
+            "expert_cache": self.expert_cache.copy(),
+            "errors": {name: np.array(value) for name, value in self._errors.items()},
+            "bounds": tuple(np.array(value) for value in self._bounds),
+            "has_reset": self._has_reset,
+        }
+
+    def set_state(self, state: Mapping[str, Any]) -> None:
+        """Continue from a :meth:`get_state` of a simulator of the same configuration."""
+        shape = self.positions.shape
+        for name in ("positions", "velocities"):
+            if np.shape(state[name]) != shape:
+                raise ValueError(f"state {name} must have shape {shape}, got {np.shape(state[name])}")
+        self.positions = np.array(state["positions"], dtype=self.dtype)
+        self.velocities = np.array(state["velocities"], dtype=self.dtype)
+        self.steps = np.array(state["steps"], dtype=np.int64)
+        self.rng = np.random.default_rng()
+        self.rng.bit_generator.state = state["rng"]
+        self.target_state = self._target_at(self.time)
+        self.observations = np.array(state["observations"], dtype=self.dtype)
+        self.expert_cache = np.array(state["expert_cache"], dtype=self.dtype)
+        self._errors = {name: np.array(value) for name, value in state["errors"].items()}
+        self._bounds = tuple(np.array(value) for value in state["bounds"])
+        self._geometry = None
+        self._has_reset = bool(state["has_reset"])
+
     def _target_at(self, times: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
         trajectory = self.config.target_trajectory
         static = isinstance(trajectory, StaticTarget)
