@@ -182,12 +182,13 @@ class FormationSimulator:
         self.steps = np.array(state["steps"], dtype=np.int64)
         self.rng = np.random.default_rng()
         self.rng.bit_generator.state = state["rng"]
-        self.target_state = self._target_at(self.time)
+        # Rebuilds what the backend keeps between steps (the fused kernel's work planes);
+        # the outputs are then those the saved simulator had.
+        self._refresh()
         self.observations = np.array(state["observations"], dtype=self.dtype)
         self.expert_cache = np.array(state["expert_cache"], dtype=self.dtype)
         self._errors = {name: np.array(value) for name, value in state["errors"].items()}
         self._bounds = tuple(np.array(value) for value in state["bounds"])
-        self._geometry = None
         self._has_reset = bool(state["has_reset"])
 
     def _target_at(self, times: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
