@@ -15,7 +15,12 @@ torch = pytest.importorskip("torch")
 import formation_marl as fm  # noqa: E402
 from baselines.checkpoints import PolicyLoadError, SB3Policy, TorchMLPPolicy, build_mlp, save_mlp_checkpoint  # noqa: E402
 from train.curves import LearningCurve, read_marl_eval, summarize, to_marl_eval  # noqa: E402
-from train.ppo import PPOConfig, run_ppo, train_ppo  # noqa: E402
+from train.cli import run_train  # noqa: E402
+from train.ppo import PPOConfig, train_ppo  # noqa: E402
+
+
+def run_ppo(argv):
+    return run_train(["ppo", *argv])
 
 OBS_DIM = 23
 
@@ -143,11 +148,8 @@ def test_killed_run_resumes_to_the_uninterrupted_weights(trained_run, tmp_path):
     out = str(tmp_path / "killed")
     train_ppo(small_config(), out, stop_at_step=1100, show_progress=False)
     assert not os.path.exists(os.path.join(out, "policy.pt"))
-    with open(os.path.join(out, "checkpoint", "state.pkl"), "rb") as stream:
-        import pickle
-
-        assert pickle.load(stream)["num_timesteps"] == 768
-    assert run_ppo(["--resume", out, "--no-progress"]) == 0
+    assert torch.load(os.path.join(out, "checkpoint", "state.pt"), weights_only=False)["num_timesteps"] == 768
+    assert run_train(["--resume", out, "--no-progress"]) == 0
     assert_same_weights(weights(os.path.join(trained_run, "policy.pt")), weights(os.path.join(out, "policy.pt")))
     with open(os.path.join(out, "log.csv"), encoding="utf-8") as stream:
         steps = [int(line.split(",")[0]) for line in stream.read().splitlines()[1:]]
@@ -180,8 +182,6 @@ def test_bad_flag_and_existing_output_exit_2(trained_run, capsys):
     assert stop.value.code == 2
     assert run_ppo(["--task", "paper-1", "--out", trained_run]) == 2
     assert "--force" in capsys.readouterr().err
-    from train.cli import run_train
-
     assert run_train(["ppo", "--task", "paper-1", "--out", trained_run]) == 2
 
 

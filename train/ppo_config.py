@@ -1,0 +1,166 @@
+"""The configuration of ``formation-marl train ppo`` (:mod:`train.ppo`): one dataclass, every field a flag."""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+from typing import Any, Dict, List, Optional
+
+from baselines.checkpoints import PolicyLoadError, read_mlp_checkpoint
+from baselines.normaliser import OBS_STD_FLOOR
+from formation_marl.validation import is_integer, is_real_number
+from train.family import FAMILIES, resolve_task_name
+from train.shell import ConfigError
+
+__all__ = ["PPOConfig", "env_overrides"]
+
+
+@dataclass
+class PPOConfig:
+    """One PPO run. Every field can be set in a ``--config`` JSON file or by its flag."""
+
+    task: Optional[str] = None
+    """A paper task to train on (``paper-1``, ``paper-2``, ``paper-3`` or the ``-v0`` id); or use ``family``."""
+    family: Optional[str] = None
+    """A training family of :mod:`train.family` (``small``: N from 3 to 12) to train on."""
+    timesteps: int = 4_000_000
+    """Agent-steps of training (SB3's ``num_timesteps``: one per agent row per control step)."""
+    seed: int = 0
+    """Seeds the network, the action noise, the minibatches, the starts and the family draws."""
+    init: Optional[str] = None
+    """A BC ``.pt`` checkpoint whose network becomes the policy's mean (warm start); None: from scratch."""
+    num_envs: int = 32
+    """Formations simulated in parallel for a task (rows = num_envs · N)."""
+    envs_per_agent_count: int = 4
+    """Family: formations simulated per agent count N (rows = this · Σ N)."""
+    resample_every: int = 5
+    """Family: rollouts between redraws of each slot's formation."""
+    horizon: int = 300
+    """Steps per training episode (truncated, with the value bootstrapped)."""
+    dt: float = 0.05
+    """Control period of the training environments (the suite's tasks use 0.05)."""
+    reward: str = "local"
+    """The environment's reward: ``local`` (each agent's own errors) or ``team`` (their mean)."""
+    radial_weight: float = 1.0
+    """The reward's weight on the squared radial error."""
+    gap_weight: float = 1.0
+    """The reward's weight on the squared gap errors (to both ring neighbours)."""
+    rate_weight: float = 1.0
+    """The reward's weight on the squared angular-rate error."""
+    effort_weight: float = 0.01
+    """The reward's weight on the excess control effort."""
+    reward_transform: str = "none"
+    """``log``: PPO sees ``-log(1 + c/reward_log_floor²)`` of the environment's cost ``c = -reward``,
+    so halving a small error pays as much as halving a large one (the score's log scale);
+    ``none``: the environment's reward itself."""
+    reward_log_floor: float = 0.05
+    """The error size below which the ``log`` transform is nearly linear again."""
+    reward_scale: float = 1.0
+    """Rewards (after the transform) are multiplied by this before PPO sees them."""
+    hidden_sizes: List[int] = field(default_factory=lambda: [64, 64])
+    """Hidden widths of the policy and of the value network (a warm start takes the BC network's)."""
+    activation: str = "tanh"
+    """``tanh`` or ``relu`` (a warm start takes the BC network's)."""
+    init_log_std: float = -0.5
+    """The log standard deviation of the action noise at step 0, every component."""
+    obs_std_floor: float = OBS_STD_FLOOR
+    """The normaliser never divides an observation by less than this."""
+    n_steps: int = 64
+    """Steps per row per rollout (a rollout holds n_steps · rows agent-steps)."""
+    batch_size: int = 4096
+    """Agent-steps per minibatch."""
+    n_epochs: int = 5
+    """Passes over each rollout."""
+    learning_rate: float = 3e-4
+    """Adam's learning rate at step 0; it falls linearly to ``learning_rate · final_lr_fraction``."""
+    final_lr_fraction: float = 0.1
+    """The learning rate at the last step as a fraction of the first."""
+    gamma: float = 0.99
+    """Discount per control step."""
+    gae_lambda: float = 0.95
+    """GAE's λ."""
+    clip_range: float = 0.2
+    """PPO's ratio clip."""
+    ent_coef: float = 0.0
+    """Entropy bonus weight."""
+    vf_coef: float = 0.5
+    """Value loss weight."""
+    max_grad_norm: float = 0.5
+    """Gradient norm clip."""
+    target_kl: Optional[float] = None
+    """Stop a rollout's epochs early when the approximate KL exceeds this; None: never."""
+    critic_warmup_steps: int = 0
+    """Agent-steps at the start during which only the value network learns (the policy is frozen)."""
+    checkpoint_every: int = 1_000_000
+    """Agent-steps between resumable checkpoints."""
+    snapshot_every: int = 500_000
+    """Agent-steps between policy snapshots for learning curves (0: none)."""
+    threads: int = 1
+    """torch CPU threads."""
+
+    def validate(self) -> PPOConfig:
+        """Check every field; :class:`ConfigError` naming the first bad one."""
+        if (self.task is None) == (self.family is None):
+            raise ConfigError(f"give exactly one of task or family (got task {self.task!r}, family {self.family!r})")
+        if self.task is not None:
+            try:
+                resolve_task_name(self.task)
+            except ValueError as error:
+                raise ConfigError(str(error)) from None
+        if self.family is not None and self.family not in FAMILIES:
+            raise ConfigError(f"unknown training family {self.family!r}; known families: {', '.join(FAMILIES)}")
+        if self.family == "general":
+            raise ConfigError("family 'general' has large-N formations of every size; PPO trains on 'small' (N 3-12)")
+        for name in ("timesteps", "num_envs", "envs_per_agent_count", "resample_every", "horizon", "n_steps",
+                     "batch_size", "n_epochs", "checkpoint_every", "threads"):
+            value = getattr(self, name)
+            if not is_integer(value) or value < 1:
+                raise ConfigError(f"{name} must be an integer >= 1, got {value!r}")
+        for name in ("seed", "critic_warmup_steps", "snapshot_every"):
+            value = getattr(self, name)
+            if not is_integer(value) or value < 0:
+                raise ConfigError(f"{name} must be an integer >= 0, got {value!r}")
+        for name, low, high in (("dt", 0.0, math.inf), ("effort_weight", 0.0, math.inf), ("radial_weight", 0.0, math.inf),
+                                ("gap_weight", 0.0, math.inf), ("rate_weight", 0.0, math.inf), ("reward_scale", 0.0, math.inf),
+                                ("init_log_std", -20.0, 5.0), ("obs_std_floor", 0.0, math.inf),
+                                ("learning_rate", 0.0, math.inf), ("final_lr_fraction", 0.0, 1.0), ("gamma", 0.0, 1.0),
+                                ("gae_lambda", 0.0, 1.0), ("clip_range", 0.0, math.inf), ("ent_coef", 0.0, math.inf),
+                                ("vf_coef", 0.0, math.inf), ("max_grad_norm", 0.0, math.inf)):
+            value = getattr(self, name)
+            if not is_real_number(value) or not math.isfinite(value) or not low <= value <= high:
+                raise ConfigError(f"{name} must be a number in [{low}, {high}], got {value!r}")
+        for name in ("dt", "reward_scale", "learning_rate", "obs_std_floor", "clip_range"):
+            if getattr(self, name) <= 0.0:
+                raise ConfigError(f"{name} must be > 0, got {getattr(self, name)!r}")
+        if self.target_kl is not None and (not is_real_number(self.target_kl) or not self.target_kl > 0):
+            raise ConfigError(f"target_kl must be a number > 0 or null, got {self.target_kl!r}")
+        if self.reward_transform not in ("log", "none"):
+            raise ConfigError(f"reward_transform must be 'log' or 'none', got {self.reward_transform!r}")
+        if not is_real_number(self.reward_log_floor) or not 0.0 < self.reward_log_floor < math.inf:
+            raise ConfigError(f"reward_log_floor must be a number > 0, got {self.reward_log_floor!r}")
+        if self.reward not in ("local", "team"):
+            raise ConfigError(f"reward must be 'local' or 'team', got {self.reward!r}")
+        if not isinstance(self.hidden_sizes, (list, tuple)) or not self.hidden_sizes or not all(
+            is_integer(size) and size >= 1 for size in self.hidden_sizes
+        ):
+            raise ConfigError(f"hidden_sizes must be a non-empty list of integers >= 1, got {self.hidden_sizes!r}")
+        self.hidden_sizes = [int(size) for size in self.hidden_sizes]
+        if self.activation not in ("tanh", "relu"):
+            raise ConfigError(f"activation must be 'tanh' or 'relu', got {self.activation!r}")
+        if self.init is not None:
+            if not os.path.isfile(self.init):
+                raise ConfigError(f"init: BC checkpoint not found: {self.init}")
+            try:
+                read_mlp_checkpoint(self.init)
+            except PolicyLoadError as error:
+                raise ConfigError(f"init: {error}") from None
+        return self
+
+
+
+def env_overrides(config: PPOConfig) -> Dict[str, Any]:
+    """The environment fields a PPO config sets (control period and reward)."""
+    return {"dt": float(config.dt), "reward": config.reward, "effort_weight": float(config.effort_weight),
+            "radial_weight": float(config.radial_weight), "gap_weight": float(config.gap_weight),
+            "rate_weight": float(config.rate_weight)}
