@@ -6,6 +6,9 @@ and scaled-expert:0.5, the expert at half gain) on the default suite; ``--policy
 built-in name or a checkpoint path (repeatable),
 ``--task`` a task id or a suite name (repeatable or comma-separated). Exit codes: 0 on
 success, 2 for a usage error (bad flag, unknown task or policy, missing or foreign checkpoint).
+
+The output folder holds one run: ``plots/`` belongs to eval, and the files in it that the run
+did not write (an earlier run's plots) are removed once the new report is written.
 """
 
 from __future__ import annotations
@@ -25,14 +28,16 @@ REFERENCE_POLICIES = ("expert", "zero")
 
 
 def _eval_parser() -> argparse.ArgumentParser:
+    from eval.policies import builtin_policy_names
+
     parser = argparse.ArgumentParser(
         prog="formation-marl eval",
         description="Score policies against the limit-cycle expert on fixed held-out starts.",
     )
     parser.add_argument(
         "--policy", action="append", metavar="NAME_OR_PATH",
-        help="expert, zero, random, scaled-expert:F, or a .pt / .zip checkpoint (repeatable; "
-        "default: expert, zero, random, scaled-expert:0.5)",
+        help=f"a built-in policy ({', '.join(builtin_policy_names())}), a .pt / .zip checkpoint or a "
+        f"training output folder (repeatable; default: {', '.join(DEFAULT_POLICIES)})",
     )
     parser.add_argument(
         "--task", action="append", metavar="TASK",
@@ -41,7 +46,10 @@ def _eval_parser() -> argparse.ArgumentParser:
     parser.add_argument("--episodes", type=int, default=None, metavar="K", help=f"starts per task, at most {MAX_EPISODES} (default: the task's)")
     parser.add_argument("--horizon", type=int, default=None, metavar="STEPS", help="steps per episode (default: the task's)")
     parser.add_argument("--seed", type=int, default=0, metavar="S", help="seeds the random policy and the bootstrap (>= 0)")
-    parser.add_argument("--out", default="results/eval", metavar="DIR", help="output folder (default results/eval)")
+    parser.add_argument(
+        "--out", default="results/eval", metavar="DIR",
+        help="output folder (default results/eval); a run replaces the previous run's scores and plots there",
+    )  # fmt: skip
     parser.add_argument("--resamples", type=int, default=2000, help="bootstrap resamples (default 2000)")
     parser.add_argument("--no-plots", action="store_true", help="write only scores.json and scores.md")
     parser.add_argument("--animate", action="store_true", help="also write a GIF (and MP4 with ffmpeg) per task and policy")
@@ -119,7 +127,7 @@ def run_eval(argv: Sequence[str]) -> int:
 
     from tqdm import tqdm
 
-    from eval.scores import build_report, evaluate_policy, write_report
+    from eval.scores import aggregate_table, build_report, evaluate_policy, write_report
 
     started = time.perf_counter()
     total_steps = sum(
@@ -149,10 +157,12 @@ def run_eval(argv: Sequence[str]) -> int:
     rollout_seconds = time.perf_counter() - started
 
     plots: List[str] = []
+    plot_dir = os.path.join(args.out, "plots")
     if not args.no_plots:
-        from eval.plots import animate_episode, plot_episode, plot_error_curves
+        from eval.plots import animate_episode, plot_episode, plot_error_curves, policy_styles
 
-        plot_dir = os.path.join(args.out, "plots")
+        # One style per policy for the whole run: a policy has the same colour in every plot.
+        styles = policy_styles(report_policies)
         for task in tqdm(tasks, desc="plots", disable=args.no_progress, leave=False):
             by_policy = results[task.task_id]
             plots.append(
@@ -163,6 +173,7 @@ def run_eval(argv: Sequence[str]) -> int:
                     title=f"{task.task_id}: formation error over time\n{task.description}",
                     tolerance=task.tolerance,
                     seed=args.seed,
+                    styles=styles,
                 )
             )
             for name in report_policies:
@@ -189,12 +200,40 @@ def run_eval(argv: Sequence[str]) -> int:
         "total_seconds": round(time.perf_counter() - started, 2),
         "plots": [os.path.relpath(path, args.out) for path in plots],
     }
+    replaced = os.path.isfile(os.path.join(args.out, "scores.json"))
     report = build_report(results, report_policies, seed=args.seed, resamples=args.resamples, extra=extra)
-    paths = write_report(report, args.out)
-    lines = open(paths["markdown"], encoding="utf-8").read().split("\n\n")
-    print(lines[2] if len(lines) > 2 else "")
-    print(f"\nwrote {paths['json']}, {paths['markdown']} and {len(plots)} plot file(s) in {extra['total_seconds']:.1f} s")
+    write_report(report, args.out)
+    removed = _remove_stale_plots(plot_dir, plots)
+    print(aggregate_table(report))
+    closing = f"wrote scores.json, scores.md and {len(plots)} plot file(s) to {args.out} in {extra['total_seconds']:.1f} s"
+    if replaced:
+        closing += " (replaced the previous run's results" + (f"; removed {removed} of its plot file(s)" if removed else "") + ")"
+    elif removed:
+        closing += f" (removed {removed} earlier plot file(s) from {plot_dir})"
+    print(f"\n{closing}")
     return 0
+
+
+def _remove_stale_plots(plot_dir: str, written: Sequence[str]) -> int:
+    """Remove the files in ``plot_dir`` other than ``written`` (an earlier run's plots); returns how many.
+
+    ``plots/`` is eval's own folder: only plain files are removed (and links), never a subfolder.
+    """
+    if not os.path.isdir(plot_dir):
+        return 0
+    keep = {os.path.abspath(path) for path in written}
+    removed = 0
+    for entry in os.scandir(plot_dir):
+        if os.path.abspath(entry.path) in keep or entry.is_dir(follow_symlinks=False):
+            continue
+        os.remove(entry.path)
+        removed += 1
+    if removed and not keep:
+        try:
+            os.rmdir(plot_dir)
+        except OSError:  # a subfolder someone put there
+            pass
+    return removed
 
 
 def run_tasks(argv: Sequence[str]) -> int:

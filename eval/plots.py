@@ -7,6 +7,11 @@
   task's starts with a 95% bootstrap band, against the expert's.
 * :func:`animate_episode` — the plane panel as an animation.
 
+:func:`policy_styles` gives each policy of a run its own colour and line style; the CLI
+computes it once per run from the run's policy list and passes it to every plot, so a
+policy looks the same in every figure. Times are in the simulation's time units (the
+control period ``dt`` is one step of them).
+
 Every file is written to a temporary name in the target folder and moved into place.
 Importing this module leaves matplotlib's backend as the program set it; the figures are
 drawn off screen and saved, so a non-interactive backend (``MPLBACKEND=Agg``) suits scripts
@@ -17,21 +22,73 @@ from __future__ import annotations
 
 import os
 import shutil
-from typing import Dict, List, Mapping, Optional
+from typing import Any, Dict, List, Mapping, NamedTuple, Optional, Sequence
 
 import matplotlib.pyplot as plt
 import numpy as np
 
 from eval.rollout import Trajectory
+from eval.scores import policy_seed
 from formation_marl.io import atomic_write
 from formation_marl.metrics import formation_errors, pairwise_distances
 from formation_marl.spec import FormationSpec
 
-__all__ = ["plot_episode", "plot_error_curves", "animate_episode", "bootstrap_mean_band"]
+__all__ = [
+    "PolicyStyle",
+    "policy_styles",
+    "episode_figure",
+    "plot_episode",
+    "error_curves_figure",
+    "plot_error_curves",
+    "animate_episode",
+    "bootstrap_mean_band",
+    "TIME_LABEL",
+]
 
 # Above this many agents, per-agent and per-pair lines turn into quantile bands.
 MAX_LINES_AGENTS = 12
+# The references keep their colours in every run; other policies take PALETTE's colours in order.
 POLICY_COLORS = {"expert": "black", "zero": "tab:orange", "random": "tab:red"}
+# tab10 without its grey, which the tolerance and reference lines use.
+PALETTE = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink", "tab:olive", "tab:cyan")
+# Once the colours are used up, the palette is reused with the next line style. "--" is left
+# out: the error curves draw each policy's median dashed.
+LINE_STYLES = ("-", "-.", ":", (0, (5, 1, 1, 1, 1, 1)))
+TIME_LABEL = "time (time units)"
+
+
+class PolicyStyle(NamedTuple):
+    """How one policy is drawn: a matplotlib colour and line style."""
+
+    color: str
+    linestyle: Any
+
+
+def policy_styles(policies: Sequence[str]) -> Dict[str, PolicyStyle]:
+    """A distinct (colour, line style) per policy, in the order of ``policies``.
+
+    ``expert``, ``zero`` and ``random`` keep :data:`POLICY_COLORS`; the other policies take
+    the :data:`PALETTE` colours those leave free, in order, all solid; then the whole palette
+    again with each further line style of :data:`LINE_STYLES`. Pairs are distinct for up to
+    ``len(PALETTE) * len(LINE_STYLES)`` policies (36), then repeat.
+    """
+    names = list(dict.fromkeys(policies))
+    fixed = {name: POLICY_COLORS[name] for name in names if name in POLICY_COLORS}
+    free = [color for color in PALETTE if color not in fixed.values()]
+    styles: Dict[str, PolicyStyle] = {}
+    index = 0
+    for name in names:
+        if name in fixed:
+            styles[name] = PolicyStyle(fixed[name], LINE_STYLES[0])
+            continue
+        if index < len(free):
+            styles[name] = PolicyStyle(free[index], LINE_STYLES[0])
+        else:
+            later = index - len(free)
+            round_, position = divmod(later, len(PALETTE))
+            styles[name] = PolicyStyle(PALETTE[position], LINE_STYLES[1 + round_ % (len(LINE_STYLES) - 1)])
+        index += 1
+    return styles
 
 
 def _save(figure: plt.Figure, path: str, dpi: int = 110) -> str:
@@ -63,7 +120,18 @@ def plot_episode(
     title: str = "",
     safety_radius: Optional[float] = None,
 ) -> str:
-    """The four panels of the paper's Fig. 2 for ``episode`` of ``trajectory``; returns ``path``."""
+    """:func:`episode_figure` written to ``path``; returns ``path``."""
+    return _save(episode_figure(trajectory, spec, episode, title, safety_radius), path)
+
+
+def episode_figure(
+    trajectory: Trajectory,
+    spec: FormationSpec,
+    episode: int = 0,
+    title: str = "",
+    safety_radius: Optional[float] = None,
+) -> plt.Figure:
+    """The four panels of the paper's Fig. 2 for ``episode`` of ``trajectory``; the caller closes the figure."""
     positions = trajectory.positions[:, episode]  # (T + 1, N, 2)
     targets = trajectory.target_positions[:, episode]
     times = trajectory.times
@@ -82,6 +150,9 @@ def plot_episode(
     plane.scatter(*targets[-1], marker="*", s=160, color="k", zorder=5)
     for radius in np.unique(spec.R):
         plane.add_patch(plt.Circle(targets[-1], radius, fill=False, linestyle="--", color="0.55", linewidth=0.8))
+    # A line stands for the circles in the legend (a patch would show as a dashed box).
+    plane.plot([], [], linestyle="--", color="0.55", linewidth=0.8,
+               label="desired radius" if np.unique(spec.R).size == 1 else "desired radii")
     line_width = 0.4 if many else 1.0
     for agent in range(num_agents):
         plane.plot(positions[:, agent, 0], positions[:, agent, 1], color=colors[agent], linewidth=line_width, alpha=0.8)
@@ -102,7 +173,7 @@ def plot_episode(
             radial.plot(times, distance[:, agent], color=colors[agent], linewidth=1.0, label=f"agent {agent}")
     for radius in np.unique(spec.R):
         radial.axhline(radius, color="0.4", linestyle="--", linewidth=0.8)
-    radial.set_xlabel("time")
+    radial.set_xlabel(TIME_LABEL)
     radial.set_ylabel("ρ_i = |p_i − p_0|")
     radial.set_title("distance of each agent to the target (dashed: R_i)")
     if not many:
@@ -117,7 +188,7 @@ def plot_episode(
                       label=f"{agent}→{(agent + 1) % num_agents}")
         gaps.legend(fontsize=7, ncol=2, loc="upper right")
     gaps.axhline(0.0, color="0.4", linewidth=0.8)
-    gaps.set_xlabel("time")
+    gaps.set_xlabel(TIME_LABEL)
     gaps.set_ylabel("α̂_i − d_i  [rad]")
     winding = int(np.rint(errors.gap_next[-1].sum() / (2 * np.pi)))
     gaps.set_title("current minus desired neighbour gaps" + ("" if winding == 1 else f" (wound: Σα̂ = {winding}·2π)"))
@@ -132,14 +203,14 @@ def plot_episode(
     pairs.plot(times, pair_distances.min(axis=1), color="k", linewidth=1.4, label="minimum")
     if safety_radius is not None:
         pairs.axhline(safety_radius, color="tab:red", linestyle="--", linewidth=1.0, label=f"safety radius {safety_radius:g}")
-    pairs.set_xlabel("time")
+    pairs.set_xlabel(TIME_LABEL)
     pairs.set_ylabel("|p_i − p_j|")
     pairs.set_title(f"distances between all pairs of agents (min {pair_distances.min():.3f})")
     pairs.legend(fontsize=8, loc="upper right")
 
     figure.suptitle(title)
     figure.tight_layout()
-    return _save(figure, path)
+    return figure
 
 
 def bootstrap_mean_band(values: np.ndarray, seed: int = 0, resamples: int = 1000) -> np.ndarray:
@@ -164,38 +235,58 @@ def plot_error_curves(
     title: str = "",
     tolerance: Optional[float] = None,
     seed: int = 0,
+    styles: Optional[Mapping[str, PolicyStyle]] = None,
 ) -> str:
+    """:func:`error_curves_figure` written to ``path``; returns ``path``."""
+    return _save(error_curves_figure(step_errors, dt, title, tolerance, seed, styles), path)
+
+
+def error_curves_figure(
+    step_errors: Mapping[str, np.ndarray],
+    dt: float,
+    title: str = "",
+    tolerance: Optional[float] = None,
+    seed: int = 0,
+    styles: Optional[Mapping[str, PolicyStyle]] = None,
+) -> plt.Figure:
     """Formation error over time, one mean curve with a 95% bootstrap band per policy.
 
     Args:
         step_errors: policy name → ``(T + 1, K)`` formation error per step and start.
         dt: control period; tolerance: drawn as a dashed line when given.
+        seed: with each policy's name, seeds that policy's band (:func:`eval.scores.policy_seed`),
+            so a band does not depend on the other policies of the plot.
+        styles: policy name → style, covering every policy of ``step_errors``; default
+            :func:`policy_styles` of ``step_errors``' names. Pass one mapping for every plot of
+            a run to draw each policy alike in all of them.
+
+    Returns:
+        the figure; the caller closes it.
     """
+    styles = policy_styles(list(step_errors)) if styles is None else styles
+    missing = [name for name in step_errors if name not in styles]
+    if missing:
+        raise ValueError(f"styles has no entry for policies {missing}; it covers {sorted(styles)}")
     figure, axes = plt.subplots(1, 1, figsize=(8, 4.5))
-    others: List[str] = [name for name in step_errors if name not in POLICY_COLORS]
-    cycle = plt.get_cmap("tab10")
-    colors: Dict[str, object] = dict(POLICY_COLORS)
-    for index, name in enumerate(others):
-        colors[name] = cycle((index + 1) % 10)
-    for index, (name, errors) in enumerate(step_errors.items()):
+    for name, errors in step_errors.items():
         times = np.arange(errors.shape[0]) * dt
-        mean, low, high = bootstrap_mean_band(errors, seed=seed + index)
-        color = colors[name]
+        mean, low, high = bootstrap_mean_band(errors, seed=policy_seed(seed, name))
+        color, linestyle = styles[name]
         axes.fill_between(times, np.maximum(low, 1e-6), np.maximum(high, 1e-6), color=color, alpha=0.2, linewidth=0)
-        axes.plot(times, np.maximum(mean, 1e-6), color=color, linewidth=2.0 if name == "expert" else 1.4,
-                  label=f"{name} ({errors.shape[1]} starts)")
+        axes.plot(times, np.maximum(mean, 1e-6), color=color, linestyle=linestyle,
+                  linewidth=2.0 if name == "expert" else 1.4, label=f"{name} ({errors.shape[1]} starts)")
         # The median shows the typical start; the mean is pulled up by the few wound ones.
         axes.plot(times, np.maximum(np.median(errors, axis=1), 1e-6), color=color, linewidth=0.9, linestyle="--")
     if tolerance is not None:
         axes.axhline(tolerance, color="0.4", linestyle="--", linewidth=0.8, label=f"tolerance {tolerance:g}")
     axes.set_yscale("log")
-    axes.set_xlabel("time")
+    axes.set_xlabel(TIME_LABEL)
     axes.set_ylabel("formation error E (mean, 95% CI; dashed: median)")
     axes.set_title(title or "formation error over time", fontsize=10)
     axes.grid(True, which="major", alpha=0.3)
     axes.legend(fontsize=8, loc="best")
     figure.tight_layout()
-    return _save(figure, path)
+    return figure
 
 
 def animate_episode(

@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import math
 import os
-from typing import Any, Optional
+from typing import Any, Callable, Dict, List, NamedTuple, Optional, Tuple
 
 import numpy as np
 
@@ -45,6 +45,9 @@ from formation_marl.validation import is_real_number
 
 __all__ = [
     "BUILTIN_POLICIES",
+    "BUILTIN_REGISTRY",
+    "BuiltinPolicy",
+    "builtin_policy_names",
     "PolicyLoadError",
     "ScaledPolicy",
     "TorchMLPPolicy",
@@ -54,8 +57,6 @@ __all__ = [
     "make_policy",
     "is_builtin",
 ]
-
-BUILTIN_POLICIES = ("expert", "predictive-expert", "zero", "random")
 
 
 class ScaledPolicy:
@@ -73,44 +74,91 @@ class ScaledPolicy:
         return self.factor * np.asarray(self.base.act(observations))
 
 
+class BuiltinPolicy(NamedTuple):
+    """A built-in policy: its name, its argument's placeholder (``None`` for none), what it is, and its builder.
+
+    ``build(simulator, seed, argument)`` returns the policy; ``argument`` is the text after
+    ``name:`` (``None`` for a policy without one).
+    """
+
+    name: str
+    argument: Optional[str]
+    description: str
+    build: Callable[[Any, Optional[int], Optional[str]], Policy]
+
+    @property
+    def usage(self) -> str:
+        """How it is named on the command line: ``expert``, ``scaled-expert:F``."""
+        return self.name if self.argument is None else f"{self.name}:{self.argument}"
+
+
+def _scaled_expert(simulator: Any, seed: Optional[int], text: Optional[str]) -> Policy:
+    try:
+        factor = float(text or "")
+    except ValueError:
+        raise PolicyLoadError(f"scaled-expert needs a number after ':', got {text!r}") from None
+    if not math.isfinite(factor):
+        raise PolicyLoadError(f"scaled-expert needs a finite number after ':', got {text!r}")
+    return ScaledPolicy(LimitCycleExpert(simulator), factor)
+
+
+# The one list of built-in policies: make_policy, the --policy help and the error for an
+# unknown name all read it.
+BUILTIN_REGISTRY: Dict[str, BuiltinPolicy] = {
+    policy.name: policy
+    for policy in (
+        BuiltinPolicy("expert", None, "the paper's limit-cycle law",
+                      lambda simulator, seed, _: LimitCycleExpert(simulator)),
+        BuiltinPolicy("predictive-expert", None, "the same law evaluated half a control period ahead",
+                      lambda simulator, seed, _: LimitCycleExpert(simulator, predictive=True)),
+        BuiltinPolicy("zero", None, "no action", lambda simulator, seed, _: ZeroPolicy(simulator)),
+        BuiltinPolicy("random", None, "uniform random actions, seeded",
+                      lambda simulator, seed, _: RandomPolicy(simulator, seed=seed)),
+        BuiltinPolicy("scaled-expert", "F", "the expert's action times F", _scaled_expert),
+    )
+}  # fmt: skip
+# The built-in names that take no argument.
+BUILTIN_POLICIES = tuple(name for name, policy in BUILTIN_REGISTRY.items() if policy.argument is None)
+
+
+def builtin_policy_names() -> List[str]:
+    """Every built-in policy as named on the command line: ``["expert", ..., "scaled-expert:F"]``."""
+    return [policy.usage for policy in BUILTIN_REGISTRY.values()]
+
+
+def _builtin(name: str) -> Tuple[Optional[BuiltinPolicy], Optional[str]]:
+    """The registry entry ``name`` calls for and its argument, or ``(None, None)``."""
+    base, colon, argument = name.partition(":")
+    policy = BUILTIN_REGISTRY.get(base)
+    if policy is None or (policy.argument is None) != (not colon):
+        return None, None
+    return policy, (argument if colon else None)
+
+
 def is_builtin(name: str) -> bool:
-    return name in BUILTIN_POLICIES or name.startswith("scaled-expert:")
+    return _builtin(name)[0] is not None
 
 
 def make_policy(name_or_path: str, simulator: Any, seed: Optional[int] = None) -> Policy:
     """A policy for ``simulator`` (a :class:`~formation_marl.FormationSimulator` or env).
 
     Args:
-        name_or_path: a built-in name (see module doc), a ``.pt`` / ``.zip`` checkpoint path, or
-            a training output folder holding ``policy.pt``.
+        name_or_path: a built-in name (:data:`BUILTIN_REGISTRY`, see module doc), a ``.pt`` /
+            ``.zip`` checkpoint path, or a training output folder holding ``policy.pt``.
         simulator: its observation layout, action frame and action bound are read.
         seed: seeds the random policy.
 
     Raises:
         PolicyLoadError: unknown name, missing file, or a file that is not a policy checkpoint.
     """
-    if name_or_path == "expert":
-        return LimitCycleExpert(simulator)
-    if name_or_path == "predictive-expert":
-        return LimitCycleExpert(simulator, predictive=True)
-    if name_or_path == "zero":
-        return ZeroPolicy(simulator)
-    if name_or_path == "random":
-        return RandomPolicy(simulator, seed=seed)
-    if name_or_path.startswith("scaled-expert:"):
-        text = name_or_path.split(":", 1)[1]
-        try:
-            factor = float(text)
-        except ValueError:
-            raise PolicyLoadError(f"scaled-expert needs a number after ':', got {text!r}") from None
-        if not math.isfinite(factor):
-            raise PolicyLoadError(f"scaled-expert needs a finite number after ':', got {text!r}")
-        return ScaledPolicy(LimitCycleExpert(simulator), factor)
+    builtin, argument = _builtin(name_or_path)
+    if builtin is not None:
+        return builtin.build(simulator, seed, argument)
     looks_like_path = os.sep in name_or_path or name_or_path.endswith((".pt", ".zip"))
     if not looks_like_path:
         raise PolicyLoadError(
-            f"unknown policy {name_or_path!r}; built-in policies: {', '.join(BUILTIN_POLICIES)}, "
-            "scaled-expert:FACTOR, or a path to a .pt / .zip checkpoint"
+            f"unknown policy {name_or_path!r}; built-in policies: {', '.join(builtin_policy_names())}, "
+            "or a path to a .pt / .zip checkpoint"
         )
     if os.path.isdir(name_or_path) and is_rllib_checkpoint(name_or_path):
         return RLlibPolicy(name_or_path, simulator.layout.size)

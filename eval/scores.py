@@ -22,8 +22,10 @@ time-mean of ``E``) of the policy, the expert and the zero-action policy:
 Aggregates over tasks and starts: the mean (of per-task means, each task weighted equally)
 and the interquartile mean (IQM: mean of the middle 50% of all scores) with 95% percentile
 confidence intervals from a stratified bootstrap (starts resampled with replacement within
-each task, ``scipy.stats.bootstrap`` with one sample per task, seeded); the ratios' geometric
-mean weights every task equally too (the exponential of the mean of per-task mean logs).
+each task, ``scipy.stats.bootstrap`` with one sample per task); the ratios' geometric mean
+weights every task equally too (the exponential of the mean of per-task mean logs). Each
+policy's bootstraps are seeded by :func:`policy_seed` from the run's seed and the policy's
+own name, so its intervals are the same whichever other policies share the run.
 
 ``scores.json`` is version :data:`REPORT_VERSION`; :func:`load_report` reads it and refuses
 other versions with :class:`ReportVersionError`.
@@ -35,7 +37,9 @@ import functools
 import json
 import math
 import os
+import shlex
 import time
+import zlib
 from dataclasses import dataclass, field
 from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence
 
@@ -62,6 +66,9 @@ __all__ = [
     "write_report",
     "load_report",
     "markdown_report",
+    "aggregate_table",
+    "COLUMN_LEGEND",
+    "policy_seed",
     "atomic_write_text",
     "REPORT_VERSION",
     "SCORE_KEYS",
@@ -311,13 +318,28 @@ def _per_start(result: PolicyResult, expert: PolicyResult, zero: PolicyResult) -
     }
 
 
+def policy_seed(seed: int, policy: str, stream: int = 0) -> int:
+    """The bootstrap seed of ``policy``'s statistic ``stream`` in a run seeded ``seed``.
+
+    ``numpy.random.SeedSequence([seed, crc32(policy), stream])``: a function of the run's seed
+    and the policy's own name only (crc32, not Python's per-process ``hash``), so a policy's
+    intervals do not depend on its place in the run or on the other policies.
+    """
+    entropy = [int(seed), zlib.crc32(policy.encode("utf-8")), int(stream)]
+    return int(np.random.SeedSequence(entropy).generate_state(1)[0])
+
+
+# Streams of policy_seed; aggregate() also uses its seed + 1 for the mean.
+_TASK_ERROR_RATIO, _TASK_FINAL_ERROR_RATIO, _SCORE, _ERROR_RATIO, _FINAL_ERROR_RATIO, _LINEAR_SCORE = range(6)
+
+
 def _column(per_start_by_task: Mapping[str, Mapping[str, np.ndarray]], key: str) -> Dict[str, np.ndarray]:
     """Task id → the per-start values of ``key``."""
     return {task_id: per_start[key] for task_id, per_start in per_start_by_task.items()}
 
 
 def _policy_summary(
-    per_start: Mapping[str, np.ndarray], result: PolicyResult, seed: int, resamples: int
+    per_start: Mapping[str, np.ndarray], result: PolicyResult, name: str, seed: int, resamples: int
 ) -> Dict[str, Any]:
     metrics = result.metrics
     task_id = result.task.task_id
@@ -328,8 +350,12 @@ def _policy_summary(
         "final_error": float(np.mean(metrics["final_error"])),
         "score": _finite_mean(per_start["score"]),
         "linear_score": _finite_mean(per_start["linear_score"]),
-        "error_ratio": geometric_mean({task_id: per_start["error_ratio"]}, seed, resamples),
-        "final_error_ratio": geometric_mean({task_id: per_start["final_error_ratio"]}, seed + 1, resamples),
+        "error_ratio": geometric_mean(
+            {task_id: per_start["error_ratio"]}, policy_seed(seed, name, _TASK_ERROR_RATIO), resamples
+        ),
+        "final_error_ratio": geometric_mean(
+            {task_id: per_start["final_error_ratio"]}, policy_seed(seed, name, _TASK_FINAL_ERROR_RATIO), resamples
+        ),
         "convergence_time_median": _finite_or_none(float(np.median(convergence[converged])))
         if converged.any()
         else None,
@@ -366,7 +392,7 @@ def build_report(
     Args:
         results: task id → policy name → result; every task must include ``expert`` and ``zero``.
         policies: the policies to report, in order.
-        seed: seeds the bootstrap.
+        seed: with each policy's name, seeds that policy's bootstraps (:func:`policy_seed`).
 
     Returns:
         ``{"version", "score_definition", "seed", "bootstrap_resamples", "policies", "tasks":
@@ -385,7 +411,7 @@ def build_report(
         for name in policies:
             per_start = _per_start(by_policy[name], expert, zero)
             per_start_by_policy[name][task_id] = per_start
-            summaries[name] = _policy_summary(per_start, by_policy[name], seed, resamples)
+            summaries[name] = _policy_summary(per_start, by_policy[name], name, seed, resamples)
         tasks[task_id] = {
             "description": expert.task.description,
             "family": expert.task.family,
@@ -396,20 +422,20 @@ def build_report(
             "policies": summaries,
         }
     aggregates = {}
-    for index, name in enumerate(policies):
+    for name in policies:
         by_task = per_start_by_policy[name]
-        policy_seed = seed + 10 * index
         column = functools.partial(_column, by_task)
-        summary = aggregate(column("score"), seed=policy_seed, resamples=resamples)
+        stream_seed = functools.partial(policy_seed, seed, name)
+        summary = aggregate(column("score"), seed=stream_seed(_SCORE), resamples=resamples)
         summary["undefined_scores"] = int(sum(task["policies"][name]["undefined_scores"] for task in tasks.values()))
-        summary["error_ratio"] = geometric_mean(column("error_ratio"), seed=policy_seed + 2, resamples=resamples)
+        summary["error_ratio"] = geometric_mean(column("error_ratio"), seed=stream_seed(_ERROR_RATIO), resamples=resamples)
         summary["final_error_ratio"] = geometric_mean(
-            column("final_error_ratio"), seed=policy_seed + 3, resamples=resamples
+            column("final_error_ratio"), seed=stream_seed(_FINAL_ERROR_RATIO), resamples=resamples
         )
         summary["converged_fraction"] = (
             float(np.mean([task["policies"][name]["converged_fraction"] for task in tasks.values()])) if tasks else None
         )
-        summary["linear_score"] = aggregate(column("linear_score"), seed=policy_seed + 4, resamples=resamples)
+        summary["linear_score"] = aggregate(column("linear_score"), seed=stream_seed(_LINEAR_SCORE), resamples=resamples)
         aggregates[name] = summary
     report = {
         "version": REPORT_VERSION,
@@ -434,16 +460,40 @@ def _format_number(value: Optional[float], digits: int = 3) -> str:
     return "n/a" if value is None or not math.isfinite(value) else f"{value:.{digits}f}"
 
 
-def markdown_report(report: Mapping[str, Any]) -> str:
-    """The ``scores.md`` tables: aggregates, then one row per task and policy."""
+DOCS_PAGE = "docs/evaluation.md"
+# Written under the tables of scores.md, so that the file explains itself: the column
+# headers of both tables, each group with its meaning.
+COLUMN_LEGEND = (
+    (("task", "N"), "the task id and its number of agents"),
+    (("policy",), "a built-in policy name or the checkpoint path given to `--policy`"),
+    (("formation error",), "mean over starts of the episode's time-mean formation error E (dimensionless, "
+     "0 = the desired formation)"),
+    (("score",), "the task's mean per-start score"),
+    (("IQM score [95% CI]",), "interquartile mean (middle 50%) of the per-start scores over all tasks x starts, "
+     "with its 95% stratified bootstrap interval"),
+    (("mean score [95% CI]",), "mean over tasks of each task's mean score (every task weighted equally)"),
+    (("error ratio", "error ratio to expert [95% CI]"), "geometric mean over starts of E / E_expert, E the "
+     "episode's time-mean formation error; 1 = the expert, lower is better"),
+    (("final-error ratio", "final-error ratio to expert [95% CI]"), "the same for the final error (mean E over "
+     "the last tenth of the steps): the steady-state precision"),
+    (("converged",), "fraction of starts whose E stays below the task's tolerance from some step on (aggregate: "
+     "mean over tasks)"),
+    (("linear score", "IQM linear score"), "(E_zero - E) / (E_zero - E_expert) per start (task mean, or IQM over "
+     "all starts); near 1 for every policy that converges at all, kept for comparison only"),
+    (("scores",), "starts with a defined score"),
+    (("undefined",), "starts without a score: the zero policy is not worse than the expert there, or an error "
+     "is not a positive finite number"),
+    (("wound",), "fraction of starts whose final neighbour gaps do not sum to 2π (winding number other than 1; "
+     "4π: one agent overtook its neighbour)"),
+    (("min distance",), "smallest distance between two agents over all steps and starts"),
+    (("collisions",), "fraction of starts whose minimum distance fell below the task's safety radius"),
+    (("effort",), "mean over starts, steps and agents of |u_i|², the squared applied (clipped) acceleration"),
+)  # fmt: skip
+
+
+def aggregate_table(report: Mapping[str, Any]) -> str:
+    """The aggregate table of ``scores.md`` (one row per policy), as Markdown lines."""
     lines = [
-        "# formation-marl evaluation",
-        "",
-        "Score log(E_zero / E) / log(E_zero / E_expert) per start: 0 = zero-action policy, 1 = limit-cycle "
-        "expert, equal steps for equal error ratios; IQM and mean over tasks x starts with 95% stratified "
-        "bootstrap CIs. Error ratios: geometric mean over starts of E / E_expert (time-mean and final "
-        "formation error). Linear score: (E_zero - E) / (E_zero - E_expert).",
-        "",
         "| policy | IQM score [95% CI] | mean score [95% CI] | error ratio to expert [95% CI] | "
         "final-error ratio to expert [95% CI] | converged | IQM linear score | scores | undefined |",
         "|---|---|---|---|---|---|---|---|---|",
@@ -455,7 +505,48 @@ def markdown_report(report: Mapping[str, Any]) -> str:
             f"{_format_number(entry['converged_fraction'], 2)} | {_format_number(entry['linear_score']['iqm']['value'])} | "
             f"{entry['num_scores']} | {entry['undefined_scores']} |"
         )
-    lines += [
+    return "\n".join(lines)
+
+
+def _expert_starts(report: Mapping[str, Any]) -> str:
+    """How many starts the expert converged on and ended wound on, over all tasks."""
+    starts = converged = wound = 0
+    for task in report["tasks"].values():
+        expert = task["policies"].get("expert")
+        if expert is None:
+            continue
+        starts += task["episodes"]
+        converged += round(expert["converged_fraction"] * task["episodes"])
+        wound += round(expert["wound_fraction"] * task["episodes"])
+    return f"converged on {converged} of {starts} starts, ended wound on {wound}"
+
+
+def markdown_report(report: Mapping[str, Any], docs_link: str = DOCS_PAGE) -> str:
+    """The ``scores.md`` text: how it was made, the aggregates, one row per task and policy, and a column legend.
+
+    Args:
+        report: a :func:`build_report` document; its ``command`` (a list of arguments), when
+            present, is written as a shell command line.
+        docs_link: the link target for docs/evaluation.md.
+    """
+    command = report.get("command")
+    made_by = f"`{shlex.join(str(part) for part in command)}`" if command else "not recorded"
+    lines = [
+        "# formation-marl evaluation",
+        "",
+        f"Command: {made_by} (seed {report.get('seed')}, {report.get('bootstrap_resamples')} bootstrap resamples). "
+        f"Definitions and method: [{DOCS_PAGE}]({docs_link}).",
+        "",
+        "Score log(E_zero / E) / log(E_zero / E_expert) per start: 0 = zero-action policy, 1 = limit-cycle "
+        "expert, equal steps for equal error ratios; IQM and mean over tasks x starts with 95% stratified "
+        "bootstrap CIs. Error ratios: geometric mean over starts of E / E_expert (time-mean and final "
+        "formation error). Linear score: (E_zero - E) / (E_zero - E_expert).",
+        "",
+        aggregate_table(report),
+        "",
+        "The expert itself does not converge from every start: from some, an agent overtakes its neighbour and "
+        "the ring settles in the wound equilibrium (neighbour gaps summing to 4π), a stable wrong equilibrium of "
+        f"the paper's law that keeps E ≈ 1. In this run the expert {_expert_starts(report)}.",
         "",
         "| task | N | policy | formation error | error ratio | final-error ratio | score | linear score | "
         "converged | wound | min distance | collisions | effort |",
@@ -471,7 +562,23 @@ def markdown_report(report: Mapping[str, Any]) -> str:
                 f"{summary['converged_fraction']:.2f} | {summary['wound_fraction']:.2f} | "
                 f"{summary['min_distance']:.3f} | {summary['collision_fraction']:.2f} | {summary['control_effort']:.3g} |"
             )
+    lines += ["", "Columns:", ""]
+    lines += [f"- {', '.join(f'**{column}**' for column in columns)}: {meaning}." for columns, meaning in COLUMN_LEGEND]
     return "\n".join(lines) + "\n"
+
+
+def _docs_link(out_dir: str) -> str:
+    """The link to docs/evaluation.md from ``scores.md`` in ``out_dir``.
+
+    Relative to ``out_dir`` when that folder lies inside this checkout (``results/eval``), so
+    the link opens; otherwise the page's path in the repository.
+    """
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    page = os.path.join(root, DOCS_PAGE)
+    folder = os.path.abspath(out_dir)
+    if not os.path.isfile(page) or os.path.commonpath([root, folder]) != root:
+        return DOCS_PAGE
+    return os.path.relpath(page, folder).replace(os.sep, "/")
 
 
 def _json_safe(value: Any) -> Any:
@@ -501,7 +608,7 @@ def write_report(report: Mapping[str, Any], out_dir: str) -> Dict[str, str]:
     markdown_path = os.path.join(out_dir, "scores.md")
     report = _json_safe(report)
     json_text = json.dumps(report, indent=2, allow_nan=False) + "\n"
-    markdown_text = markdown_report(report)
+    markdown_text = markdown_report(report, docs_link=_docs_link(out_dir))
     atomic_write_text(json_path, json_text)
     atomic_write_text(markdown_path, markdown_text)
     return {"json": json_path, "markdown": markdown_path}
