@@ -7,6 +7,8 @@ the usage errors that are refused before Ray is imported run everywhere the mark
 
 from __future__ import annotations
 
+import csv
+import dataclasses
 import json
 import os
 import signal
@@ -72,7 +74,7 @@ def _finish(process: subprocess.Popen, timeout: float = 240) -> str:
 
 
 def _iterations_done(out: str) -> int:
-    path = os.path.join(out, "progress.csv")
+    path = os.path.join(out, "log.csv")
     if not os.path.exists(path):
         return 0
     with open(path, encoding="utf-8") as handle:
@@ -110,7 +112,7 @@ def test_two_iterations_two_runners_write_checkpoints_that_eval_scores(tmp_path)
     from baselines.checkpoints import TorchMLPPolicy
     from train.rllib import load_rllib_module
 
-    obs_dim = len(json.load(open(os.path.join(out, "config.json")))["obs_mean"])
+    obs_dim = len(json.load(open(os.path.join(out, "normaliser.json")))["obs_mean"])
     policy = TorchMLPPolicy(os.path.join(out, "policy.pt"), obs_dim)
     module = load_rllib_module(os.path.join(out, "checkpoint"))
     observations = np.random.default_rng(0).normal(size=(5, policy.obs_mean.size))
@@ -158,14 +160,14 @@ def test_a_run_killed_whole_resumes_from_its_last_checkpoint(tmp_path):
     state = json.load(open(os.path.join(out, "checkpoint", "formation_marl_policy.json")))
     assert 1 <= state["iteration"] < iterations
 
-    resumed = subprocess.run(_command("train", "rllib", "--resume", out), cwd=ROOT, env=_environment(),
+    resumed = subprocess.run(_command("train", "--resume", out), cwd=ROOT, env=_environment(),
                              capture_output=True, text=True, timeout=240)
     assert resumed.returncode == 0, resumed.stdout[-3000:] + resumed.stderr[-3000:]
-    assert f"resumed {out} at iteration {state['iteration']}" in resumed.stdout
-    with open(os.path.join(out, "progress.csv"), encoding="utf-8") as handle:
-        rows = handle.read().strip().splitlines()[1:]
-    assert [int(row.split(",")[0]) for row in rows] == list(range(1, iterations + 1))
-    steps = [float(row.split(",")[1]) for row in rows]
+    assert f"resuming {out} from iteration {state['iteration']}" in resumed.stdout
+    with open(os.path.join(out, "log.csv"), encoding="utf-8") as handle:
+        rows = list(csv.DictReader(handle))
+    assert [int(row["iteration"]) for row in rows] == list(range(1, iterations + 1))
+    steps = [float(row["step"]) for row in rows]
     assert steps == sorted(steps) and len(set(steps)) == len(steps)
     final = json.load(open(os.path.join(out, "checkpoint", "formation_marl_policy.json")))
     assert final["iteration"] == iterations
@@ -203,9 +205,8 @@ def test_stock_wrapper_render_fails_and_ours_renders():
     from ray.rllib.env.wrappers.pettingzoo_env import ParallelPettingZooEnv
 
     import formation_marl as fm
-    from train.rllib import _env_classes
+    from train.rllib_envs import FormationPettingZooEnv
 
-    _, FormationPettingZooEnv, _ = _env_classes()
     stock = ParallelPettingZooEnv(fm.parallel_env(formation="paper-1", render_mode="rgb_array"))
     with pytest.raises(TypeError):
         stock.render()
@@ -220,9 +221,8 @@ def test_stock_wrapper_starts_unseeded_and_ours_is_reproducible():
     from ray.rllib.env.wrappers.pettingzoo_env import ParallelPettingZooEnv
 
     import formation_marl as fm
-    from train.rllib import _env_classes
+    from train.rllib_envs import FormationPettingZooEnv
 
-    _, FormationPettingZooEnv, _ = _env_classes()
     stock = [ParallelPettingZooEnv(fm.parallel_env(formation="paper-1")) for _ in range(2)]
     # Built from fresh OS entropy: two wrappers start from different states.
     assert not np.allclose(stock[0].par_env.positions, stock[1].par_env.positions)
@@ -236,11 +236,11 @@ def test_stock_wrapper_starts_unseeded_and_ours_is_reproducible():
 
 @needs_ray
 def test_batched_env_reports_each_formation_until_it_ends():
-    from train.rllib import RLlibConfig, make_env, measure_normalizer
+    from train.rllib import RLlibConfig, measure_normalizer
+    from train.rllib_envs import make_env
 
     config = RLlibConfig(task="paper-1-v0", horizon=5, batch_formations=3, normalizer_episodes=1)
-    mean, std = measure_normalizer(config)
-    env = make_env({"run": config.to_dict(), "obs_mean": mean, "obs_std": std})
+    env = make_env({"run": dataclasses.asdict(config), **measure_normalizer(config).checkpoint_fields()})
     observations, _ = env.reset()
     assert len(observations) == 18 and all(value.dtype == np.float32 for value in observations.values())
     for _ in range(5):
@@ -253,11 +253,11 @@ def test_batched_env_reports_each_formation_until_it_ends():
 
 @needs_ray
 def test_batched_env_cycles_the_family_formations():
-    from train.rllib import RLlibConfig, make_env, measure_normalizer
+    from train.rllib import RLlibConfig, measure_normalizer
+    from train.rllib_envs import make_env
 
     config = RLlibConfig(family="small", family_formations=3, horizon=2, batch_formations=2, normalizer_episodes=1)
-    mean, std = measure_normalizer(config)
-    env = make_env({"run": config.to_dict(), "obs_mean": mean, "obs_std": std})
+    env = make_env({"run": dataclasses.asdict(config), **measure_normalizer(config).checkpoint_fields()})
     sizes = [scenario.formation.num_agents for scenario in config.scenarios()]
     seen = []
     for _ in range(3):
@@ -296,7 +296,7 @@ def test_task_takes_the_suite_paper_and_moving_ids_but_not_its_held_out_formatio
 def test_zero_env_runners_is_a_usage_error(tmp_path):
     result = _run("--task", "paper-1-v0", "--num-env-runners", "0", "--out", str(tmp_path / "run"))
     assert result.returncode == 2
-    assert "--num-env-runners: must be >= 1, got 0" in result.stderr
+    assert "num_env_runners must be an integer >= 1, got 0" in result.stderr
 
 
 def test_unreachable_address_fails_fast(tmp_path):
@@ -311,14 +311,15 @@ def test_unreachable_address_fails_fast(tmp_path):
 def test_malformed_address_is_a_usage_error(tmp_path):
     result = _run("--task", "paper-1-v0", "--out", str(tmp_path / "run"), "--address", "somewhere")
     assert result.returncode == 2
-    assert "--address must be HOST:PORT" in result.stderr
+    assert "address must be HOST:PORT" in result.stderr
 
 
 def test_check_address_times_out_on_an_unroutable_host():
-    from train.rllib import RLlibUsageError, check_address
+    from train.rllib import check_address
+    from train.shell import ConfigError
 
     started = time.monotonic()
-    with pytest.raises(RLlibUsageError, match="no Ray cluster answers"):
+    with pytest.raises(ConfigError, match="no Ray cluster answers"):
         # TEST-NET-1 (RFC 5737): no Ray head there; the connection is refused or hangs until the timeout.
         check_address("192.0.2.1:6379", timeout=1.0)
     assert time.monotonic() - started < 5

@@ -82,6 +82,8 @@ class Trainer:
         outputs: the files and folders the trainer writes into its run folder (besides the
             shell's), removed by ``--force``; ``*`` stands for any characters.
         fixed: field values the command sets itself (``algorithm`` for ``bc``/``dagger``).
+        preflight: ``preflight(config)`` checks what a config cannot (an optional library, a
+            cluster's address) before the run folder is touched; raises :class:`ConfigError`.
     """
 
     name: str
@@ -90,6 +92,7 @@ class Trainer:
     run: Callable[[Any, RunFolder, bool, bool], str]
     outputs: Tuple[str, ...]
     fixed: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    preflight: Optional[Callable[[Any], None]] = None
 
 
 class RunFolder:
@@ -248,6 +251,8 @@ def run_trainer_command(trainer: Trainer, argv: Sequence[str]) -> int:
     command = f"train {trainer.name}"
     try:
         config, out, force, show_progress = parse_trainer_command(trainer, argv)
+        if trainer.preflight is not None:
+            trainer.preflight(config)
     except ConfigError as error:
         return usage_error(command, str(error))
     if os.path.exists(out) and not os.path.isdir(out):
@@ -279,6 +284,8 @@ def resume_command(load_trainer: Callable[[str], Trainer], known: Sequence[str],
             raise ConfigError(f"cannot resume: {probe.file(RUN_FILE)} names trainer {name!r}; known: {list(known)}")
         trainer = load_trainer(name)
         config = config_from_values(trainer.config_class, read_config_file(probe.file(CONFIG_FILE), trainer.config_class))
+        if trainer.preflight is not None:
+            trainer.preflight(config)
         result = trainer.run(config, RunFolder(path, trainer.outputs), True, show_progress)
     except ConfigError as error:
         return usage_error("train", str(error))

@@ -1,0 +1,184 @@
+"""The configuration of ``formation-marl train rllib`` (:mod:`train.rllib`) and its observation normaliser."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import List, Optional
+
+import numpy as np
+
+from baselines import LimitCycleExpert
+from baselines.normaliser import OBS_STD_FLOOR, ObservationNormaliser
+from formation_marl import FormationSimulator
+from formation_marl.validation import is_integer, is_real_number
+from train.family import (
+    FAMILIES,
+    START_ROUNDS,
+    TRAINING_TARGETS,
+    TrainingScenario,
+    family_scenarios,
+    reset_seed,
+    scenario_starts,
+    task_scenario,
+)
+from train.shell import ConfigError
+
+__all__ = ["RLlibConfig", "ENV_KINDS", "training_task_scenario", "measure_normalizer"]
+
+ENV_KINDS = ("batched", "pettingzoo")
+
+
+@dataclass
+class RLlibConfig:
+    """One RLlib PPO run. Every field is a flag and a key of a ``--config`` JSON file."""
+
+    task: Optional[str] = None
+    """A paper task of the suite (``paper-1-v0`` or ``paper-1``): its formation, target and control period."""
+    family: Optional[str] = None
+    """A training family of train/family.py (``general``, ``small``) instead of a task."""
+    family_formations: int = 32
+    """How many formations of the family the env runners cycle through."""
+    iterations: int = 10
+    """PPO iterations (one sampled batch and its update each)."""
+    num_env_runners: int = 2
+    """Env-runner processes that sample episodes (>= 1)."""
+    num_envs_per_env_runner: int = 1
+    """Environments each env runner steps together."""
+    env: str = "batched"
+    """``batched`` (the simulator's arrays as one MultiAgentEnv) or ``pettingzoo`` (ParallelPettingZooEnv)."""
+    batch_formations: int = 8
+    """Formations in one ``batched`` environment."""
+    horizon: int = 200
+    """Training episodes are truncated after this many control steps (bootstrapped, not terminal)."""
+    seed: int = 0
+    """Seeds the network, the sampling and the training starts."""
+    hidden_sizes: List[int] = field(default_factory=lambda: [64, 64])
+    """Hidden layer widths of the policy (and of the separate value network)."""
+    activation: str = "tanh"
+    """``tanh`` or ``relu``."""
+    lr: float = 3e-4
+    """Adam learning rate."""
+    gamma: float = 0.99
+    """Discount factor."""
+    gae_lambda: float = 0.95
+    """GAE lambda."""
+    train_batch_size: int = 4000
+    """Agent-steps sampled per iteration."""
+    minibatch_size: int = 500
+    """Agent-steps per gradient step."""
+    num_epochs: int = 5
+    """Passes over each batch."""
+    clip_param: float = 0.2
+    """PPO's ratio clip."""
+    entropy_coeff: float = 0.0
+    """Entropy bonus weight."""
+    vf_clip_param: float = 100.0
+    """Value-loss clip (rewards are sums of squared errors, so the returns are large)."""
+    checkpoint_every: int = 1
+    """Save RLlib's checkpoint, policy.pt and a snapshot every this many iterations (and after the last)."""
+    normalizer_episodes: int = 8
+    """Expert episodes per training formation (at most 8 formations) that measure the observation normaliser."""
+    obs_std_floor: float = OBS_STD_FLOOR
+    """The normaliser's floor: it divides each observation component by ``sqrt(var + floor²)``."""
+    address: Optional[str] = None
+    """A running Ray cluster to join (``HOST:PORT`` of ``ray start --head``, ``ray://HOST:PORT`` or ``auto``); None: start Ray here."""
+
+    def validate(self) -> RLlibConfig:
+        """Check every field; raises :class:`ConfigError` naming the field and value."""
+        if (self.task is None) == (self.family is None):
+            raise ConfigError("give exactly one of task and family")
+        if self.family is not None and self.family not in FAMILIES:
+            raise ConfigError(f"unknown training family {self.family!r}; known families: {', '.join(FAMILIES)}")
+        if self.task is not None:
+            try:
+                training_task_scenario(self.task)
+            except ValueError as error:
+                raise ConfigError(str(error)) from None
+        if self.env not in ENV_KINDS:
+            raise ConfigError(f"env must be one of {list(ENV_KINDS)}, got {self.env!r}")
+        if self.env == "pettingzoo" and self.family is not None:
+            raise ConfigError("a family changes the number of agents between episodes: use env 'batched' with family")
+        for name in ("family_formations", "iterations", "num_env_runners", "num_envs_per_env_runner", "batch_formations",
+                     "horizon", "train_batch_size", "minibatch_size", "num_epochs", "checkpoint_every",
+                     "normalizer_episodes"):
+            value = getattr(self, name)
+            if not is_integer(value) or value < 1:
+                raise ConfigError(f"{name} must be an integer >= 1, got {value!r}")
+        if not is_integer(self.seed) or self.seed < 0:
+            raise ConfigError(f"seed must be an integer >= 0, got {self.seed!r}")
+        if self.minibatch_size > self.train_batch_size:
+            raise ConfigError(
+                f"minibatch_size ({self.minibatch_size}) must not exceed train_batch_size ({self.train_batch_size})")
+        if (not isinstance(self.hidden_sizes, list) or not self.hidden_sizes
+                or not all(is_integer(size) and size >= 1 for size in self.hidden_sizes)):
+            raise ConfigError(f"hidden_sizes must be a non-empty list of integers >= 1, got {self.hidden_sizes!r}")
+        if self.activation not in ("tanh", "relu"):
+            raise ConfigError(f"activation must be 'tanh' or 'relu', got {self.activation!r}")
+        for name in ("lr", "gamma", "gae_lambda", "clip_param", "entropy_coeff", "vf_clip_param", "obs_std_floor"):
+            value = getattr(self, name)
+            if not is_real_number(value) or not math.isfinite(value) or value < 0:
+                raise ConfigError(f"{name} must be a finite number >= 0, got {value!r}")
+        if not 0 < self.gamma <= 1 or not 0 <= self.gae_lambda <= 1:
+            raise ConfigError(f"gamma must be in (0, 1] and gae_lambda in [0, 1], got {self.gamma!r}, {self.gae_lambda!r}")
+        return self
+
+    def scenarios(self) -> List[TrainingScenario]:
+        """The training formations: the task's one, or the first ``family_formations`` of the family."""
+        if self.task is not None:
+            return [training_task_scenario(self.task)]
+        return family_scenarios(self.family, self.family_formations)
+
+    @property
+    def name(self) -> str:
+        return self.task if self.task is not None else f"family-{self.family}"
+
+
+def training_task_scenario(task: str) -> TrainingScenario:
+    """The formation, target and control period of a suite task id, with the trainer's own starts.
+
+    ``paper-K-v0`` (or ``paper-K``) is paper example K; ``paper-K-TARGET-v0`` (the suite's
+    moving-target tasks, e.g. ``paper-1-figure-eight-v0``) is paper formation K with that
+    target. The suite's random and scale tasks are refused: their formations belong to the
+    evaluation, so a family is the training counterpart.
+    """
+    try:
+        return task_scenario(task)
+    except ValueError as error:
+        base = task[:-3] if task.endswith("-v0") else task
+        for target in TRAINING_TARGETS:
+            formation_name = base[: -len(target) - 1]
+            if base.endswith("-" + target) and formation_name:
+                try:
+                    paper = task_scenario(formation_name)
+                except ValueError:
+                    break
+                return TrainingScenario(base, paper.formation, target, seed_key=(1, TRAINING_TARGETS.index(target)))
+        raise ValueError(f"{error}; also paper-K-TARGET-v0 with TARGET one of {', '.join(TRAINING_TARGETS)} "
+                         "(the suite's random-* and scale-* formations are held out: train on --family)") from None
+
+
+def measure_normalizer(config: RLlibConfig) -> ObservationNormaliser:
+    """The normaliser of the observations along expert episodes of the training formations
+    (at most 8 of them), from the trainer's own start stream."""
+    total = None
+    total_square = None
+    count = 0
+    for scenario in config.scenarios()[:8]:
+        env_config = scenario.env_config(config.horizon)
+        simulator = FormationSimulator(config.normalizer_episodes, env_config, autoreset=False)
+        starts = scenario_starts(scenario, env_config, config.seed, config.normalizer_episodes, START_ROUNDS["rllib_normaliser"])
+        options = None if starts is None else {"positions": starts[0], "velocities": starts[1]}
+        observations, _ = simulator.reset(seed=reset_seed(scenario, config.seed, START_ROUNDS["rllib_normaliser"]), options=options)
+        expert = LimitCycleExpert(simulator)
+        for _ in range(config.horizon):
+            rows = observations.reshape(-1, observations.shape[-1])
+            total = rows.sum(axis=0) if total is None else total + rows.sum(axis=0)
+            square = (rows * rows).sum(axis=0)
+            total_square = square if total_square is None else total_square + square
+            count += rows.shape[0]
+            observations, _, terminated, truncated, _ = simulator.step(expert.act(observations))
+            if np.all(terminated | truncated):
+                break
+    mean = total / count
+    return ObservationNormaliser.from_moments(mean, total_square / count - mean * mean, config.obs_std_floor)
