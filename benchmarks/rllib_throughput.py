@@ -59,14 +59,14 @@ def _rllib_run(task: str, env: str, runners: int, iterations: int, batch: int, m
     wall = time.perf_counter() - started
     if result.returncode != 0:
         raise RuntimeError(f"train rllib failed ({env}, {runners} runners):\n{result.stderr[-3000:]}")
-    with open(os.path.join(out, "progress.csv"), encoding="utf-8") as handle:
+    with open(os.path.join(out, "log.csv"), encoding="utf-8") as handle:
         rows = list(csv.DictReader(handle))
-    steps = [float(row["agent_steps_sampled"]) for row in rows]
+    steps = [float(row["agent_steps"]) for row in rows]
     later = rows[1:]
     increments = [steps[k] - steps[k - 1] for k in range(1, len(rows))]
-    seconds = sum(float(row["iteration_seconds"]) for row in later)
-    sample = sum(float(row["sample_seconds"] or "nan") for row in later)
-    learn = sum(float(row["learn_seconds"] or "nan") for row in later)
+    seconds = sum(float(row["charts/iteration_seconds"]) for row in later)
+    sample = sum(float(row["charts/sample_seconds"] or "nan") for row in later)
+    learn = sum(float(row["charts/learn_seconds"] or "nan") for row in later)
     return {
         "trainer": "rllib", "env": env, "env_runners": runners, "iterations": len(rows),
         "agent_steps": steps[-1], "agent_steps_per_s": sum(increments) / seconds,

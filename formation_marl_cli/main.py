@@ -6,7 +6,7 @@ and ``train`` subcommands.
 ``paper`` simulates the paper's three examples (:func:`eval.paper_examples.main`),
 ``analyze`` prints the paper's theory for a formation
 (:func:`formation_marl_cli.analyze.run_analyze`), ``dataset`` collects expert episodes
-(:func:`train.cli.run_dataset`) and ``train`` imitation-learns the expert
+(:func:`train.cli.run_dataset`) and ``train`` runs a trainer of the trainer shell
 (:func:`train.cli.run_train`). Exit codes: 0 on success, 2 for a usage error. Plots are drawn with matplotlib's non-interactive ``Agg`` backend unless the
 ``MPLBACKEND`` environment variable names another.
 """
@@ -39,7 +39,7 @@ USAGE = """usage: formation-marl {eval,tasks,paper,analyze,dataset,train,curves}
   paper     simulate the paper's three examples with the expert (figures + final-error table)
   analyze   the paper's theory for a formation: eigenvalues, convergence rates, stability
   dataset   collect expert episodes into a data set (native HDF5 or Minari)
-  train     imitation learning of the expert: train bc|dagger, or --resume DIR; PPO: train ppo
+  train     train a policy: train bc|dagger|ppo|rllib, or train --resume DIR (any trainer)
   curves    learning curves of training runs' snapshots on held-out starts (JSON, marl-eval JSON, PNG)
 
 Run `formation-marl COMMAND --help` for a command's options."""

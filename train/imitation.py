@@ -25,9 +25,8 @@ labels, the wall clock and the normaliser. Round 0's rows are collected again fr
 seeds and later rounds' rows are read from ``data/``, so ``formation-marl train --resume``
 continues a killed run to the same final weights as an uninterrupted one (tested).
 
-Validation rows: with a task or a family, expert episodes from starts (and, for a family,
-formations) never trained on; with a data set alone, its last ``validation_episodes``
-episodes, held out of training.
+Validation rows: expert episodes from starts (and a family's formations) never trained on;
+with a data set alone, its last ``validation_episodes`` episodes, held out of training.
 """
 
 from __future__ import annotations
@@ -36,27 +35,24 @@ import dataclasses
 import math
 import os
 import time
-from dataclasses import dataclass, field
 from typing import Any, Callable, List, Optional, Sequence, Tuple
 
 import numpy as np
 from tqdm import tqdm
 
 from baselines.checkpoints import TRAINING_CHECKPOINT, build_mlp, save_mlp_checkpoint
-from baselines.normaliser import OBS_STD_FLOOR, ObservationNormaliser
+from baselines.normaliser import ObservationNormaliser
 from formation_marl import ObservationLayout
-from formation_marl.validation import is_integer, is_real_number
 from train.collect import collect, flat_rows
-from train.datasets import DatasetError, load_dataset
+from train.datasets import load_dataset
 from train.family import (
-    FAMILIES,
     FORMATION_BLOCKS,
     START_ROUNDS,
     TrainingScenario,
     family_scenarios,
-    resolve_task_name,
     task_scenario,
 )
+from train.imitation_config import TrainConfig
 from train.run_logger import RunLogger
 from train.shell import ConfigError, RunFolder, Trainer
 
@@ -64,129 +60,7 @@ __all__ = ["TrainConfig", "train", "BC_TRAINER", "DAGGER_TRAINER", "STATE_FILE",
 
 STATE_FILE = "state.pt"
 DATA_FOLDER = "data"
-ALGORITHMS = ("bc", "dagger")
 REFERENCE_GAP = 2.0 * math.pi / 12.0
-
-
-@dataclass
-class TrainConfig:
-    """One imitation run. Every field can be set in a ``--config`` JSON file or by its flag."""
-
-    algorithm: str = "bc"
-    """``bc`` or ``dagger``."""
-    task: Optional[str] = None
-    """A paper task (``paper-1``, ``paper-2``, ``paper-3``, or the ``-v0`` id) to train on; or use ``family``."""
-    family: Optional[str] = None
-    """A training family (``general``, ``small``; see :mod:`train.family`) to train on."""
-    dataset: Optional[str] = None
-    """A native data set (file or folder) for BC instead of collecting; round 0 of DAgger too."""
-    formations: int = 240
-    """How many formations of the family to collect (ignored for a task)."""
-    max_agents: int = 320
-    """The largest N of the family's large formations (log-uniform from 13)."""
-    episodes: int = 16
-    """Starts per formation with the paper's random starts (per round for DAgger)."""
-    near_ring_episodes: int = 2
-    """Starts per large-N formation (near-ring starts; each holds many agents)."""
-    horizon: int = 300
-    """Steps per collected episode."""
-    noise: float = 0.0
-    """DART: standard deviation of the Gaussian noise added to the executed expert action."""
-    seed: int = 0
-    """Seeds the starts, the noise, the network's initial weights and the minibatches."""
-    hidden_sizes: List[int] = field(default_factory=lambda: [256, 256])
-    """Widths of the MLP's hidden layers."""
-    activation: str = "tanh"
-    """``tanh`` or ``relu``."""
-    batch_size: int = 4096
-    """Rows per minibatch."""
-    learning_rate: float = 1e-3
-    """Adam's initial learning rate; it decays on a cosine to ``learning_rate · final_lr_fraction``."""
-    final_lr_fraction: float = 0.02
-    """The learning rate at the last step, as a fraction of the initial one."""
-    steps: int = 20_000
-    """Minibatch steps of BC (of DAgger's round 0)."""
-    rounds: int = 4
-    """DAgger rounds after round 0."""
-    steps_per_round: int = 4_000
-    """Minibatch steps after each DAgger round's new data."""
-    beta: float = 0.5
-    """DAgger: the expert's share of the executed actions in round 1."""
-    beta_decay: float = 0.5
-    """DAgger: ``β`` is multiplied by this each later round."""
-    round_formations: Optional[int] = None
-    """DAgger: formations rolled out per round (default: ``formations``)."""
-    validation_episodes: int = 2
-    """With a data set alone: its last this many episodes are held out as validation rows (0: none)."""
-    obs_std_floor: float = OBS_STD_FLOOR
-    """The normaliser's floor: it divides each observation component by ``sqrt(var + floor²)``."""
-    gap_weight_power: float = 0.0
-    """Rows are drawn in proportion to ``(REFERENCE_GAP / s)^p`` (at least 1), ``s`` the agent's mean desired
-    gap ``(d_i + d_{i-}) / 2`` and ``REFERENCE_GAP = 2π/12``: ``p > 0`` spends more minibatches on large
-    formations, whose small gaps need more precise accelerations; 0 draws rows uniformly."""
-    checkpoint_every: int = 1_000
-    """Steps between resumable checkpoints (``state.pt``)."""
-    log_every: int = 200
-    """Steps between log rows (with a validation loss)."""
-    threads: int = 1
-    """torch CPU threads (on a shared 2-core machine one thread is several times faster than two)."""
-
-    def validate(self) -> TrainConfig:
-        """Check every field; :class:`ConfigError` naming the first bad one."""
-        if self.algorithm not in ALGORITHMS:
-            raise ConfigError(f"algorithm must be one of {list(ALGORITHMS)}, got {self.algorithm!r}")
-        sources = [name for name in ("task", "family", "dataset") if getattr(self, name) is not None]
-        if not sources:
-            raise ConfigError("give one of task, family or dataset (what to train on)")
-        if self.task is not None and self.family is not None:
-            raise ConfigError(f"give task or family, not both (got task {self.task!r} and family {self.family!r})")
-        if self.algorithm == "dagger" and self.task is None and self.family is None:
-            raise ConfigError("dagger needs a task or a family to roll the learner out on")
-        if self.task is not None:
-            try:
-                resolve_task_name(self.task)
-            except ValueError as error:
-                raise ConfigError(str(error)) from None
-        if self.family is not None and self.family not in FAMILIES:
-            raise ConfigError(f"unknown training family {self.family!r}; known families: {', '.join(FAMILIES)}")
-        if not is_integer(self.max_agents) or self.max_agents < 13:
-            raise ConfigError(f"max_agents must be an integer >= 13, got {self.max_agents!r}")
-        for name in ("formations", "episodes", "near_ring_episodes", "horizon", "batch_size", "steps",
-                     "checkpoint_every", "log_every", "threads", "steps_per_round"):
-            value = getattr(self, name)
-            if not is_integer(value) or value < 1:
-                raise ConfigError(f"{name} must be an integer >= 1, got {value!r}")
-        for name in ("rounds", "seed", "validation_episodes"):
-            value = getattr(self, name)
-            if not is_integer(value) or value < 0:
-                raise ConfigError(f"{name} must be an integer >= 0, got {value!r}")
-        if self.round_formations is not None and (not is_integer(self.round_formations) or self.round_formations < 1):
-            raise ConfigError(f"round_formations must be an integer >= 1 or null, got {self.round_formations!r}")
-        for name, low, high in (("noise", 0.0, math.inf), ("obs_std_floor", 0.0, math.inf), ("gap_weight_power", 0.0, 4.0), ("learning_rate", 0.0, math.inf),
-                                ("final_lr_fraction", 0.0, 1.0), ("beta", 0.0, 1.0), ("beta_decay", 0.0, 1.0)):
-            value = getattr(self, name)
-            if not is_real_number(value) or not math.isfinite(value) or not low <= value <= high:
-                raise ConfigError(f"{name} must be a number in [{low}, {high}], got {value!r}")
-        if self.learning_rate <= 0.0:
-            raise ConfigError(f"learning_rate must be > 0, got {self.learning_rate!r}")
-        if not isinstance(self.hidden_sizes, (list, tuple)) or not self.hidden_sizes or not all(
-            is_integer(size) and size >= 1 for size in self.hidden_sizes
-        ):
-            raise ConfigError(f"hidden_sizes must be a non-empty list of integers >= 1, got {self.hidden_sizes!r}")
-        self.hidden_sizes = [int(size) for size in self.hidden_sizes]
-        if self.activation not in ("tanh", "relu"):
-            raise ConfigError(f"activation must be 'tanh' or 'relu', got {self.activation!r}")
-        if self.dataset is not None and self.algorithm == "bc":
-            try:
-                load_dataset(self.dataset)
-            except DatasetError as error:
-                raise ConfigError(str(error)) from None
-        return self
-
-    @property
-    def total_steps(self) -> int:
-        return self.steps + (self.rounds * self.steps_per_round if self.algorithm == "dagger" else 0)
-
 
 
 # ---------------------------------------------------------------------------- data
@@ -505,11 +379,7 @@ def _train(config: TrainConfig, folder: RunFolder, resume: bool, show_progress: 
     return run.save_policy(TRAINING_CHECKPOINT)
 
 
-def _run(config: TrainConfig, folder: RunFolder, resume: bool, show_progress: bool) -> str:
-    return _train(config, folder, resume, show_progress)
-
-
 OUTPUTS = (TRAINING_CHECKPOINT, STATE_FILE, DATA_FOLDER, "round_*.pt")
 _DESCRIPTION = "Imitation learning of the limit-cycle expert (one MLP shared by every agent): "
-BC_TRAINER = Trainer("bc", TrainConfig, _DESCRIPTION + "behaviour cloning.", _run, OUTPUTS, {"algorithm": "bc"})
-DAGGER_TRAINER = Trainer("dagger", TrainConfig, _DESCRIPTION + "DAgger.", _run, OUTPUTS, {"algorithm": "dagger"})
+BC_TRAINER = Trainer("bc", TrainConfig, _DESCRIPTION + "behaviour cloning.", _train, OUTPUTS, {"algorithm": "bc"})
+DAGGER_TRAINER = Trainer("dagger", TrainConfig, _DESCRIPTION + "DAgger.", _train, OUTPUTS, {"algorithm": "dagger"})

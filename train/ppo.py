@@ -414,13 +414,9 @@ def _train(config: PPOConfig, folder: RunFolder, resume: bool, show_progress: bo
     return export_policy(folder.file(TRAINING_CHECKPOINT), model, model.get_env(), config, extra)
 
 
-def _run(config: PPOConfig, folder: RunFolder, resume: bool, show_progress: bool) -> str:
-    return _train(config, folder, resume, show_progress)
-
-
 OUTPUTS = (TRAINING_CHECKPOINT, MODEL_FILE, VECNORMALIZE_FILE, SNAPSHOT_FOLDER, CHECKPOINT_FOLDER)
 PPO_TRAINER = Trainer(
     "ppo", PPOConfig,
     "PPO (Stable-Baselines3) with one policy shared by every agent, on a paper task or a training family.",
-    _run, OUTPUTS,
+    _train, OUTPUTS,
 )
