@@ -183,8 +183,8 @@ def test_training_seeds_are_disjoint_from_the_evaluation_suite():
     # Training starts of the paper tasks differ from the suite's held-out starts.
     for task_id in ("paper-1-v0", "paper-2-v0", "paper-3-v0"):
         held_out, _ = TASKS[task_id].initial_states(8)
-        batch = collect(task_scenario(task_id), 1, 16, seed=0, record_state=True)
-        trained = batch.state[0, :, : 2 * 6].reshape(16, 6, 2)
+        episodes = collect(task_scenario(task_id), 1, 16, seed=0, record_state=True)
+        trained = np.stack([episode.state[0, : 2 * 6] for episode in episodes]).reshape(16, 6, 2)
         distances = np.abs(trained[:, None] - held_out[None]).max(axis=(2, 3))
         assert distances.min() > 1e-3
     near_ring = next(s for s in scenarios if s.start_spread is not None)
