@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from formation_marl.backend import numba_enabled
-from formation_marl.formulas import EXPERT_INPUTS, limit_cycle_components
+from formation_marl.formulas import limit_cycle_components, observed_limit_cycle
 from formation_marl.fused import compiled_expert_action
 from formation_marl.observation import ObservationLayout
 from formation_marl.validation import is_real_number
@@ -106,8 +106,8 @@ def expert_action(observations: np.ndarray, layout: ObservationLayout, gains: Ex
 
     With numba (the ``fast`` extra, unless ``FORMATION_MARL_BACKEND=numpy``), a float array
     goes through a compiled loop over the same :func:`limit_cycle_components`; otherwise
-    the numpy path below runs. Both read the fields of
-    :data:`formation_marl.formulas.EXPERT_INPUTS` by name from ``layout``.
+    the numpy path below runs. Both are :func:`formation_marl.formulas.observed_limit_cycle`,
+    which reads its inputs by field name from ``layout``.
     """
     if numba_enabled():
         compiled = compiled_expert_action(
@@ -115,6 +115,7 @@ def expert_action(observations: np.ndarray, layout: ObservationLayout, gains: Ex
         )
         if compiled is not None:
             return compiled
-    inputs = [observations[..., column] for column in layout.columns(EXPERT_INPUTS)]
-    radial, tangential = limit_cycle_components(*inputs, gains.lam1, gains.lam2, gains.mu, gains.sigma)
+    radial, tangential = observed_limit_cycle(
+        np.moveaxis(observations, -1, 0), layout.field_columns, gains.lam1, gains.lam2, gains.mu, gains.sigma
+    )
     return np.stack([radial, tangential], axis=-1)

@@ -5,7 +5,12 @@ This module sits just above :mod:`formation_marl.geometry` (the Frenet rotation)
 everything else: the simulator, both backends and the controller import it. Every function
 here is arithmetic on floats or same-shaped arrays (elementwise), so the numpy path of the
 simulator calls it on arrays and :mod:`formation_marl.fused` compiles the very same
-function objects with numba: one implementation of each formula for both backends.
+function objects with numba: one implementation of each formula for both backends. The
+two that meet an observation, :func:`local_observation` (writes it) and
+:func:`observed_limit_cycle` (reads it), index it by column only, ``out[columns.<field>]``
+with the layout's :class:`~formation_marl.observation.FieldColumns`: that is one row in
+the compiled path and the ``(obs_dim, ...)`` planes of an array on the numpy path, and
+in the kernels the columns are compile-time constants.
 
 Ring neighbours are inputs here (the successor's and predecessor's values), never
 indexing: the numpy path shifts arrays with ``np.roll``, the compiled path indexes
@@ -35,7 +40,7 @@ __all__ = [
     "error_components",
     "local_observation",
     "limit_cycle_components",
-    "EXPERT_INPUTS",
+    "observed_limit_cycle",
 ]
 
 # Names of the per-agent error components, in the order :func:`error_components` returns them.
@@ -116,6 +121,8 @@ def error_components(distance, radius, gap_next, gap, gap_prev, previous_gap, an
 
 
 def local_observation(
+    out,
+    columns,
     cos,
     sin,
     distance,
@@ -141,66 +148,44 @@ def local_observation(
     gap_rate_prev,
     angular_rate,
 ):
-    """An agent's local observation, the fields of
-    :data:`formation_marl.observation.OBSERVATION_FIELDS` flattened in their order.
+    """Write an agent's local observation into ``out``, each field of
+    :data:`formation_marl.observation.OBSERVATION_FIELDS` from its first column
+    ``columns.<field>`` on (an :class:`formation_marl.observation.FieldColumns`).
 
-    ``(cos, sin)`` is the agent's Frenet heading and ``distance`` its ρ; ``velocity`` is
-    ``v̄``, the ``next_*`` / ``prev_*`` offsets and velocities are the successor's and
-    predecessor's relative to the agent, all world-frame components; ``radius``, ``gap`` and
+    ``out`` is indexed by column only: one observation row in the compiled path, the
+    ``(obs_dim, B, N)`` planes of an observation array on the numpy path. ``(cos, sin)``
+    is the agent's Frenet heading and ``distance`` its ρ; ``velocity`` is ``v̄``, the
+    ``next_*`` / ``prev_*`` offsets and velocities are the successor's and predecessor's
+    relative to the agent, all world-frame components; ``radius``, ``gap`` and
     ``previous_gap`` are ``R_i``, ``d_i``, ``d_{i-}``.
     """
-    radial_velocity, tangential_velocity = frenet_components(cos, sin, velocity_x, velocity_y)
-    acceleration_radial, acceleration_tangential = frenet_components(
+    out[columns.target_distance] = distance
+    out[columns.target_velocity], out[columns.target_velocity + 1] = frenet_components(cos, sin, velocity_x, velocity_y)
+    out[columns.target_acceleration], out[columns.target_acceleration + 1] = frenet_components(
         cos, sin, target_acceleration_x, target_acceleration_y
     )
-    next_along, next_across = frenet_components(cos, sin, next_offset_x, next_offset_y)
-    next_velocity_along, next_velocity_across = frenet_components(cos, sin, next_velocity_x, next_velocity_y)
-    prev_along, prev_across = frenet_components(cos, sin, prev_offset_x, prev_offset_y)
-    prev_velocity_along, prev_velocity_across = frenet_components(cos, sin, prev_velocity_x, prev_velocity_y)
-    return (
-        distance,
-        radial_velocity,
-        tangential_velocity,
-        acceleration_radial,
-        acceleration_tangential,
-        next_along,
-        next_across,
-        next_velocity_along,
-        next_velocity_across,
-        prev_along,
-        prev_across,
-        prev_velocity_along,
-        prev_velocity_across,
-        radius,
-        gap,
-        previous_gap,
-        omega,
-        gap_next,
-        gap_prev,
-        gap_rate_next,
-        gap_rate_prev,
-        distance - radius,
-        angular_rate,
+    out[columns.next_position], out[columns.next_position + 1] = frenet_components(
+        cos, sin, next_offset_x, next_offset_y
     )
-
-
-# The observation fields that :func:`limit_cycle_components` reads, ``(field, component)`` in
-# the order of its arguments: the paper's law needs nothing else of an observation.
-EXPERT_INPUTS = (
-    ("target_distance", 0),
-    ("target_velocity", 0),
-    ("target_velocity", 1),
-    ("target_acceleration", 0),
-    ("target_acceleration", 1),
-    ("desired_radius", 0),
-    ("desired_gap_next", 0),
-    ("desired_gap_prev", 0),
-    ("desired_rate", 0),
-    ("gap_next", 0),
-    ("gap_prev", 0),
-    ("gap_rate_next", 0),
-    ("gap_rate_prev", 0),
-)
+    out[columns.next_velocity], out[columns.next_velocity + 1] = frenet_components(
+        cos, sin, next_velocity_x, next_velocity_y
+    )
+    out[columns.prev_position], out[columns.prev_position + 1] = frenet_components(
+        cos, sin, prev_offset_x, prev_offset_y
+    )
+    out[columns.prev_velocity], out[columns.prev_velocity + 1] = frenet_components(
+        cos, sin, prev_velocity_x, prev_velocity_y
+    )
+    out[columns.desired_radius] = radius
+    out[columns.desired_gap_next] = gap
+    out[columns.desired_gap_prev] = previous_gap
+    out[columns.desired_rate] = omega
+    out[columns.gap_next] = gap_next
+    out[columns.gap_prev] = gap_prev
+    out[columns.gap_rate_next] = gap_rate_next
+    out[columns.gap_rate_prev] = gap_rate_prev
+    out[columns.radial_error] = distance - radius
+    out[columns.angular_rate] = angular_rate
 
 
 def limit_cycle_components(
@@ -237,3 +222,30 @@ def limit_cycle_components(
     radial = e_times_rho - radial_velocity - tangential_velocity + target_acceleration_radial
     tangential = gamma * distance + radial_velocity - tangential_velocity + target_acceleration_tangential
     return radial, tangential
+
+
+def observed_limit_cycle(observation, columns, lam1, lam2, mu, sigma):
+    """The paper's law (:func:`limit_cycle_components`) on an observation, each input read
+    from its field's column ``columns.<field>`` (an
+    :class:`formation_marl.observation.FieldColumns`): ``observation`` is one row in the
+    compiled path, the ``(obs_dim, ...)`` planes of an observation array on the numpy path.
+    The law needs nothing else of an observation."""
+    return limit_cycle_components(
+        distance=observation[columns.target_distance],
+        radial_velocity=observation[columns.target_velocity],
+        tangential_velocity=observation[columns.target_velocity + 1],
+        target_acceleration_radial=observation[columns.target_acceleration],
+        target_acceleration_tangential=observation[columns.target_acceleration + 1],
+        desired_radius=observation[columns.desired_radius],
+        desired_gap_next=observation[columns.desired_gap_next],
+        desired_gap_prev=observation[columns.desired_gap_prev],
+        desired_rate=observation[columns.desired_rate],
+        gap_next=observation[columns.gap_next],
+        gap_prev=observation[columns.gap_prev],
+        gap_rate_next=observation[columns.gap_rate_next],
+        gap_rate_prev=observation[columns.gap_rate_prev],
+        lam1=lam1,
+        lam2=lam2,
+        mu=mu,
+        sigma=sigma,
+    )

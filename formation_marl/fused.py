@@ -9,9 +9,10 @@ No formula is written here. The per-element formulas are the functions of
 which the numpy path calls on arrays; this module compiles the *same function objects*
 with ``numba.njit`` and only adds the loops over environments and agents and the
 ring-neighbour indexing (``(i ± 1) mod N``, which the numpy path writes with ``np.roll``).
-Observation values go to the columns the layout names
-(:attr:`~formation_marl.observation.ObservationLayout.local_columns`, read by name into
-:data:`LOCAL_COLUMNS`), never to literal offsets. ``tests/test_fast_path.py`` checks that both paths agree to 1e-12 in float64.
+The formulas write and read observations by field name, at the layout's
+:class:`~formation_marl.observation.FieldColumns` (:data:`FIELD_COLUMNS`, a compile-time
+constant here), never at literal offsets: a new observation field needs nothing in this
+module. ``tests/test_fast_path.py`` checks that both paths agree to 1e-12 in float64.
 
 The kernels take arrays and return arrays: :class:`FusedKernels` is built from the
 configuration and the formation, and each call receives the state arrays it advances
@@ -28,15 +29,18 @@ Environments are independent, so the loop over them runs in parallel threads
 from __future__ import annotations
 
 import functools
+import hashlib
 import types
 from typing import NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
 
+import formation_marl.formulas
+import formation_marl.geometry
+import formation_marl.observation
 from formation_marl.config import EnvConfig
 from formation_marl.formulas import (
     ERROR_NAMES,
-    EXPERT_INPUTS,
     IMITATION_REWARD,
     MIN_REWARD,
     REWARD_CODES,
@@ -50,6 +54,7 @@ from formation_marl.formulas import (
     limit_cycle_components,
     local_observation,
     local_reward,
+    observed_limit_cycle,
     zero_order_hold,
 )
 from formation_marl.geometry import (
@@ -60,7 +65,7 @@ from formation_marl.geometry import (
     world_components,
     wrap_angle_difference,
 )
-from formation_marl.observation import OBSERVATION_FIELDS, WORLD_HEADING_FIELD, ObservationLayout
+from formation_marl.observation import OBSERVATION_FIELDS, WORLD_HEADING_FIELD, FieldColumns, ObservationLayout
 
 try:
     import numba
@@ -81,14 +86,29 @@ _REL_X, _REL_Y, _VEL_X, _VEL_Y, _DISTANCE, _COS, _SIN, _ANGLE, _RATE = range(9)
 WORK_COLUMNS = 9
 ERROR_COUNT = len(ERROR_NAMES)
 
-# Column indices as module-level tuples: numba freezes global tuples into compile-time
-# constants, so the kernel's stores and loads need no index lookups (columns passed as an
-# array cost 10-20% of a step). They are read from the layout by name, and the kernels
-# refuse a layout whose columns differ (see layout_offsets).
+# The layout's columns as module-level constants: numba freezes a global (named) tuple into
+# a compile-time constant, so the kernel's stores and loads need no index lookups (columns
+# passed as an array cost 10-20% of a step). The kernels refuse a layout whose columns
+# differ (see layout_offsets).
 _FRENET_LAYOUT = ObservationLayout.for_action_frame("frenet")
-LOCAL_COLUMNS = tuple(int(column) for column in _FRENET_LAYOUT.local_columns)
-EXPERT_COLUMNS = tuple(int(column) for column in _FRENET_LAYOUT.columns(EXPERT_INPUTS))
+FIELD_COLUMNS: FieldColumns = _FRENET_LAYOUT.field_columns
 HEADING_COLUMN = ObservationLayout.for_action_frame("world")[WORLD_HEADING_FIELD[0]].start
+
+
+def _sources_digest(*modules: types.ModuleType) -> str:
+    digest = hashlib.sha256()
+    for module in modules:
+        with open(module.__file__, "rb") as stream:
+            digest.update(stream.read())
+    return digest.hexdigest()[:12]
+
+
+# numba's on-disk cache of a kernel goes stale only when this file changes, yet the kernels
+# compile in the formulas and freeze the layout's columns. Every cached kernel's name
+# carries a digest of those files, so an edited formula or a new field compiles afresh
+# instead of loading a kernel that writes the old columns.
+KERNEL_SOURCES = (formation_marl.geometry, formation_marl.formulas, formation_marl.observation)
+SOURCES_DIGEST = _sources_digest(*KERNEL_SOURCES)
 
 
 # Planes of B·N values (the work planes, the error and reward rows) start this many bytes
@@ -118,23 +138,23 @@ def numba_available() -> bool:
     return numba is not None
 
 
-def layout_offsets(layout: ObservationLayout) -> Tuple[Tuple[int, ...], int, Tuple[int, ...]]:
-    """Where ``layout`` puts what the kernel writes and reads: the columns of the local
-    observation values, the column of ``world_heading`` (-1 when absent) and the columns of
-    the expert's inputs. ``ValueError`` when the layout has fields the kernel does not write."""
+def layout_offsets(layout: ObservationLayout) -> Tuple[FieldColumns, int]:
+    """Where ``layout`` puts what the kernel writes and reads: the first column of each
+    field of :data:`~formation_marl.observation.OBSERVATION_FIELDS` and the column of
+    ``world_heading`` (-1 when absent). ``ValueError`` when the layout has fields the
+    kernel does not write."""
     present = set(layout.slices) - {WORLD_HEADING_FIELD[0]}
     written = {name for name, _, _ in OBSERVATION_FIELDS}
     unknown, missing = sorted(present - written), sorted(written - present)
     if unknown or missing:
         raise ValueError(f"fused kernel: layout fields unknown {unknown}, missing {missing}")
     heading = layout[WORLD_HEADING_FIELD[0]].start if WORLD_HEADING_FIELD[0] in layout.slices else -1
-    local = tuple(int(column) for column in layout.local_columns)
-    return local, heading, tuple(int(column) for column in layout.columns(EXPERT_INPUTS))
+    return layout.field_columns, heading
 
 
-def _is_kernel_layout(offsets: Tuple[Tuple[int, ...], int, Tuple[int, ...]]) -> bool:
-    local, heading, expert = offsets
-    return local == LOCAL_COLUMNS and expert == EXPERT_COLUMNS and heading in (-1, HEADING_COLUMN)
+def _is_kernel_layout(offsets: Tuple[FieldColumns, int]) -> bool:
+    columns, heading = offsets
+    return columns == FIELD_COLUMNS and heading in (-1, HEADING_COLUMN)
 
 
 class KernelOutputs(NamedTuple):
@@ -159,25 +179,52 @@ class KernelOutputs(NamedTuple):
 
 
 if numba is not None:
-    _jit = numba.njit(cache=True, inline="always")
+
+    def _kernel(function, parallel: bool = False):
+        """``numba.njit(cache=True)``, its cache entry named with :data:`SOURCES_DIGEST`."""
+        function.__qualname__ = f"{function.__qualname__}_{SOURCES_DIGEST}"
+        return numba.njit(cache=True, parallel=parallel)(function)
+
+    _compiled_formulas = {}
+    _formula_modules = {module.__name__ for module in KERNEL_SOURCES}
+
+    def _jit(function):
+        """``function`` compiled to be inlined into the kernels, with every formula it calls
+        (a function of :data:`KERNEL_SOURCES`) bound to its compiled version, compiled first
+        if need be: numba resolves a function's globals when it compiles it and cannot call
+        a plain Python function. The same code object, other bindings of those names.
+
+        Inlined into the kernels' numba IR, a formula is cached as part of them; no cache
+        of its own, which would not see an edit of a callee in another file."""
+        if function in _compiled_formulas:
+            return _compiled_formulas[function]
+        namespace = function.__globals__
+        callees = {
+            name: _jit(namespace[name])
+            for name in function.__code__.co_names
+            if isinstance(namespace.get(name), types.FunctionType) and namespace[name].__module__ in _formula_modules
+        }
+        if callees:
+            rebound = types.FunctionType(
+                function.__code__, dict(namespace, **callees), function.__name__, function.__defaults__
+            )
+            rebound.__qualname__ = function.__qualname__
+            compiled = numba.njit(inline="always")(rebound)
+        else:
+            compiled = numba.njit(inline="always")(function)
+        _compiled_formulas[function] = compiled
+        return compiled
+
     _frenet_heading = _jit(frenet_heading)
     _angular_rate_of = _jit(angular_rate_of)
     _wrap_angle_difference = _jit(wrap_angle_difference)
     _vector_norm = _jit(vector_norm)
     _frenet_components = _jit(frenet_components)
     _world_components = _jit(world_components)
-    def _jit_calling(function, **compiled_callees):
-        """``function`` compiled with the formulas it calls bound to their compiled versions
-        (numba resolves a function's globals when it compiles it, and cannot call a plain
-        Python function): the same code object, other bindings of those names."""
-        namespace = dict(function.__globals__, **compiled_callees)
-        rebound = types.FunctionType(function.__code__, namespace, function.__name__, function.__defaults__)
-        rebound.__qualname__ = function.__qualname__
-        return _jit(rebound)
-
-    _local_observation = _jit_calling(local_observation, frenet_components=_frenet_components)
+    _local_observation = _jit(local_observation)
     _error_components = _jit(error_components)
     _limit_cycle_components = _jit(limit_cycle_components)
+    _observed_limit_cycle = _jit(observed_limit_cycle)
     _zero_order_hold = _jit(zero_order_hold)
     _holding_acceleration = _jit(holding_acceleration)
     _excess_effort = _jit(excess_effort)
@@ -186,16 +233,12 @@ if numba is not None:
     _clip_acceleration = _jit(clip_acceleration)
     _floor_reward = _jit(floor_reward)
 
-    @numba.njit(cache=True)
+    @_kernel
     def _expert_of_row(row, gains):
-        """The paper's law on one observation row, its inputs read from :data:`EXPERT_COLUMNS`."""
-        c = EXPERT_COLUMNS
-        return _limit_cycle_components(
-            row[c[0]], row[c[1]], row[c[2]], row[c[3]], row[c[4]], row[c[5]], row[c[6]], row[c[7]], row[c[8]],
-            row[c[9]], row[c[10]], row[c[11]], row[c[12]], gains[0], gains[1], gains[2], gains[3],
-        )  # fmt: skip
+        """The paper's law on one observation row, its inputs read at :data:`FIELD_COLUMNS`."""
+        return _observed_limit_cycle(row, FIELD_COLUMNS, gains[0], gains[1], gains[2], gains[3])
 
-    @numba.njit(cache=True)
+    @_kernel
     def _geometry_env(env, positions, velocities, target_position, target_velocity, work, non_finite):
         """First pass of a refresh for environment ``env``: relative state, distance, heading
         and angular rate of each agent into the ``work`` planes ``(WORK_COLUMNS, B, N)``."""
@@ -219,7 +262,7 @@ if numba is not None:
             work[_RATE, env, agent] = _angular_rate_of(rel_x, rel_y, vel_x, vel_y, safe_distance)
         non_finite[env] = not finite
 
-    @numba.njit(cache=True)
+    @_kernel
     def _features_env(
         env, target_acceleration, radii, gaps, omega, with_heading, bound, gains, limit, with_expert,
         work, observations, errors, expert, out_of_bounds, non_finite,
@@ -243,38 +286,34 @@ if numba is not None:
             gap_next = _wrap_angle_difference(work[_ANGLE, env, successor] - angle)
             gap_prev = _wrap_angle_difference(angle - work[_ANGLE, env, predecessor])
             radius, gap, previous_gap = radii[agent], gaps[agent], gaps[predecessor]
-            values = _local_observation(
-                cos, sin, distance, vel_x, vel_y, acceleration_x, acceleration_y,
-                work[_REL_X, env, successor] - rel_x, work[_REL_Y, env, successor] - rel_y,
-                work[_VEL_X, env, successor] - vel_x, work[_VEL_Y, env, successor] - vel_y,
-                work[_REL_X, env, predecessor] - rel_x, work[_REL_Y, env, predecessor] - rel_y,
-                work[_VEL_X, env, predecessor] - vel_x, work[_VEL_Y, env, predecessor] - vel_y,
-                radius, gap, previous_gap, omega, gap_next, gap_prev,
-                work[_RATE, env, successor] - rate, rate - work[_RATE, env, predecessor], rate,
-            )  # fmt: skip
-            observations[env, agent, LOCAL_COLUMNS[0]] = values[0]
-            observations[env, agent, LOCAL_COLUMNS[1]] = values[1]
-            observations[env, agent, LOCAL_COLUMNS[2]] = values[2]
-            observations[env, agent, LOCAL_COLUMNS[3]] = values[3]
-            observations[env, agent, LOCAL_COLUMNS[4]] = values[4]
-            observations[env, agent, LOCAL_COLUMNS[5]] = values[5]
-            observations[env, agent, LOCAL_COLUMNS[6]] = values[6]
-            observations[env, agent, LOCAL_COLUMNS[7]] = values[7]
-            observations[env, agent, LOCAL_COLUMNS[8]] = values[8]
-            observations[env, agent, LOCAL_COLUMNS[9]] = values[9]
-            observations[env, agent, LOCAL_COLUMNS[10]] = values[10]
-            observations[env, agent, LOCAL_COLUMNS[11]] = values[11]
-            observations[env, agent, LOCAL_COLUMNS[12]] = values[12]
-            observations[env, agent, LOCAL_COLUMNS[13]] = values[13]
-            observations[env, agent, LOCAL_COLUMNS[14]] = values[14]
-            observations[env, agent, LOCAL_COLUMNS[15]] = values[15]
-            observations[env, agent, LOCAL_COLUMNS[16]] = values[16]
-            observations[env, agent, LOCAL_COLUMNS[17]] = values[17]
-            observations[env, agent, LOCAL_COLUMNS[18]] = values[18]
-            observations[env, agent, LOCAL_COLUMNS[19]] = values[19]
-            observations[env, agent, LOCAL_COLUMNS[20]] = values[20]
-            observations[env, agent, LOCAL_COLUMNS[21]] = values[21]
-            observations[env, agent, LOCAL_COLUMNS[22]] = values[22]
+            _local_observation(
+                observations[env, agent],
+                FIELD_COLUMNS,
+                cos=cos,
+                sin=sin,
+                distance=distance,
+                velocity_x=vel_x,
+                velocity_y=vel_y,
+                target_acceleration_x=acceleration_x,
+                target_acceleration_y=acceleration_y,
+                next_offset_x=work[_REL_X, env, successor] - rel_x,
+                next_offset_y=work[_REL_Y, env, successor] - rel_y,
+                next_velocity_x=work[_VEL_X, env, successor] - vel_x,
+                next_velocity_y=work[_VEL_Y, env, successor] - vel_y,
+                prev_offset_x=work[_REL_X, env, predecessor] - rel_x,
+                prev_offset_y=work[_REL_Y, env, predecessor] - rel_y,
+                prev_velocity_x=work[_VEL_X, env, predecessor] - vel_x,
+                prev_velocity_y=work[_VEL_Y, env, predecessor] - vel_y,
+                radius=radius,
+                gap=gap,
+                previous_gap=previous_gap,
+                omega=omega,
+                gap_next=gap_next,
+                gap_prev=gap_prev,
+                gap_rate_next=work[_RATE, env, successor] - rate,
+                gap_rate_prev=rate - work[_RATE, env, predecessor],
+                angular_rate=rate,
+            )
             if with_heading:
                 observations[env, agent, HEADING_COLUMN] = cos
                 observations[env, agent, HEADING_COLUMN + 1] = sin
@@ -299,7 +338,7 @@ if numba is not None:
         if not finite:
             non_finite[env] = True
 
-    @numba.njit(cache=True)
+    @_kernel
     def _step_env(
         env, positions, velocities, actions, frenet_actions, limit, dt, old_target_acceleration, omega,
         reward_code, expert, rewards, steps, work,
@@ -333,7 +372,7 @@ if numba is not None:
             positions[env, agent, 1] = position
             velocities[env, agent, 1] = velocity
 
-    @numba.njit(cache=True)
+    @_kernel
     def _finish_env(
         env, reward_code, weights, errors, non_finite, rewards, out_of_bounds, steps, max_steps, terminated, truncated
     ):  # fmt: skip
@@ -404,8 +443,7 @@ if numba is not None:
         suffix = "parallel" if parallel else "serial"
         first_pass.__name__ = first_pass.__qualname__ = f"first_pass_{suffix}"
         second_pass.__name__ = second_pass.__qualname__ = f"second_pass_{suffix}"
-        jit = numba.njit(cache=True, parallel=parallel)
-        return jit(first_pass), jit(second_pass)
+        return _kernel(first_pass, parallel=parallel), _kernel(second_pass, parallel=parallel)
 
     _SERIAL = _make_loops(parallel=False)
     _PARALLEL = _make_loops(parallel=True)
@@ -420,7 +458,7 @@ if numba is not None:
                 out[row, 1] = tangential
 
         expert_rows.__name__ = expert_rows.__qualname__ = f"expert_rows_{'parallel' if parallel else 'serial'}"
-        return numba.njit(cache=True, parallel=parallel)(expert_rows)
+        return _kernel(expert_rows, parallel=parallel)
 
     _EXPERT_SERIAL = _make_expert(parallel=False)
     _EXPERT_PARALLEL = _make_expert(parallel=True)
@@ -481,9 +519,7 @@ class FusedKernels:
             ) from _NUMBA_IMPORT_ERROR
         offsets = layout_offsets(layout)
         if not _is_kernel_layout(offsets):
-            raise ValueError(
-                f"fused kernel: layout columns {offsets}, expected {(LOCAL_COLUMNS, HEADING_COLUMN, EXPERT_COLUMNS)}"
-            )
+            raise ValueError(f"fused kernel: layout columns {offsets}, expected {(FIELD_COLUMNS, HEADING_COLUMN)}")
         self.with_heading = offsets[1] >= 0
         self.config = config
         self.num_envs, self.num_agents = int(num_envs), len(radii)

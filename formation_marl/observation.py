@@ -8,6 +8,7 @@ is unchanged when the whole world is rotated or translated.
 
 from __future__ import annotations
 
+import collections
 import functools
 from dataclasses import dataclass
 from typing import Dict, Tuple
@@ -17,9 +18,11 @@ import numpy as np
 from formation_marl.formulas import local_observation
 from formation_marl.geometry import Geometry
 
-__all__ = ["ObservationLayout", "OBSERVATION_FIELDS", "WORLD_HEADING_FIELD", "build_observations"]
+__all__ = ["ObservationLayout", "OBSERVATION_FIELDS", "FieldColumns", "WORLD_HEADING_FIELD", "build_observations"]
 
-# (name, size, meaning) in layout order.
+# (name, size, meaning) in layout order. A field is this entry and the line of
+# formulas.local_observation that writes it: the kernels, the numpy builder and the expert
+# find its columns by name (FieldColumns), and docs/environment.md shows markdown_table().
 OBSERVATION_FIELDS: Tuple[Tuple[str, int, str], ...] = (
     ("target_distance", 1, "ρ_i = ‖p_i - p0‖"),
     ("target_velocity", 2, "v̄_i = v_i - v0 (radial, tangential)"),
@@ -47,6 +50,11 @@ WORLD_HEADING_FIELD: Tuple[str, int, str] = (
     2,
     "(cos α_i, sin α_i), world-frame direction of the Frenet x-axis (action_frame='world' only)",
 )
+
+# The first column of each field of OBSERVATION_FIELDS, by name, as the formulas index an
+# observation (formulas.local_observation writes, formulas.observed_limit_cycle reads).
+# A namedtuple of ints: a global one is a compile-time constant in numba.
+FieldColumns = collections.namedtuple("FieldColumns", [name for name, _, _ in OBSERVATION_FIELDS])
 
 
 @dataclass(frozen=True)
@@ -78,13 +86,10 @@ class ObservationLayout:
         return sum(size for _, size, _ in self.fields)
 
     @functools.cached_property
-    def local_columns(self) -> np.ndarray:
-        """The column of each value of :func:`formation_marl.formulas.local_observation`
-        (the fields of :data:`OBSERVATION_FIELDS`, flattened in their order), ``int64``."""
-        return np.array(
-            [self[name].start + offset for name, size, _ in OBSERVATION_FIELDS for offset in range(size)],
-            dtype=np.int64,
-        )
+    def field_columns(self) -> FieldColumns:
+        """The first column of each field of :data:`OBSERVATION_FIELDS` in this layout;
+        ``KeyError`` naming the field when the layout lacks one."""
+        return FieldColumns(*(self[name].start for name in FieldColumns._fields))
 
     def columns(self, fields: Tuple[Tuple[str, int], ...]) -> np.ndarray:
         """The column of each ``(field, component)`` of ``fields``, ``int64``."""
@@ -120,7 +125,8 @@ def build_observations(
     out: np.ndarray,
 ) -> np.ndarray:
     """Fill ``out`` (B, N, layout.size) with every agent's local observation
-    (:func:`formation_marl.formulas.local_observation` on arrays, ring neighbours by ``np.roll``).
+    (:func:`formation_marl.formulas.local_observation` on the ``(layout.size, B, N)`` planes
+    of ``out``, ring neighbours by ``np.roll``).
 
     Args:
         geometry: from :func:`formation_marl.geometry.compute_geometry`.
@@ -135,34 +141,34 @@ def build_observations(
     next_velocity = np.roll(velocities, -1, axis=1) - velocities
     prev_offset = np.roll(positions, 1, axis=1) - positions
     prev_velocity = np.roll(velocities, 1, axis=1) - velocities
-    values = local_observation(
-        cos,
-        sin,
-        geometry.distance,
-        velocities[..., 0],
-        velocities[..., 1],
-        target_acceleration[:, None, 0],
-        target_acceleration[:, None, 1],
-        next_offset[..., 0],
-        next_offset[..., 1],
-        next_velocity[..., 0],
-        next_velocity[..., 1],
-        prev_offset[..., 0],
-        prev_offset[..., 1],
-        prev_velocity[..., 0],
-        prev_velocity[..., 1],
-        radii,
-        gaps,
-        np.roll(gaps, 1),
-        omega,
-        geometry.gap_next,
-        geometry.gap_prev,
-        geometry.gap_rate_next,
-        geometry.gap_rate_prev,
-        geometry.angular_rate,
+    local_observation(
+        np.moveaxis(out, -1, 0),
+        layout.field_columns,
+        cos=cos,
+        sin=sin,
+        distance=geometry.distance,
+        velocity_x=velocities[..., 0],
+        velocity_y=velocities[..., 1],
+        target_acceleration_x=target_acceleration[:, None, 0],
+        target_acceleration_y=target_acceleration[:, None, 1],
+        next_offset_x=next_offset[..., 0],
+        next_offset_y=next_offset[..., 1],
+        next_velocity_x=next_velocity[..., 0],
+        next_velocity_y=next_velocity[..., 1],
+        prev_offset_x=prev_offset[..., 0],
+        prev_offset_y=prev_offset[..., 1],
+        prev_velocity_x=prev_velocity[..., 0],
+        prev_velocity_y=prev_velocity[..., 1],
+        radius=radii,
+        gap=gaps,
+        previous_gap=np.roll(gaps, 1),
+        omega=omega,
+        gap_next=geometry.gap_next,
+        gap_prev=geometry.gap_prev,
+        gap_rate_next=geometry.gap_rate_next,
+        gap_rate_prev=geometry.gap_rate_prev,
+        angular_rate=geometry.angular_rate,
     )
-    for column, value in zip(layout.local_columns, values):
-        out[..., column] = value
     if WORLD_HEADING_FIELD[0] in layout.slices:
         out[..., layout[WORLD_HEADING_FIELD[0]]] = heading
     return out

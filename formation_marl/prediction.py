@@ -17,6 +17,9 @@ Everything here uses one agent's local observation only (the layout of
 * each ring neighbour keeps its current polar rates about the target: ``ρ' = ρ + ρ̇ h``,
   ``α' = α + α̇ h``, with unchanged ``ρ̇`` and ``α̇`` (exact on the desired formation).
 
+The predicted observation is :func:`formation_marl.formulas.local_observation` of the
+predicted state, the formula the environment observes with, so it has every field.
+
 Arrays have shape ``(..., obs_dim)`` for observations, ``(..., 2)`` for vectors and
 ``(...)`` for scalars, with any leading batch shape.
 """
@@ -28,28 +31,12 @@ from typing import Tuple
 import numpy as np
 
 from formation_marl.controller import ExpertGains, expert_action
+from formation_marl.formulas import local_observation
 from formation_marl.geometry import wrap_gap
-from formation_marl.observation import ObservationLayout
+from formation_marl.observation import OBSERVATION_FIELDS, ObservationLayout
 from formation_marl.validation import is_integer, is_real_number
 
 __all__ = ["rotate", "predict_observations", "predictive_expert_action"]
-
-# Fields the prediction must be able to rebuild; other layouts cannot be predicted.
-_REQUIRED_FIELDS = (
-    "target_distance",
-    "target_velocity",
-    "target_acceleration",
-    "next_position",
-    "next_velocity",
-    "prev_position",
-    "prev_velocity",
-    "gap_next",
-    "gap_prev",
-    "gap_rate_next",
-    "gap_rate_prev",
-    "radial_error",
-    "angular_rate",
-)
 
 
 def rotate(vectors: np.ndarray, angle: np.ndarray) -> np.ndarray:
@@ -120,7 +107,7 @@ def predict_observations(
     """
     if not np.isfinite(horizon) or horizon < 0.0:
         raise ValueError(f"horizon must be a finite number >= 0, got {horizon!r}")
-    missing = [name for name in _REQUIRED_FIELDS if name not in layout.slices]
+    missing = [name for name, _, _ in OBSERVATION_FIELDS if name not in layout.slices]
     if missing:
         raise ValueError(f"layout lacks observation field(s) {missing} needed for prediction")
     if observations.shape[-1] != layout.size:
@@ -155,31 +142,43 @@ def predict_observations(
         own_position, own_velocity, field(observations, "prev_position"), field(observations, "prev_velocity"), horizon
     )
 
-    def in_new_frame(vectors: np.ndarray) -> np.ndarray:
-        return rotate(vectors, -turn)
-
     predicted = np.array(observations, dtype=np.result_type(observations.dtype, np.float64), copy=True)
-
-    def put(name: str, value: np.ndarray) -> None:
-        predicted[..., slices[name]] = value if value.ndim == predicted.ndim else value[..., None]
-
-    put("target_distance", new_distance)
-    put("target_velocity", in_new_frame(new_velocity))
-    put("target_acceleration", in_new_frame(target_acceleration))
-    put("next_position", in_new_frame(next_position - new_position))
-    put("next_velocity", in_new_frame(next_velocity - new_velocity))
-    put("prev_position", in_new_frame(prev_position - new_position))
-    put("prev_velocity", in_new_frame(prev_velocity - new_velocity))
-    # Gaps advance by the difference of angle increments, not by recomputed angles, so a
-    # gap close to 0 or 2π wraps exactly as the environment would wrap it.
-    put("gap_next", wrap_gap(field(observations, "gap_next") + next_rate * horizon - turn))
-    put("gap_prev", wrap_gap(field(observations, "gap_prev") + turn - prev_rate * horizon))
-    put("gap_rate_next", next_rate - new_rate)
-    put("gap_rate_prev", new_rate - prev_rate)
-    put("radial_error", new_distance - field(observations, "desired_radius"))
-    put("angular_rate", new_rate)
+    next_offset, next_velocity_offset = next_position - new_position, next_velocity - new_velocity
+    prev_offset, prev_velocity_offset = prev_position - new_position, prev_velocity - new_velocity
+    # The observation's own formula on the predicted state, in the current frame's
+    # components with the new Frenet heading (cos turn, sin turn): every field is predicted.
+    local_observation(
+        np.moveaxis(predicted, -1, 0),
+        layout.field_columns,
+        cos=np.cos(turn),
+        sin=np.sin(turn),
+        distance=new_distance,
+        velocity_x=new_velocity[..., 0],
+        velocity_y=new_velocity[..., 1],
+        target_acceleration_x=target_acceleration[..., 0],
+        target_acceleration_y=target_acceleration[..., 1],
+        next_offset_x=next_offset[..., 0],
+        next_offset_y=next_offset[..., 1],
+        next_velocity_x=next_velocity_offset[..., 0],
+        next_velocity_y=next_velocity_offset[..., 1],
+        prev_offset_x=prev_offset[..., 0],
+        prev_offset_y=prev_offset[..., 1],
+        prev_velocity_x=prev_velocity_offset[..., 0],
+        prev_velocity_y=prev_velocity_offset[..., 1],
+        radius=field(observations, "desired_radius"),
+        gap=field(observations, "desired_gap_next"),
+        previous_gap=field(observations, "desired_gap_prev"),
+        omega=field(observations, "desired_rate"),
+        # Gaps advance by the difference of angle increments, not by recomputed angles, so a
+        # gap close to 0 or 2π wraps exactly as the environment would wrap it.
+        gap_next=wrap_gap(field(observations, "gap_next") + next_rate * horizon - turn),
+        gap_prev=wrap_gap(field(observations, "gap_prev") + turn - prev_rate * horizon),
+        gap_rate_next=next_rate - new_rate,
+        gap_rate_prev=new_rate - prev_rate,
+        angular_rate=new_rate,
+    )
     if "world_heading" in slices:
-        put("world_heading", rotate(field(observations, "world_heading"), turn))
+        predicted[..., slices["world_heading"]] = rotate(field(observations, "world_heading"), turn)
     return predicted.astype(observations.dtype, copy=False), turn
 
 

@@ -102,7 +102,9 @@ def test_layout_offsets_sizes_and_markdown_table():
     world = ObservationLayout.for_action_frame("world")
     assert world.size == 25 and world["world_heading"] == slice(23, 25)
     assert world.fields[-1] == WORLD_HEADING_FIELD
-    np.testing.assert_array_equal(layout.local_columns, np.arange(23))
+    assert layout.field_columns == tuple(int(start) for start in starts)
+    assert layout.field_columns._fields == tuple(name for name, _, _ in OBSERVATION_FIELDS)
+    assert world.field_columns == layout.field_columns
     np.testing.assert_array_equal(layout.columns((("gap_next", 0), ("target_velocity", 1), ("desired_rate", 0))), [17, 2, 16])
     observations = np.arange(2 * 23, dtype=float).reshape(2, 23)
     np.testing.assert_array_equal(layout.get(observations, "gap_next"), [17.0, 40.0])
