@@ -7,10 +7,10 @@ from dataclasses import dataclass, field
 from typing import List, Optional
 
 from baselines.normaliser import OBS_STD_FLOOR
-from formation_marl.validation import is_integer, is_real_number
+from formation_marl.validation import is_integer
 from train.datasets import DatasetError, load_dataset
 from train.family import FAMILIES, resolve_task_name
-from train.shell import ConfigError
+from train.shell import ConfigError, check_integers, check_network, check_numbers
 
 __all__ = ["TrainConfig", "ALGORITHMS"]
 
@@ -100,31 +100,16 @@ class TrainConfig:
             raise ConfigError(f"unknown training family {self.family!r}; known families: {', '.join(FAMILIES)}")
         if not is_integer(self.max_agents) or self.max_agents < 13:
             raise ConfigError(f"max_agents must be an integer >= 13, got {self.max_agents!r}")
-        for name in ("formations", "episodes", "near_ring_episodes", "horizon", "batch_size", "steps",
-                     "checkpoint_every", "log_every", "threads", "steps_per_round"):
-            value = getattr(self, name)
-            if not is_integer(value) or value < 1:
-                raise ConfigError(f"{name} must be an integer >= 1, got {value!r}")
-        for name in ("rounds", "seed", "validation_episodes"):
-            value = getattr(self, name)
-            if not is_integer(value) or value < 0:
-                raise ConfigError(f"{name} must be an integer >= 0, got {value!r}")
+        check_integers(self, ("formations", "episodes", "near_ring_episodes", "horizon", "batch_size", "steps",
+                     "checkpoint_every", "log_every", "threads", "steps_per_round"), 1)
+        check_integers(self, ("rounds", "seed", "validation_episodes"), 0)
         if self.round_formations is not None and (not is_integer(self.round_formations) or self.round_formations < 1):
             raise ConfigError(f"round_formations must be an integer >= 1 or null, got {self.round_formations!r}")
-        for name, low, high in (("noise", 0.0, math.inf), ("obs_std_floor", 0.0, math.inf), ("gap_weight_power", 0.0, 4.0), ("learning_rate", 0.0, math.inf),
-                                ("final_lr_fraction", 0.0, 1.0), ("beta", 0.0, 1.0), ("beta_decay", 0.0, 1.0)):
-            value = getattr(self, name)
-            if not is_real_number(value) or not math.isfinite(value) or not low <= value <= high:
-                raise ConfigError(f"{name} must be a number in [{low}, {high}], got {value!r}")
+        check_numbers(self, (("noise", 0.0, math.inf), ("obs_std_floor", 0.0, math.inf), ("gap_weight_power", 0.0, 4.0), ("learning_rate", 0.0, math.inf),
+                                ("final_lr_fraction", 0.0, 1.0), ("beta", 0.0, 1.0), ("beta_decay", 0.0, 1.0)))
         if self.learning_rate <= 0.0:
             raise ConfigError(f"learning_rate must be > 0, got {self.learning_rate!r}")
-        if not isinstance(self.hidden_sizes, (list, tuple)) or not self.hidden_sizes or not all(
-            is_integer(size) and size >= 1 for size in self.hidden_sizes
-        ):
-            raise ConfigError(f"hidden_sizes must be a non-empty list of integers >= 1, got {self.hidden_sizes!r}")
-        self.hidden_sizes = [int(size) for size in self.hidden_sizes]
-        if self.activation not in ("tanh", "relu"):
-            raise ConfigError(f"activation must be 'tanh' or 'relu', got {self.activation!r}")
+        check_network(self)
         if self.dataset is not None and self.algorithm == "bc":
             try:
                 load_dataset(self.dataset)

@@ -9,9 +9,9 @@ from typing import Any, Dict, List, Optional
 
 from baselines.checkpoints import PolicyLoadError, read_mlp_checkpoint
 from baselines.normaliser import OBS_STD_FLOOR
-from formation_marl.validation import is_integer, is_real_number
+from formation_marl.validation import is_real_number
 from train.family import FAMILIES, resolve_task_name
-from train.shell import ConfigError
+from train.shell import ConfigError, check_integers, check_network, check_numbers
 
 __all__ = ["PPOConfig", "env_overrides"]
 
@@ -112,24 +112,15 @@ class PPOConfig:
             raise ConfigError(f"unknown training family {self.family!r}; known families: {', '.join(FAMILIES)}")
         if self.family == "general":
             raise ConfigError("family 'general' has large-N formations of every size; PPO trains on 'small' (N 3-12)")
-        for name in ("timesteps", "num_envs", "envs_per_agent_count", "resample_every", "horizon", "n_steps",
-                     "batch_size", "n_epochs", "checkpoint_every", "threads"):
-            value = getattr(self, name)
-            if not is_integer(value) or value < 1:
-                raise ConfigError(f"{name} must be an integer >= 1, got {value!r}")
-        for name in ("seed", "critic_warmup_steps", "snapshot_every"):
-            value = getattr(self, name)
-            if not is_integer(value) or value < 0:
-                raise ConfigError(f"{name} must be an integer >= 0, got {value!r}")
-        for name, low, high in (("dt", 0.0, math.inf), ("effort_weight", 0.0, math.inf), ("radial_weight", 0.0, math.inf),
+        check_integers(self, ("timesteps", "num_envs", "envs_per_agent_count", "resample_every", "horizon", "n_steps",
+                     "batch_size", "n_epochs", "checkpoint_every", "threads"), 1)
+        check_integers(self, ("seed", "critic_warmup_steps", "snapshot_every"), 0)
+        check_numbers(self, (("dt", 0.0, math.inf), ("effort_weight", 0.0, math.inf), ("radial_weight", 0.0, math.inf),
                                 ("gap_weight", 0.0, math.inf), ("rate_weight", 0.0, math.inf), ("reward_scale", 0.0, math.inf),
                                 ("init_log_std", -20.0, 5.0), ("obs_std_floor", 0.0, math.inf),
                                 ("learning_rate", 0.0, math.inf), ("final_lr_fraction", 0.0, 1.0), ("gamma", 0.0, 1.0),
                                 ("gae_lambda", 0.0, 1.0), ("clip_range", 0.0, math.inf), ("ent_coef", 0.0, math.inf),
-                                ("vf_coef", 0.0, math.inf), ("max_grad_norm", 0.0, math.inf)):
-            value = getattr(self, name)
-            if not is_real_number(value) or not math.isfinite(value) or not low <= value <= high:
-                raise ConfigError(f"{name} must be a number in [{low}, {high}], got {value!r}")
+                                ("vf_coef", 0.0, math.inf), ("max_grad_norm", 0.0, math.inf)))
         for name in ("dt", "reward_scale", "learning_rate", "obs_std_floor", "clip_range"):
             if getattr(self, name) <= 0.0:
                 raise ConfigError(f"{name} must be > 0, got {getattr(self, name)!r}")
@@ -141,13 +132,7 @@ class PPOConfig:
             raise ConfigError(f"reward_log_floor must be a number > 0, got {self.reward_log_floor!r}")
         if self.reward not in ("local", "team"):
             raise ConfigError(f"reward must be 'local' or 'team', got {self.reward!r}")
-        if not isinstance(self.hidden_sizes, (list, tuple)) or not self.hidden_sizes or not all(
-            is_integer(size) and size >= 1 for size in self.hidden_sizes
-        ):
-            raise ConfigError(f"hidden_sizes must be a non-empty list of integers >= 1, got {self.hidden_sizes!r}")
-        self.hidden_sizes = [int(size) for size in self.hidden_sizes]
-        if self.activation not in ("tanh", "relu"):
-            raise ConfigError(f"activation must be 'tanh' or 'relu', got {self.activation!r}")
+        check_network(self)
         if self.init is not None:
             if not os.path.isfile(self.init):
                 raise ConfigError(f"init: BC checkpoint not found: {self.init}")

@@ -11,7 +11,7 @@ import numpy as np
 from baselines import LimitCycleExpert
 from baselines.normaliser import OBS_STD_FLOOR, ObservationNormaliser
 from formation_marl import FormationSimulator
-from formation_marl.validation import is_integer, is_real_number
+from formation_marl.validation import is_real_number
 from train.family import (
     FAMILIES,
     START_ROUNDS,
@@ -22,7 +22,7 @@ from train.family import (
     scenario_starts,
     task_scenario,
 )
-from train.shell import ConfigError
+from train.shell import ConfigError, check_integers, check_network
 
 __all__ = ["RLlibConfig", "ENV_KINDS", "training_task_scenario", "measure_normalizer"]
 
@@ -99,22 +99,14 @@ class RLlibConfig:
             raise ConfigError(f"env must be one of {list(ENV_KINDS)}, got {self.env!r}")
         if self.env == "pettingzoo" and self.family is not None:
             raise ConfigError("a family changes the number of agents between episodes: use env 'batched' with family")
-        for name in ("family_formations", "iterations", "num_env_runners", "num_envs_per_env_runner", "batch_formations",
+        check_integers(self, ("family_formations", "iterations", "num_env_runners", "num_envs_per_env_runner", "batch_formations",
                      "horizon", "train_batch_size", "minibatch_size", "num_epochs", "checkpoint_every",
-                     "normalizer_episodes"):
-            value = getattr(self, name)
-            if not is_integer(value) or value < 1:
-                raise ConfigError(f"{name} must be an integer >= 1, got {value!r}")
-        if not is_integer(self.seed) or self.seed < 0:
-            raise ConfigError(f"seed must be an integer >= 0, got {self.seed!r}")
+                     "normalizer_episodes"), 1)
+        check_integers(self, ("seed",), 0)
         if self.minibatch_size > self.train_batch_size:
             raise ConfigError(
                 f"minibatch_size ({self.minibatch_size}) must not exceed train_batch_size ({self.train_batch_size})")
-        if (not isinstance(self.hidden_sizes, list) or not self.hidden_sizes
-                or not all(is_integer(size) and size >= 1 for size in self.hidden_sizes)):
-            raise ConfigError(f"hidden_sizes must be a non-empty list of integers >= 1, got {self.hidden_sizes!r}")
-        if self.activation not in ("tanh", "relu"):
-            raise ConfigError(f"activation must be 'tanh' or 'relu', got {self.activation!r}")
+        check_network(self)
         for name in ("lr", "gamma", "gae_lambda", "clip_param", "entropy_coeff", "vf_clip_param", "obs_std_floor"):
             value = getattr(self, name)
             if not is_real_number(value) or not math.isfinite(value) or value < 0:

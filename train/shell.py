@@ -27,6 +27,7 @@ from __future__ import annotations
 import dataclasses
 import fnmatch
 import json
+import math
 import os
 import shutil
 import sys
@@ -38,6 +39,7 @@ from typing_extensions import Annotated
 
 from formation_marl import __version__
 from formation_marl.io import atomic_write, atomic_write_text
+from formation_marl.validation import is_integer, is_real_number
 
 __all__ = [
     "ConfigError",
@@ -49,6 +51,9 @@ __all__ = [
     "RunFolder",
     "read_config_file",
     "config_from_values",
+    "check_integers",
+    "check_numbers",
+    "check_network",
     "parse_trainer_command",
     "run_trainer_command",
     "resume_command",
@@ -181,6 +186,33 @@ def read_config_file(path: str, config_class: type) -> Dict[str, Any]:
     if unknown:
         raise ConfigError(f"config file {path}: unknown key(s) {unknown}; known keys: {known}")
     return values
+
+
+def check_integers(config: Any, names: Sequence[str], minimum: int) -> None:
+    """Each field in ``names`` is an integer ``>= minimum``; :class:`ConfigError` naming the first that is not."""
+    for name in names:
+        value = getattr(config, name)
+        if not is_integer(value) or value < minimum:
+            raise ConfigError(f"{name} must be an integer >= {minimum}, got {value!r}")
+
+
+def check_numbers(config: Any, bounds: Sequence[Tuple[str, float, float]]) -> None:
+    """Each ``(name, low, high)``: the field is a finite number in ``[low, high]``."""
+    for name, low, high in bounds:
+        value = getattr(config, name)
+        if not is_real_number(value) or not math.isfinite(value) or not low <= value <= high:
+            raise ConfigError(f"{name} must be a number in [{low}, {high}], got {value!r}")
+
+
+def check_network(config: Any) -> None:
+    """``hidden_sizes`` is a non-empty list of integers >= 1 (made a list of ints) and
+    ``activation`` is ``tanh`` or ``relu``."""
+    sizes = config.hidden_sizes
+    if not isinstance(sizes, (list, tuple)) or not sizes or not all(is_integer(size) and size >= 1 for size in sizes):
+        raise ConfigError(f"hidden_sizes must be a non-empty list of integers >= 1, got {sizes!r}")
+    config.hidden_sizes = [int(size) for size in sizes]
+    if config.activation not in ("tanh", "relu"):
+        raise ConfigError(f"activation must be 'tanh' or 'relu', got {config.activation!r}")
 
 
 def config_from_values(config_class: Type[ConfigT], values: Mapping[str, Any]) -> ConfigT:
