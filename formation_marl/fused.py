@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import inspect
 import types
 from typing import NamedTuple, Optional, Sequence, Tuple
 
@@ -98,8 +99,7 @@ HEADING_COLUMN = ObservationLayout.for_action_frame("world")[WORLD_HEADING_FIELD
 def _sources_digest(*modules: types.ModuleType) -> str:
     digest = hashlib.sha256()
     for module in modules:
-        with open(module.__file__, "rb") as stream:
-            digest.update(stream.read())
+        digest.update(inspect.getsource(module).encode("utf-8"))
     return digest.hexdigest()[:12]
 
 
