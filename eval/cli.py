@@ -127,7 +127,8 @@ def run_eval(argv: Sequence[str]) -> int:
 
     from tqdm import tqdm
 
-    from eval.scores import aggregate_table, build_report, evaluate_policy, write_report
+    from eval.report_files import aggregate_table, write_report
+    from eval.scores import build_report, evaluate_policy
 
     started = time.perf_counter()
     total_steps = sum(

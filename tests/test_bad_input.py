@@ -21,7 +21,7 @@ import formation_marl as fm
 from baselines import LimitCycleExpert, RandomPolicy
 from baselines.checkpoints import PolicyLoadError, build_mlp, save_mlp_checkpoint
 from eval.policies import make_policy
-from eval.scores import write_report
+from eval.report_files import write_report
 from formation_marl.io import atomic_write_text
 from formation_marl.spec import FormationSpec
 from formation_marl.vec_env import sb3_vec_env

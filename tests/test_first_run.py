@@ -14,7 +14,8 @@ import pytest
 
 import eval.plots as plots
 from eval.policies import BUILTIN_REGISTRY, builtin_policy_names, make_policy
-from eval.scores import COLUMN_LEGEND, build_report, evaluate_policy, policy_seed
+from eval.report_files import COLUMN_LEGEND
+from eval.scores import build_report, evaluate_policy, policy_seed
 from eval.suite import get_task
 from formation_marl_cli.main import main
 
@@ -164,7 +165,7 @@ def test_scores_md_names_its_command_every_column_the_docs_and_the_wound_equilib
 
 
 def test_scores_md_links_the_docs_page_relative_to_a_folder_in_the_checkout(tmp_path):
-    from eval.scores import _docs_link
+    from eval.report_files import _docs_link
 
     assert _docs_link(os.path.join(ROOT, "results", "eval")) == "../../docs/evaluation.md"
     assert _docs_link(str(tmp_path)) == "docs/evaluation.md"

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from eval.policies import make_policy
+from eval.report_files import load_report, write_report
 from eval.scores import (
     REPORT_VERSION,
     ReportVersionError,
@@ -25,9 +26,7 @@ from eval.scores import (
     expert_ratios,
     geometric_mean,
     linear_scores,
-    load_report,
     log_scores,
-    write_report,
 )
 from eval.suite import get_task
 
