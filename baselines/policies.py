@@ -26,12 +26,13 @@ class Policy(Protocol):
 
 
 def _env_parts(env: Any):
-    """Layout, action frame and action limit of a PettingZoo env, a batched env, or a wrapper."""
+    """Layout, action frame and action limit of a PettingZoo env, a batched env, or a wrapper
+    (with one limit per agent, the largest: the env clips each agent to its own)."""
     base = getattr(env, "unwrapped", env)
     simulator = getattr(base, "simulator", base)
     if not hasattr(simulator, "layout") or not hasattr(simulator, "config"):
         raise TypeError(f"expected a formation-marl environment, got {env!r}")
-    return simulator.layout, simulator.config.action_frame, simulator.config.max_acceleration
+    return simulator.layout, simulator.config.action_frame, simulator.config.max_acceleration_bound
 
 
 def _checked_observations(observations: Any, size: Optional[int]) -> np.ndarray:

@@ -7,6 +7,16 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping, Optional, Tuple, Union
 
+import numpy as np
+
+from formation_marl.perturbations import (
+    FAILED_AGENT_MODES,
+    Disturbance,
+    check_acceleration_limits,
+    check_agent_failures,
+    check_disturbance,
+    check_observation_delay,
+)
 from formation_marl.spec import FormationSpec, make_formation
 from formation_marl.targets import Target, make_target
 from formation_marl.validation import is_integer, is_real_number
@@ -55,7 +65,9 @@ class EnvConfig:
             a :class:`~formation_marl.targets.Target`, or a callable ``t -> (p, v, a)``.
         dt: control period; the action is held constant (zero-order hold) over it.
         max_steps: episodes are truncated after this many steps.
-        max_acceleration: actions are clipped component-wise to ``[-max, max]``.
+        max_acceleration: actions are clipped component-wise to ``[-max, max]``: one number
+            for every agent, or one per agent (a sequence of length N, heterogeneous
+            saturation; :attr:`acceleration_limits` is always the ``(N,)`` array).
         action_frame: ``"frenet"`` (each agent's Frenet-Serret frame) or ``"world"``.
         reward: ``"local"`` (own errors), ``"team"`` (mean of all agents' local rewards) or
             ``"imitation"`` (closeness to the expert's action).
@@ -70,13 +82,31 @@ class EnvConfig:
         backend: ``"auto"`` (numba when it imports, unless ``FORMATION_MARL_BACKEND=numpy``),
             ``"numba"`` (the fused compiled kernel) or ``"numpy"`` (the array fallback); both
             run the same formulas (``docs/performance.md``).
+        observation_noise: standard deviation σ >= 0 of the Gaussian noise on every
+            measurement an agent makes (its own and its two neighbours' positions and
+            velocities relative to the target, each component, independently per observing
+            agent); the observation is computed from the noisy measurements. 0: exact.
+        action_noise: standard deviation σ >= 0 of the Gaussian actuator noise added to each
+            component of the action before it is clipped and executed. 0: exact.
+        observation_delay: ``k >= 0`` steps (``< max_steps``): each agent sees the observation
+            of ``k`` steps ago; the first ``k`` steps of an episode repeat its start's.
+        disturbance: an acceleration the agents do not observe, added to the executed one:
+            ``None``, ``{"kind": "constant", "acceleration": [ax, ay]}`` (or ``N`` pairs, one
+            per agent) or ``{"kind": "gusts", "scale": s, "correlation_time": tau,
+            "per_agent": False}`` (an Ornstein-Uhlenbeck process of stationary standard
+            deviation ``s`` per world component; one shared by all agents of an environment,
+            or one per agent with ``per_agent=True``); see :class:`Disturbance`.
+        agent_failures: ``(time, agent_index)`` pairs: at the first step whose time is
+            ``>= time`` the agent stops and leaves the ring (see ``docs/challenges.md``).
+        failed_agents: ``"vanish"`` (a failed agent is removed from the world) or ``"drift"``
+            (it moves on with zero action, a passive obstacle).
     """
 
     formation: Union[FormationSpec, str] = "paper-1"
     target: Union[Target, str, Callable] = "static"
     dt: float = 0.05
     max_steps: int = 1000
-    max_acceleration: float = 20.0
+    max_acceleration: Union[float, Tuple[float, ...]] = 20.0
     action_frame: str = "frenet"
     reward: str = "local"
     radial_weight: float = 1.0
@@ -89,15 +119,27 @@ class EnvConfig:
     render_mode: Optional[str] = None
     dtype: str = "float64"
     backend: str = "auto"
+    observation_noise: float = 0.0
+    action_noise: float = 0.0
+    observation_delay: int = 0
+    disturbance: Optional[Union[Disturbance, Mapping[str, Any]]] = None
+    agent_failures: Tuple[Tuple[float, int], ...] = ()
+    failed_agents: str = "vanish"
     spec: FormationSpec = field(init=False, repr=False, compare=False)
     target_trajectory: Target = field(init=False, repr=False, compare=False)
+    acceleration_limits: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "spec", make_formation(self.formation))
         object.__setattr__(self, "target_trajectory", make_target(self.target))
-        for name in ("dt", "max_acceleration", "bound"):
+        for name in ("dt", "bound"):
             object.__setattr__(self, name, _positive(name, getattr(self, name)))
-        for name in ("radial_weight", "gap_weight", "rate_weight", "effort_weight", "initial_speed"):
+        num_agents = self.spec.num_agents
+        limit, limits = check_acceleration_limits(self.max_acceleration, num_agents)
+        object.__setattr__(self, "max_acceleration", limit)
+        object.__setattr__(self, "acceleration_limits", limits)
+        names = ("radial_weight", "gap_weight", "rate_weight", "effort_weight", "initial_speed")
+        for name in names + ("observation_noise", "action_noise"):
             object.__setattr__(self, name, _non_negative(name, getattr(self, name)))
         if not is_integer(self.max_steps):
             raise TypeError(f"max_steps must be an integer, got {self.max_steps!r}")
@@ -117,6 +159,11 @@ class EnvConfig:
         if high >= self.bound:
             raise ValueError(f"spawn_radius max {high!r} must be smaller than bound {self.bound!r}")
         object.__setattr__(self, "spawn_radius", (low, high))
+        check_observation_delay(self.observation_delay, self.max_steps)
+        object.__setattr__(self, "observation_delay", int(self.observation_delay))
+        object.__setattr__(self, "disturbance", check_disturbance(self.disturbance, num_agents))
+        object.__setattr__(self, "agent_failures", check_agent_failures(self.agent_failures, num_agents))
+        _choice("failed_agents", self.failed_agents, FAILED_AGENT_MODES)
 
     @classmethod
     def from_kwargs(cls, config: Mapping[str, Any]) -> EnvConfig:
@@ -131,6 +178,20 @@ class EnvConfig:
     def num_agents(self) -> int:
         return self.spec.num_agents
 
+    @property
+    def max_acceleration_bound(self) -> float:
+        """The largest agent's acceleration limit (the action box every agent shares where an
+        adapter has one space for all agents; each agent is then clipped to its own)."""
+        return float(self.acceleration_limits.max())
+
+    @property
+    def perturbed(self) -> bool:
+        """Whether any perturbation field is on (noise, delay, disturbance, failures)."""
+        return bool(
+            self.observation_noise or self.action_noise or self.observation_delay or self.disturbance
+            or self.agent_failures
+        )  # fmt: skip
+
     def to_dict(self) -> dict:
         """The config as plain values (the formation as R/d/omega), e.g. to save with a checkpoint."""
         values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.init}
@@ -143,4 +204,9 @@ class EnvConfig:
         if not isinstance(self.target, str):
             values["target"] = repr(self.target)
         values["spawn_radius"] = list(self.spawn_radius)
+        if isinstance(self.max_acceleration, tuple):
+            values["max_acceleration"] = list(self.max_acceleration)
+        if self.disturbance is not None:
+            values["disturbance"] = self.disturbance.to_dict()
+        values["agent_failures"] = [list(failure) for failure in self.agent_failures]
         return values

@@ -21,7 +21,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from formation_marl.geometry import frenet_components
+from formation_marl.geometry import (
+    angular_rate_of,
+    frenet_components,
+    frenet_heading,
+    vector_norm,
+    wrap_angle_difference,
+)
 
 __all__ = [
     "ERROR_NAMES",
@@ -39,6 +45,7 @@ __all__ = [
     "clip_acceleration",
     "error_components",
     "local_observation",
+    "measured_observation",
     "limit_cycle_components",
     "observed_limit_cycle",
 ]
@@ -186,6 +193,73 @@ def local_observation(
     out[columns.gap_rate_prev] = gap_rate_prev
     out[columns.radial_error] = distance - radius
     out[columns.angular_rate] = angular_rate
+
+
+def measured_observation(
+    out,
+    columns,
+    position_x,
+    position_y,
+    velocity_x,
+    velocity_y,
+    next_position_x,
+    next_position_y,
+    next_velocity_x,
+    next_velocity_y,
+    prev_position_x,
+    prev_position_y,
+    prev_velocity_x,
+    prev_velocity_y,
+    target_acceleration_x,
+    target_acceleration_y,
+    radius,
+    gap,
+    previous_gap,
+    omega,
+):
+    """Write into ``out`` the local observation (:func:`local_observation`) that follows from
+    what the agent measures: its own, its successor's and its predecessor's position and
+    velocity relative to the target (world-frame components, e.g. with sensing noise).
+    Every derived field (distance, heading, gaps, rates) comes from those measurements.
+
+    Returns the measured Frenet heading ``(cos, sin)``."""
+    distance = vector_norm(position_x, position_y)
+    cos, sin, safe_distance = frenet_heading(position_x, position_y, distance)
+    rate = angular_rate_of(position_x, position_y, velocity_x, velocity_y, safe_distance)
+    next_safe = frenet_heading(next_position_x, next_position_y, vector_norm(next_position_x, next_position_y))[2]
+    next_rate = angular_rate_of(next_position_x, next_position_y, next_velocity_x, next_velocity_y, next_safe)
+    prev_safe = frenet_heading(prev_position_x, prev_position_y, vector_norm(prev_position_x, prev_position_y))[2]
+    prev_rate = angular_rate_of(prev_position_x, prev_position_y, prev_velocity_x, prev_velocity_y, prev_safe)
+    angle = np.arctan2(position_y, position_x)
+    local_observation(
+        out,
+        columns,
+        cos=cos,
+        sin=sin,
+        distance=distance,
+        velocity_x=velocity_x,
+        velocity_y=velocity_y,
+        target_acceleration_x=target_acceleration_x,
+        target_acceleration_y=target_acceleration_y,
+        next_offset_x=next_position_x - position_x,
+        next_offset_y=next_position_y - position_y,
+        next_velocity_x=next_velocity_x - velocity_x,
+        next_velocity_y=next_velocity_y - velocity_y,
+        prev_offset_x=prev_position_x - position_x,
+        prev_offset_y=prev_position_y - position_y,
+        prev_velocity_x=prev_velocity_x - velocity_x,
+        prev_velocity_y=prev_velocity_y - velocity_y,
+        radius=radius,
+        gap=gap,
+        previous_gap=previous_gap,
+        omega=omega,
+        gap_next=wrap_angle_difference(np.arctan2(next_position_y, next_position_x) - angle),
+        gap_prev=wrap_angle_difference(angle - np.arctan2(prev_position_y, prev_position_x)),
+        gap_rate_next=next_rate - rate,
+        gap_rate_prev=rate - prev_rate,
+        angular_rate=rate,
+    )
+    return cos, sin
 
 
 def limit_cycle_components(

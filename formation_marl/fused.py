@@ -55,6 +55,7 @@ from formation_marl.formulas import (
     limit_cycle_components,
     local_observation,
     local_reward,
+    measured_observation,
     observed_limit_cycle,
     zero_order_hold,
 )
@@ -222,6 +223,7 @@ if numba is not None:
     _frenet_components = _jit(frenet_components)
     _world_components = _jit(world_components)
     _local_observation = _jit(local_observation)
+    _measured_observation = _jit(measured_observation)
     _error_components = _jit(error_components)
     _limit_cycle_components = _jit(limit_cycle_components)
     _observed_limit_cycle = _jit(observed_limit_cycle)
@@ -264,12 +266,14 @@ if numba is not None:
 
     @_kernel
     def _features_env(
-        env, target_acceleration, radii, gaps, omega, with_heading, bound, gains, limit, with_expert,
-        work, observations, errors, expert, out_of_bounds, non_finite,
+        env, target_acceleration, radii, gaps, omega, with_heading, bound, gains, limits, with_expert,
+        work, observations, errors, expert, out_of_bounds, non_finite, with_noise, noise,
     ):  # fmt: skip
         """Second pass, once the angles are in ``work``: observations ``(N, obs_dim)``, errors
         ``(5, N)``, bounds and (if asked) the clipped expert of environment ``env``; marks
-        ``non_finite[env]`` when an output overflowed."""
+        ``non_finite[env]`` when an output overflowed. With ``with_noise`` the observations
+        are those of the measurements ``(p̄, v̄)`` of self, successor and predecessor plus
+        ``noise[env, agent]`` ``(12,)`` (the numpy path's order)."""
         num_agents = observations.shape[1]
         acceleration_x = target_acceleration[env, 0]
         acceleration_y = target_acceleration[env, 1]
@@ -286,34 +290,48 @@ if numba is not None:
             gap_next = _wrap_angle_difference(work[_ANGLE, env, successor] - angle)
             gap_prev = _wrap_angle_difference(angle - work[_ANGLE, env, predecessor])
             radius, gap, previous_gap = radii[agent], gaps[agent], gaps[predecessor]
-            _local_observation(
-                observations[env, agent],
-                FIELD_COLUMNS,
-                cos=cos,
-                sin=sin,
-                distance=distance,
-                velocity_x=vel_x,
-                velocity_y=vel_y,
-                target_acceleration_x=acceleration_x,
-                target_acceleration_y=acceleration_y,
-                next_offset_x=work[_REL_X, env, successor] - rel_x,
-                next_offset_y=work[_REL_Y, env, successor] - rel_y,
-                next_velocity_x=work[_VEL_X, env, successor] - vel_x,
-                next_velocity_y=work[_VEL_Y, env, successor] - vel_y,
-                prev_offset_x=work[_REL_X, env, predecessor] - rel_x,
-                prev_offset_y=work[_REL_Y, env, predecessor] - rel_y,
-                prev_velocity_x=work[_VEL_X, env, predecessor] - vel_x,
-                prev_velocity_y=work[_VEL_Y, env, predecessor] - vel_y,
-                radius=radius,
-                gap=gap,
-                previous_gap=previous_gap,
-                omega=omega,
-                gap_next=gap_next,
-                gap_prev=gap_prev,
-                gap_rate_next=work[_RATE, env, successor] - rate,
-                gap_rate_prev=rate - work[_RATE, env, predecessor],
-                angular_rate=rate,
-            )
+            if with_noise:
+                cos, sin = _measured_observation(
+                    observations[env, agent], FIELD_COLUMNS,
+                    rel_x + noise[env, agent, 0], rel_y + noise[env, agent, 1],
+                    vel_x + noise[env, agent, 2], vel_y + noise[env, agent, 3],
+                    work[_REL_X, env, successor] + noise[env, agent, 4], work[_REL_Y, env, successor] + noise[env, agent, 5],
+                    work[_VEL_X, env, successor] + noise[env, agent, 6], work[_VEL_Y, env, successor] + noise[env, agent, 7],
+                    work[_REL_X, env, predecessor] + noise[env, agent, 8],
+                    work[_REL_Y, env, predecessor] + noise[env, agent, 9],
+                    work[_VEL_X, env, predecessor] + noise[env, agent, 10],
+                    work[_VEL_Y, env, predecessor] + noise[env, agent, 11],
+                    acceleration_x, acceleration_y, radius, gap, previous_gap, omega,
+                )  # fmt: skip
+            else:
+                _local_observation(
+                    observations[env, agent],
+                    FIELD_COLUMNS,
+                    cos=cos,
+                    sin=sin,
+                    distance=distance,
+                    velocity_x=vel_x,
+                    velocity_y=vel_y,
+                    target_acceleration_x=acceleration_x,
+                    target_acceleration_y=acceleration_y,
+                    next_offset_x=work[_REL_X, env, successor] - rel_x,
+                    next_offset_y=work[_REL_Y, env, successor] - rel_y,
+                    next_velocity_x=work[_VEL_X, env, successor] - vel_x,
+                    next_velocity_y=work[_VEL_Y, env, successor] - vel_y,
+                    prev_offset_x=work[_REL_X, env, predecessor] - rel_x,
+                    prev_offset_y=work[_REL_Y, env, predecessor] - rel_y,
+                    prev_velocity_x=work[_VEL_X, env, predecessor] - vel_x,
+                    prev_velocity_y=work[_VEL_Y, env, predecessor] - vel_y,
+                    radius=radius,
+                    gap=gap,
+                    previous_gap=previous_gap,
+                    omega=omega,
+                    gap_next=gap_next,
+                    gap_prev=gap_prev,
+                    gap_rate_next=work[_RATE, env, successor] - rate,
+                    gap_rate_prev=rate - work[_RATE, env, predecessor],
+                    angular_rate=rate,
+                )
             if with_heading:
                 observations[env, agent, HEADING_COLUMN] = cos
                 observations[env, agent, HEADING_COLUMN + 1] = sin
@@ -333,26 +351,28 @@ if numba is not None:
             if with_expert:
                 # From the observation values as stored (their dtype), as the numpy path does.
                 radial, tangential = _expert_of_row(observations[env, agent], gains)
-                expert[env, agent, 0] = _clip_acceleration(radial, limit)
-                expert[env, agent, 1] = _clip_acceleration(tangential, limit)
+                expert[env, agent, 0] = _clip_acceleration(radial, limits[agent])
+                expert[env, agent, 1] = _clip_acceleration(tangential, limits[agent])
         if not finite:
             non_finite[env] = True
 
     @_kernel
     def _step_env(
-        env, positions, velocities, actions, frenet_actions, limit, dt, old_target_acceleration, omega,
-        reward_code, expert, rewards, steps, work,
+        env, positions, velocities, actions, frenet_actions, limits, dt, old_target_acceleration, omega,
+        reward_code, expert, rewards, steps, work, with_disturbance, disturbance,
     ):  # fmt: skip
         """Count the step and apply clipped actions of environment ``env`` over one period
         (exact ZOH); leave the step's effort term (or the imitation error) in ``rewards[env]``
         for :func:`_finish_env`. The heading and relative position of the current state are
-        those its refresh left in ``work`` (the numpy path uses its cached geometry alike)."""
+        those its refresh left in ``work`` (the numpy path uses its cached geometry alike).
+        With ``with_disturbance``, ``disturbance[env, agent]`` (world frame) is added to the
+        executed acceleration after the effort term."""
         steps[env] += 1
         for agent in range(positions.shape[1]):
             rel_x, rel_y = work[_REL_X, env, agent], work[_REL_Y, env, agent]
             cos, sin = work[_COS, env, agent], work[_SIN, env, agent]
-            first = _clip_acceleration(actions[env, agent, 0], limit)
-            second = _clip_acceleration(actions[env, agent, 1], limit)
+            first = _clip_acceleration(actions[env, agent, 0], limits[agent])
+            second = _clip_acceleration(actions[env, agent, 1], limits[agent])
             if frenet_actions:
                 radial, tangential = first, second
                 world_x, world_y = _world_components(cos, sin, first, second)
@@ -365,6 +385,9 @@ if numba is not None:
                 holding_x = _holding_acceleration(old_target_acceleration[env, 0], omega, rel_x)
                 holding_y = _holding_acceleration(old_target_acceleration[env, 1], omega, rel_y)
                 rewards[env, agent] = _excess_effort(world_x, world_y, holding_x, holding_y)
+            if with_disturbance:
+                world_x = world_x + disturbance[env, agent, 0]
+                world_y = world_y + disturbance[env, agent, 1]
             position, velocity = _zero_order_hold(positions[env, agent, 0], velocities[env, agent, 0], world_x, dt)
             positions[env, agent, 0] = position
             velocities[env, agent, 0] = velocity
@@ -410,28 +433,29 @@ if numba is not None:
         loop_range = numba.prange if parallel else range
 
         def first_pass(
-            with_step, positions, velocities, actions, frenet_actions, limit, dt, old_target_acceleration, omega,
+            with_step, positions, velocities, actions, frenet_actions, limits, dt, old_target_acceleration, omega,
             reward_code, expert, rewards, steps, target_position, target_velocity, work, non_finite, envs,
+            with_disturbance, disturbance,
         ):  # fmt: skip
             for position in loop_range(envs.shape[0]):
                 env = envs[position]
                 if with_step:
                     _step_env(
-                        env, positions, velocities, actions, frenet_actions, limit, dt, old_target_acceleration,
-                        omega, reward_code, expert, rewards, steps, work,
+                        env, positions, velocities, actions, frenet_actions, limits, dt, old_target_acceleration,
+                        omega, reward_code, expert, rewards, steps, work, with_disturbance, disturbance,
                     )  # fmt: skip
                 _geometry_env(env, positions, velocities, target_position, target_velocity, work, non_finite)
 
         def second_pass(
-            with_finish, target_acceleration, radii, gaps, omega, with_heading, bound, gains, limit,
+            with_finish, target_acceleration, radii, gaps, omega, with_heading, bound, gains, limits,
             with_expert, work, observations, errors, expert, out_of_bounds, non_finite, reward_code,
-            weights, rewards, steps, max_steps, terminated, truncated, envs,
+            weights, rewards, steps, max_steps, terminated, truncated, envs, with_noise, noise,
         ):  # fmt: skip
             for position in loop_range(envs.shape[0]):
                 env = envs[position]
                 _features_env(
-                    env, target_acceleration, radii, gaps, omega, with_heading, bound, gains, limit,
-                    with_expert, work, observations, errors, expert, out_of_bounds, non_finite,
+                    env, target_acceleration, radii, gaps, omega, with_heading, bound, gains, limits,
+                    with_expert, work, observations, errors, expert, out_of_bounds, non_finite, with_noise, noise,
                 )  # fmt: skip
                 if with_finish:
                     _finish_env(
@@ -535,8 +559,11 @@ class FusedKernels:
         parallel = self.num_envs >= 2 and self.num_envs * self.num_agents >= PARALLEL_MIN_AGENTS
         self.first_pass, self.second_pass = _PARALLEL if parallel else _SERIAL
         self.all_envs = np.arange(self.num_envs)
-        # Stand-in for the step-only actions of a refresh.
+        self.limits = np.ascontiguousarray(config.acceleration_limits, dtype=np.float64)
+        # Stand-ins for the step-only actions of a refresh and for perturbations that are off.
         self._no_actions = np.zeros((1, 1, 2), dtype=self.dtype)
+        self._no_disturbance = np.zeros((1, 1, 2))
+        self._no_noise = np.zeros((1, 1, 12))
 
     def _run(
         self,
@@ -550,6 +577,8 @@ class FusedKernels:
         envs: Optional[np.ndarray] = None,
         current: Optional[Tuple[np.ndarray, Sequence[np.ndarray], np.ndarray, np.ndarray]] = None,
         in_place: bool = False,
+        disturbance: Optional[np.ndarray] = None,
+        noise: Optional[np.ndarray] = None,
     ) -> KernelOutputs:
         config = self.config
         with_step = actions is not None
@@ -576,17 +605,19 @@ class FusedKernels:
         work = self.work
         self.first_pass(
             with_step, positions, velocities, actions if with_step else self._no_actions, self.frenet_actions,
-            config.max_acceleration, config.dt, old_acceleration, self.omega, self.reward_code, expert_cache,
+            self.limits, config.dt, old_acceleration, self.omega, self.reward_code, expert_cache,
             rewards, steps, position, velocity, work, non_finite, envs,
+            disturbance is not None, self._no_disturbance if disturbance is None else disturbance,
         )  # fmt: skip
         # numpy's arctan2 is vectorised (SIMD), several times faster than the scalar libm
         # call a compiled loop makes, and it is the very function the numpy path uses.
         np.arctan2(work[_REL_Y], work[_REL_X], out=work[_ANGLE])
         self.second_pass(
             with_step, acceleration, self.radii, self.gaps, self.omega, self.with_heading,
-            config.bound, self.gains, config.max_acceleration, self.with_expert, work,
+            config.bound, self.gains, self.limits, self.with_expert, work,
             observations, errors, expert_cache, out_of_bounds, non_finite, self.reward_code, self.weights,
             rewards, steps, config.max_steps, terminated, truncated, envs,
+            noise is not None, self._no_noise if noise is None else noise,
         )  # fmt: skip
         return KernelOutputs(observations, errors, out_of_bounds, non_finite, rewards, terminated, truncated)
 
@@ -600,18 +631,20 @@ class FusedKernels:
         env_mask: Optional[np.ndarray] = None,
         current: Optional[Tuple[np.ndarray, Sequence[np.ndarray], np.ndarray, np.ndarray]] = None,
         in_place: bool = False,
+        noise: Optional[np.ndarray] = None,
     ) -> KernelOutputs:
         """Outputs of the current state ``positions``, ``velocities`` ``(B, N, 2)`` about
         ``target_state`` (new arrays; ``rewards`` and the flags are not set); fills
         ``expert_cache`` ``(B, N, 2)`` with the imitation reward. With ``env_mask`` ``(B,)``
         and ``current`` (observations, the five error arrays, out_of_bounds, non_finite of
         the other environments), only those environments are recomputed; the other rows
-        are copies of ``current`` (``in_place``: its observation array itself is written)."""
+        are copies of ``current`` (``in_place``: its observation array itself is written).
+        ``noise`` ``(B, N, 12)``: measurement noise (see :func:`_features_env`)."""
         if env_mask is None or env_mask.all() or current is None:
-            return self._run(positions, velocities, steps, expert_cache, None, target_state, target_state)
+            return self._run(positions, velocities, steps, expert_cache, None, target_state, target_state, noise=noise)
         return self._run(
             positions, velocities, steps, expert_cache, None, target_state, target_state,
-            np.flatnonzero(env_mask), current, in_place,
+            np.flatnonzero(env_mask), current, in_place, noise=noise,
         )  # fmt: skip
 
     def step(
@@ -623,8 +656,15 @@ class FusedKernels:
         actions: np.ndarray,
         old_target_state: TargetState,
         new_target_state: TargetState,
+        disturbance: Optional[np.ndarray] = None,
+        noise: Optional[np.ndarray] = None,
     ) -> KernelOutputs:
         """Count the step (``steps`` ``(B,)`` in place) and advance ``positions`` and
         ``velocities`` in place by one period with validated ``actions`` ``(B, N, 2)``;
-        the outputs are those of the new state, with rewards and episode-end flags."""
-        return self._run(positions, velocities, steps, expert_cache, actions, old_target_state, new_target_state)
+        the outputs are those of the new state, with rewards and episode-end flags.
+        ``disturbance`` ``(B, N, 2)``: an unobserved world-frame acceleration added to the
+        executed one; ``noise``: the new state's measurement noise."""
+        return self._run(
+            positions, velocities, steps, expert_cache, actions, old_target_state, new_target_state,
+            disturbance=disturbance, noise=noise,
+        )  # fmt: skip

@@ -15,10 +15,17 @@ from typing import Dict, Tuple
 
 import numpy as np
 
-from formation_marl.formulas import local_observation
+from formation_marl.formulas import local_observation, measured_observation
 from formation_marl.geometry import Geometry
 
-__all__ = ["ObservationLayout", "OBSERVATION_FIELDS", "FieldColumns", "WORLD_HEADING_FIELD", "build_observations"]
+__all__ = [
+    "ObservationLayout",
+    "OBSERVATION_FIELDS",
+    "FieldColumns",
+    "WORLD_HEADING_FIELD",
+    "build_observations",
+    "build_measured_observations",
+]
 
 # (name, size, meaning) in layout order. A field is this entry and the line of
 # formulas.local_observation that writes it: the kernels, the numpy builder and the expert
@@ -171,4 +178,39 @@ def build_observations(
     )
     if WORLD_HEADING_FIELD[0] in layout.slices:
         out[..., layout[WORLD_HEADING_FIELD[0]]] = heading
+    return out
+
+
+def build_measured_observations(
+    layout: ObservationLayout,
+    geometry: Geometry,
+    noise: np.ndarray,
+    target_acceleration: np.ndarray,
+    radii: np.ndarray,
+    gaps: np.ndarray,
+    omega: float,
+    out: np.ndarray,
+) -> np.ndarray:
+    """:func:`build_observations` from noisy measurements: agent ``i`` measures its own, its
+    successor's and its predecessor's ``(p̄, v̄)`` with the noise ``noise[b, i]`` ``(12,)``
+    added in that order (own position, own velocity, next position, next velocity, prev
+    position, prev velocity, world frame), through
+    :func:`formation_marl.formulas.measured_observation`."""
+    positions, velocities = geometry.relative_position, geometry.relative_velocity
+    own = np.concatenate([positions, velocities], axis=-1)
+    measured = np.concatenate([own, np.roll(own, -1, axis=1), np.roll(own, 1, axis=1)], axis=-1) + noise
+    parts = [measured[..., column] for column in range(measured.shape[-1])]
+    cos, sin = measured_observation(
+        np.moveaxis(out, -1, 0),
+        layout.field_columns,
+        *parts,
+        target_acceleration_x=target_acceleration[:, None, 0],
+        target_acceleration_y=target_acceleration[:, None, 1],
+        radius=radii,
+        gap=gaps,
+        previous_gap=np.roll(gaps, 1),
+        omega=omega,
+    )
+    if WORLD_HEADING_FIELD[0] in layout.slices:
+        out[..., layout[WORLD_HEADING_FIELD[0]]] = np.stack([cos, sin], axis=-1)
     return out

@@ -14,7 +14,8 @@ start); agent ``i``'s ring neighbours are ``agent_{i+1}`` and ``agent_{i-1}`` (m
 
 ``Box(-max_acceleration, max_acceleration, (2,))``: the acceleration in the agent's Frenet
 frame (radial, tangential), or world ``(x, y)`` with ``action_frame="world"``. Actions
-outside the box are clipped component-wise; non-finite actions are a ``ValueError``.
+outside the box are clipped component-wise; non-finite actions are a ``ValueError``. With
+one ``max_acceleration`` per agent (heterogeneous saturation) each agent's box is its own.
 
 ## Rewards
 
@@ -103,8 +104,10 @@ class FormationParallelEnv(ParallelEnv):
         self._agent_index = {name: i for i, name in enumerate(self.possible_agents)}
         dtype = self.simulator.dtype
         self._observation_space = gymnasium.spaces.Box(-np.inf, np.inf, (self.layout.size,), dtype)
-        limit = self.config.max_acceleration
-        self._action_space = gymnasium.spaces.Box(-limit, limit, (2,), dtype)
+        self._action_spaces = {
+            agent: gymnasium.spaces.Box(-limit, limit, (2,), dtype)
+            for agent, limit in zip(self.possible_agents, self.config.acceleration_limits.tolist())
+        }
         self.state_space = gymnasium.spaces.Box(-np.inf, np.inf, (self.simulator.state_size,), dtype)
         self._renderer = None
 
@@ -115,7 +118,7 @@ class FormationParallelEnv(ParallelEnv):
 
     def action_space(self, agent: str) -> gymnasium.spaces.Box:
         self._check_agent(agent)
-        return self._action_space
+        return self._action_spaces[agent]
 
     def _check_agent(self, agent: str) -> None:
         if agent not in self._agent_index:

@@ -59,7 +59,8 @@ from formation_marl.geometry import (
     vector_norm,
     world_components,
 )
-from formation_marl.observation import ObservationLayout, build_observations
+from formation_marl.observation import ObservationLayout, build_measured_observations, build_observations
+from formation_marl.perturbations import Perturbations
 from formation_marl.starts import label_by_paper_rule, random_relative_start
 from formation_marl.targets import StaticTarget
 from formation_marl.validation import as_real_array, is_integer
@@ -114,6 +115,9 @@ class FormationSimulator:
         self.gaps = spec.d.astype(self.dtype)
         self.previous_gaps = np.roll(self.gaps, 1)
         self.omega = spec.omega
+        limits = config.acceleration_limits
+        # One number clips exactly as before; per-agent limits broadcast over (B, N, 2).
+        self._clip_limit = config.max_acceleration if np.all(limits == limits[0]) else limits[:, None]
         shape = (self.num_envs, self.num_agents, 2)
         self.positions = np.zeros(shape, dtype=self.dtype)
         self.velocities = np.zeros(shape, dtype=self.dtype)
@@ -138,6 +142,9 @@ class FormationSimulator:
             self._kernels = FusedKernels(
                 config, self.num_envs, self.layout, (gains.lam1, gains.lam2, gains.mu, gains.sigma), self.radii, self.gaps
             )
+        self.perturbations: Optional[Perturbations] = None
+        if config.perturbed:
+            self.perturbations = Perturbations(config, self.num_envs, self.layout.size, self.dtype)
         self._has_reset = False
 
     # ------------------------------------------------------------------ state
@@ -169,6 +176,7 @@ class FormationSimulator:
             "errors": {name: np.array(value) for name, value in self._errors.items()},
             "bounds": tuple(np.array(value) for value in self._bounds),
             "has_reset": self._has_reset,
+            "perturbations": None if self.perturbations is None else self.perturbations.get_state(),
         }
 
     def set_state(self, state: Mapping[str, Any]) -> None:
@@ -190,6 +198,8 @@ class FormationSimulator:
         self._errors = {name: np.array(value) for name, value in state["errors"].items()}
         self._bounds = tuple(np.array(value) for value in state["bounds"])
         self._has_reset = bool(state["has_reset"])
+        if self.perturbations is not None:
+            self.perturbations.set_state(state["perturbations"])
 
     def _target_at(self, times: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
         trajectory = self.config.target_trajectory
@@ -209,10 +219,13 @@ class FormationSimulator:
             self._static_target = state
         return state
 
-    def _refresh(self, env_mask: Optional[np.ndarray] = None, in_place: bool = False) -> None:
+    def _refresh(
+        self, env_mask: Optional[np.ndarray] = None, in_place: bool = False, noise: Optional[np.ndarray] = None
+    ) -> None:
         """Geometry, observations, errors and bounds of the current state, once per change
         (new arrays). ``env_mask`` ``(B,)`` says which environments changed: the fused kernel
-        recomputes only those, the numpy path all of them."""
+        recomputes only those, the numpy path all of them. ``noise`` ``(B, N, 12)``: the
+        measurement noise of :class:`~formation_marl.perturbations.Perturbations`."""
         self.target_state = self._target_at(self.time)
         if self._kernels is not None:
             # Before the first refresh there are no current outputs to keep.
@@ -222,16 +235,21 @@ class FormationSimulator:
                 current = (self.observations, errors, *self._bounds)
             outputs = self._kernels.refresh(
                 self.positions, self.velocities, self.steps, self.expert_cache, self.target_state, env_mask, current,
-                in_place,
+                in_place, noise,
             )  # fmt: skip
             self._store(outputs)
             return
         self._geometry = None
         geometry = self.geometry
         observations = np.empty((self.num_envs, self.num_agents, self.layout.size), dtype=self.dtype)
-        build_observations(
-            self.layout, geometry, self.target_state[2], self.radii, self.gaps, self.omega, observations
-        )
+        parts = (self.target_state[2], self.radii, self.gaps, self.omega, observations)
+        if noise is None:
+            build_observations(self.layout, geometry, *parts)
+        else:
+            build_measured_observations(self.layout, geometry, noise, *parts)
+        if self.perturbations is not None and env_mask is not None and self.observations.shape == observations.shape:
+            # Fresh noise (or a delayed view) must not replace the rows of the other envs.
+            observations[~env_mask] = self.observations[~env_mask]
         self.observations = observations
         self._errors = self._errors_of(geometry)
         out_of_bounds = geometry.distance > self.config.bound
@@ -319,7 +337,12 @@ class FormationSimulator:
         self.positions[env_mask] = positions
         self.velocities[env_mask] = velocities
         self.steps[env_mask] = 0
-        self._refresh(env_mask, in_place)
+        perturbations = self.perturbations
+        if perturbations is None:
+            self._refresh(env_mask, in_place)
+        else:
+            self._refresh(env_mask, in_place, perturbations.measurement_noise(self.rng))
+            perturbations.reset(env_mask, self.observations, self.rng)
         if "positions" in options:
             too_large = self._non_finite_outputs() & env_mask
             if too_large.any():
@@ -355,8 +378,9 @@ class FormationSimulator:
 
     # ------------------------------------------------------------------ step
     def clip_actions(self, actions: np.ndarray) -> np.ndarray:
-        """Component-wise clip to ``[-max_acceleration, max_acceleration]`` (documented)."""
-        return clip_acceleration(actions, self.config.max_acceleration)
+        """Component-wise clip of ``(..., N, 2)`` to each agent's ``[-max_acceleration,
+        max_acceleration]`` (documented)."""
+        return clip_acceleration(actions, self._clip_limit)
 
     def validate_actions(self, actions: Any) -> np.ndarray:
         """Actions as a ``(B, N, 2)`` array; ``ValueError`` naming the agent when not finite."""
@@ -404,20 +428,26 @@ class FormationSimulator:
         input format and name the agent in their errors."""
         # Both backends build new arrays each step, so these stay the last finite outputs.
         previous_observations, previous_errors = self.observations, self._errors
+        perturbations, disturbance, noise = self.perturbations, None, None
+        if perturbations is not None:
+            # One order of draws for both backends: actuator, disturbance, measurements.
+            actions = perturbations.noisy_actions(actions, self.rng)
+            disturbance = perturbations.step_disturbance(self.rng)
+            noise = perturbations.measurement_noise(self.rng)
         if self._kernels is not None:
             # The fused kernel also counts the step, checks its outputs, floors its rewards
             # and sets the episode-end flags as it writes them.
             new_target_state = self._static_target or self._target_at((self.steps + 1) * self.config.dt)
             outputs = self._kernels.step(
                 self.positions, self.velocities, self.steps, self.expert_cache, actions, self.target_state,
-                new_target_state,
+                new_target_state, disturbance, noise,
             )  # fmt: skip
             self.target_state = new_target_state
             self._store(outputs)
             out_of_bounds, non_finite = outputs.out_of_bounds, outputs.non_finite
             rewards, terminated, truncated = outputs.rewards, outputs.terminated, outputs.truncated
         else:
-            rewards = self._numpy_step(actions)
+            rewards = self._numpy_step(actions, disturbance, noise)
             out_of_bounds, non_finite = self._bounds
             non_finite = non_finite | self._non_finite_outputs()
             rewards = floor_reward(np.where(non_finite[:, None], MIN_REWARD, rewards))
@@ -425,6 +455,11 @@ class FormationSimulator:
             truncated = (self.steps >= self.config.max_steps) & ~terminated
         if non_finite.any():
             self._keep_last_finite(non_finite, previous_observations, previous_errors)
+        if perturbations is not None and perturbations.delay:
+            self.observations = perturbations.delayed(self.observations)
+            if self.config.reward == "imitation":
+                # The expert to imitate acts on what the agent sees.
+                self.expert_cache = self.clip_actions(expert_action(self.observations, self.layout, self.expert_gains))
         infos = self._error_infos()
         infos["out_of_bounds"] = out_of_bounds
         infos["non_finite"] = non_finite
@@ -440,8 +475,11 @@ class FormationSimulator:
             observations = self.observations
         return observations, rewards, terminated, truncated, infos
 
-    def _numpy_step(self, actions: np.ndarray) -> np.ndarray:
-        """The numpy path of :meth:`step`: integrate, refresh, and return rewards ``(B, N)``."""
+    def _numpy_step(
+        self, actions: np.ndarray, disturbance: Optional[np.ndarray] = None, noise: Optional[np.ndarray] = None
+    ) -> np.ndarray:
+        """The numpy path of :meth:`step`: integrate (with the unobserved ``disturbance``
+        ``(B, N, 2)``), refresh (with the measurement ``noise``), and return rewards ``(B, N)``."""
         applied = self.clip_actions(actions)
         geometry = self.geometry
         cos, sin = geometry.heading[..., 0], geometry.heading[..., 1]
@@ -466,11 +504,13 @@ class FormationSimulator:
                 holding_acceleration(target_acceleration[..., 1], self.omega, relative_position[..., 1]),
             )
         world_actions = np.stack([world_x, world_y], axis=-1)
+        if disturbance is not None:
+            world_actions = world_actions + disturbance
         self.positions[...], self.velocities[...] = zero_order_hold(
             self.positions, self.velocities, world_actions, config.dt
         )
         self.steps += 1
-        self._refresh()
+        self._refresh(noise=noise)
         if config.reward == "imitation":
             return -imitation
         errors = self._errors

@@ -11,7 +11,9 @@ together, auto-reset in the same step.
 * ``observation_space``: ``Box(-inf, inf, (obs_dim,))`` with the simulator's dtype, the named
   layout of :mod:`formation_marl.observation` (``venv.layout``).
 * ``action_space``: ``Box(-max_acceleration, max_acceleration, (2,))`` in the configured
-  action frame; actions outside the box are clipped component-wise (documented).
+  action frame; actions outside the box are clipped component-wise (documented). With one
+  ``max_acceleration`` per agent, every row shares the box of the largest limit (SB3 has one
+  space for all rows) and the simulator clips row ``k`` to agent ``k % N``'s own limit.
 * ``step`` returns observations ``(B·N, obs_dim)``, rewards ``(B·N,)`` float32 (SB3's
   convention), dones ``(B·N,)`` bool and a list of ``B·N`` info dicts.
 
@@ -69,7 +71,7 @@ class FormationVecEnv(VecEnv):
         self.layout = self.simulator.layout
         dtype = self.simulator.dtype
         observation_space = gymnasium.spaces.Box(-np.inf, np.inf, (self.layout.size,), dtype)
-        limit = config.max_acceleration
+        limit = config.max_acceleration_bound
         action_space = gymnasium.spaces.Box(-limit, limit, (2,), dtype)
         self.last_infos: Dict[str, Any] = {}
         self._actions: Optional[np.ndarray] = None

@@ -72,6 +72,16 @@ def assert_runs_agree(first, second, tolerance):
         dict(formation="paper-2", target="circle", reward="team", max_steps=15),
         dict(formation="paper-3", target="figure-eight", action_frame="world", reward="imitation"),
         dict(formation="paper-2", target="constant-velocity", action_frame="world", bound=4.0),
+        # Every perturbation knob (docs/challenges.md): both backends get the same draws.
+        dict(formation="paper-1", max_acceleration=[0.3, 0.5, 1.0, 2.0, 20.0, 0.8]),
+        dict(formation="paper-2", target="circle", observation_noise=0.05, max_steps=15),
+        dict(formation="paper-3", target="figure-eight", action_frame="world", observation_noise=0.1, reward="imitation"),
+        dict(formation="paper-1", action_noise=0.5, reward="team"),
+        dict(formation="paper-2", observation_delay=3, max_steps=12),
+        dict(formation="paper-3", observation_delay=2, observation_noise=0.02, reward="imitation", max_steps=25),
+        dict(formation="paper-1", disturbance={"kind": "constant", "acceleration": [0.2, -0.1]}),
+        dict(formation="paper-2", disturbance={"kind": "gusts", "scale": 0.5, "correlation_time": 1.0}, max_steps=15),
+        dict(formation="paper-1", disturbance={"kind": "gusts", "scale": 0.5, "correlation_time": 0.5, "per_agent": True}),
     ],
 )
 @pytest.mark.parametrize("policy", ["random", "expert"])
