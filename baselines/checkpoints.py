@@ -7,6 +7,10 @@
   network maps a normalised observation ``(obs - obs_mean) / obs_std`` to a Frenet-frame
   acceleration and is shared by all agents. Loaded with ``torch.load(weights_only=True)``,
   so a checkpoint cannot run code.
+* ``*.pt`` with ``format = "formation-marl-residual-v1"`` — a **residual policy on the expert**
+  (:class:`ResidualPolicy`): the same payload, plus ``config["residual"] = {"gate_scale",
+  "expert_gains"}``. Its action is the paper's law from the observation plus the network's
+  correction scaled by :func:`correction_gate`, which vanishes at the agent's desired state.
 * ``*.zip`` — a Stable-Baselines3 PPO model, run with ``predict(obs, deterministic=True)``
   on the ``(B·N, obs_dim)`` agent rows (parameter sharing, as in the SB3 adapter), on
   observations normalised by the ``VecNormalize`` statistics saved beside it when there are
@@ -20,11 +24,17 @@ from typing import Any, Dict, Optional, Sequence
 import numpy as np
 
 from baselines.normaliser import ObservationNormaliser
+from formation_marl import ObservationLayout
+from formation_marl.controller import ExpertGains, expert_action
 from formation_marl.io import atomic_write
 from formation_marl.validation import is_integer
 
 __all__ = [
     "MLP_FORMAT",
+    "RESIDUAL_FORMAT",
+    "ResidualPolicy",
+    "correction_gate",
+    "load_torch_policy",
     "TRAINING_CHECKPOINT",
     "ACTIVATIONS",
     "PolicyLoadError",
@@ -40,6 +50,8 @@ __all__ = [
 ]
 
 MLP_FORMAT = "formation-marl-mlp-v1"
+RESIDUAL_FORMAT = "formation-marl-residual-v1"
+CHECKPOINT_FORMATS = (MLP_FORMAT, RESIDUAL_FORMAT)
 # The checkpoint file inside a training output folder (``formation-marl train ... --out DIR``).
 TRAINING_CHECKPOINT = "policy.pt"
 ACTIVATIONS = ("tanh", "relu")
@@ -73,8 +85,11 @@ def save_mlp_checkpoint(
     obs_mean: Optional[np.ndarray] = None,
     obs_std: Optional[np.ndarray] = None,
     extra: Optional[Dict[str, Any]] = None,
+    residual: Optional[Dict[str, Any]] = None,
 ) -> None:
-    """Write a ``.pt`` checkpoint that :class:`TorchMLPPolicy` loads (normaliser statistics included).
+    """Write a ``.pt`` checkpoint that :class:`TorchMLPPolicy` loads (normaliser statistics included);
+    with ``residual`` (``{"gate_scale": s, "expert_gains": {"lam1", "lam2", "mu", "sigma"}}``)
+    a residual policy's checkpoint that :class:`ResidualPolicy` loads.
 
     The file is written to a temporary name and moved into place, so ``path`` holds the
     previous checkpoint or the new one, never a partial file. ``extra`` must hold only what
@@ -89,7 +104,11 @@ def save_mlp_checkpoint(
         "obs_mean": None if obs_mean is None else np.asarray(obs_mean, dtype=np.float64).tolist(),
         "obs_std": None if obs_std is None else np.asarray(obs_std, dtype=np.float64).tolist(),
     }
-    payload = {"format": MLP_FORMAT, "state_dict": model.state_dict(), "config": config, "extra": extra or {}}
+    if residual is not None:
+        config["residual"] = {"gate_scale": float(residual["gate_scale"]),
+                              "expert_gains": {name: float(value) for name, value in residual["expert_gains"].items()}}
+    payload = {"format": MLP_FORMAT if residual is None else RESIDUAL_FORMAT, "state_dict": model.state_dict(),
+               "config": config, "extra": extra or {}}
     atomic_write(path, lambda temporary: torch.save(payload, temporary))
 
 
@@ -107,10 +126,10 @@ def read_mlp_checkpoint(path: str) -> Dict[str, Any]:
         raise PolicyLoadError(
             f"cannot load policy from {path}: not a torch checkpoint ({type(error).__name__})"
         ) from None
-    if not isinstance(payload, dict) or payload.get("format") != MLP_FORMAT or "state_dict" not in payload:
+    if not isinstance(payload, dict) or payload.get("format") not in CHECKPOINT_FORMATS or "state_dict" not in payload:
         raise PolicyLoadError(
             f"cannot load policy from {path}: not a formation-marl MLP checkpoint "
-            f"(expected a dict with format={MLP_FORMAT!r}, 'state_dict' and 'config')"
+            f"(expected a dict with format one of {list(CHECKPOINT_FORMATS)}, 'state_dict' and 'config')"
         )
     return payload
 
@@ -188,6 +207,7 @@ class TorchMLPPolicy:
         self.normaliser = ObservationNormaliser.from_checkpoint(obs_mean, obs_std)
         extra = payload.get("extra", {})
         self.extra: Dict[str, Any] = extra if isinstance(extra, dict) else {}
+        self.config = config
         self.torch = torch
 
     def act(self, observations: np.ndarray) -> np.ndarray:
@@ -197,6 +217,52 @@ class TorchMLPPolicy:
         with self.torch.no_grad():
             actions = self.network(self.torch.as_tensor(observations, dtype=self.torch.float32))
         return actions.numpy().astype(np.float64)
+
+
+def correction_gate(observations: np.ndarray, layout: ObservationLayout, scale: float) -> np.ndarray:
+    """``tanh(e / scale)`` per agent ``(...,)``, ``e`` the norm of the agent's own formation
+    errors read from its observation (radial error, both gap errors, angular-rate error):
+    0 at the agent's desired state, so a gated correction keeps the expert's equilibrium."""
+    radial = layout.get(observations, "radial_error")
+    gap_next = layout.get(observations, "gap_next") - layout.get(observations, "desired_gap_next")
+    gap_prev = layout.get(observations, "gap_prev") - layout.get(observations, "desired_gap_prev")
+    rate = layout.get(observations, "angular_rate") - layout.get(observations, "desired_rate")
+    return np.tanh(np.sqrt(radial ** 2 + gap_next ** 2 + gap_prev ** 2 + rate ** 2) / scale)
+
+
+class ResidualPolicy(TorchMLPPolicy):
+    """A residual policy on the expert (``formation-marl-residual-v1``): the paper's law from
+    each agent's observation plus the network's correction times :func:`correction_gate`.
+    Frenet-frame actions; the env clips them to its action box as it clips any policy's."""
+
+    def __init__(self, path: str, obs_dim: int):
+        super().__init__(path, obs_dim)
+        residual = self.config.get("residual")
+        try:
+            self.gate_scale = float(residual["gate_scale"])
+            self.gains = ExpertGains(**{name: float(residual["expert_gains"][name])
+                                        for name in ("lam1", "lam2", "mu", "sigma")})
+        except (TypeError, KeyError, ValueError):
+            raise PolicyLoadError(f"cannot load policy from {path}: config residual must hold gate_scale and "
+                                  f"expert_gains (lam1, lam2, mu, sigma), got {residual!r:.200}") from None
+        if not self.gate_scale > 0:
+            raise PolicyLoadError(f"cannot load policy from {path}: residual gate_scale must be > 0, got {self.gate_scale}")
+        self.layout = ObservationLayout.for_action_frame("frenet")
+        if self.layout.size != obs_dim:
+            raise PolicyLoadError(f"cannot load policy from {path}: a residual policy acts in the Frenet frame "
+                                  f"(observations of size {self.layout.size}), the task has {obs_dim}")
+
+    def act(self, observations: np.ndarray) -> np.ndarray:
+        observations = np.asarray(observations, dtype=np.float64)
+        gate = correction_gate(observations, self.layout, self.gate_scale)
+        return expert_action(observations, self.layout, self.gains) + gate[..., None] * super().act(observations)
+
+
+def load_torch_policy(path: str, obs_dim: int) -> TorchMLPPolicy:
+    """The policy of a ``.pt`` checkpoint: :class:`ResidualPolicy` or :class:`TorchMLPPolicy` by its format."""
+    if read_mlp_checkpoint(path)["format"] == RESIDUAL_FORMAT:
+        return ResidualPolicy(path, obs_dim)
+    return TorchMLPPolicy(path, obs_dim)
 
 
 # Where a model's VecNormalize statistics are looked for, beside the .zip ({stem} is its name

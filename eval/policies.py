@@ -39,6 +39,7 @@ from baselines.checkpoints import (
     TorchMLPPolicy,
     build_mlp,
     is_rllib_checkpoint,
+    load_torch_policy,
     save_mlp_checkpoint,
 )
 from formation_marl.validation import is_real_number
@@ -169,12 +170,12 @@ def make_policy(name_or_path: str, simulator: Any, seed: Optional[int] = None) -
                 f"checkpoint not found: {name_or_path} is a folder without {TRAINING_CHECKPOINT} "
                 "(a training output folder holds one)"
             )
-        return TorchMLPPolicy(folder_checkpoint, simulator.layout.size)
+        return load_torch_policy(folder_checkpoint, simulator.layout.size)
     if not os.path.isfile(name_or_path):
         raise PolicyLoadError(f"checkpoint not found: {name_or_path}")
     obs_dim = simulator.layout.size
     if name_or_path.endswith(".zip"):
         return SB3Policy(name_or_path, obs_dim)
     if name_or_path.endswith(".pt"):
-        return TorchMLPPolicy(name_or_path, obs_dim)
+        return load_torch_policy(name_or_path, obs_dim)
     raise PolicyLoadError(f"cannot load policy from {name_or_path}: expected a .pt or .zip checkpoint")

@@ -26,6 +26,7 @@ import numpy as np
 from formation_marl import PAPER_TASKS, EnvConfig, FormationSpec
 from formation_marl.spec import gaps_from_weights
 from formation_marl.starts import near_ring_relative_start
+from formation_marl.validation import is_integer
 
 __all__ = [
     "FAMILIES",
@@ -36,6 +37,7 @@ __all__ = [
     "TRAINING_TARGETS",
     "TrainingScenario",
     "family_scenarios",
+    "sized_scenarios",
     "task_scenario",
     "resolve_task_name",
     "scenario_starts",
@@ -70,6 +72,8 @@ RADIUS_RANGE = (0.5, 2.2)
 OMEGA_LIMIT = 1.1
 NEAR_RING_SPREAD = (0.2, 0.6)
 NEAR_RING_SPEED = 0.05
+# The first entropy word after the formations tag of sized_scenarios (families use 0, 1).
+SIZED_STREAM = 2
 
 
 def seed_stream(name: str, *words: int) -> np.random.Generator:
@@ -172,6 +176,24 @@ def family_scenarios(family: str, count: int, first: int = 0, max_agents: int = 
             scenarios.append(TrainingScenario(name, formation, target, spread, NEAR_RING_SPEED, (FAMILIES.index(family), index)))
         else:
             scenarios.append(TrainingScenario(name, formation, target, None, 0.5, (FAMILIES.index(family), index)))
+    return scenarios
+
+
+def sized_scenarios(num_agents: int, count: int, first: int = 0) -> List[TrainingScenario]:
+    """Scenarios ``first .. first + count - 1`` of ``num_agents`` agents each, drawn by the
+    ``general`` family's rule for large formations (near-ring starts), from a stream of their
+    own (``seed_stream("formations", 2, num_agents, index)``): training rings of a chosen size."""
+    if not is_integer(num_agents) or num_agents < LARGE_N_RANGE[0]:
+        raise ValueError(f"num_agents must be an integer >= {LARGE_N_RANGE[0]}, got {num_agents!r}")
+    scenarios = []
+    for index in range(first, first + count):
+        rng = seed_stream("formations", SIZED_STREAM, num_agents, index)
+        name = f"ring-{num_agents}/{index}"
+        formation = _random_formation(rng, int(num_agents), True, name)
+        spread = round(float(rng.uniform(*NEAR_RING_SPREAD)), 3)
+        target = TRAINING_TARGETS[index % len(TRAINING_TARGETS)]
+        scenarios.append(TrainingScenario(name, formation, target, spread, NEAR_RING_SPEED,
+                                          (SIZED_STREAM, int(num_agents), index)))
     return scenarios
 
 

@@ -83,8 +83,9 @@ from baselines.checkpoints import (
 )
 from baselines.normaliser import ObservationNormaliser
 from formation_marl import __version__
+from formation_marl.controller import ExpertGains
 from train.ppo_config import PPOConfig
-from train.ppo_envs import FamilyVecEnv, make_normalizer, raw_env, reward_transform, training_vec_env
+from train.ppo_envs import FamilyVecEnv, make_normalizer, raw_env, residual_wrapper, training_vec_env, wrap_rows
 from train.run_logger import RunLogger, read_log
 from train.shell import ConfigError, RunFolder, Trainer
 
@@ -126,11 +127,13 @@ def export_policy(path: str, model: Any, normalizer: Any, config: PPOConfig, ext
     hidden_sizes, activation = _network_shape(config)
     statistics = normalizer_statistics(normalizer)
     network = export_network(model.policy, hidden_sizes, activation)
-    metadata = {"algorithm": "ppo" if config.init is None else "bc+ppo", "task": config.task, "family": config.family,
+    algorithm = "residual-ppo" if config.residual else "ppo" if config.init is None else "bc+ppo"
+    metadata = {"algorithm": algorithm, "task": config.task, "family": config.family,
                 "config": dataclasses.asdict(config), "package_version": __version__}
     metadata.update(extra or {})
+    residual = {"gate_scale": config.gate_scale, "expert_gains": dataclasses.asdict(ExpertGains())} if config.residual else None
     save_mlp_checkpoint(path, network, statistics.mean.size, hidden_sizes, activation, obs_mean=statistics.mean,
-                        obs_std=statistics.divisor, extra=metadata)
+                        obs_std=statistics.divisor, extra=metadata, residual=residual)
     return path
 
 
@@ -353,10 +356,14 @@ def _resume(config: PPOConfig, folder: RunFolder) -> Tuple[PPO, Dict[str, Any]]:
         raise ConfigError(f"cannot resume: {folder.path} holds no {CHECKPOINT_FOLDER}/{STATE_FILE} of a PPO run") from None
     rows = training_vec_env(config)
     rows.set_state(state["rows"])
-    normalizer = VecNormalize.load(os.path.join(checkpoint, VECNORMALIZE_FILE), reward_transform(rows, config))
+    normalizer = VecNormalize.load(os.path.join(checkpoint, VECNORMALIZE_FILE), wrap_rows(rows, config))
     normalizer.returns = state["returns"]
     model = PPO.load(os.path.join(checkpoint, MODEL_FILE), env=normalizer, device="cpu")
     set_sb3_rollout_state(model, state["sb3"])
+    residual = residual_wrapper(normalizer)
+    if residual is not None:
+        # The normaliser's last raw observations are the residual wrapper's (it sits below).
+        residual.last_observations = state["sb3"]["old_obs"]
     model.num_timesteps = state["num_timesteps"]
     random.setstate(state["random"]["python"])
     np.random.set_state(state["random"]["numpy"])
@@ -390,6 +397,11 @@ def _train(config: PPOConfig, folder: RunFolder, resume: bool, show_progress: bo
         model = _build_model(config, normalizer)
         if config.init is not None:
             _warm_start(model, normalizer, config)
+        if config.residual:
+            # The correction starts at exactly zero: step 0 is the expert.
+            with torch.no_grad():
+                model.policy.action_net.weight.zero_()
+                model.policy.action_net.bias.zero_()
         state = {"iteration": 0, "seconds": 0.0}
     logger = RunLogger(folder, LOG_COLUMNS, resume_step=model.num_timesteps if resume else None)
     remaining = config.timesteps - model.num_timesteps
@@ -407,11 +419,11 @@ def _train(config: PPOConfig, folder: RunFolder, resume: bool, show_progress: bo
     logger.close()
     _save_model(folder, MODEL_FILE, model)
     folder.save(VECNORMALIZE_FILE, lambda temporary: model.get_env().save(temporary))
-    extra = {"step": int(model.num_timesteps), "train_seconds": round(run.seconds, 1)}
     if config.snapshot_every > 0:
         export_policy(folder.file(SNAPSHOT_FOLDER, f"step_{model.num_timesteps:010d}.pt"), model, model.get_env(),
-                      config, extra)
-    return export_policy(folder.file(TRAINING_CHECKPOINT), model, model.get_env(), config, extra)
+                      config, {"step": int(model.num_timesteps), "train_seconds": round(run.seconds, 1)})
+    # No wall clock in policy.pt (it is in log.csv): a seed gives the same file byte for byte.
+    return export_policy(folder.file(TRAINING_CHECKPOINT), model, model.get_env(), config, {"step": int(model.num_timesteps)})
 
 
 OUTPUTS = (TRAINING_CHECKPOINT, MODEL_FILE, VECNORMALIZE_FILE, SNAPSHOT_FOLDER, CHECKPOINT_FOLDER)

@@ -9,7 +9,7 @@ from typing import Any, Dict, List, Optional
 
 from baselines.checkpoints import PolicyLoadError, read_mlp_checkpoint
 from baselines.normaliser import OBS_STD_FLOOR
-from formation_marl.validation import is_real_number
+from formation_marl.validation import is_integer, is_real_number
 from train.family import FAMILIES, resolve_task_name
 from train.shell import ConfigError, check_integers, check_network, check_numbers
 
@@ -34,6 +34,11 @@ class PPOConfig:
     """Formations simulated in parallel for a task (rows = num_envs · N)."""
     envs_per_agent_count: int = 4
     """Family: formations simulated per agent count N (rows = this · Σ N)."""
+    large_agent_counts: List[int] = field(default_factory=list)
+    """Family: ring sizes N >= 13 trained beside the family's, a slot each of ``large_envs_per_agent_count``
+    formations drawn for that N by the family's large-formation rule (near-ring starts)."""
+    large_envs_per_agent_count: int = 1
+    """Family: formations simulated per large ring size."""
     resample_every: int = 5
     """Family: rollouts between redraws of each slot's formation."""
     horizon: int = 300
@@ -90,6 +95,12 @@ class PPOConfig:
     """Gradient norm clip."""
     target_kl: Optional[float] = None
     """Stop a rollout's epochs early when the approximate KL exceeds this; None: never."""
+    residual: bool = False
+    """A residual policy on the expert: the executed action is the expert's plus the network's output
+    times the correction gate (``tanh(local error / gate_scale)``); the network's last layer starts at
+    zero, so the policy is the expert at step 0."""
+    gate_scale: float = 0.05
+    """Residual: the local formation error at which the correction gate reaches tanh(1) ≈ 0.76."""
     critic_warmup_steps: int = 0
     """Agent-steps at the start during which only the value network learns (the policy is frozen)."""
     checkpoint_every: int = 1_000_000
@@ -133,6 +144,19 @@ class PPOConfig:
         if self.reward not in ("local", "team"):
             raise ConfigError(f"reward must be 'local' or 'team', got {self.reward!r}")
         check_network(self)
+        check_integers(self, ("large_envs_per_agent_count",), 1)
+        if not isinstance(self.large_agent_counts, (list, tuple)) or not all(
+                is_integer(count) and count >= 13 for count in self.large_agent_counts):
+            raise ConfigError(f"large_agent_counts must be a list of integers >= 13, got {self.large_agent_counts!r}")
+        self.large_agent_counts = sorted({int(count) for count in self.large_agent_counts})
+        if self.large_agent_counts and self.family is None:
+            raise ConfigError("large_agent_counts adds ring sizes to a family: give family too")
+        if not isinstance(self.residual, bool):
+            raise ConfigError(f"residual must be true or false, got {self.residual!r}")
+        if self.residual and self.init is not None:
+            raise ConfigError("a residual policy starts from the expert: give residual or init, not both")
+        if not is_real_number(self.gate_scale) or not 0 < self.gate_scale < math.inf:
+            raise ConfigError(f"gate_scale must be a number > 0, got {self.gate_scale!r}")
         if self.init is not None:
             if not os.path.isfile(self.init):
                 raise ConfigError(f"init: BC checkpoint not found: {self.init}")

@@ -13,31 +13,76 @@ from typing import Any, Dict, List, Mapping, Optional, Tuple
 import numpy as np
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecNormalize
 
+from baselines.checkpoints import correction_gate
+from formation_marl import ObservationLayout
+from formation_marl.controller import ExpertGains, expert_action
 from formation_marl.vec_env import FormationVecEnv
-from train.family import FORMATION_BLOCKS, TrainingScenario, family_scenarios, reset_seed, seed_stream, task_scenario
+from train.family import (
+    FORMATION_BLOCKS,
+    TrainingScenario,
+    family_scenarios,
+    reset_seed,
+    scenario_starts,
+    seed_stream,
+    sized_scenarios,
+    task_scenario,
+)
 from train.ppo_config import PPOConfig, env_overrides
 
-__all__ = ["TaskVecEnv", "FamilyVecEnv", "training_vec_env", "reward_transform", "make_normalizer", "raw_env", "NO_CLIP"]
+__all__ = ["ScenarioVecEnv", "ResidualActions", "TaskVecEnv", "FamilyVecEnv", "training_vec_env", "reward_transform", "make_normalizer", "raw_env", "residual_wrapper", "wrap_rows", "NO_CLIP"]
 
 # Observations are not clipped: the exported .pt network has no clip, and the two must agree.
 NO_CLIP = 1e6
 
 
-class TaskVecEnv(FormationVecEnv):
-    """One paper task as SB3 rows (:class:`formation_marl.vec_env.FormationVecEnv`), seeded
-    from the training start stream, with the resume state of :class:`FamilyVecEnv`."""
+class ScenarioVecEnv(FormationVecEnv):
+    """The formations of one training scenario as SB3 rows
+    (:class:`formation_marl.vec_env.FormationVecEnv`), seeded from the training start stream.
+    A near-ring scenario (large rings) starts every episode near its ring, from the start
+    stream of :func:`train.family.scenario_starts` (episode ``k`` of the slot is its round ``k``);
+    the others take the simulator's random starts."""
 
-    def __init__(self, config: PPOConfig):
-        scenario = task_scenario(config.task)
-        super().__init__(config.num_envs, scenario.env_config(config.horizon, **env_overrides(config)))
-        self.seed(reset_seed(scenario, config.seed))
+    def __init__(self, num_envs: int, scenario: TrainingScenario, config: PPOConfig, round_index: int = 0):
+        super().__init__(num_envs, scenario.env_config(config.horizon, **env_overrides(config)))
+        self.scenario = scenario
+        self.run_seed = int(config.seed)
+        self.episodes = 0
+        self.seed(reset_seed(scenario, config.seed, round_index=round_index))
+
+    def _restart_near_ring(self, ended: np.ndarray) -> None:
+        starts = scenario_starts(self.scenario, self.config, self.run_seed, int(ended.sum()), self.episodes)
+        self.episodes += 1
+        self.simulator.reset_envs(ended, {"positions": starts[0], "velocities": starts[1]})
+
+    def reset(self) -> np.ndarray:
+        observations = super().reset()
+        if self.scenario.start_spread is None:
+            return observations
+        self._restart_near_ring(np.ones(self.num_formations, dtype=bool))
+        return self.simulator.observations.reshape(self.num_envs, -1)
+
+    def step_wait(self) -> Any:
+        observations, rewards, dones, infos = super().step_wait()
+        ended = dones.reshape(self.num_formations, self.num_agents)[:, 0]
+        if self.scenario.start_spread is not None and ended.any():
+            self._restart_near_ring(ended)
+            observations = self.simulator.observations.reshape(self.num_envs, -1)
+        return observations, rewards, dones, infos
 
     def get_state(self) -> Dict[str, Any]:
-        """The simulator's state (:meth:`FormationSimulator.get_state`)."""
-        return {"simulator": self.simulator.get_state()}
+        """The simulator's state (:meth:`FormationSimulator.get_state`) and the near-ring episode count."""
+        return {"simulator": self.simulator.get_state(), "episodes": self.episodes}
 
     def set_state(self, state: Mapping[str, Any]) -> None:
         self.simulator.set_state(state["simulator"])
+        self.episodes = int(state["episodes"])
+
+
+class TaskVecEnv(ScenarioVecEnv):
+    """One paper task's rows."""
+
+    def __init__(self, config: PPOConfig):
+        super().__init__(config.num_envs, task_scenario(config.task), config)
 
 
 def training_vec_env(config: PPOConfig) -> VecEnv:
@@ -48,8 +93,10 @@ def training_vec_env(config: PPOConfig) -> VecEnv:
 class FamilyVecEnv(VecEnv):
     """Formations of a training family as one SB3 ``VecEnv`` of a fixed number of rows.
 
-    One slot per agent count ``N`` of the family (3..12 for ``small``), each an
-    ``sb3_vec_env`` of ``envs_per_agent_count`` formations of ``N`` agents. Every
+    One slot per agent count ``N`` of the family (3..12 for ``small``), each a
+    :class:`ScenarioVecEnv` of ``envs_per_agent_count`` formations of ``N`` agents, and one per
+    ring size of ``large_agent_counts`` (``large_envs_per_agent_count`` formations of
+    :func:`train.family.sized_scenarios`, near-ring starts). Every
     ``resample_every`` rollouts (:meth:`request_resample`) each slot's formation is replaced by
     the next formation of that ``N`` in the family, drawn in a seeded order; the episodes
     cut by a redraw end as time-limit truncations (their value is bootstrapped), so the
@@ -67,33 +114,34 @@ class FamilyVecEnv(VecEnv):
         for scenario in pool:
             if scenario.start_spread is None:
                 self.pools.setdefault(scenario.formation.num_agents, []).append(scenario)
+        for count in config.large_agent_counts:
+            self.pools[count] = sized_scenarios(count, pool_size // 10, first=FORMATION_BLOCKS["ppo_pool"])
         self.agent_counts = sorted(self.pools)
         self.rng = seed_stream("family_order", config.seed)
         for count in self.agent_counts:
             self.rng.shuffle(self.pools[count])
         self.draws = {count: 0 for count in self.agent_counts}
         self.resets = 0
-        self.slots: List[FormationVecEnv] = [self._new_slot(count) for count in self.agent_counts]
+        self.slots: List[ScenarioVecEnv] = [self._new_slot(count) for count in self.agent_counts]
         self.rows = [slot.num_envs for slot in self.slots]
         self.layout = self.slots[0].layout
         self._resample_pending = False
         self._actions: Optional[np.ndarray] = None
         super().__init__(sum(self.rows), self.slots[0].observation_space, self.slots[0].action_space)
 
-    def _new_slot(self, count: int) -> FormationVecEnv:
+    def _new_slot(self, count: int) -> ScenarioVecEnv:
         pool = self.pools[count]
         scenario = pool[self.draws[count] % len(pool)]
         self.draws[count] += 1
-        slot = FormationVecEnv(self.config.envs_per_agent_count,
-                               scenario.env_config(self.config.horizon, **env_overrides(self.config)))
-        slot.seed(reset_seed(scenario, self.config.seed, round_index=self.draws[count]))
-        return slot
+        large = count in self.config.large_agent_counts
+        envs = self.config.large_envs_per_agent_count if large else self.config.envs_per_agent_count
+        return ScenarioVecEnv(envs, scenario, self.config, round_index=self.draws[count])
 
     def get_state(self) -> Dict[str, Any]:
         """What the rows continue from: the draw counts, the order generator, a pending
         redraw and each slot's simulator state (the slots' formations follow from the counts)."""
         return {"draws": dict(self.draws), "rng": self.rng.bit_generator.state, "resample": self._resample_pending,
-                "slots": [slot.simulator.get_state() for slot in self.slots]}
+                "slots": [slot.get_state() for slot in self.slots]}
 
     def set_state(self, state: Mapping[str, Any]) -> None:
         self.rng.bit_generator.state = state["rng"]
@@ -101,7 +149,7 @@ class FamilyVecEnv(VecEnv):
         for index, count in enumerate(self.agent_counts):
             self.draws[count] = int(state["draws"][count]) - 1
             self.slots[index] = self._new_slot(count)
-            self.slots[index].simulator.set_state(state["slots"][index])
+            self.slots[index].set_state(state["slots"][index])
 
     def request_resample(self) -> None:
         """Redraw every slot's formation at the next step."""
@@ -183,15 +231,59 @@ def reward_transform(venv: VecEnv, config: PPOConfig) -> VecEnvWrapper:
     return RewardTransform(venv)
 
 
+class ResidualActions(VecEnvWrapper):
+    """The residual policy's action: each row executes the expert's action for the row's
+    observation plus the learner's output times :func:`baselines.checkpoints.correction_gate`
+    (what :class:`baselines.checkpoints.ResidualPolicy` computes at test time)."""
+
+    def __init__(self, venv: VecEnv, gate_scale: float):
+        super().__init__(venv)
+        self.layout = ObservationLayout.for_action_frame("frenet")
+        self.gate_scale = float(gate_scale)
+        self.gains = ExpertGains()
+        self.last_observations: Optional[np.ndarray] = None
+
+    def reset(self) -> np.ndarray:
+        self.last_observations = self.venv.reset()
+        return self.last_observations
+
+    def step_async(self, actions: np.ndarray) -> None:
+        observations = np.asarray(self.last_observations, dtype=np.float64)
+        gate = correction_gate(observations, self.layout, self.gate_scale)
+        corrections = np.asarray(actions, dtype=np.float64).reshape(observations.shape[0], 2)
+        self.venv.step_async(expert_action(observations, self.layout, self.gains) + gate[:, None] * corrections)
+
+    def step_wait(self) -> Any:
+        observations, rewards, dones, infos = self.venv.step_wait()
+        self.last_observations = observations
+        return observations, rewards, dones, infos
+
+
+def wrap_rows(venv: VecEnv, config: PPOConfig) -> VecEnvWrapper:
+    """The rows as the normaliser sees them: the residual action (if any), then the reward transform."""
+    return reward_transform(ResidualActions(venv, config.gate_scale) if config.residual else venv, config)
+
+
 def make_normalizer(venv: VecEnv, config: PPOConfig) -> VecNormalize:
     """The observation normaliser (and, from scratch, the return scale) around ``venv``:
     :mod:`baselines.normaliser`'s formula, with ``epsilon = obs_std_floor²``."""
     # Rewards are normalised by the running return scale only while the statistics learn
     # (from scratch); a warm start freezes BC's statistics and keeps the fixed scale alone.
-    return VecNormalize(reward_transform(venv, config), norm_obs=True, norm_reward=config.init is None,
+    return VecNormalize(wrap_rows(venv, config), norm_obs=True, norm_reward=config.init is None,
                         clip_obs=NO_CLIP, gamma=config.gamma, epsilon=config.obs_std_floor ** 2)
 
 
-def raw_env(normalizer: VecNormalize) -> VecEnv:
-    """The rows inside the normaliser and the reward transform."""
-    return normalizer.venv.venv
+def raw_env(normalizer: VecEnv) -> VecEnv:
+    """The rows inside the normaliser and the wrappers."""
+    while isinstance(normalizer, VecEnvWrapper):
+        normalizer = normalizer.venv
+    return normalizer
+
+
+def residual_wrapper(normalizer: VecEnv) -> Optional[ResidualActions]:
+    """The :class:`ResidualActions` wrapper inside ``normalizer``, if any."""
+    while isinstance(normalizer, VecEnvWrapper):
+        if isinstance(normalizer, ResidualActions):
+            return normalizer
+        normalizer = normalizer.venv
+    return None

@@ -1,0 +1,122 @@
+"""Residual policies on the expert: the gate vanishes at the desired state, step 0 is the
+expert exactly, the format round-trips through eval's loader, large-ring slots start near
+their ring, and a residual run resumes bit for bit."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+import formation_marl as fm  # noqa: E402
+from baselines import LimitCycleExpert  # noqa: E402
+from baselines.checkpoints import (  # noqa: E402
+    RESIDUAL_FORMAT,
+    PolicyLoadError,
+    ResidualPolicy,
+    build_mlp,
+    correction_gate,
+    load_torch_policy,
+    read_mlp_checkpoint,
+    save_mlp_checkpoint,
+)
+from eval.policies import make_policy  # noqa: E402
+from formation_marl import ObservationLayout  # noqa: E402
+from train.family import sized_scenarios  # noqa: E402
+from train.ppo import train_ppo  # noqa: E402
+from train.ppo_config import PPOConfig  # noqa: E402
+from train.ppo_envs import ScenarioVecEnv  # noqa: E402
+
+LAYOUT = ObservationLayout.for_action_frame("frenet")
+GAINS = {"lam1": 1.0, "lam2": 1.0, "mu": 1.0, "sigma": -1.0}
+
+
+def tiny_residual(**overrides) -> PPOConfig:
+    values = dict(family="small", large_agent_counts=[16], residual=True, timesteps=1200, n_steps=4, batch_size=256,
+                  n_epochs=1, envs_per_agent_count=1, hidden_sizes=[8], snapshot_every=0, checkpoint_every=600,
+                  horizon=20, seed=2)
+    values.update(overrides)
+    return PPOConfig(**values).validate()
+
+
+def desired_state_observations() -> np.ndarray:
+    """Observations of agents exactly at their desired state (a formation moving as designed)."""
+    spec = fm.FormationSpec.regular_polygon(5, radius=1.3, omega=0.4)
+    env = fm.batched_env(1, formation=spec)
+    angles = np.cumsum(np.r_[0.0, spec.d[:-1]])
+    positions = np.stack([spec.R * np.cos(angles), spec.R * np.sin(angles)], axis=-1)
+    velocities = spec.omega * np.stack([-positions[:, 1], positions[:, 0]], axis=-1)
+    observations, _ = env.reset(options={"positions": positions, "velocities": velocities})
+    return observations
+
+
+def test_gate_is_zero_at_the_desired_state_and_grows_with_the_error():
+    observations = desired_state_observations()
+    np.testing.assert_allclose(correction_gate(observations, LAYOUT, 0.05), 0.0, atol=1e-12)
+    moved = observations.copy()
+    moved[..., LAYOUT["radial_error"]] += 0.05
+    np.testing.assert_allclose(correction_gate(moved, LAYOUT, 0.05), np.tanh(1.0), rtol=1e-12)
+
+
+def test_a_residual_checkpoint_is_the_expert_plus_the_gated_correction(tmp_path):
+    network = build_mlp(LAYOUT.size, [8])
+    path = str(tmp_path / "residual.pt")
+    save_mlp_checkpoint(path, network, LAYOUT.size, [8], residual={"gate_scale": 0.1, "expert_gains": GAINS})
+    assert read_mlp_checkpoint(path)["format"] == RESIDUAL_FORMAT
+    env = fm.batched_env(3, formation="paper-2")
+    observations, _ = env.reset(seed=4)
+    policy = make_policy(path, env)
+    assert isinstance(policy, ResidualPolicy)
+    with torch.no_grad():
+        correction = network(torch.as_tensor(observations, dtype=torch.float32)).numpy().astype(np.float64)
+    expert = LimitCycleExpert(env, clip=False).act(observations)
+    expected = expert + correction_gate(observations, LAYOUT, 0.1)[..., None] * correction
+    np.testing.assert_allclose(policy.act(observations), expected, rtol=0, atol=1e-12)
+    # At the desired state the policy is the expert, whatever the network.
+    at_rest = desired_state_observations()
+    np.testing.assert_allclose(policy.act(at_rest), LimitCycleExpert(fm.batched_env(1, formation="paper-1"), clip=False)
+                               .act(at_rest), atol=1e-12)
+
+
+def test_bad_residual_fields_are_refused_naming_them(tmp_path):
+    path = str(tmp_path / "bad.pt")
+    save_mlp_checkpoint(path, build_mlp(LAYOUT.size, [4]), LAYOUT.size, [4], residual={"gate_scale": 0.0, "expert_gains": GAINS})
+    with pytest.raises(PolicyLoadError, match="gate_scale must be > 0"):
+        load_torch_policy(path, LAYOUT.size)
+
+
+def test_step_zero_of_a_residual_run_is_the_expert_exactly(tmp_path):
+    # The step-0 snapshot is written before the first rollout is trained on.
+    config = tiny_residual(timesteps=1, snapshot_every=1, checkpoint_every=10_000)
+    out0 = str(tmp_path / "run0")
+    train_ppo(config, out0, show_progress=False)
+    snapshot = os.path.join(out0, "snapshots", "step_0000000000.pt")
+    env = fm.batched_env(4, formation="paper-1", target="circle")
+    observations, _ = env.reset(seed=9)
+    policy = load_torch_policy(snapshot, LAYOUT.size)
+    expert = LimitCycleExpert(env, clip=False).act(observations)
+    np.testing.assert_array_equal(policy.act(observations), expert)
+
+
+def test_large_ring_slots_start_near_their_ring():
+    scenario = sized_scenarios(40, 1)[0]
+    assert scenario.formation.num_agents == 40 and scenario.start_spread is not None
+    rows = ScenarioVecEnv(2, scenario, tiny_residual())
+    observations = rows.reset().reshape(2, 40, -1)
+    radial = observations[..., LAYOUT["radial_error"]]
+    # Near-ring starts move each agent by at most spread · R_i in radius.
+    assert np.all(np.abs(radial) <= scenario.start_spread * scenario.formation.R + 1e-9)
+
+
+def test_a_killed_residual_run_resumes_to_the_same_weights(tmp_path):
+    whole, killed = str(tmp_path / "whole"), str(tmp_path / "killed")
+    train_ppo(tiny_residual(), whole, show_progress=False)
+    train_ppo(tiny_residual(), killed, stop_at_step=1000, show_progress=False)
+    assert not os.path.exists(os.path.join(killed, "policy.pt"))
+    train_ppo(tiny_residual(), killed, resume=True, show_progress=False)
+    first = torch.load(os.path.join(whole, "policy.pt"), weights_only=True)["state_dict"]
+    second = torch.load(os.path.join(killed, "policy.pt"), weights_only=True)["state_dict"]
+    assert all(torch.equal(first[key], second[key]) for key in first)
