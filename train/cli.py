@@ -3,11 +3,13 @@
     formation-marl dataset --task paper-1 --episodes 64 --seed 0 --out data/paper-1
     formation-marl dataset --family general --formations 240 --episodes 16 --seed 0 --out data/general --noise 0.1
     formation-marl dataset --task paper-1 --episodes 8 --seed 0 --out data/paper-1-minari --format minari
+    formation-marl dataset --task paper-1 --episodes 16 --seed 0 --quality medium --out data/paper-1-medium
     formation-marl train bc --task paper-1 --out runs/bc-paper-1
     formation-marl train bc --dataset data/paper-1 --out runs/bc-paper-1-file
     formation-marl train dagger --config train/configs/dagger-general.json --out runs/dagger-general
     formation-marl train ppo --config train/configs/ppo-paper-1.json --seed 1 --out runs/ppo-paper-1-s1
     formation-marl train rllib --task paper-1-v0 --iterations 20 --out runs/rllib-paper-1
+    formation-marl train offline --algorithm iql --dataset data/paper-1-medium --steps 10000 --seed 0 --out runs/iql
     formation-marl train --resume runs/bc-general
 
 Every trainer runs in the shell of :mod:`train.shell`: every config field is a flag
@@ -37,6 +39,7 @@ TRAINER_MODULES = {
     "dagger": ("train.imitation", "DAGGER_TRAINER"),
     "ppo": ("train.ppo", "PPO_TRAINER"),
     "rllib": ("train.rllib", "RLLIB_TRAINER"),
+    "offline": ("train.offline", "OFFLINE_TRAINER"),
 }
 TRAIN_USAGE = f"""usage: formation-marl train {{{','.join(TRAINER_MODULES)}}} [--help] [FLAGS]
        formation-marl train --resume DIR [--no-progress]
@@ -45,6 +48,7 @@ TRAIN_USAGE = f"""usage: formation-marl train {{{','.join(TRAINER_MODULES)}}} [-
   dagger    DAgger: the expert relabels the states the learner visits
   ppo       PPO (Stable-Baselines3) with one policy shared by every agent
   rllib     PPO on Ray RLlib, on one machine or a cluster (the [rllib] extra)
+  offline   offline RL or BC from a data set's executed actions (bc, td3+bc, iql)
 
   --resume DIR   continue the killed run in DIR (any trainer) from its last checkpoint
 
@@ -82,9 +86,11 @@ def run_train(argv: Sequence[str]) -> int:
 
 # ---------------------------------------------------------------------------- dataset
 def _dataset_parser() -> argparse.ArgumentParser:
+    from train.offline_tiers import QUALITIES
+
     parser = argparse.ArgumentParser(
         prog="formation-marl dataset",
-        description="Collect expert episodes into a data set (native HDF5, or Minari).",
+        description="Collect episodes of a behaviour policy (a quality tier) into a data set (native HDF5, or Minari).",
     )
     source = parser.add_mutually_exclusive_group(required=True)
     source.add_argument("--task", help="a paper task: paper-1, paper-2, paper-3 (or the -v0 id)")
@@ -97,6 +103,9 @@ def _dataset_parser() -> argparse.ArgumentParser:
     parser.add_argument("--seed", type=int, required=True, metavar="S", help="seeds the starts and the noise (>= 0)")
     parser.add_argument("--noise", type=float, default=0.0, metavar="SIGMA",
                         help="DART: executed action = expert + N(0, SIGMA²); the stored label stays the expert's")
+    parser.add_argument("--quality", choices=QUALITIES, default="expert",
+                        help="the behaviour policy: expert (default), medium (0.6 expert + noise), mixed (medium and "
+                             "expert episodes), random (uniform actions), replay (a DAgger run's rollouts); docs/datasets.md")
     parser.add_argument("--format", choices=("native", "minari"), default="native", help="native (HDF5, default) or minari")
     parser.add_argument("--out", required=True, metavar="DIR", help="output folder")
     parser.add_argument("--force", action="store_true", help="overwrite an existing data set in DIR")
@@ -117,6 +126,8 @@ def run_dataset(argv: Sequence[str]) -> int:
         parser.error(f"argument --seed: must be >= 0, got {args.seed}")
     if not math.isfinite(args.noise) or args.noise < 0:
         parser.error(f"argument --noise: must be a finite number >= 0, got {args.noise}")
+    if args.noise > 0 and args.quality != "expert":
+        parser.error(f"argument --noise: DART noise is for --quality expert; the {args.quality} tier sets its own behaviour")
     if os.path.exists(args.out) and not os.path.isdir(args.out):
         parser.error(f"argument --out: {args.out!r} exists and is not a folder")
     from train.datasets import NATIVE_FILE, DatasetError, collect_dataset, dataset_id, write_minari, write_native
@@ -134,7 +145,7 @@ def run_dataset(argv: Sequence[str]) -> int:
     if args.format == "native":
         destination = os.path.join(args.out, NATIVE_FILE)
     else:
-        destination = os.path.join(args.out, *dataset_id(name).split("/"))
+        destination = os.path.join(args.out, *dataset_id(name, args.quality).split("/"))
         try:
             import minari  # noqa: F401
         except ImportError:
@@ -145,17 +156,25 @@ def run_dataset(argv: Sequence[str]) -> int:
         return usage_error("dataset", f"{destination} already exists; pass --force to overwrite it")
     from tqdm import tqdm
 
-    with tqdm(total=len(scenarios), desc="collect", unit="formation", disable=args.no_progress) as bar:
+    from train.offline_tiers import REPLAY_ROUNDS
+
+    total = len(scenarios) * (REPLAY_ROUNDS if args.quality == "replay" else 1)
+    with tqdm(total=total, desc=f"collect {args.quality}", unit="formation", disable=args.no_progress) as bar:
         dataset = collect_dataset(name, scenarios, args.episodes, args.seed, args.horizon, noise=args.noise,
-                                  progress=bar, near_ring_episodes=args.near_ring_episodes)
+                                  progress=bar, near_ring_episodes=args.near_ring_episodes, quality=args.quality)
     try:
         written = write_native(destination, dataset) if args.format == "native" else write_minari(args.out, dataset)
     except DatasetError as error:
         return usage_error("dataset", str(error))
     print(f"wrote {written}: {dataset.metadata['num_episodes']} episodes, "
-          f"{dataset.metadata['num_agent_steps']} agent-steps, ref_min_score {dataset.metadata['ref_min_score']:.4g}, "
+          f"{dataset.metadata['num_agent_steps']} agent-steps, behaviour_score {_number(dataset.metadata['behaviour_score'])}, "
+          f"ref_min_score {dataset.metadata['ref_min_score']:.4g}, "
           f"ref_max_score {dataset.metadata['ref_max_score']:.4g}")
     return 0
+
+
+def _number(value: Optional[float]) -> str:
+    return "undefined" if value is None else f"{value:.3f}"
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:

@@ -3,8 +3,9 @@
 One call runs the ``B`` episodes of one :class:`~train.family.TrainingScenario` together.
 At every step the expert labels the observation the agents actually saw; what the
 environment executes is the expert's action (optionally plus Gaussian noise, DART), or
-for DAgger a β-mixture of the expert and the learner. Labels are always the clean expert
-action, so noise and the learner change which states are visited, never the targets.
+for DAgger a β-mixture of the expert and the learner, or another behaviour policy (the
+quality tiers of :mod:`train.offline_tiers`). Labels are always the clean expert action, so
+noise, the learner and the behaviour change which states are visited, never the targets.
 """
 
 from __future__ import annotations
@@ -18,9 +19,16 @@ from baselines import LimitCycleExpert
 from formation_marl import FormationSimulator
 from train.family import TrainingScenario, reset_seed, scenario_starts, seed_stream
 
-__all__ = ["Episode", "flat_rows", "collect", "reference_returns"]
+__all__ = ["Episode", "Behaviour", "flat_rows", "collect", "zero_behaviour", "reference_returns", "episode_return"]
 
 Learner = Callable[[np.ndarray], np.ndarray]
+# behaviour(observations (B, N, obs_dim), expert actions (B, N, 2), rng) -> executed actions (B, N, 2)
+Behaviour = Callable[[np.ndarray, np.ndarray, np.random.Generator], np.ndarray]
+
+
+def zero_behaviour(observations: np.ndarray, expert_actions: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """The zero policy as a :data:`Behaviour`: no acceleration."""
+    return np.zeros_like(expert_actions)
 
 
 @dataclass
@@ -36,6 +44,8 @@ class Episode:
         state: ``(T + 1, 6N + 3)``, the centralised state (see ``FormationSimulator.global_state``),
             or ``(T + 1, 0)`` when not recorded.
         scenario: the scenario's plain description (:meth:`TrainingScenario.describe`).
+        behaviour: which behaviour policy executed the actions, as plain values (``{}`` for
+            the expert; see :mod:`train.offline_tiers`).
     """
 
     observations: np.ndarray
@@ -46,6 +56,7 @@ class Episode:
     truncations: np.ndarray
     state: np.ndarray
     scenario: Dict[str, Any] = field(default_factory=dict)
+    behaviour: Dict[str, Any] = field(default_factory=dict)
 
     @property
     def num_steps(self) -> int:
@@ -89,6 +100,7 @@ def collect(
     learner: Optional[Learner] = None,
     beta: float = 1.0,
     record_state: bool = True,
+    behaviour: Optional[Behaviour] = None,
 ) -> List[Episode]:
     """Run ``episodes`` episodes of ``horizon`` steps and label every visited observation;
     an episode that terminates early is cut at its last step.
@@ -101,6 +113,8 @@ def collect(
             ``1 - beta`` per step and episode the learner's action is executed instead of the expert's.
         beta: the expert's share of the mixture (1: the expert alone).
         record_state: keep the centralised state (data sets do; DAgger rounds do not need it).
+        behaviour: executes ``behaviour(observations, expert actions, rng)`` instead of the
+            expert's action (before the learner mixture and the noise).
     """
     simulator = _make_simulator(scenario, horizon, episodes)
     expert = LimitCycleExpert(simulator)
@@ -122,7 +136,7 @@ def collect(
     for step in range(horizon):
         clean = expert.act(observations)
         labels[step] = clean
-        action = clean
+        action = clean if behaviour is None else np.asarray(behaviour(observations, clean, rng), dtype=np.float64)
         if learner is not None and beta < 1.0:
             use_learner = rng.random(count) >= beta
             if use_learner.any():
@@ -163,16 +177,13 @@ def reference_returns(scenario: TrainingScenario, horizon: int, episodes: int, s
     An episode's return is the sum over its steps of the agents' mean reward.
     """
     returns = []
-    for use_expert in (False, True):
-        simulator = _make_simulator(scenario, horizon, episodes)
-        expert = LimitCycleExpert(simulator)
-        observations = _reset(simulator, scenario, seed, round_index)
-        total = np.zeros(simulator.num_envs)
-        running = np.ones(simulator.num_envs, dtype=bool)
-        for _ in range(horizon):
-            action = expert.act(observations) if use_expert else np.zeros(observations.shape[:-1] + (2,))
-            observations, reward, terminated, _, _ = simulator.step(np.where(running[:, None, None], action, 0.0))
-            total += np.where(running, reward.mean(axis=1), 0.0)
-            running &= ~terminated
-        returns.append(total)
+    for behaviour in (zero_behaviour, None):
+        recorded = collect(scenario, horizon, episodes, seed, round_index=round_index, record_state=False,
+                           behaviour=behaviour)
+        returns.append(np.array([episode_return(episode) for episode in recorded]))
     return returns[0], returns[1]
+
+
+def episode_return(episode: Episode) -> float:
+    """The sum over the episode's steps of the agents' mean reward."""
+    return float(episode.rewards.mean(axis=1).sum())

@@ -1,4 +1,8 @@
-"""Expert data sets: collection, the native HDF5 format, a Minari export, and loaders.
+"""Data sets in quality tiers: collection, the native HDF5 format, a Minari export, and loaders.
+
+``formation-marl dataset --quality expert|medium|mixed|random|replay`` records the episodes
+of that tier's behaviour policy (:mod:`train.offline_tiers`); every tier stores both what the
+behaviour executed and the expert's label at every observation.
 
 Native format (``--format native``, the default): one HDF5 file, ``DIR/dataset.hdf5``,
 with OG-MARL's per-episode keys and shapes (``T`` steps, ``N`` agents):
@@ -6,24 +10,32 @@ with OG-MARL's per-episode keys and shapes (``T`` steps, ``N`` agents):
 | key | shape | what |
 |---|---|---|
 | ``episodes/<k>/observations`` | ``(T + 1, N, obs_dim)`` | each agent's observation, the start included |
-| ``episodes/<k>/actions`` | ``(T, N, 2)`` | the expert's clean (clipped) Frenet-frame action at each observation: the label |
-| ``episodes/<k>/executed_actions`` | ``(T, N, 2)`` | what the environment executed (the label plus DART noise, if any) |
+| ``episodes/<k>/actions`` | ``(T, N, 2)`` | the expert's clean (clipped) Frenet-frame action at each observation: the label, in every tier |
+| ``episodes/<k>/executed_actions`` | ``(T, N, 2)`` | what the behaviour policy sent to the environment (which clips it to the action box): what offline RL learns from |
 | ``episodes/<k>/rewards`` | ``(T, N)`` | the environment's rewards |
 | ``episodes/<k>/terminations``, ``truncations`` | ``(T, N)`` | the episode-end flags, per agent |
 | ``episodes/<k>/state`` | ``(T + 1, 6N + 3)`` | the centralised state: ``p̄``, ``v̄``, ``a0``, ``R``, ``d``, ``Ω`` |
 
 Each episode group has a ``scenario`` attribute (JSON: formation, target, start
-distribution). The file's ``metadata`` attribute (JSON) holds ``dataset_id``
-(``formation/<task>/expert-v0``), ``format`` / ``format_version``, ``env_config``,
+distribution) and a ``behaviour`` attribute (JSON: ``policy``, the replay ``round``, and the
+episode's behaviour ``score``). The file's ``metadata`` attribute (JSON) holds ``dataset_id``
+(``formation/<task>/<quality>-v0``), ``format`` / ``format_version``, ``env_config``,
 ``scenarios``, ``seed``, ``noise``, ``episodes_per_scenario``, ``horizon``, ``expert_gains``,
-``dt``, ``package_version``, ``ref_min_score`` and ``ref_max_score`` (the mean episode return
-of the zero policy and of the expert on the same starts; a return is the sum over steps of
-the agents' mean reward) and ``complete`` (written last: a file without it does not load).
+``dt``, ``package_version``, ``quality``, ``behaviour_policy`` (in words),
+``behaviour_score`` (the mean log-scale score of the stored episodes against the expert
+and the zero policy from the same starts) and ``behaviour_score_by_part`` (per behaviour of
+``mixed``, per round of ``replay``), ``ref_min_score`` and ``ref_max_score`` (the mean
+episode return of the zero policy and of the expert on the same starts; a return is the sum
+over steps of the agents' mean reward) and ``complete`` (written last: a file without it
+does not load). A file written before the tiers has no ``quality``: it loads as ``expert``.
 
 Minari format (``--format minari``, needs the ``[data]`` extra): the parameter-sharing
 view, one Minari episode per agent and episode, under ``DIR`` as a Minari root:
-``MINARI_DATASETS_PATH=DIR`` then ``minari.load_dataset("formation/<task>/expert-v0")``, or
-:func:`load_minari` here. The reference scores are in its metadata.
+``MINARI_DATASETS_PATH=DIR`` then ``minari.load_dataset("formation/<task>/<quality>-v0")``,
+or :func:`load_minari` here. Its ``actions`` are the **executed** actions (the convention
+of D4RL and Minari, what offline RL needs: the action that produced each next observation
+and reward); the expert's label is ``infos["expert_action"]``, ``(T + 1, 2)`` like the
+observations, NaN after the last step. The reference and behaviour scores are in its metadata.
 
 Both are written to a temporary name beside the destination and moved into place, so an
 interrupted write leaves nothing that loads.
@@ -36,15 +48,16 @@ import os
 import shutil
 import tempfile
 from dataclasses import dataclass
-from typing import Any, Dict, List, Optional, Sequence, Tuple
+from typing import Any, Dict, List, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
 
 from baselines import LimitCycleExpert
 from formation_marl import FormationSimulator, __version__
 from formation_marl.io import atomic_write
-from train.collect import Episode, collect, flat_rows, reference_returns
+from train.collect import Episode, flat_rows
 from train.family import TrainingScenario
+from train.offline_tiers import QUALITIES, collect_tier
 
 __all__ = [
     "DATASET_FORMAT",
@@ -52,6 +65,7 @@ __all__ = [
     "NATIVE_FILE",
     "DatasetError",
     "ExpertDataset",
+    "Transitions",
     "collect_dataset",
     "dataset_id",
     "write_native",
@@ -65,6 +79,7 @@ __all__ = [
 DATASET_FORMAT = "formation-marl-expert-dataset"
 DATASET_FORMAT_VERSION = 1
 NATIVE_FILE = "dataset.hdf5"
+BEHAVIOUR_KEYS = ("quality", "behaviour_policy", "behaviour_score")
 EPISODE_KEYS = ("observations", "actions", "executed_actions", "rewards", "terminations", "truncations", "state")
 MINARI_EXTRA_MESSAGE = (
     "the minari format needs the optional dependency minari (Python >= 3.11, numpy >= 2): "
@@ -87,14 +102,49 @@ class ExpertDataset:
     def num_agent_steps(self) -> int:
         return sum(episode.num_steps * episode.num_agents for episode in self.episodes)
 
+    @property
+    def quality(self) -> str:
+        return str(self.metadata.get("quality", "expert"))
+
     def flat(self, dtype: Any = np.float64) -> Tuple[np.ndarray, np.ndarray]:
-        """The parameter-sharing view of every episode (:func:`train.collect.flat_rows`)."""
+        """The parameter-sharing view of every episode (:func:`train.collect.flat_rows`):
+        observations and the expert's labels."""
         return flat_rows(self.episodes, dtype)
 
+    def transitions(self, dtype: Any = np.float32) -> Transitions:
+        """Every agent-step as an offline-RL transition (see :class:`Transitions`)."""
+        parts = []
+        for episode in self.episodes:
+            observations = episode.observations
+            obs_dim = observations.shape[-1]
+            parts.append((observations[:-1].reshape(-1, obs_dim), episode.executed_actions.reshape(-1, 2),
+                          episode.actions.reshape(-1, 2), episode.rewards.reshape(-1),
+                          observations[1:].reshape(-1, obs_dim), episode.terminations.reshape(-1)))
+        columns = [np.concatenate(column) for column in zip(*parts)]
+        return Transitions(*(column.astype(dtype, copy=False) for column in columns[:5]), columns[5].astype(bool))
 
-def dataset_id(name: str) -> str:
-    """``formation/<name>/expert-v0`` (``name``: a task like ``paper-1`` or ``family-general``)."""
-    return f"formation/{name}/expert-v0"
+
+class Transitions(NamedTuple):
+    """The parameter-sharing view for offline RL: row ``m`` is one agent at one step, ``M`` rows.
+
+    Attributes:
+        observations: ``(M, obs_dim)``; actions: ``(M, 2)`` the executed actions;
+        expert_actions: ``(M, 2)`` the expert's labels; rewards: ``(M,)``;
+        next_observations: ``(M, obs_dim)``; terminals: ``(M,)`` bool, the episode terminated
+            at this step (a truncated episode's last step is not terminal: it bootstraps).
+    """
+
+    observations: np.ndarray
+    actions: np.ndarray
+    expert_actions: np.ndarray
+    rewards: np.ndarray
+    next_observations: np.ndarray
+    terminals: np.ndarray
+
+
+def dataset_id(name: str, quality: str = "expert") -> str:
+    """``formation/<name>/<quality>-v0`` (``name``: a task like ``paper-1`` or ``family-general``)."""
+    return f"formation/{name}/{quality}-v0"
 
 
 def collect_dataset(
@@ -106,32 +156,30 @@ def collect_dataset(
     noise: float = 0.0,
     progress: Any = None,
     near_ring_episodes: Optional[int] = None,
+    quality: str = "expert",
 ) -> ExpertDataset:
-    """Run the expert on ``episodes`` starts of each scenario and return the data set with its metadata.
+    """Run tier ``quality``'s behaviour on ``episodes`` starts of each scenario and return the
+    data set with its metadata (:mod:`train.offline_tiers`).
 
     Args:
         name: the data set's task or family name (``paper-1``, ``family-general``).
         episodes: starts per scenario; ``near_ring_episodes`` (default: ``episodes``) for
             the near-ring scenarios of large formations.
-        progress: an optional ``tqdm`` bar, advanced by one per scenario.
+        noise: DART noise on the expert tier's executed actions.
+        progress: an optional ``tqdm`` bar, advanced by one per scenario (and replay round).
     """
-    collected: List[Episode] = []
-    zero_returns: List[np.ndarray] = []
-    expert_returns: List[np.ndarray] = []
-    for scenario in scenarios:
-        count = episodes if scenario.start_spread is None or near_ring_episodes is None else near_ring_episodes
-        collected.extend(collect(scenario, horizon, count, seed, noise=noise))
-        zero, expert = reference_returns(scenario, horizon, count, seed)
-        zero_returns.append(zero)
-        expert_returns.append(expert)
-        if progress is not None:
-            progress.update(1)
+    if quality not in QUALITIES:
+        raise ValueError(f"unknown quality {quality!r}; known: {', '.join(QUALITIES)}")
+    counts = [episodes if scenario.start_spread is None or near_ring_episodes is None else near_ring_episodes
+              for scenario in scenarios]
+    tier = collect_tier(quality, scenarios, counts, seed, horizon, noise=noise, progress=progress)
+    collected = tier.episodes
     first = scenarios[0]
     config = first.env_config(horizon)
     gains = LimitCycleExpert(FormationSimulator(1, config)).gains
     env_config = config.to_dict()
     metadata = {
-        "dataset_id": dataset_id(name),
+        "dataset_id": dataset_id(name, quality),
         "format": DATASET_FORMAT,
         "format_version": DATASET_FORMAT_VERSION,
         "name": name,
@@ -147,8 +195,7 @@ def collect_dataset(
         "expert_gains": {"lam1": gains.lam1, "lam2": gains.lam2, "mu": gains.mu, "sigma": gains.sigma},
         "dt": float(config.dt),
         "package_version": __version__,
-        "ref_min_score": float(np.mean(np.concatenate(zero_returns))),
-        "ref_max_score": float(np.mean(np.concatenate(expert_returns))),
+        **tier.metadata(quality),
         "num_episodes": len(collected),
         "num_agent_steps": sum(e.num_steps * e.num_agents for e in collected),
     }
@@ -179,6 +226,7 @@ def write_native(path: str, dataset: ExpertDataset) -> str:
                 for key in EPISODE_KEYS:
                     child.create_dataset(key, data=getattr(episode, key))
                 child.attrs["scenario"] = _json(episode.scenario)
+                child.attrs["behaviour"] = _json(episode.behaviour)
             handle.attrs["metadata"] = _json(dataset.metadata)
             # Written last: a file cut short before this point has no marker and is refused.
             handle.attrs["complete"] = True
@@ -228,7 +276,8 @@ def load_native(path: str) -> ExpertDataset:
             for key in sorted(handle["episodes"]):
                 group = handle["episodes"][key]
                 arrays = {name: np.asarray(group[name]) for name in EPISODE_KEYS}
-                episodes.append(Episode(**arrays, scenario=json.loads(group.attrs["scenario"])))
+                behaviour = json.loads(group.attrs["behaviour"]) if "behaviour" in group.attrs else {}
+                episodes.append(Episode(**arrays, scenario=json.loads(group.attrs["scenario"]), behaviour=behaviour))
         except (KeyError, OSError, ValueError) as error:
             raise DatasetError(f"cannot read data set {file_path}: damaged episode ({type(error).__name__}: {error})") from None
     return ExpertDataset(episodes, metadata)
@@ -265,11 +314,11 @@ def write_minari(root: str, dataset: ExpertDataset) -> str:
                 EpisodeBuffer(
                     id=len(buffers),
                     observations=episode.observations[:, agent],
-                    actions=episode.actions[:, agent],
+                    actions=np.clip(episode.executed_actions[:, agent], -max_acceleration, max_acceleration),
                     rewards=episode.rewards[:, agent],
                     terminations=episode.terminations[:, agent],
                     truncations=episode.truncations[:, agent],
-                    infos={},
+                    infos={"expert_action": np.concatenate([episode.actions[:, agent], np.full((1, 2), np.nan)])},
                 )
             )
     destination = os.path.join(root, *identifier.split("/"))
@@ -287,15 +336,17 @@ def write_minari(root: str, dataset: ExpertDataset) -> str:
                 buffer=buffers,
                 observation_space=observation_space,
                 action_space=action_space,
-                algorithm_name="LimitCycleExpert",
+                algorithm_name=dataset.metadata.get("behaviour_policy", "limit-cycle expert"),
                 author="formation-marl",
                 author_email="n/a",
                 code_permalink="n/a",
-                description=f"formation-marl expert data set {identifier}, one episode per agent (parameter sharing)",
+                description=f"formation-marl data set {identifier}, one episode per agent (parameter sharing); "
+                            "actions: the executed actions; infos['expert_action']: the expert's labels",
             )
         # Minari keeps reference scores only when it can build the environment from a
         # Gymnasium spec, which a multi-agent task has not: set them on the storage directly.
-        extra = {key: dataset.metadata[key] for key in ("ref_min_score", "ref_max_score")}
+        extra = {key: dataset.metadata[key] for key in ("ref_min_score", "ref_max_score") + BEHAVIOUR_KEYS
+                 if key in dataset.metadata}
         extra["formation_marl"] = _json(dataset.metadata)
         created.storage.update_metadata(extra)
         if os.path.isdir(destination):
