@@ -11,10 +11,11 @@ from __future__ import annotations
 import collections
 import functools
 from dataclasses import dataclass
-from typing import Dict, Tuple
+from typing import Dict, Optional, Tuple
 
 import numpy as np
 
+from formation_marl.failures import RingLinks, neighbours
 from formation_marl.formulas import local_observation, measured_observation
 from formation_marl.geometry import Geometry
 
@@ -130,6 +131,7 @@ def build_observations(
     gaps: np.ndarray,
     omega: float,
     out: np.ndarray,
+    links: Optional[RingLinks] = None,
 ) -> np.ndarray:
     """Fill ``out`` (B, N, layout.size) with every agent's local observation
     (:func:`formation_marl.formulas.local_observation` on the ``(layout.size, B, N)`` planes
@@ -139,15 +141,18 @@ def build_observations(
         geometry: from :func:`formation_marl.geometry.compute_geometry`.
         target_acceleration: ``a0``, shape ``(B, 2)``, world frame.
         radii, gaps: the formation's ``R`` and ``d``, shape ``(N,)``.
+        links: the ring of the running agents when some have failed
+            (:mod:`formation_marl.failures`): neighbours and desired gaps from it (a failed
+            agent's row is meaningless: the simulator keeps its last row instead).
     """
     heading = geometry.heading
     cos, sin = heading[..., 0], heading[..., 1]
     positions = geometry.relative_position
     velocities = geometry.relative_velocity
-    next_offset = np.roll(positions, -1, axis=1) - positions
-    next_velocity = np.roll(velocities, -1, axis=1) - velocities
-    prev_offset = np.roll(positions, 1, axis=1) - positions
-    prev_velocity = np.roll(velocities, 1, axis=1) - velocities
+    next_offset = _successors(positions, links) - positions
+    next_velocity = _successors(velocities, links) - velocities
+    prev_offset = _predecessors(positions, links) - positions
+    prev_velocity = _predecessors(velocities, links) - velocities
     local_observation(
         np.moveaxis(out, -1, 0),
         layout.field_columns,
@@ -167,8 +172,8 @@ def build_observations(
         prev_velocity_x=prev_velocity[..., 0],
         prev_velocity_y=prev_velocity[..., 1],
         radius=radii,
-        gap=gaps,
-        previous_gap=np.roll(gaps, 1),
+        gap=gaps if links is None else links.gaps,
+        previous_gap=np.roll(gaps, 1) if links is None else links.previous_gaps,
         omega=omega,
         gap_next=geometry.gap_next,
         gap_prev=geometry.gap_prev,
@@ -181,6 +186,14 @@ def build_observations(
     return out
 
 
+def _successors(values: np.ndarray, links: Optional[RingLinks]) -> np.ndarray:
+    return np.roll(values, -1, axis=1) if links is None else neighbours(values, links.successor)
+
+
+def _predecessors(values: np.ndarray, links: Optional[RingLinks]) -> np.ndarray:
+    return np.roll(values, 1, axis=1) if links is None else neighbours(values, links.predecessor)
+
+
 def build_measured_observations(
     layout: ObservationLayout,
     geometry: Geometry,
@@ -190,6 +203,7 @@ def build_measured_observations(
     gaps: np.ndarray,
     omega: float,
     out: np.ndarray,
+    links: Optional[RingLinks] = None,
 ) -> np.ndarray:
     """:func:`build_observations` from noisy measurements: agent ``i`` measures its own, its
     successor's and its predecessor's ``(p̄, v̄)`` with the noise ``noise[b, i]`` ``(12,)``
@@ -198,7 +212,7 @@ def build_measured_observations(
     :func:`formation_marl.formulas.measured_observation`."""
     positions, velocities = geometry.relative_position, geometry.relative_velocity
     own = np.concatenate([positions, velocities], axis=-1)
-    measured = np.concatenate([own, np.roll(own, -1, axis=1), np.roll(own, 1, axis=1)], axis=-1) + noise
+    measured = np.concatenate([own, _successors(own, links), _predecessors(own, links)], axis=-1) + noise
     parts = [measured[..., column] for column in range(measured.shape[-1])]
     cos, sin = measured_observation(
         np.moveaxis(out, -1, 0),
@@ -207,8 +221,8 @@ def build_measured_observations(
         target_acceleration_x=target_acceleration[:, None, 0],
         target_acceleration_y=target_acceleration[:, None, 1],
         radius=radii,
-        gap=gaps,
-        previous_gap=np.roll(gaps, 1),
+        gap=gaps if links is None else links.gaps,
+        previous_gap=np.roll(gaps, 1) if links is None else links.previous_gaps,
         omega=omega,
     )
     if WORLD_HEADING_FIELD[0] in layout.slices:

@@ -26,6 +26,8 @@ angular-rate errors and of its excess control effort; zero at the desired format
 
 All agents are truncated at ``max_steps``; all are terminated when any agent is farther
 than ``bound`` from the target or the state is not finite (``infos[agent]["termination"]``).
+With ``agent_failures``, a failing agent alone is terminated at its failure step (cause
+``3``) and leaves ``env.agents``; the others relink their ring around it and go on.
 
 ## Infos
 
@@ -46,7 +48,8 @@ the same Python scalar types (so array-based wrappers such as TorchRL's
 
 ``termination`` codes (:class:`TerminationCause`): ``0`` not terminated (also at
 truncation and on every reset), ``1`` some agent is out of bounds, ``2`` the state is not
-finite (takes precedence over ``1``). The AEC view returns the same dicts.
+finite (takes precedence over ``1``), ``3`` this agent failed (``agent_failures``). The AEC
+view returns the same dicts.
 
 ## Version History
 
@@ -82,6 +85,7 @@ class TerminationCause(enum.IntEnum):
     NOT_TERMINATED = 0
     OUT_OF_BOUNDS = 1
     NON_FINITE = 2
+    FAILED = 3
 
 
 class FormationParallelEnv(ParallelEnv):
@@ -171,7 +175,8 @@ class FormationParallelEnv(ParallelEnv):
         # One conversion for the common case; the per-agent checks below name the bad agent.
         batch = self._fast_batch(actions)
         if batch is None:
-            batch = np.empty((1, len(self.possible_agents), 2), dtype=self.simulator.dtype)
+            # Failed agents take no action: their rows stay zero.
+            batch = np.zeros((1, len(self.possible_agents), 2), dtype=self.simulator.dtype)
             for agent, action in actions.items():
                 array = as_real_array(action, f"action for {agent}", expected="a numeric array of shape (2,)")
                 if array.shape != (2,):
@@ -190,12 +195,26 @@ class FormationParallelEnv(ParallelEnv):
             dict.fromkeys(self.possible_agents, timed_out),
             agent_infos,
         )
+        if len(self.agents) < len(self.possible_agents) or "failed" in infos:
+            result = self._running_only(result, infos["failed"][0])
         if ended or timed_out:
             self.agents = []
         self._record_frame()
         if self.render_mode == "human":
             self.render()
         return result
+
+    def _running_only(self, result: tuple, failed: np.ndarray) -> tuple:
+        """``result`` for the agents that ran this step; those that failed in it are
+        terminated (alone) and leave :attr:`agents`."""
+        running = list(self.agents)
+        observations, rewards, terminations, truncations, infos = ({agent: part[agent] for agent in running} for part in result)
+        for index in np.flatnonzero(failed):
+            agent = self.possible_agents[index]
+            terminations[agent] = True
+            infos[agent]["termination"] = int(TerminationCause.FAILED)
+        self.agents = [agent for agent in running if not failed[self._agent_index[agent]]]
+        return observations, rewards, terminations, truncations, infos
 
     def _fast_batch(self, actions: Mapping[str, Any]) -> Optional[np.ndarray]:
         """All agents' actions as one real, finite ``(1, N, 2)`` array, or ``None`` when any

@@ -50,6 +50,7 @@ from formation_marl.formulas import (
     local_reward,
     zero_order_hold,
 )
+from formation_marl.failures import RingLinks, failure_steps, linked_geometry, ring_links
 from formation_marl.fused import FusedKernels, KernelOutputs
 from formation_marl.geometry import (
     Geometry,
@@ -136,6 +137,14 @@ class FormationSimulator:
         ) * 3
         self._static_target: Optional[Tuple[np.ndarray, np.ndarray, np.ndarray]] = None
         self.backend = resolve_backend(config.backend)
+        # Failing agents: the running agents' ring (formation_marl.failures). The kernel's
+        # ring is the fixed one, so a task with failures runs the numpy path on any backend.
+        self.failure_steps = failure_steps(config.agent_failures, config.dt)
+        self.links: Optional[RingLinks] = None
+        if self.failure_steps:
+            self.backend = "numpy"
+            self.links = ring_links(np.ones((self.num_envs, self.num_agents), dtype=bool), self.gaps)
+        self._newly_failed = np.zeros((self.num_envs, self.num_agents), dtype=bool)
         self._kernels: Optional[FusedKernels] = None
         if self.backend == "numba":
             gains = self.expert_gains
@@ -159,6 +168,8 @@ class FormationSimulator:
         if self._geometry is None:
             target_position, target_velocity, _ = self.target_state
             self._geometry = compute_geometry(self.positions, self.velocities, target_position, target_velocity)
+            if self.links is not None:
+                self._geometry = linked_geometry(self._geometry, self.links)
         return self._geometry
 
     def get_state(self) -> Dict[str, Any]:
@@ -177,6 +188,7 @@ class FormationSimulator:
             "bounds": tuple(np.array(value) for value in self._bounds),
             "has_reset": self._has_reset,
             "perturbations": None if self.perturbations is None else self.perturbations.get_state(),
+            "active": None if self.links is None else self.links.active.copy(),
         }
 
     def set_state(self, state: Mapping[str, Any]) -> None:
@@ -188,6 +200,8 @@ class FormationSimulator:
         self.positions = np.array(state["positions"], dtype=self.dtype)
         self.velocities = np.array(state["velocities"], dtype=self.dtype)
         self.steps = np.array(state["steps"], dtype=np.int64)
+        if self.links is not None:
+            self.links = ring_links(np.array(state["active"], dtype=bool), self.gaps)
         self.rng = np.random.default_rng()
         self.rng.bit_generator.state = state["rng"]
         # Rebuilds what the backend keeps between steps (the fused kernel's work planes);
@@ -242,17 +256,23 @@ class FormationSimulator:
         self._geometry = None
         geometry = self.geometry
         observations = np.empty((self.num_envs, self.num_agents, self.layout.size), dtype=self.dtype)
-        parts = (self.target_state[2], self.radii, self.gaps, self.omega, observations)
+        parts = (self.target_state[2], self.radii, self.gaps, self.omega, observations, self.links)
         if noise is None:
             build_observations(self.layout, geometry, *parts)
         else:
             build_measured_observations(self.layout, geometry, noise, *parts)
-        if self.perturbations is not None and env_mask is not None and self.observations.shape == observations.shape:
+        same_shape = self.observations.shape == observations.shape
+        if self.perturbations is not None and env_mask is not None and same_shape:
             # Fresh noise (or a delayed view) must not replace the rows of the other envs.
             observations[~env_mask] = self.observations[~env_mask]
+        if self.links is not None and same_shape:
+            # A failed agent observes nothing new: its row stays the last it had.
+            observations[~self.links.active] = self.observations[~self.links.active]
         self.observations = observations
         self._errors = self._errors_of(geometry)
         out_of_bounds = geometry.distance > self.config.bound
+        if self.links is not None:
+            out_of_bounds &= self.links.active
         non_finite = ~(np.isfinite(self.positions).all(axis=(1, 2)) & np.isfinite(self.velocities).all(axis=(1, 2)))
         self._bounds = (out_of_bounds, non_finite)
         if self.config.reward == "imitation":
@@ -337,6 +357,10 @@ class FormationSimulator:
         self.positions[env_mask] = positions
         self.velocities[env_mask] = velocities
         self.steps[env_mask] = 0
+        if self.links is not None:
+            active = self.links.active.copy()
+            active[env_mask] = True
+            self.links = ring_links(active, self.gaps)
         perturbations = self.perturbations
         if perturbations is None:
             self._refresh(env_mask, in_place)
@@ -463,6 +487,9 @@ class FormationSimulator:
         infos = self._error_infos()
         infos["out_of_bounds"] = out_of_bounds
         infos["non_finite"] = non_finite
+        if self.links is not None:
+            infos["failed"] = self._newly_failed
+            infos["active"] = self.links.active.copy()
         observations = self.observations
         done = terminated | truncated
         if self.autoreset and done.any():
@@ -481,6 +508,10 @@ class FormationSimulator:
         """The numpy path of :meth:`step`: integrate (with the unobserved ``disturbance``
         ``(B, N, 2)``), refresh (with the measurement ``noise``), and return rewards ``(B, N)``."""
         applied = self.clip_actions(actions)
+        links = self.links
+        if links is not None:
+            # A failed agent executes nothing (it vanishes, or drifts on as an obstacle).
+            applied = np.where(links.active[..., None], applied, 0.0)
         geometry = self.geometry
         cos, sin = geometry.heading[..., 0], geometry.heading[..., 1]
         first, second = applied[..., 0], applied[..., 1]
@@ -506,13 +537,21 @@ class FormationSimulator:
         world_actions = np.stack([world_x, world_y], axis=-1)
         if disturbance is not None:
             world_actions = world_actions + disturbance
+        frozen = None
+        if links is not None and config.failed_agents == "vanish":
+            frozen = ~links.active
+            kept = self.positions[frozen], self.velocities[frozen]
         self.positions[...], self.velocities[...] = zero_order_hold(
             self.positions, self.velocities, world_actions, config.dt
         )
+        if frozen is not None:
+            self.positions[frozen], self.velocities[frozen] = kept
         self.steps += 1
+        if links is not None:
+            self._fail_agents()
         self._refresh(noise=noise)
         if config.reward == "imitation":
-            return -imitation
+            return self._running_rewards(-imitation)
         errors = self._errors
         rewards = local_reward(
             errors["radial_error"],
@@ -525,9 +564,28 @@ class FormationSimulator:
             config.rate_weight,
             config.effort_weight,
         )
+        rewards = self._running_rewards(rewards)
         if config.reward == "team":
+            if self.links is not None:
+                running = self.links.active
+                mean = rewards.sum(axis=1, keepdims=True) / running.sum(axis=1, keepdims=True)
+                return np.where(running, mean, 0.0)
             rewards = np.broadcast_to(rewards.mean(axis=1, keepdims=True), rewards.shape).copy()
         return rewards
+
+    def _running_rewards(self, rewards: np.ndarray) -> np.ndarray:
+        """``rewards`` ``(B, N)`` with zeros for failed agents."""
+        return rewards if self.links is None else np.where(self.links.active, rewards, 0.0)
+
+    def _fail_agents(self) -> None:
+        """Take the agents whose failure step each environment has reached out of its ring."""
+        newly = np.zeros_like(self.links.active)
+        for step, agent in self.failure_steps:
+            newly[:, agent] |= self.steps == step
+        newly &= self.links.active
+        self._newly_failed = newly
+        if newly.any():
+            self.links = ring_links(self.links.active & ~newly, self.gaps)
 
     def _non_finite_outputs(self) -> np.ndarray:
         """``(B,)``: true where the current observations or error components are not finite.
@@ -557,10 +615,14 @@ class FormationSimulator:
 
     def _errors_of(self, geometry: Geometry) -> Infos:
         speed = vector_norm(geometry.relative_velocity[..., 0], geometry.relative_velocity[..., 1])
+        links = self.links
+        gaps, previous_gaps = (self.gaps, self.previous_gaps) if links is None else (links.gaps, links.previous_gaps)
         components = error_components(
-            geometry.distance, self.radii, geometry.gap_next, self.gaps, geometry.gap_prev, self.previous_gaps,
+            geometry.distance, self.radii, geometry.gap_next, gaps, geometry.gap_prev, previous_gaps,
             geometry.angular_rate, self.omega, speed,
         )  # fmt: skip
+        if links is not None:
+            components = [np.where(links.active, component, 0.0) for component in components]
         return dict(zip(ERROR_NAMES, components))
 
     # ------------------------------------------------------------------ state for critics

@@ -28,6 +28,14 @@ not done get an empty info dict (building ``B·N`` dicts of error components eac
 would cost more than the physics); the batched errors of the last step are in
 :attr:`FormationVecEnv.last_infos`.
 
+## Failing agents keep their rows
+
+With ``agent_failures`` the number of rows never changes. A failed agent's row is done at
+its failure step (its info carries ``terminal_observation`` and ``TimeLimit.truncated =
+False``, and ``"failed": True``); from then until its environment resets the row is
+masked: its observation stays the last one, its reward is 0 and it is not done, and
+:attr:`FormationVecEnv.active_rows` ``(B·N,)`` is false there (use it to mask losses).
+
 ## VecEnv API on shared rows
 
 ``seed(s)`` reseeds the one simulator generator at the next ``reset`` (row ``k`` reports
@@ -74,6 +82,7 @@ class FormationVecEnv(VecEnv):
         limit = config.max_acceleration_bound
         action_space = gymnasium.spaces.Box(-limit, limit, (2,), dtype)
         self.last_infos: Dict[str, Any] = {}
+        self.active_rows = np.ones(self.num_formations * self.num_agents, dtype=bool)
         self._actions: Optional[np.ndarray] = None
         super().__init__(self.num_formations * self.num_agents, observation_space, action_space)
 
@@ -87,6 +96,7 @@ class FormationVecEnv(VecEnv):
         self._reset_seeds()
         self._reset_options()
         self.last_infos = infos
+        self.active_rows[:] = True
         self.reset_infos = [{} for _ in range(self.num_envs)]
         return observations.reshape(self.num_envs, -1)
 
@@ -118,6 +128,12 @@ class FormationVecEnv(VecEnv):
                         "terminal_observation": final[env, agent],
                         "TimeLimit.truncated": time_limit,
                     }
+        if "failed" in infos:
+            failed = infos["failed"].reshape(rows) & ~dones
+            for row in np.flatnonzero(failed):
+                row_infos[row] = {"terminal_observation": observations.reshape(rows, -1)[row], "TimeLimit.truncated": False, "failed": True}
+            dones = dones | failed
+            self.active_rows = infos["active"].reshape(rows) | np.repeat(done_envs, self.num_agents)
         return (
             observations.reshape(rows, -1),
             rewards.reshape(rows).astype(np.float32),
