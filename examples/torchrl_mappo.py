@@ -9,8 +9,8 @@ with training episodes of ``--train-horizon`` steps. The six agents form one Tor
 ``"agent"``, so every per-agent tensor is ``(..., 6, ...)``. Two environments give the same
 keys and shapes:
 
-* ``--env-api batched`` (default): :class:`BatchedFormationEnv`, ``formation_marl.batched_env``
-  as a TorchRL ``EnvBase`` that steps ``--num-envs`` formations in one call;
+* ``--env-api batched`` (default): ``formation_marl.torchrl_env``, the batched simulator as a
+  TorchRL ``EnvBase`` that steps ``--num-envs`` formations in one call;
 * ``--env-api pettingzoo``: TorchRL's ``PettingZooWrapper`` around
   ``formation_marl.parallel_env``, one formation a call: the same training, about 40 times
   fewer environment steps a second on a CPU (the wrapper's per-agent Python loop).
@@ -54,19 +54,10 @@ from typing import List, Optional, Tuple
 
 import numpy as np
 import torch
-from tensordict import TensorDict
 from tensordict.nn import AddStateIndependentNormalScale, TensorDictModule
 from torch import nn
-from torchrl.data import (
-    Bounded,
-    Categorical,
-    Composite,
-    LazyTensorStorage,
-    ReplayBuffer,
-    SamplerWithoutReplacement,
-    Unbounded,
-)
-from torchrl.envs import Compose, DoubleToFloat, EnvBase, ObservationNorm, TransformedEnv
+from torchrl.data import LazyTensorStorage, ReplayBuffer, SamplerWithoutReplacement
+from torchrl.envs import Compose, DoubleToFloat, ObservationNorm, TransformedEnv
 from torchrl.envs.libs.pettingzoo import PettingZooWrapper
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import MultiAgentMLP, ProbabilisticActor, TanhNormal
@@ -76,7 +67,6 @@ from torchrl.objectives.value import GAE
 import formation_marl
 from baselines.checkpoints import TorchMLPPolicy, build_mlp, save_mlp_checkpoint
 from eval.suite import get_task
-from formation_marl import EnvConfig, FormationSimulator
 
 try:
     from torchrl.collectors import Collector
@@ -115,7 +105,7 @@ class Args:
     """Steps per training episode (``max_steps``); shorter than the task's evaluation
     horizon so that a batch holds many starts. Truncation is bootstrapped."""
     env_api: str = "batched"
-    """``batched``: ``BatchedFormationEnv`` (``num_envs`` formations a call); ``pettingzoo``:
+    """``batched``: ``formation_marl.torchrl_env`` (``num_envs`` formations a call); ``pettingzoo``:
     TorchRL's ``PettingZooWrapper`` around ``parallel_env``, one formation a call (the same
     keys, about 40 times fewer steps a second on a CPU)."""
     num_envs: int = 64
@@ -164,90 +154,13 @@ def parse_args(argv: Optional[List[str]] = None) -> Args:
     return args
 
 
-class BatchedFormationEnv(EnvBase):
-    """``formation_marl.batched_env`` as a TorchRL env: ``num_envs`` formations in one call.
-
-    The keys and shapes are those of ``PettingZooWrapper(parallel_env(...), use_mask=False)``
-    for one group ``"agent"`` with a leading batch dimension ``B = num_envs``:
-    ``("agent", "observation")`` ``(B, N, obs_dim)``, ``("agent", "action")`` ``(B, N, 2)``,
-    ``("agent", "reward" | "done" | "terminated" | "truncated")`` ``(B, N, 1)`` and the
-    env-level ``done``, ``terminated``, ``truncated`` ``(B, 1)``, so a policy trained here
-    runs unchanged on the PettingZoo wrapper. Infos are left out. The simulator runs in
-    float64, the tensors are float32; a ``_reset`` mask resets only the finished formations.
-    """
-
-    def __init__(self, num_envs: int, seed: int = 0, **config):
-        super().__init__(batch_size=torch.Size([num_envs]))
-        self.simulator = FormationSimulator(num_envs, EnvConfig.from_kwargs(config), autoreset=False)
-        self._seed = seed
-        num_agents, obs_dim = self.simulator.num_agents, self.simulator.layout.size
-        agents = (num_envs, num_agents)
-        limit = self.simulator.config.max_acceleration
-        self.observation_spec = Composite(
-            {GROUP: Composite({"observation": Unbounded((*agents, obs_dim))}, shape=agents)}, shape=(num_envs,)
-        )
-        self.action_spec = Composite(
-            {GROUP: Composite({"action": Bounded(-limit, limit, (*agents, 2))}, shape=agents)}, shape=(num_envs,)
-        )
-        self.reward_spec = Composite(
-            {GROUP: Composite({"reward": Unbounded((*agents, 1))}, shape=agents)}, shape=(num_envs,)
-        )
-        flags = ("done", "terminated", "truncated")
-        agent_flags = {flag: Categorical(2, (*agents, 1), dtype=torch.bool) for flag in flags}
-        self.done_spec = Composite(
-            {GROUP: Composite(agent_flags, shape=agents)}
-            | {flag: Categorical(2, (num_envs, 1), dtype=torch.bool) for flag in flags},
-            shape=(num_envs,),
-        )
-        self._started = False
-
-    def _set_seed(self, seed: Optional[int]) -> None:
-        self._seed = seed
-        self._started = False
-
-    def _output(self, observations: np.ndarray, terminated: np.ndarray, truncated: np.ndarray) -> TensorDict:
-        num_envs, num_agents = observations.shape[:2]
-        terminated = torch.as_tensor(terminated).reshape(num_envs, 1)
-        truncated = torch.as_tensor(truncated).reshape(num_envs, 1)
-        done = terminated | truncated
-        per_agent = {
-            name: flag[:, None].expand(num_envs, num_agents, 1)
-            for name, flag in (("done", done), ("terminated", terminated), ("truncated", truncated))
-        }
-        observation = torch.as_tensor(observations, dtype=torch.float32)
-        return TensorDict(
-            {GROUP: TensorDict({"observation": observation, **per_agent}, batch_size=(num_envs, num_agents))}
-            | {"done": done, "terminated": terminated, "truncated": truncated},
-            batch_size=self.batch_size,
-        )
-
-    def _reset(self, tensordict: Optional[TensorDict] = None, **kwargs) -> TensorDict:
-        mask = None if tensordict is None else tensordict.get("_reset", None)
-        if not self._started:
-            self.simulator.reset(seed=self._seed)
-            self._started = True
-        elif mask is None:
-            self.simulator.reset()  # the seeded stream goes on: new starts
-        else:
-            self.simulator.reset_envs(mask.reshape(-1).numpy())
-        flags = np.zeros(self.simulator.num_envs, dtype=bool)
-        return self._output(self.simulator.observations, flags, flags)
-
-    def _step(self, tensordict: TensorDict) -> TensorDict:
-        actions = tensordict[ACTION].detach().to(torch.float64).numpy()
-        observations, rewards, terminated, truncated, _ = self.simulator.step(actions)
-        output = self._output(observations, terminated, truncated)
-        output[GROUP, "reward"] = torch.as_tensor(rewards, dtype=torch.float32)[..., None]
-        return output
-
-
 def make_env(args: Args, normaliser: ObservationNorm, api: Optional[str] = None) -> TransformedEnv:
     """The training env (``api``: ``args.env_api`` by default) with its normaliser."""
     config = {**get_task(args.task).config, "max_steps": args.train_horizon}
     if (api or args.env_api) == "batched":
         # The numpy path: the numba kernel's worker threads and torch's would contend for
         # the same cores in one process (measured ten times slower on 2 cores).
-        env = BatchedFormationEnv(args.num_envs, seed=args.seed, backend="numpy", **config)
+        env = formation_marl.torchrl_env(args.num_envs, seed=args.seed, return_state=False, backend="numpy", **config)
         return TransformedEnv(env, normaliser.clone())
     base = PettingZooWrapper(
         env=formation_marl.parallel_env(**config), use_mask=False, categorical_actions=False, seed=args.seed

@@ -5,6 +5,7 @@ Entry points:
 * :func:`parallel_env` / :func:`env` — PettingZoo parallel / AEC environments.
 * :func:`batched_env` — ``B`` environments at once, arrays ``(B, N, ...)``.
 * :func:`sb3_vec_env` — an SB3 ``VecEnv`` of ``B·N`` parameter-sharing rows.
+* :func:`torchrl_env` — a TorchRL ``EnvBase`` of ``B`` formations (the ``[torchrl]`` extra).
 * :class:`FormationSpec` — an admissible general formation ``(R, d, Ω)``.
 """
 
@@ -55,6 +56,7 @@ __all__ = [
     "raw_env",
     "sb3_vec_env",
     "task_id",
+    "torchrl_env",
 ]
 
 
@@ -78,3 +80,13 @@ def sb3_vec_env(num_envs: int, **config: Any):
     from formation_marl.vec_env import sb3_vec_env as make_vec_env
 
     return make_vec_env(num_envs, **config)
+
+
+def torchrl_env(num_envs: int, **config: Any):
+    """A TorchRL ``EnvBase`` of ``num_envs`` formations with ``PettingZooWrapper``'s keys (see
+    :mod:`formation_marl.torchrl`; ``seed``, ``device``, ``return_state`` and the
+    :class:`EnvConfig` fields as keywords). Imported lazily: ``import formation_marl`` does not
+    import torchrl."""
+    from formation_marl.torchrl import torchrl_env as make_torchrl_env
+
+    return make_torchrl_env(num_envs, **config)

@@ -1,4 +1,5 @@
-"""The registered tasks inside TorchRL's ``PettingZooWrapper`` (parallel and AEC)."""
+"""TorchRL: the native batched env (:mod:`formation_marl.torchrl`) and the registered tasks inside
+TorchRL's ``PettingZooWrapper`` (parallel and AEC)."""
 
 import importlib.util
 import sys
@@ -10,6 +11,7 @@ import pytest
 import torch
 
 import formation_marl as fm
+from eval.suite import DEFAULT_SUITE, get_task
 from formation_marl.pettingzoo_env import INFO_KEYS, TerminationCause
 
 pytest.importorskip("torchrl", reason="torchrl is not installed (pip install -e '.[torchrl]')")
@@ -102,17 +104,28 @@ def mappo():
     return load_mappo_example()
 
 
-def test_batched_torchrl_env_is_the_simulator_with_the_wrappers_keys(mappo):
+@pytest.mark.parametrize("task_id", DEFAULT_SUITE)
+def test_native_env_passes_torchrl_spec_check_on_every_suite_task(task_id):
+    task = get_task(task_id)
+    env = fm.torchrl_env(2, seed=0, **{**task.config, "max_steps": MAX_STEPS})
+    check_env_specs(env)
+    num_agents = task.num_agents
+    assert env.group_map == {"agent": [f"agent_{i}" for i in range(num_agents)]}
+    assert env.observation_spec["state"].shape == (2, 6 * num_agents + 3)
+    assert env.full_action_spec["agent", "action"].shape == (2, num_agents, 2)
+
+
+def test_native_env_has_the_wrappers_keys_and_steps_as_parallel_env():
     config = {"formation": "paper-1", "max_steps": MAX_STEPS}
-    batched = mappo.BatchedFormationEnv(4, seed=5, **config)
-    check_env_specs(batched)
-    wrapped = wrap_parallel(TASK_IDS[0], max_steps=MAX_STEPS)
+    native = fm.torchrl_env(4, seed=5, **config)
+    wrapped = PettingZooWrapper(env=fm.parallel_env(**config), use_mask=False, categorical_actions=False,
+                                return_state=True, seed=0)
     for spec in ("observation_spec", "full_action_spec", "full_reward_spec", "full_done_spec"):
-        keys = set(getattr(batched, spec).keys(True, True))
+        keys = set(getattr(native, spec).keys(True, True))
         wrapper_keys = {key for key in getattr(wrapped, spec).keys(True, True) if "info" not in key}
         assert keys == wrapper_keys, spec
     # One formation, seeded: the same start and steps as parallel_env, in float32.
-    single = mappo.BatchedFormationEnv(1, seed=5, **config)
+    single = fm.torchrl_env(1, seed=5, **config)
     parallel = fm.parallel_env(**config)
     observations, _ = parallel.reset(seed=5)
     tensordict = single.reset()
@@ -122,6 +135,7 @@ def test_batched_torchrl_env_is_the_simulator_with_the_wrappers_keys(mappo):
             np.stack([observations[agent] for agent in parallel.possible_agents]), dtype=torch.float32
         )
         assert torch.equal(tensordict["agent", "observation"][0], expected)
+        assert torch.equal(tensordict["state"][0], torch.tensor(parallel.state(), dtype=torch.float32))
         actions = torch.rand(1, 6, 2, generator=generator, dtype=torch.float64) * 4 - 2
         tensordict["agent", "action"] = actions.float()
         tensordict = single.step(tensordict)
@@ -132,6 +146,58 @@ def test_batched_torchrl_env_is_the_simulator_with_the_wrappers_keys(mappo):
         assert torch.equal(tensordict["next", "agent", "reward"][0, :, 0], expected_rewards)
         assert tensordict["next", "truncated"].item() == truncations["agent_0"]
         tensordict = tensordict["next"]
+
+
+def test_native_env_rolls_200_steps_resetting_only_the_finished_formations():
+    # A tight bound ends some episodes early (terminated), the time limit the others (truncated).
+    env = fm.torchrl_env(8, seed=3, formation="paper-1", max_steps=40, bound=8.0)
+    rollout = env.rollout(200, break_when_any_done=False)
+    assert rollout.batch_size == torch.Size([8, 200])
+    terminated = rollout["next", "terminated"].squeeze(-1)
+    truncated = rollout["next", "truncated"].squeeze(-1)
+    assert terminated.any() and truncated.any() and not (terminated & truncated).any()
+    done = terminated | truncated
+    assert torch.equal(rollout["next", "done"].squeeze(-1), done)
+    assert torch.equal(rollout["next", "agent", "terminated"].squeeze(-1), terminated[..., None].expand(8, 200, 6))
+    # Episode lengths: each formation's own count since its last reset, never past max_steps.
+    for env_index in range(8):
+        ends = done[env_index].nonzero().flatten().tolist()
+        lengths = [later - earlier for earlier, later in zip([-1] + ends, ends)]
+        assert all(1 <= length <= 40 for length in lengths)
+        for end, length in zip(ends, lengths):
+            assert terminated[env_index, end] or (truncated[env_index, end] and length == 40)
+    # After a done, the next step starts from a fresh start: the observation changes discontinuously
+    # only in the formation that finished.
+    env_index, step = (int(i) for i in done[:, :-1].nonzero()[0])
+    assert not torch.equal(rollout["agent", "observation"][env_index, step + 1],
+                           rollout["next", "agent", "observation"][env_index, step])
+    for key in (("next", "agent", "observation"), ("next", "agent", "reward"), ("next", "state")):
+        assert torch.isfinite(rollout[key]).all(), key
+
+
+def test_native_env_seed_reproduces_the_starts_and_set_seed_restarts_the_stream():
+    def observations(env, steps):
+        zero = env.full_action_spec["agent", "action"].zero()
+        return env.rollout(steps, policy=lambda td: td.set(("agent", "action"), zero),
+                           break_when_any_done=False)["agent", "observation"]
+
+    first = observations(fm.torchrl_env(3, seed=11, formation="paper-2", max_steps=5), 12)
+    again = fm.torchrl_env(3, seed=11, formation="paper-2", max_steps=5)
+    assert torch.equal(observations(again, 12), first)
+    other = observations(fm.torchrl_env(3, seed=12, formation="paper-2", max_steps=5), 12)
+    assert not torch.equal(other[:, 0], first[:, 0])
+    again.set_seed(11)
+    assert torch.equal(observations(again, 12), first)
+
+
+def test_native_env_refuses_a_non_finite_action_naming_the_agent():
+    env = fm.torchrl_env(2, seed=0, formation="paper-1")
+    tensordict = env.reset()
+    action = torch.zeros(2, 6, 2)
+    action[1, 4, 0] = float("nan")
+    tensordict["agent", "action"] = action
+    with pytest.raises(ValueError, match="agent_4 \\(env 1\\)"):
+        env.step(tensordict)
 
 
 def test_mappo_export_reproduces_the_actors_deterministic_action(mappo, tmp_path):
