@@ -1,5 +1,6 @@
-"""Expert data sets: the native HDF5 round trip, DART noise, atomic writes, refused files,
-the Minari export, and training seeds disjoint from the evaluation suite."""
+"""Data sets: the native HDF5 round trip, DART noise, atomic writes, refused files, the
+Minari export, the quality tiers' behaviour scores in order, and training seeds disjoint
+from the evaluation suite."""
 
 from __future__ import annotations
 
@@ -29,6 +30,7 @@ from train.family import (
     scenario_starts,
     task_scenario,
 )
+from train.offline_tiers import QUALITIES, REPLAY_ROUNDS, log_score
 
 HORIZON = 12
 
@@ -153,8 +155,14 @@ def test_minari_export_loads_with_minari_and_keeps_reference_scores(tmp_path, no
     assert loaded.total_episodes == 3 * 6 and loaded.total_steps == 3 * 6 * HORIZON
     assert loaded.storage.metadata["ref_max_score"] == noisy_dataset.metadata["ref_max_score"]
     assert loaded.storage.metadata["ref_min_score"] == noisy_dataset.metadata["ref_min_score"]
+    assert loaded.storage.metadata["quality"] == "expert"
+    # DART noise: the executed actions score a little below the clean expert they are scored against.
+    assert loaded.storage.metadata["behaviour_score"] == noisy_dataset.metadata["behaviour_score"] < 1.0
     first = next(loaded.iterate_episodes())
-    np.testing.assert_array_equal(first.actions, noisy_dataset.episodes[0].actions[:, 0])
+    # Minari's actions are the executed ones (what produced the next observation); the label is in infos.
+    np.testing.assert_array_equal(first.actions, np.clip(noisy_dataset.episodes[0].executed_actions[:, 0], -20, 20))
+    np.testing.assert_array_equal(first.infos["expert_action"][:-1], noisy_dataset.episodes[0].actions[:, 0])
+    assert np.isnan(first.infos["expert_action"][-1]).all()
     assert load_minari(str(tmp_path)).total_episodes == 18
 
 
@@ -191,3 +199,85 @@ def test_training_seeds_are_disjoint_from_the_evaluation_suite():
     for task_id in ("scale-n50-v0", "scale-n200-v0"):
         assert TASKS[task_id].spec.num_agents != near_ring.formation.num_agents or not np.allclose(
             scenario_starts(near_ring, near_ring.env_config(10), 0, 2)[0], TASKS[task_id].initial_states(2)[0])
+
+
+TIER_HORIZON = 200
+
+
+@pytest.fixture(scope="module")
+def tiers():
+    scenarios = [task_scenario("paper-1")]
+    return {quality: collect_dataset("paper-1", scenarios, episodes=3, seed=4, horizon=TIER_HORIZON, quality=quality)
+            for quality in QUALITIES}
+
+
+def test_behaviour_scores_are_in_the_order_of_the_tiers(tiers):
+    scores = {quality: dataset.metadata["behaviour_score"] for quality, dataset in tiers.items()}
+    assert scores["random"] < 0.1
+    assert 0.3 <= scores["medium"] <= 0.8
+    assert scores["medium"] < scores["mixed"] < scores["expert"]
+    assert abs(scores["expert"] - 1.0) <= 0.02
+    by_part = tiers["mixed"].metadata["behaviour_score_by_part"]
+    assert by_part["medium"] == pytest.approx(scores["medium"]) and by_part["expert"] == pytest.approx(1.0)
+    rounds = tiers["replay"].metadata["behaviour_score_by_part"]
+    assert list(rounds) == [f"round {index}" for index in range(REPLAY_ROUNDS)]
+    assert rounds["round 0"] < rounds[f"round {REPLAY_ROUNDS - 1}"]
+    counts = {quality: dataset.metadata["num_episodes"] for quality, dataset in tiers.items()}
+    assert counts == {"expert": 3, "medium": 3, "mixed": 6, "random": 3, "replay": 3 * REPLAY_ROUNDS}
+
+
+def test_every_tier_labels_its_states_with_the_expert_and_stores_what_it_executed(tiers):
+    expert = LimitCycleExpert(FormationSimulator(1, task_scenario("paper-1").env_config(TIER_HORIZON)))
+    for quality, dataset in tiers.items():
+        assert dataset.metadata["quality"] == quality and dataset.metadata["behaviour_policy"]
+        assert dataset.metadata["dataset_id"] == f"formation/paper-1/{quality}-v0"
+        episode = dataset.episodes[0]
+        np.testing.assert_allclose(episode.actions, expert.act(episode.observations[:-1]), rtol=0, atol=1e-12)
+        differs = not np.allclose(episode.executed_actions, episode.actions)
+        assert differs == (quality != "expert"), quality
+    # The mixed tier's medium and expert halves start from the same states.
+    mixed = tiers["mixed"].episodes
+    assert [episode.behaviour["policy"] for episode in mixed] == ["medium"] * 3 + ["expert"] * 3
+    np.testing.assert_array_equal(mixed[0].observations[0], mixed[3].observations[0])
+    transitions = tiers["medium"].transitions()
+    episode = tiers["medium"].episodes[0]
+    rows = episode.num_steps * episode.num_agents
+    np.testing.assert_allclose(transitions.actions[:rows], episode.executed_actions.reshape(-1, 2).astype(np.float32))
+    np.testing.assert_allclose(transitions.next_observations[: episode.num_agents], episode.observations[1].astype(np.float32))
+    assert not transitions.terminals.any()
+
+
+def test_tier_metadata_and_episode_behaviour_survive_the_native_round_trip(tmp_path, tiers):
+    path = str(tmp_path / NATIVE_FILE)
+    write_native(path, tiers["replay"])
+    loaded = load_native(path)
+    for key in ("quality", "behaviour_policy", "behaviour_score", "behaviour_score_by_part", "ref_min_score"):
+        assert loaded.metadata[key] == tiers["replay"].metadata[key], key
+    assert [episode.behaviour for episode in loaded.episodes] == [episode.behaviour for episode in tiers["replay"].episodes]
+    np.testing.assert_array_equal(loaded.transitions().actions, tiers["replay"].transitions().actions)
+
+
+def test_the_replay_tier_is_reproducible_from_its_seed():
+    scenarios = [task_scenario("paper-1")]
+    first, again, other = (collect_dataset("paper-1", scenarios, episodes=1, seed=seed, horizon=20, quality="replay")
+                           for seed in (7, 7, 8))
+    for one, two in zip(first.episodes, again.episodes):
+        np.testing.assert_array_equal(one.executed_actions, two.executed_actions)
+    assert not np.array_equal(first.episodes[-1].executed_actions, other.episodes[-1].executed_actions)
+
+
+def test_the_behaviour_score_is_the_evaluation_score():
+    from eval.scores import log_scores
+
+    errors = [(0.5, 0.1, 2.0), (0.1, 0.1, 2.0), (2.0, 0.1, 2.0), (3.0, 0.1, 2.0), (0.5, 2.0, 2.0), (0.0, 0.1, 2.0)]
+    for policy, expert, zero in errors:
+        np.testing.assert_equal(log_score(policy, expert, zero), log_scores([policy], [expert], [zero])[0])
+
+
+def test_dart_noise_is_refused_outside_the_expert_tier(tmp_path, capsys):
+    from formation_marl_cli.main import main
+
+    with pytest.raises(SystemExit) as exit_:
+        main(["dataset", "--task", "paper-1", "--episodes", "1", "--seed", "0", "--quality", "medium", "--noise", "0.1",
+              "--out", str(tmp_path / "d")])
+    assert exit_.value.code == 2 and "DART noise is for --quality expert" in capsys.readouterr().err
