@@ -4,34 +4,19 @@ like the trained actor in action units, and foreign or truncated data sets are r
 
 from __future__ import annotations
 
-import csv
 import json
 import os
-from typing import Any, List, Tuple
 
 import numpy as np
 import pytest
 
 from baselines.checkpoints import TorchMLPPolicy, read_mlp_checkpoint
-from formation_marl_cli.main import main
+from tests.test_train import log_rows, run_cli
 from train.datasets import NATIVE_FILE, collect_dataset, load_native, write_native
 from train.family import task_scenario
 from train.offline import OfflineConfig, train
 
 TINY = dict(steps=40, hidden_sizes=[16, 16], batch_size=64, checkpoint_every=10, log_every=10, seed=2)
-
-
-def run_cli(argv: List[str], capsys: pytest.CaptureFixture) -> Tuple[Any, str]:
-    try:
-        code = main(argv)
-    except SystemExit as exit_:
-        code = exit_.code
-    return code, capsys.readouterr().err
-
-
-def log_rows(folder: str) -> List[dict]:
-    with open(os.path.join(folder, "log.csv"), newline="") as stream:
-        return list(csv.DictReader(stream))
 
 
 @pytest.fixture(scope="module")
@@ -96,8 +81,6 @@ def test_killed_and_resumed_run_ends_with_the_same_weights(tmp_path, medium_data
 
 
 def test_bc_on_executed_actions_exports_the_actor_in_action_units(tmp_path, medium_dataset):
-    import torch
-
     config = OfflineConfig(**dict(TINY, algorithm="bc", dataset=medium_dataset, steps=300, learning_rate=3e-3)).validate()
     path = train(config, str(tmp_path / "bc"))
     transitions = load_native(medium_dataset).transitions(np.float64)
@@ -109,7 +92,6 @@ def test_bc_on_executed_actions_exports_the_actor_in_action_units(tmp_path, medi
     assert np.mean((predicted - transitions.actions) ** 2) < np.mean(transitions.actions ** 2)
     assert read_mlp_checkpoint(path)["extra"]["action_scale"] == pytest.approx(
         np.abs(np.clip(transitions.actions, -20, 20)).max(axis=0).tolist(), rel=1e-6)
-    del torch
 
 
 def test_foreign_truncated_and_missing_data_sets_are_refused_naming_the_file(capsys, tmp_path, medium_dataset):
