@@ -38,7 +38,7 @@ import math
 import time
 import zlib
 from dataclasses import dataclass, field
-from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence
+from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 from scipy import stats
@@ -46,7 +46,8 @@ from scipy import stats
 from eval.rollout import Trajectory, rollout
 from eval.suite import EvalTask
 from formation_marl.io import atomic_write_text
-from formation_marl.metrics import episode_metrics, formation_error, formation_errors
+from formation_marl.failures import failure_steps, surviving_formation
+from formation_marl.metrics import episode_metrics, formation_error, formation_errors, winding_number
 
 __all__ = [
     "PolicyResult",
@@ -131,10 +132,14 @@ def evaluate_policy(
     started = time.perf_counter()
     trajectory = rollout(task, policy_factory, episodes, horizon, progress)
     spec = task.spec
-    errors = formation_errors(
-        trajectory.positions, trajectory.velocities, trajectory.target_positions, trajectory.target_velocities, spec
-    )
-    step_errors = formation_error(errors, spec)
+    failures = failure_steps(task.env_config().agent_failures, trajectory.dt)
+    if failures:
+        step_errors, winding, effort = _errors_with_failures(trajectory, spec, failures)
+    else:
+        errors = formation_errors(
+            trajectory.positions, trajectory.velocities, trajectory.target_positions, trajectory.target_velocities, spec
+        )
+        step_errors = formation_error(errors, spec)
     metrics = episode_metrics(
         trajectory.positions,
         trajectory.velocities,
@@ -147,8 +152,38 @@ def evaluate_policy(
         safety_radius=task.safety_radius,
         step_errors=step_errors,
     )
+    if failures:
+        metrics["winding_number"], metrics["control_effort"] = winding, effort
     metrics["terminated"] = ~trajectory.alive[-1]
     return PolicyResult(task, policy_name, metrics, step_errors, trajectory, time.perf_counter() - started)
+
+
+def _errors_with_failures(
+    trajectory: Trajectory, spec: Any, failures: Sequence[Tuple[int, int]]
+) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``E`` per recorded step ``(T + 1, K)`` of the running agents against their relinked
+    formation (:func:`formation_marl.failures.surviving_formation`), which changes at each
+    failure step; the final winding number and the effort of the running agents ``(K,)``."""
+    length = trajectory.positions.shape[0]
+    step_errors = np.empty(trajectory.positions.shape[:2])
+    actions = trajectory.actions.copy()
+    failed: List[int] = []
+    boundaries = sorted({step for step, _ in failures if step < length}) + [length]
+    start = 0
+    for boundary in boundaries:
+        running, formation = surviving_formation(spec, failed) if failed else (np.arange(spec.num_agents), spec)
+        part = slice(start, boundary)
+        errors = formation_errors(
+            trajectory.positions[part][:, :, running], trajectory.velocities[part][:, :, running],
+            trajectory.target_positions[part], trajectory.target_velocities[part], formation,
+        )  # fmt: skip
+        step_errors[part] = formation_error(errors, formation)
+        failed += [agent for step, agent in failures if step == boundary]
+        # Action k moves recorded state k to k + 1: from the failure step on, the agent runs no more.
+        actions[boundary:, :, failed] = 0.0
+        start = boundary
+    effort = np.sum(actions[..., running, :] ** 2, axis=-1).mean(axis=-1).mean(axis=0)
+    return step_errors, winding_number(errors.gap_next[-1]), effort
 
 
 def _as_errors(*errors: Any) -> List[np.ndarray]:

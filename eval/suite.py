@@ -17,10 +17,12 @@ agents are then labelled counter-clockwise by the paper's rule. Task seeds start
 | moving | ``paper-1-figure-eight-v0``, ``paper-2-circle-v0``, ``paper-3-constant-velocity-v0`` | paper formations around other moving targets |
 | random | ``random-n{3..12}-v0`` | random admissible general formations (fixed generator seed) |
 | scale | ``scale-n50-v0``, ``scale-n200-v0`` | regular polygons of 50 and 200 agents |
+| challenge | ``challenge-*-v0`` | one perturbation at one level each (saturation, noise, delay, wind, gusts, failures, a 64-agent ring from random starts, a combination): in ``all``, not in ``default`` (docs/challenges.md) |
 """
 
 from __future__ import annotations
 
+import dataclasses
 import zlib
 from dataclasses import dataclass, field
 from typing import Any, Dict, List, Mapping, Sequence, Tuple
@@ -40,10 +42,21 @@ __all__ = [
     "get_task",
     "resolve_tasks",
     "random_formation",
+    "PERTURBATION_KEYS",
 ]
 
 SEED_OFFSET = 1_000_000
 RANDOM_FORMATION_SEED = 20_240_401
+# The EnvConfig fields a challenge task perturbs (EvalTask.without_perturbations drops them).
+PERTURBATION_KEYS = (
+    "max_acceleration",
+    "observation_noise",
+    "action_noise",
+    "observation_delay",
+    "disturbance",
+    "agent_failures",
+    "failed_agents",
+)
 
 
 class UnknownTaskError(KeyError):
@@ -59,7 +72,7 @@ class EvalTask:
 
     Attributes:
         task_id: versioned id, e.g. ``paper-1-v0``.
-        family: ``paper``, ``moving``, ``random`` or ``scale``.
+        family: ``paper``, ``moving``, ``random``, ``scale`` or ``challenge``.
         config: :class:`~formation_marl.EnvConfig` keywords (``formation``, ``target``, ...);
             ``max_steps`` is set from ``horizon``.
         horizon: steps per evaluation episode.
@@ -137,6 +150,13 @@ class EvalTask:
         order = label_by_paper_rule(relative[None], rng)[0]
         return relative[order][None], relative_velocity[order][None]
 
+    def without_perturbations(self) -> EvalTask:
+        """The same task (id, starts, formation, target, horizon) with every perturbation
+        field of :data:`PERTURBATION_KEYS` at its default: how far a perturbation degrades a
+        policy is its error here against its error on the task itself."""
+        config = {key: value for key, value in self.config.items() if key not in PERTURBATION_KEYS}
+        return dataclasses.replace(self, config=config)
+
     def make_simulator(self, episodes: int | None = None, horizon: int | None = None) -> FormationSimulator:
         """A simulator of ``episodes`` environments, without auto-reset (one episode each)."""
         count = int(self.episodes if episodes is None else episodes)
@@ -202,7 +222,61 @@ def _build_tasks() -> Dict[str, EvalTask]:
                 description=f"regular {num_agents}-gon R=2, Ω=0.5, static target, starts near the ring",
             )
         )
+    tasks.extend(_challenge_tasks())
     return {task.task_id: task for task in tasks}
+
+
+def _challenge_tasks() -> List[EvalTask]:
+    """One perturbation at one level each, on the formation and target of ``random-n8-v0``
+    (N = 8, Ω = 0.2, figure-eight target), plus a 64-agent ring from random starts."""
+    base = {"formation": random_formation(8), "target": "figure-eight"}
+    gusts = {"kind": "gusts", "scale": 0.3, "correlation_time": 2.0}
+    conditions = (
+        ("saturation", {"max_acceleration": 1.0}, "saturation at 1 per component"),
+        (
+            "saturation-mixed",
+            {"max_acceleration": tuple(np.round(np.linspace(0.3, 1.0, 8), 3).tolist())},
+            "heterogeneous saturation 0.3 to 1.0 across agents",
+        ),
+        ("actuator-noise", {"action_noise": 0.2}, "actuator noise σ = 0.2"),
+        ("sensing-noise-low", {"observation_noise": 0.01}, "sensing noise σ = 0.01"),
+        ("sensing-noise-high", {"observation_noise": 0.05}, "sensing noise σ = 0.05"),
+        ("delay-2", {"observation_delay": 2}, "observations 2 steps old"),
+        ("delay-5", {"observation_delay": 5}, "observations 5 steps old"),
+        ("wind", {"disturbance": {"kind": "constant", "acceleration": [0.2, 0.0]}}, "constant wind a = (0.2, 0)"),
+        ("gusts", {"disturbance": gusts}, "gusts: OU wind, scale 0.3, τ = 2, shared"),
+        (
+            "failures",
+            {"agent_failures": ((10.0, 2), (10.0, 5)), "failed_agents": "drift"},
+            "agents 2 and 5 fail at t = 10 and drift on",
+        ),
+        (
+            "combined",
+            {"max_acceleration": 1.0, "observation_noise": 0.01, "observation_delay": 2, "disturbance": gusts},
+            "saturation 1, sensing noise 0.01, delay 2, gusts 0.3",
+        ),
+    )
+    tasks = [
+        EvalTask(
+            f"challenge-{name}-v0",
+            "challenge",
+            dict(base, **perturbation),
+            description=f"random-n8 formation, figure-eight target; {description}",
+        )
+        for name, perturbation, description in conditions
+    ]
+    ring = FormationSpec.regular_polygon(64, radius=2.0, omega=0.5)
+    tasks.append(
+        EvalTask(
+            "challenge-ring-n64-v0",
+            "challenge",
+            {"formation": ring, "target": "static"},
+            episodes=4,
+            safety_radius=0.01,
+            description="regular 64-gon R=2, Ω=0.5, static target, random starts (the ring winds)",
+        )
+    )
+    return tasks
 
 
 TASKS: Dict[str, EvalTask] = _build_tasks()
@@ -212,9 +286,11 @@ SUITES: Dict[str, Tuple[str, ...]] = {
     "moving": tuple(t for t in TASKS if TASKS[t].family == "moving"),
     "random": tuple(t for t in TASKS if TASKS[t].family == "random"),
     "scale": tuple(t for t in TASKS if TASKS[t].family == "scale"),
+    "challenge": tuple(t for t in TASKS if TASKS[t].family == "challenge"),
     "all": tuple(TASKS),
 }
-SUITES["default"] = SUITES["all"]
+# The challenge family stays out of the default scoreboard, so it stays comparable over time.
+SUITES["default"] = tuple(t for t in TASKS if TASKS[t].family != "challenge")
 DEFAULT_SUITE: Tuple[str, ...] = SUITES["default"]
 
 

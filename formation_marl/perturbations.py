@@ -238,7 +238,10 @@ class Perturbations:
         neighbours' ``(p̄, v̄)`` (``None`` when off)."""
         if not self.observation_noise:
             return None
-        return self.observation_noise * rng.standard_normal((self.num_envs, self.num_agents, MEASUREMENT_SIZE))
+        # float32 draws take half the time of float64 ones (12 per agent and step), and
+        # both backends add the very same values.
+        draws = rng.standard_normal((self.num_envs, self.num_agents, MEASUREMENT_SIZE), dtype=np.float32)
+        return self.observation_noise * draws.astype(np.float64)
 
     def delayed(self, observations: np.ndarray) -> np.ndarray:
         """Store the current observations ``(B, N, obs_dim)`` and return those of ``k`` steps
