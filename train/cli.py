@@ -39,6 +39,7 @@ TRAINER_MODULES = {
     "dagger": ("train.imitation", "DAGGER_TRAINER"),
     "ppo": ("train.ppo", "PPO_TRAINER"),
     "rllib": ("train.rllib", "RLLIB_TRAINER"),
+    "benchmarl": ("train.benchmarl", "BENCHMARL_TRAINER"),
     "offline": ("train.offline", "OFFLINE_TRAINER"),
 }
 TRAIN_USAGE = f"""usage: formation-marl train {{{','.join(TRAINER_MODULES)}}} [--help] [FLAGS]

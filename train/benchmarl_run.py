@@ -1,0 +1,274 @@
+"""One BenchMARL experiment of :mod:`train.benchmarl`: configs, logging, snapshots and the ``.pt`` export.
+
+This module imports BenchMARL; :mod:`train.benchmarl` imports it only when a run starts.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import glob
+import os
+import shutil
+import time
+from typing import Any, Dict, List, Optional, Tuple
+
+import numpy as np
+import torch
+import yaml
+from benchmarl import algorithms
+from benchmarl.experiment import Experiment, ExperimentConfig
+from benchmarl.experiment.callback import Callback
+from benchmarl.models.mlp import Mlp, MlpConfig
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from baselines import LimitCycleExpert
+from baselines.checkpoints import TRAINING_CHECKPOINT, TorchMLPPolicy, build_mlp, save_mlp_checkpoint
+from baselines.normaliser import ObservationNormaliser
+from formation_marl import FormationSimulator, __version__
+from formation_marl.torchrl import GROUP
+from train.benchmarl import ALGORITHMS, BenchMARLConfig
+from train.benchmarl_task import FormationTaskClass, make_task
+from train.family import reset_seed
+from train.rllib_config import training_task_scenario
+from train.run_logger import RunLogger
+from train.shell import ConfigError, RunFolder
+
+__all__ = ["train_benchmarl", "build_experiment", "export_policy", "fit_normaliser", "EXPORT_TOLERANCE"]
+
+# The checkpoint normalises in float64 and the actor in float32: their actions differ by the
+# float32 rounding of the input times the network's gain (and TorchRL's tanh clamp, 1e-6).
+EXPORT_TOLERANCE = 1e-3
+# Round blocks of train.family's start stream used here (the other trainers' blocks are lower).
+NORMALISER_ROUND = 2_000_000
+TRAINING_ROUND = 2_000_001
+LOSS_COLUMNS = ("loss_objective", "loss_critic", "loss_entropy", "loss_actor", "loss_qvalue", "loss_value", "loss_alpha")
+LOG_COLUMNS = ("iteration", "charts/mean_reward", "charts/episode_reward_mean", "charts/eval_reward_mean",
+               *(f"losses/{name}" for name in LOSS_COLUMNS))
+ACTIVATIONS = {"tanh": torch.nn.Tanh, "relu": torch.nn.ReLU}
+
+
+# ---------------------------------------------------------------------------- configs
+def _apply(target: Any, section: str, values: Dict[str, Any]) -> None:
+    known = {item.name for item in dataclasses.fields(target)}
+    for name, value in values.items():
+        if name not in known:
+            raise ConfigError(f"overrides: {section} has no field {name!r}; known: {sorted(known)}")
+        setattr(target, name, value)
+
+
+def _overrides(config: BenchMARLConfig) -> Dict[str, Dict[str, Any]]:
+    sections: Dict[str, Dict[str, Any]] = {}
+    for entry in config.overrides:
+        key, _, text = entry.partition("=")
+        section, _, name = key.partition(".")
+        try:
+            sections.setdefault(section, {})[name] = yaml.safe_load(text)
+        except yaml.YAMLError as error:
+            raise ConfigError(f"overrides: cannot read the value of {entry!r} as YAML: {error}") from None
+    return sections
+
+
+def _model_config(config: BenchMARLConfig, path: Optional[str]) -> MlpConfig:
+    model = MlpConfig.get_from_yaml(path)
+    model.num_cells = list(config.hidden_sizes)
+    model.activation_class = ACTIVATIONS[config.activation]
+    return model
+
+
+def fit_normaliser(config: BenchMARLConfig, env_config: Dict[str, Any]) -> Optional[ObservationNormaliser]:
+    """The normaliser of the observations along ``normaliser_episodes`` expert episodes of
+    ``horizon`` steps from the trainer's own starts; ``None`` for no episodes."""
+    if config.normaliser_episodes == 0:
+        return None
+    scenario = training_task_scenario(config.task)
+    simulator = FormationSimulator(config.normaliser_episodes, scenario.env_config(config.horizon, **env_config),
+                                   autoreset=False)
+    observations, _ = simulator.reset(seed=reset_seed(scenario, config.seed, NORMALISER_ROUND))
+    expert = LimitCycleExpert(simulator)
+    seen = []
+    for _ in range(config.horizon):
+        seen.append(observations.copy())
+        observations, _, terminated, truncated, _ = simulator.step(expert.act(observations))
+        if np.all(terminated | truncated):
+            break
+    return ObservationNormaliser.fit(np.concatenate(seen), config.obs_std_floor)
+
+
+def build_experiment(config: BenchMARLConfig, save_folder: str, callbacks: List[Callback]) -> Experiment:
+    """The BenchMARL experiment of ``config``, logging into ``save_folder``."""
+    scenario = training_task_scenario(config.task)
+    env_config = {"formation": scenario.formation, "target": scenario.target, "max_steps": config.horizon,
+                  "initial_speed": scenario.initial_speed, "backend": config.backend}
+    task = make_task(config.task, env_config, fit_normaliser(config, {"backend": config.backend}))
+    experiment = ExperimentConfig.get_from_yaml(config.experiment_file)
+    for prefix in ("on_policy", "off_policy"):
+        setattr(experiment, f"{prefix}_collected_frames_per_batch", config.frames_per_batch)
+        setattr(experiment, f"{prefix}_n_envs_per_worker", config.num_envs)
+    experiment.max_n_frames = config.frames
+    experiment.evaluation_interval = config.evaluation_every
+    experiment.evaluation_episodes = config.evaluation_episodes
+    if config.learning_rate is not None:
+        experiment.lr = config.learning_rate
+    algorithm = getattr(algorithms, ALGORITHMS[config.algorithm]).get_from_yaml(config.algorithm_file)
+    model = _model_config(config, config.model_file)
+    critic_model = _model_config(config, config.critic_model_file)
+    overrides = _overrides(config)
+    for section, target in (("experiment", experiment), ("algorithm", algorithm), ("model", model),
+                            ("critic_model", critic_model)):
+        _apply(target, section, overrides.get(section, {}))
+    # The run folder's own files: no wandb, no video, the marl-eval JSON, no BenchMARL checkpoints.
+    experiment.loggers = ["csv"]
+    experiment.render = False
+    experiment.evaluation = True
+    experiment.create_json = True
+    experiment.save_folder = save_folder
+    experiment.checkpoint_interval = 0
+    experiment.checkpoint_at_end = False
+    if not experiment.share_policy_params:
+        raise ConfigError("overrides: experiment.share_policy_params must stay true (the checkpoint is one network "
+                          "shared by every agent)")
+    return Experiment(task=task, algorithm_config=algorithm, model_config=model, critic_model_config=critic_model,
+                      seed=config.seed, config=experiment, callbacks=callbacks)
+
+
+# ---------------------------------------------------------------------------- export
+def _actor_network(experiment: Experiment) -> Tuple[Any, bool]:
+    """The actor's ``MultiAgentMLP`` and whether its action is ``high · tanh(loc)``."""
+    actor = next(module for module in experiment.policy.modules() if isinstance(module, Mlp) and not module.is_critic)
+    algorithm = experiment.algorithm_config
+    squashed = bool(getattr(algorithm, "use_tanh_normal", getattr(algorithm, "use_tanh_mapping", False)))
+    return actor.mlp, squashed
+
+
+def export_network(experiment: Experiment) -> Tuple[torch.nn.Sequential, List[int], str]:
+    """The actor's deterministic action as a :func:`build_mlp` network, its widths and activation."""
+    network, squashed = _actor_network(experiment)
+    model = experiment.model_config
+    activation = next((name for name, cls in ACTIVATIONS.items() if model.activation_class is cls), None)
+    if activation is None or model.norm_class is not None or model.layer_class is not torch.nn.Linear:
+        raise ConfigError("the .pt export needs an MLP of Linear layers with tanh or relu and no norm layers, got "
+                          f"{model.layer_class}, {model.activation_class}, norm {model.norm_class}")
+    hidden = [int(size) for size in model.num_cells]
+    limit = float(experiment.action_spec[GROUP, "action"].space.high.max())
+    sizes = hidden + [2] if squashed else hidden
+    exported = build_mlp(network.n_agent_inputs, sizes, activation)
+    state = exported.state_dict()
+    output = str(2 * len(hidden))
+    for (layer, name), value in network.params.items(include_nested=True, leaves_only=True):
+        # The output layer holds (loc, scale) for stochastic actors: the loc rows come first.
+        state[f"{layer}.{name}"] = (value[:2] if layer == output else value).detach().clone()
+    if squashed:
+        state[f"{2 * len(hidden) + 2}.weight"] = torch.eye(2) * limit
+        state[f"{2 * len(hidden) + 2}.bias"] = torch.zeros(2)
+    exported.load_state_dict(state)
+    return exported, sizes, activation
+
+
+def export_policy(path: str, experiment: Experiment, config: BenchMARLConfig, extra: Dict[str, Any]) -> str:
+    """Write the actor's deterministic action to ``path`` as a ``.pt`` checkpoint (with the task's normaliser)."""
+    network, sizes, activation = export_network(experiment)
+    normaliser = experiment.task.normaliser() if isinstance(experiment.task, FormationTaskClass) else None
+    metadata = {"algorithm": f"benchmarl-{config.algorithm}", "task": config.task,
+                "config": dataclasses.asdict(config), "package_version": __version__, **extra}
+    save_mlp_checkpoint(path, network, network[0].in_features, sizes, activation,
+                        obs_mean=None if normaliser is None else normaliser.mean,
+                        obs_std=None if normaliser is None else normaliser.divisor, extra=metadata)
+    return path
+
+
+def export_difference(path: str, experiment: Experiment) -> float:
+    """The largest difference between the checkpoint at ``path`` and the actor's deterministic
+    action, over a short rollout of the actor on the training task's env."""
+    task = experiment.task
+    env = task.get_env_fun(4, True, 0, "cpu")()
+    with torch.no_grad():
+        rollout = env.rollout(30, policy=_normalised_policy(experiment, task), break_when_any_done=False)
+        raw = rollout[GROUP, "observation"]
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            actor = _normalised_policy(experiment, task)(rollout.select((GROUP, "observation")).clone())
+    checkpoint = TorchMLPPolicy(path, raw.shape[-1]).act(raw.double().numpy())
+    return float(np.abs(actor[GROUP, "action"].double().numpy() - checkpoint).max())
+
+
+def _normalised_policy(experiment: Experiment, task: FormationTaskClass) -> Any:
+    normaliser = task.normaliser()
+
+    def policy(tensordict: Any) -> Any:
+        observation = tensordict[GROUP, "observation"]
+        if normaliser is not None:
+            mean = torch.as_tensor(normaliser.mean, dtype=torch.float32)
+            observation = (observation - mean) / torch.as_tensor(normaliser.divisor, dtype=torch.float32)
+        action = experiment.policy(tensordict.clone().set((GROUP, "observation"), observation))[GROUP, "action"]
+        return tensordict.set((GROUP, "action"), action)
+
+    return policy
+
+
+# ---------------------------------------------------------------------------- the run
+class _RunCallback(Callback):
+    """Logs every iteration and snapshots the policy at every BenchMARL evaluation."""
+
+    def __init__(self, config: BenchMARLConfig, folder: RunFolder, logger: RunLogger, num_agents: int):
+        super().__init__()
+        self.config, self.folder, self.logger, self.num_agents = config, folder, logger, num_agents
+        self.started = time.perf_counter()
+        self.batch_values: Dict[str, Optional[float]] = {}
+        self.eval_reward: Optional[float] = None
+
+    def __getstate__(self) -> Dict[str, Any]:
+        # BenchMARL pickles its callbacks into config.pkl; the logger and the clock belong to this process.
+        return {"config": self.config, "num_agents": self.num_agents}
+
+    @property
+    def seconds(self) -> float:
+        return time.perf_counter() - self.started
+
+    def on_batch_collected(self, batch: Any) -> None:
+        reward = batch["next", GROUP, "reward"]
+        done = batch["next", "done"].squeeze(-1)
+        returns = batch["next", GROUP, "episode_reward"].mean(-2).squeeze(-1)[done]
+        self.batch_values = {"charts/mean_reward": float(reward.mean()),
+                             "charts/episode_reward_mean": float(returns.mean()) if returns.numel() else None}
+
+    def on_train_end(self, training_td: Any, group: str) -> None:
+        losses = {f"losses/{name}": float(training_td[name].mean()) for name in LOSS_COLUMNS if name in training_td.keys()}
+        frames = int(self.experiment.total_frames)
+        self.logger.log(step=frames, agent_steps=frames * self.num_agents, wall_seconds=self.seconds,
+                        iteration=int(self.experiment.n_iters_performed), **self.batch_values, **losses,
+                        **{"charts/eval_reward_mean": self.eval_reward})
+        self.eval_reward = None
+
+    def on_evaluation_end(self, rollouts: List[Any]) -> None:
+        rewards = [float(rollout["next", GROUP, "reward"].sum(0).mean()) for rollout in rollouts]
+        self.eval_reward = float(np.mean(rewards))
+        self.snapshot()
+
+    def snapshot(self) -> str:
+        frames = int(self.experiment.total_frames)
+        path = self.folder.file("snapshots", f"step_{frames:010d}.pt")
+        return export_policy(path, self.experiment, self.config, {"step": frames, "train_seconds": round(self.seconds, 2)})
+
+
+def train_benchmarl(config: BenchMARLConfig, folder: RunFolder, show_progress: bool = True) -> str:
+    """Train ``config`` into ``folder``; returns the path of ``policy.pt``."""
+    torch.set_num_threads(config.threads)
+    save_folder = folder.file("benchmarl")
+    os.makedirs(save_folder, exist_ok=True)
+    num_agents = training_task_scenario(config.task).formation.num_agents
+    logger = RunLogger(folder, LOG_COLUMNS)
+    callback = _RunCallback(config, folder, logger, num_agents)
+    experiment = build_experiment(config, save_folder, [callback])
+    callback.snapshot()
+    experiment.run()
+    logger.close()
+    frames = int(experiment.total_frames)
+    extra = {"step": frames, "frames": frames, "train_seconds": round(callback.seconds, 1)}
+    path = export_policy(folder.file(TRAINING_CHECKPOINT), experiment, config, extra)
+    difference = export_difference(path, experiment)
+    if difference > EXPORT_TOLERANCE:
+        raise RuntimeError(f"the exported checkpoint does not reproduce the actor (largest difference {difference:.2e})")
+    for json_path in glob.glob(str(experiment.folder_name / "*.json")):
+        shutil.copyfile(json_path, folder.file("benchmarl.marl-eval.json"))
+    print(f"{config.algorithm} on {config.task}: {frames} frames in {callback.seconds:.0f} s; "
+          f"checkpoint vs actor: max |difference| {difference:.2e}")
+    return path
