@@ -1,0 +1,110 @@
+"""BenchMARL on the native TorchRL env: every suite task as a BenchMARL task, a seconds-long
+``formation-marl train benchmarl`` run, its ``.pt`` export, and ``formation-marl eval`` on it.
+
+Runs where BenchMARL is installed (its own venv: it pins torchrl<0.12)."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("benchmarl", reason="BenchMARL is not installed (its own venv: pip install -e '.[benchmarl]')")
+
+from torchrl.envs.utils import check_env_specs  # noqa: E402
+
+from baselines.checkpoints import TorchMLPPolicy  # noqa: E402
+from eval.suite import DEFAULT_SUITE, get_task  # noqa: E402
+from formation_marl_cli.main import main as formation_marl  # noqa: E402
+from train.benchmarl import BenchMARLConfig  # noqa: E402
+from train.benchmarl_run import EXPORT_TOLERANCE, build_experiment, export_difference, export_policy  # noqa: E402
+from train.benchmarl_task import FormationTask, make_task  # noqa: E402
+from train.shell import ConfigError, RunFolder  # noqa: E402
+
+pytestmark = [pytest.mark.benchmarl, pytest.mark.filterwarnings("ignore::DeprecationWarning")]
+
+# A few seconds of training: tiny batches, networks and evaluations.
+TINY = ["--frames", "240", "--num-envs", "4", "--frames-per-batch", "120", "--evaluation-every", "120",
+        "--evaluation-episodes", "2", "--horizon", "30", "--hidden-sizes", "16", "16", "--normaliser-episodes", "2",
+        "--overrides", "experiment.on_policy_n_minibatch_iters=1", "experiment.on_policy_minibatch_size=60",
+        "experiment.off_policy_n_optimizer_steps=2", "experiment.off_policy_train_batch_size=32"]
+
+
+@pytest.mark.parametrize("task_id", DEFAULT_SUITE)
+def test_every_suite_task_is_a_benchmarl_task_on_the_native_env(task_id):
+    suite_task = get_task(task_id)
+    task = make_task(task_id, {**suite_task.config, "max_steps": 5})
+    env = task.get_env_fun(num_envs=2, continuous_actions=True, seed=0, device="cpu")()
+    check_env_specs(env)
+    num_agents = suite_task.num_agents
+    assert task.group_map(env) == {"agent": [f"agent_{i}" for i in range(num_agents)]}
+    assert task.observation_spec(env)["agent", "observation"].shape == (num_agents, env.simulator.layout.size)
+    assert "state" not in task.observation_spec(env).keys()
+    assert task.state_spec(env)["state"].shape == (6 * num_agents + 3,)
+    assert task.action_spec(env)["agent", "action"].shape == (num_agents, 2)
+    assert task.max_steps(env) == 5 and task.supports_continuous_actions() and not task.supports_discrete_actions()
+
+
+def test_paper_task_enum_is_the_paper_config():
+    task = FormationTask.PAPER_2.get_task(config={"env": {"max_steps": 7}})
+    assert task.name == "paper-2-v0"
+    assert task.config["env"] == {"formation": "paper-2", "target": "figure-eight", "max_steps": 7}
+
+
+def _config(**fields):
+    values = dict(algorithm="mappo", frames=120, num_envs=4, frames_per_batch=120, evaluation_every=120,
+                  evaluation_episodes=2, horizon=30, hidden_sizes=[16, 16], normaliser_episodes=2,
+                  overrides=["experiment.off_policy_n_optimizer_steps=2", "experiment.off_policy_train_batch_size=32",
+                             "experiment.on_policy_n_minibatch_iters=1", "experiment.on_policy_minibatch_size=60"])
+    values.update(fields)
+    return BenchMARLConfig(**values).validate()
+
+
+@pytest.mark.parametrize("algorithm", ["mappo", "isac", "iddpg"])
+def test_export_reproduces_the_actors_deterministic_action(algorithm, tmp_path):
+    config = _config(algorithm=algorithm)
+    experiment = build_experiment(config, str(tmp_path), [])
+    torch.manual_seed(1)
+    with torch.no_grad():
+        for parameter in experiment.policy.parameters():
+            parameter.normal_(0.0, 0.5)  # saturate the tanh on some steps, not only its linear part
+    path = export_policy(str(tmp_path / "policy.pt"), experiment, config, {"test": True})
+    payload = torch.load(path, weights_only=True)
+    assert payload["config"]["hidden_sizes"] == [16, 16, 2]
+    assert payload["config"]["obs_mean"] is not None and payload["extra"]["algorithm"] == f"benchmarl-{algorithm}"
+    assert export_difference(path, experiment) < EXPORT_TOLERANCE
+
+
+def test_bad_configs_name_the_field():
+    for fields, message in (({"algorithm": "qmix"}, "algorithm must be one of"),
+                            ({"task": "random-n6-v0"}, "held out"),
+                            ({"frames_per_batch": 121}, "multiple of num_envs"),
+                            ({"overrides": ["lr=1"]}, "SECTION.FIELD=VALUE")):
+        with pytest.raises(ConfigError, match=message):
+            _config(**fields)
+    with pytest.raises(ConfigError, match="experiment has no field 'not_a_field'"):
+        build_experiment(_config(overrides=["experiment.not_a_field=1"]), "/tmp", [])
+
+
+def test_train_benchmarl_writes_a_policy_that_eval_scores(tmp_path, capsys):
+    out = tmp_path / "run"
+    code = formation_marl(["train", "benchmarl", "--algorithm", "mappo", "--task", "paper-1-v0", "--seed", "3",
+                           *TINY, "--out", str(out), "--no-progress"])
+    assert code == 0
+    assert sorted(path.name for path in (out / "snapshots").iterdir()) == [
+        "step_0000000000.pt", "step_0000000120.pt", "step_0000000240.pt"]
+    marl_eval = json.loads((out / "benchmarl.marl-eval.json").read_text())
+    assert "formation_marl" in marl_eval and "paper-1-v0" in marl_eval["formation_marl"]
+    policy = TorchMLPPolicy(str(out / "policy.pt"), 23)
+    assert policy.extra["frames"] == 240 and policy.extra["config"]["seed"] == 3
+    assert np.all(np.abs(policy.act(np.zeros((6, 23)))) <= 20.0)
+    log = (out / "log.csv").read_text().splitlines()
+    assert log[0].startswith("step,agent_steps,wall_seconds") and len(log) == 3
+    capsys.readouterr()
+    assert formation_marl(["eval", "--policy", str(out), "--task", "paper-1-v0", "--episodes", "2", "--no-plots",
+                           "--out", str(tmp_path / "eval"), "--no-progress"]) == 0
+    scores = json.loads((tmp_path / "eval" / "scores.json").read_text())
+    assert str(out) in json.dumps(scores)
+    assert formation_marl(["train", "--resume", str(out)]) == 2
+    assert "a BenchMARL run starts again" in capsys.readouterr().err
+    assert RunFolder(str(out)).trainer_name() == "benchmarl"
