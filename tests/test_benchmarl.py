@@ -16,7 +16,7 @@ from torchrl.envs.utils import check_env_specs  # noqa: E402
 from baselines.checkpoints import TorchMLPPolicy  # noqa: E402
 from eval.suite import DEFAULT_SUITE, get_task  # noqa: E402
 from formation_marl_cli.main import main as formation_marl  # noqa: E402
-from train.benchmarl import BenchMARLConfig  # noqa: E402
+from train.benchmarl_config import BenchMARLConfig  # noqa: E402
 from train.benchmarl_run import EXPORT_TOLERANCE, build_experiment, export_difference, export_policy  # noqa: E402
 from train.benchmarl_task import FormationTask, make_task  # noqa: E402
 from train.shell import ConfigError, RunFolder  # noqa: E402

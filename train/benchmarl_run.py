@@ -26,7 +26,7 @@ from baselines.checkpoints import TRAINING_CHECKPOINT, TorchMLPPolicy, build_mlp
 from baselines.normaliser import ObservationNormaliser
 from formation_marl import FormationSimulator, __version__
 from formation_marl.torchrl import GROUP
-from train.benchmarl import ALGORITHMS, BenchMARLConfig
+from train.benchmarl_config import ALGORITHMS, BenchMARLConfig
 from train.benchmarl_task import FormationTaskClass, make_task
 from train.family import reset_seed
 from train.rllib_config import training_task_scenario

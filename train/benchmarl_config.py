@@ -1,0 +1,103 @@
+"""The configuration of ``formation-marl train benchmarl`` (:mod:`train.benchmarl`): one dataclass, every field a flag."""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+from typing import List, Optional
+
+from baselines.normaliser import OBS_STD_FLOOR
+from train.shell import ConfigError, check_integers, check_network, check_numbers
+
+__all__ = ["BenchMARLConfig", "ALGORITHMS", "OVERRIDE_SECTIONS", "BENCHMARL_EXTRA_MESSAGE"]
+
+# Continuous-action algorithms of BenchMARL and their config classes in benchmarl.algorithms.
+ALGORITHMS = {"mappo": "MappoConfig", "ippo": "IppoConfig", "masac": "MasacConfig", "isac": "IsacConfig",
+              "maddpg": "MaddpgConfig", "iddpg": "IddpgConfig"}
+OVERRIDE_SECTIONS = ("experiment", "algorithm", "model", "critic_model")
+BENCHMARL_EXTRA_MESSAGE = ("the benchmarl trainer needs BenchMARL, which pins torchrl<0.12: install it in a venv of its "
+                           "own (pip install torch==2.13.0 && pip install -e '.[benchmarl]')")
+
+
+@dataclass
+class BenchMARLConfig:
+    """One BenchMARL run. Every field can be set in a ``--config`` JSON file or by its flag."""
+
+    algorithm: str = "mappo"
+    """A continuous-action BenchMARL algorithm: mappo, ippo, masac, isac, maddpg, iddpg."""
+    task: str = "paper-1-v0"
+    """A training task: ``paper-K-v0`` or a suite moving-target task ``paper-K-TARGET-v0``."""
+    frames: int = 1_200_000
+    """Environment frames in total (BenchMARL's ``max_n_frames``: one frame is one step of a formation)."""
+    seed: int = 0
+    """Seeds BenchMARL (torch, the networks) and the simulator's starts."""
+    horizon: int = 200
+    """Steps per training episode (truncated, bootstrapped); BenchMARL also evaluates this long."""
+    num_envs: int = 60
+    """Formations simulated in one env (BenchMARL's ``n_envs_per_worker``)."""
+    frames_per_batch: int = 6_000
+    """Frames collected per iteration (a multiple of ``num_envs``)."""
+    hidden_sizes: List[int] = field(default_factory=lambda: [256, 256])
+    """Hidden widths of the actor and the critic (BenchMARL's ``MlpConfig.num_cells``)."""
+    activation: str = "tanh"
+    """``tanh`` or ``relu``: the hidden activation of the actor and the critic."""
+    learning_rate: Optional[float] = None
+    """Adam's learning rate; None: BenchMARL's experiment default (5e-5)."""
+    evaluation_every: int = 120_000
+    """Frames between BenchMARL's evaluations, each also a policy snapshot (a multiple of ``frames_per_batch``)."""
+    evaluation_episodes: int = 8
+    """Episodes of each BenchMARL evaluation (formations stepped together)."""
+    obs_std_floor: float = OBS_STD_FLOOR
+    """The normaliser never divides an observation by less than this."""
+    normaliser_episodes: int = 16
+    """Expert episodes of ``horizon`` steps whose observations fit the normaliser (0: no normaliser)."""
+    backend: str = "numpy"
+    """The simulator's backend: ``numpy`` (its threads do not contend with torch's), ``numba`` or ``auto``."""
+    threads: int = 1
+    """torch CPU threads."""
+    experiment_file: Optional[str] = None
+    """A BenchMARL experiment YAML file to start from instead of BenchMARL's default."""
+    algorithm_file: Optional[str] = None
+    """A BenchMARL algorithm YAML file to start from instead of the algorithm's default."""
+    model_file: Optional[str] = None
+    """A BenchMARL MLP model YAML file for the actor instead of BenchMARL's default."""
+    critic_model_file: Optional[str] = None
+    """A BenchMARL MLP model YAML file for the critic instead of BenchMARL's default."""
+    overrides: List[str] = field(default_factory=list)
+    """``SECTION.FIELD=VALUE`` entries applied last (SECTION: experiment, algorithm, model, critic_model; VALUE: YAML)."""
+
+    def validate(self) -> BenchMARLConfig:
+        """Check every field; :class:`ConfigError` naming the first bad one."""
+        from train.rllib_config import training_task_scenario
+
+        if self.algorithm not in ALGORITHMS:
+            raise ConfigError(f"algorithm must be one of {', '.join(ALGORITHMS)}, got {self.algorithm!r}")
+        try:
+            training_task_scenario(self.task)
+        except ValueError as error:
+            raise ConfigError(f"task: {error}") from None
+        check_integers(self, ("frames", "horizon", "num_envs", "frames_per_batch", "evaluation_every",
+                              "evaluation_episodes", "threads"), 1)
+        check_integers(self, ("seed", "normaliser_episodes"), 0)
+        check_numbers(self, (("obs_std_floor", 0.0, math.inf),))
+        if self.learning_rate is not None:
+            check_numbers(self, (("learning_rate", 1e-12, math.inf),))
+        if self.frames_per_batch % self.num_envs:
+            raise ConfigError(f"frames_per_batch ({self.frames_per_batch}) must be a multiple of num_envs ({self.num_envs})")
+        if self.evaluation_every % self.frames_per_batch:
+            raise ConfigError(f"evaluation_every ({self.evaluation_every}) must be a multiple of frames_per_batch "
+                              f"({self.frames_per_batch})")
+        if self.backend not in ("numpy", "numba", "auto"):
+            raise ConfigError(f"backend must be 'numpy', 'numba' or 'auto', got {self.backend!r}")
+        check_network(self)
+        for name in ("experiment_file", "algorithm_file", "model_file", "critic_model_file"):
+            path = getattr(self, name)
+            if path is not None and not os.path.isfile(path):
+                raise ConfigError(f"{name}: file not found: {path}")
+        for entry in self.overrides:
+            section, _, rest = str(entry).partition(".")
+            if section not in OVERRIDE_SECTIONS or "=" not in rest or not rest.partition("=")[0]:
+                raise ConfigError(f"overrides: {entry!r} is not SECTION.FIELD=VALUE with SECTION one of "
+                                  f"{', '.join(OVERRIDE_SECTIONS)}")
+        return self
