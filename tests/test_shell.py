@@ -169,5 +169,5 @@ def test_named_seed_streams_and_blocks_are_disjoint():
     rounds = sorted(START_ROUNDS.values())
     # DAgger counts rounds up from 0 and stays below the validation round.
     assert rounds[0] == START_ROUNDS["dagger"] == 0 and START_ROUNDS["validation"] < START_ROUNDS["rllib_normaliser"]
-    assert START_ROUNDS["rllib_normaliser"] < START_ROUNDS["rllib_training"]
+    assert START_ROUNDS["rllib_normaliser"] < START_ROUNDS["benchmarl_normaliser"] < START_ROUNDS["rllib_training"]
     assert FORMATION_BLOCKS["training"] == 0 < FORMATION_BLOCKS["ppo_pool"]

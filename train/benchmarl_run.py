@@ -28,7 +28,7 @@ from formation_marl import FormationSimulator, __version__
 from formation_marl.torchrl import GROUP
 from train.benchmarl_config import ALGORITHMS, BenchMARLConfig
 from train.benchmarl_task import FormationTaskClass, make_task
-from train.family import reset_seed
+from train.family import START_ROUNDS, reset_seed
 from train.rllib_config import training_task_scenario
 from train.run_logger import RunLogger
 from train.shell import ConfigError, RunFolder
@@ -38,9 +38,6 @@ __all__ = ["train_benchmarl", "build_experiment", "export_policy", "fit_normalis
 # The checkpoint normalises in float64 and the actor in float32: their actions differ by the
 # float32 rounding of the input times the network's gain (and TorchRL's tanh clamp, 1e-6).
 EXPORT_TOLERANCE = 1e-3
-# Round blocks of train.family's start stream used here (the other trainers' blocks are lower).
-NORMALISER_ROUND = 2_000_000
-TRAINING_ROUND = 2_000_001
 LOSS_COLUMNS = ("loss_objective", "loss_critic", "loss_entropy", "loss_actor", "loss_qvalue", "loss_value", "loss_alpha")
 LOG_COLUMNS = ("iteration", "charts/mean_reward", "charts/episode_reward_mean", "charts/eval_reward_mean",
                *(f"losses/{name}" for name in LOSS_COLUMNS))
@@ -83,7 +80,7 @@ def fit_normaliser(config: BenchMARLConfig, env_config: Dict[str, Any]) -> Optio
     scenario = training_task_scenario(config.task)
     simulator = FormationSimulator(config.normaliser_episodes, scenario.env_config(config.horizon, **env_config),
                                    autoreset=False)
-    observations, _ = simulator.reset(seed=reset_seed(scenario, config.seed, NORMALISER_ROUND))
+    observations, _ = simulator.reset(seed=reset_seed(scenario, config.seed, START_ROUNDS["benchmarl_normaliser"]))
     expert = LimitCycleExpert(simulator)
     seen = []
     for _ in range(config.horizon):

@@ -49,6 +49,7 @@ TRAIN_USAGE = f"""usage: formation-marl train {{{','.join(TRAINER_MODULES)}}} [-
   dagger    DAgger: the expert relabels the states the learner visits
   ppo       PPO (Stable-Baselines3) with one policy shared by every agent
   rllib     PPO on Ray RLlib, on one machine or a cluster (the [rllib] extra)
+  benchmarl BenchMARL's MAPPO, IPPO, MASAC, ISAC, MADDPG, IDDPG on the native TorchRL env (the [benchmarl] extra)
   offline   offline RL or BC from a data set's executed actions (bc, td3+bc, iql)
 
   --resume DIR   continue the killed run in DIR (any trainer) from its last checkpoint

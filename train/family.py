@@ -59,6 +59,7 @@ START_ROUNDS = {
     "validation": 999,  # the validation rows of BC and DAgger
     "rllib_normaliser": 900_000,  # the expert episodes that fit RLlib's normaliser
     "rllib_training": 1_000_000,  # RLlib's env runners: this times (1 + runner slot), plus the episode
+    "benchmarl_normaliser": 900_001,  # the expert episodes that fit BenchMARL's normaliser
 }
 # Blocks of formation indices of a family: training formations count up from 0; PPO's pool
 # and the imitation validation formations (after ``formations``) start higher up.

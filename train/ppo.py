@@ -87,7 +87,7 @@ from formation_marl.controller import ExpertGains
 from train.ppo_config import PPOConfig
 from train.ppo_envs import FamilyVecEnv, make_normalizer, raw_env, residual_wrapper, training_vec_env, wrap_rows
 from train.run_logger import RunLogger, read_log
-from train.shell import ConfigError, RunFolder, Trainer
+from train.shell import LOG_FILE, TENSORBOARD_FOLDER, ConfigError, RunFolder, Trainer
 
 __all__ = ["PPOConfig", "PPO_TRAINER", "train_ppo", "export_policy", "export_network", "normalizer_statistics",
            "sb3_rollout_state", "MODEL_FILE", "VECNORMALIZE_FILE", "OUTPUTS"]
@@ -266,14 +266,8 @@ class _PPORun:
         self.episode_errors.clear()
 
     def save_checkpoint(self, model: PPO) -> None:
-        """The resume state into ``checkpoint/`` (each file atomically; ``state.pt`` last, so a
-        checkpoint without one is not used)."""
-        state_path = os.path.join(CHECKPOINT_FOLDER, STATE_FILE)
-        if os.path.exists(self.folder.file(state_path)):
-            os.remove(self.folder.file(state_path))
+        """The resume state into ``checkpoint/``, replaced whole (:meth:`RunFolder.save_folder`)."""
         normalizer = model.get_env()
-        _save_model(self.folder, os.path.join(CHECKPOINT_FOLDER, MODEL_FILE), model)
-        self.folder.save(os.path.join(CHECKPOINT_FOLDER, VECNORMALIZE_FILE), lambda temporary: normalizer.save(temporary))
         state = {
             "num_timesteps": int(model.num_timesteps),
             "iteration": self.iteration,
@@ -284,7 +278,14 @@ class _PPORun:
             "sb3": sb3_rollout_state(model),
             "random": {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()},
         }
-        self.folder.save(state_path, lambda temporary: torch.save(state, temporary))
+
+        def write(folder: str) -> None:
+            setattr(model, NEEDS_VECNORMALIZE_ATTRIBUTE, True)
+            model.save(os.path.join(folder, MODEL_FILE))
+            normalizer.save(os.path.join(folder, VECNORMALIZE_FILE))
+            torch.save(state, os.path.join(folder, STATE_FILE))
+
+        self.folder.save_folder(CHECKPOINT_FOLDER, write)
 
 
 class _PPOCallback(BaseCallback):
@@ -348,12 +349,11 @@ def _drop_snapshots_after(folder: RunFolder, step: int) -> None:
 
 
 def _resume(config: PPOConfig, folder: RunFolder) -> Tuple[PPO, Dict[str, Any]]:
-    """The model and the resume state of ``folder/checkpoint/``."""
-    checkpoint = folder.file(CHECKPOINT_FOLDER)
-    try:
-        state = torch.load(os.path.join(checkpoint, STATE_FILE), map_location="cpu", weights_only=False)
-    except FileNotFoundError:
-        raise ConfigError(f"cannot resume: {folder.path} holds no {CHECKPOINT_FOLDER}/{STATE_FILE} of a PPO run") from None
+    """The model and the resume state of the run's last complete checkpoint."""
+    checkpoint = folder.latest_folder(CHECKPOINT_FOLDER, STATE_FILE)
+    if checkpoint is None:
+        raise ConfigError(f"cannot resume: {folder.path} holds no {CHECKPOINT_FOLDER}/{STATE_FILE} of a PPO run")
+    state = torch.load(os.path.join(checkpoint, STATE_FILE), map_location="cpu", weights_only=False)
     rows = training_vec_env(config)
     rows.set_state(state["rows"])
     normalizer = VecNormalize.load(os.path.join(checkpoint, VECNORMALIZE_FILE), wrap_rows(rows, config))
@@ -388,6 +388,10 @@ def train_ppo(config: PPOConfig, out: str, resume: bool = False, stop_at_step: O
 def _train(config: PPOConfig, folder: RunFolder, resume: bool, show_progress: bool,
            stop_at_step: Optional[int] = None) -> str:
     torch.set_num_threads(config.threads)
+    if resume and folder.latest_folder(CHECKPOINT_FOLDER, STATE_FILE) is None:
+        print(f"no checkpoint in {folder.path} yet: starting the run again")
+        folder.discard(LOG_FILE, TENSORBOARD_FOLDER, SNAPSHOT_FOLDER)
+        resume = False
     if resume:
         model, state = _resume(config, folder)
         print(f"resuming {folder.path} from agent-step {model.num_timesteps} of {config.timesteps}")
@@ -426,7 +430,7 @@ def _train(config: PPOConfig, folder: RunFolder, resume: bool, show_progress: bo
     return export_policy(folder.file(TRAINING_CHECKPOINT), model, model.get_env(), config, {"step": int(model.num_timesteps)})
 
 
-OUTPUTS = (TRAINING_CHECKPOINT, MODEL_FILE, VECNORMALIZE_FILE, SNAPSHOT_FOLDER, CHECKPOINT_FOLDER)
+OUTPUTS = (TRAINING_CHECKPOINT, MODEL_FILE, VECNORMALIZE_FILE, SNAPSHOT_FOLDER, CHECKPOINT_FOLDER + "*")
 PPO_TRAINER = Trainer(
     "ppo", PPOConfig,
     "PPO (Stable-Baselines3) with one policy shared by every agent, on a paper task or a training family.",

@@ -51,8 +51,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
-import shutil
 import socket
 import time
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
@@ -63,7 +63,6 @@ import torch
 from baselines.checkpoints import RLLIB_POLICY_METADATA, TRAINING_CHECKPOINT, build_mlp, save_mlp_checkpoint
 from baselines.normaliser import ObservationNormaliser
 from formation_marl import __version__
-from formation_marl.io import atomic_write_text
 from train.rllib_config import ENV_KINDS, RLlibConfig, measure_normalizer, training_task_scenario
 from train.run_logger import RunLogger, read_log
 from train.shell import LOG_FILE, TENSORBOARD_FOLDER, ConfigError, RunFolder, Trainer
@@ -82,6 +81,7 @@ __all__ = [
     "training_task_scenario",
     "build_algorithm_config",
     "check_address",
+    "count_absent_agents_as_zero",
 ]
 
 POLICY_ID = "shared"
@@ -137,7 +137,39 @@ def build_algorithm_config(config: RLlibConfig, normaliser: ObservationNormalise
                          delay_between_env_runner_restarts_s=1.0)
         .debugging(seed=config.seed, log_level="ERROR")
         .reporting(metrics_num_episodes_for_smoothing=20)
+        # Agents absent from a whole sample() count 0 steps, not NaN (ray-project/ray issue 62635).
+        .callbacks(on_sample_end=count_absent_agents_as_zero)
     )
+
+
+def count_absent_agents_as_zero(*, metrics_logger: Any = None, env_runner: Any = None, **kwargs: Any) -> int:
+    """RLlib ``on_sample_end`` callback: log 0 agent-steps for each agent this env runner has
+    stepped before but that took no step in the ``sample()`` call just ended; returns how many.
+
+    An env runner's ``MetricsLogger`` keeps a per-agent sum under ``num_agent_steps_sampled``
+    for every agent id it ever stepped, and each ``get_metrics()`` empties them; an agent with
+    no step since reduces to NaN, and PPO's ``synchronous_parallel_sample`` (which, with
+    ``count_steps_by="agent_steps"``, adds the per-agent counts up with ``int()``) raises
+    ``ValueError: cannot convert float NaN to integer`` (ray-project/ray issue 62635). The
+    batched env drops a formation's agents once it ends, and a family's smaller formations
+    leave the larger ones' agent ids unused, so whole ``sample()`` calls miss known agents.
+    The callback runs inside ``sample()`` before ``get_metrics()``, so each count is a number.
+    """
+    from ray.rllib.utils.metrics import NUM_AGENT_STEPS_SAMPLED
+
+    logger = metrics_logger if metrics_logger is not None else getattr(env_runner, "metrics", None)
+    if logger is None:
+        return 0
+    absent = 0
+    for agent_id, count in dict(logger.peek(NUM_AGENT_STEPS_SAMPLED, default={}) or {}).items():
+        try:
+            missing = math.isnan(float(count))
+        except (TypeError, ValueError):
+            continue
+        if missing:
+            logger.log_value((NUM_AGENT_STEPS_SAMPLED, agent_id), 0, reduce="sum")
+            absent += 1
+    return absent
 
 
 # ---------------------------------------------------------------------------- export
@@ -199,29 +231,15 @@ def load_rllib_module(checkpoint: str):
 
 
 # ---------------------------------------------------------------------------- run folder
-def latest_checkpoint(out: str) -> Optional[str]:
-    """The run's RLlib checkpoint, or the previous one when a run was killed while replacing it."""
-    for name in (CHECKPOINT_FOLDER, CHECKPOINT_FOLDER + ".previous"):
-        path = os.path.join(out, name)
-        if os.path.isfile(os.path.join(path, POLICY_METADATA_FILE)):
-            return path
-    return None
+def _save_checkpoint(algorithm: Any, folder: RunFolder, run: Mapping[str, Any], state: Mapping[str, Any]) -> str:
+    """RLlib's checkpoint into ``checkpoint/``, replaced whole (:meth:`RunFolder.save_folder`)."""
 
+    def write(path: str) -> None:
+        algorithm.save_to_path(os.path.abspath(path))
+        with open(os.path.join(path, POLICY_METADATA_FILE), "w", encoding="utf-8") as stream:
+            json.dump({**run, **state, "policy_id": POLICY_ID}, stream)
 
-def _save_checkpoint(algorithm: Any, out: str, run: Mapping[str, Any], state: Mapping[str, Any]) -> str:
-    """RLlib's checkpoint into ``out/checkpoint``, replaced so that a kill leaves the old or the new one."""
-    final = os.path.join(out, CHECKPOINT_FOLDER)
-    fresh = final + ".partial"
-    previous = final + ".previous"
-    shutil.rmtree(fresh, ignore_errors=True)
-    algorithm.save_to_path(os.path.abspath(fresh))
-    atomic_write_text(os.path.join(fresh, POLICY_METADATA_FILE), json.dumps({**run, **state, "policy_id": POLICY_ID}) + "\n")
-    shutil.rmtree(previous, ignore_errors=True)
-    if os.path.exists(final):
-        os.replace(final, previous)
-    os.replace(fresh, final)
-    shutil.rmtree(previous, ignore_errors=True)
-    return final
+    return folder.save_folder(CHECKPOINT_FOLDER, write)
 
 
 def _env_runner_pids(algorithm: Any) -> Dict[str, int]:
@@ -300,16 +318,11 @@ def _number(value: Any) -> Optional[float]:
 def _start(config: RLlibConfig, folder: RunFolder, resume: bool) -> Tuple[Any, Dict[str, Any], float]:
     """The algorithm (built, or restored from the last checkpoint), the run record and the
     seconds trained before."""
-    from ray.rllib.algorithms.algorithm import Algorithm
-
-    checkpoint = latest_checkpoint(folder.path) if resume else None
+    checkpoint = folder.latest_folder(CHECKPOINT_FOLDER, POLICY_METADATA_FILE) if resume else None
     if checkpoint is None:
         if resume:
             print(f"no checkpoint in {folder.path} yet: starting the run again")
-            for name in (LOG_FILE, TENSORBOARD_FOLDER, SNAPSHOT_FOLDER):
-                path = folder.file(name)
-                shutil.rmtree(path, ignore_errors=True) if os.path.isdir(path) else (
-                    os.remove(path) if os.path.exists(path) else None)
+            folder.discard(LOG_FILE, TENSORBOARD_FOLDER, SNAPSHOT_FOLDER)
         normaliser = measure_normalizer(config)
         run = {"config": dataclasses.asdict(config), "seed": config.seed, **normaliser.checkpoint_fields()}
         folder.save_json(NORMALISER_FILE, run)
@@ -318,7 +331,12 @@ def _start(config: RLlibConfig, folder: RunFolder, resume: bool) -> Tuple[Any, D
         run = json.load(handle)
     with open(os.path.join(checkpoint, POLICY_METADATA_FILE), encoding="utf-8") as handle:
         state = json.load(handle)
-    algorithm = Algorithm.from_checkpoint(os.path.abspath(checkpoint))
+    # Built from this code's config, then given the checkpoint's state (weights, optimiser,
+    # connector states, metrics, iteration), rather than from the config pickled in the
+    # checkpoint: a checkpoint written before a config fix is resumed with the fix.
+    normaliser = ObservationNormaliser.from_checkpoint(run["obs_mean"], run["obs_std"])
+    algorithm = build_algorithm_config(config, normaliser).build_algo()
+    algorithm.restore_from_path(os.path.abspath(checkpoint))
     _prune_snapshots(folder, algorithm.iteration)
     print(f"resuming {folder.path} from iteration {algorithm.iteration} of {config.iterations}")
     return algorithm, run, float(state.get("total_seconds", 0.0))
@@ -373,7 +391,7 @@ def _train(config: RLlibConfig, folder: RunFolder, resume: bool) -> str:
                                   "path": os.path.relpath(snapshot, folder.path)})
                 folder.save_json(os.path.join(SNAPSHOT_FOLDER, SNAPSHOT_INDEX), snapshots)
                 export_policy(module, policy_path, run, extra)
-                _save_checkpoint(algorithm, folder.path, run, {"iteration": iteration, "total_seconds": total})
+                _save_checkpoint(algorithm, folder, run, {"iteration": iteration, "total_seconds": total})
         if not os.path.exists(policy_path):
             export_policy(algorithm.get_module(POLICY_ID), policy_path, run, {"iteration": int(algorithm.iteration)})
         logger.close()
@@ -426,8 +444,7 @@ def _preflight(config: RLlibConfig) -> None:
         check_address(config.address)
 
 
-OUTPUTS = (NORMALISER_FILE, PIDS_FILE, TRAINING_CHECKPOINT, SNAPSHOT_FOLDER, CHECKPOINT_FOLDER,
-           CHECKPOINT_FOLDER + ".previous", CHECKPOINT_FOLDER + ".partial")
+OUTPUTS = (NORMALISER_FILE, PIDS_FILE, TRAINING_CHECKPOINT, SNAPSHOT_FOLDER, CHECKPOINT_FOLDER + "*")
 RLLIB_TRAINER = Trainer(
     "rllib", RLlibConfig,
     "PPO with one shared policy on Ray RLlib, on this machine or a Ray cluster (--address).",

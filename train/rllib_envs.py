@@ -57,7 +57,7 @@ class BatchedFormationEnv(MultiAgentEnv):
         self._simulators: Dict[int, Any] = {}
         first = self._simulator(self._scenario_index())
         dimension = first.layout.size
-        limit = first.config.max_acceleration
+        limit = first.config.max_acceleration_bound
         observation_space = gymnasium.spaces.Box(-np.inf, np.inf, (dimension,), np.float32)
         action_space = gymnasium.spaces.Box(-limit, limit, (2,), np.float32)
         self.observation_spaces = dict.fromkeys(self.possible_agents, observation_space)

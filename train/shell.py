@@ -64,6 +64,8 @@ RUN_FILE = "run.json"
 CONFIG_FILE = "config.json"
 LOG_FILE = "log.csv"
 TENSORBOARD_FOLDER = "tensorboard"
+PARTIAL_SUFFIX = ".partial"
+PREVIOUS_SUFFIX = ".previous"
 # Written by every run: the shell's own files; a trainer adds its outputs in Trainer.outputs.
 SHELL_OUTPUTS = (RUN_FILE, CONFIG_FILE, LOG_FILE, TENSORBOARD_FOLDER)
 
@@ -126,10 +128,16 @@ class RunFolder:
 
     def clear(self) -> None:
         """Remove the files and folders a run writes (and nothing else the folder holds)."""
-        for path in self._run_files():
+        self.discard(*(os.path.basename(path) for path in self._run_files()))
+
+    def discard(self, *names: str) -> None:
+        """Remove these files or folders of the run (a run killed before its first checkpoint
+        starts again without its partial log and snapshots)."""
+        for name in names:
+            path = self.file(name)
             if os.path.isdir(path):
                 shutil.rmtree(path)
-            else:
+            elif os.path.exists(path):
                 os.remove(path)
 
     def start(self, trainer: str, config: Any, command: Sequence[str]) -> None:
@@ -156,6 +164,29 @@ class RunFolder:
         """Write ``relative_path`` atomically with ``write(temporary_path)``; returns the path.
         A run killed while writing leaves the previous file in place."""
         return atomic_write(self.file(relative_path), write)
+
+    def save_folder(self, name: str, write: Callable[[str], Any]) -> str:
+        """Replace the folder ``name`` by one that ``write(path)`` fills: written as
+        ``name.partial``, then moved into place, the old one kept as ``name.previous`` until
+        then, so a kill at any moment leaves a complete folder (:meth:`latest_folder` finds it)."""
+        final = self.file(name)
+        fresh, previous = final + PARTIAL_SUFFIX, final + PREVIOUS_SUFFIX
+        shutil.rmtree(fresh, ignore_errors=True)
+        os.makedirs(fresh)
+        write(fresh)
+        shutil.rmtree(previous, ignore_errors=True)
+        if os.path.exists(final):
+            os.replace(final, previous)
+        os.replace(fresh, final)
+        shutil.rmtree(previous, ignore_errors=True)
+        return final
+
+    def latest_folder(self, name: str, marker: str) -> Optional[str]:
+        """The complete folder of :meth:`save_folder` (the one holding ``marker``), or ``None``."""
+        for candidate in (name, name + PREVIOUS_SUFFIX):
+            if os.path.isfile(self.file(candidate, marker)):
+                return self.file(candidate)
+        return None
 
     def save_json(self, relative_path: str, value: Any) -> str:
         """Write ``value`` as JSON to ``relative_path`` atomically."""
