@@ -19,7 +19,9 @@ Contenders:
   ``simple_formation_v1`` (N = 6, parallel API, continuous actions).
 * ``formation_marl.batched_env`` at B = 4,096, N = 6 (observations, rewards and infos
   computed every step), with random actions and with ``LimitCycleExpert`` in the loop,
-  against VMAS ``flocking`` (N = 6, ``n_obstacles=0``, CPU) and, for reference, VMAS ``wheel``.
+  against VMAS ``flocking`` (N = 6, ``n_obstacles=0``, CPU) and, for reference, VMAS ``wheel``;
+  and with sensing noise and delay on (``observation_noise=0.01, observation_delay=2``),
+  against the nominal batched row of the same run (goal: at least 0.5x).
 * Scaling sweeps of formation-marl: cost per agent-step against N at about 25,000 agents
   in all, and against B at N = 6; peak memory per agent (``tracemalloc``, which sees
   numpy's allocations).
@@ -128,10 +130,14 @@ def formation_parallel_env(seconds: float, repeats: int, backend: str = "auto") 
     return parallel_api_rate(fm.parallel_env(formation="paper-1", backend=backend), seconds, repeats)
 
 
+# The perturbed batched row: sensing noise and an observation delay (docs/challenges.md).
+PERTURBED = {"observation_noise": 0.01, "observation_delay": 2}
+
+
 def formation_batched(num_envs: int, num_agents: int, seconds: float, repeats: int, expert: bool = False,
-                      backend: str = "auto") -> float:  # fmt: skip
+                      backend: str = "auto", **config: Any) -> float:  # fmt: skip
     formation = "paper-1" if num_agents == 6 else fm.FormationSpec.regular_polygon(num_agents, omega=-0.2)
-    env = fm.batched_env(num_envs, formation=formation, backend=backend)
+    env = fm.batched_env(num_envs, formation=formation, backend=backend, **config)
     observations = [env.reset(seed=0)[0]]
     if expert:
         policy = LimitCycleExpert(env)
@@ -199,10 +205,10 @@ def vmas_scenario(scenario: str, num_envs: int, seconds: float, repeats: int, **
 
 
 # ----------------------------------------------------------------------------- report
-def ratio(numerator: Optional[float], denominator: Optional[float]) -> str:
+def ratio(numerator: Optional[float], denominator: Optional[float], digits: int = 1) -> str:
     if numerator is None or denominator is None:
         return "n/a"
-    return f"{numerator / denominator:.1f}x"
+    return f"{numerator / denominator:.{digits}f}x"
 
 
 def rate_text(rate: Optional[float]) -> str:
@@ -236,6 +242,10 @@ def main(argv: Optional[List[str]] = None) -> Dict:
     results["formation parallel_env N=6"] = formation_parallel_env(seconds, repeats)
     results["formation parallel_env N=6 (numpy fallback)"] = formation_parallel_env(seconds, repeats, backend="numpy")
     results[f"formation batched B={large} N=6 random"] = formation_batched(large, 6, seconds, repeats)
+    # Right after the nominal row, so that both see the same load.
+    results[f"formation batched B={large} N=6 random, noise 0.01 + delay 2"] = formation_batched(
+        large, 6, seconds, repeats, **PERTURBED
+    )
     results[f"formation batched B={large} N=6 expert"] = formation_batched(large, 6, seconds, repeats, expert=True)
     results[f"formation batched B={large} N=6 random (numpy fallback)"] = formation_batched(
         large, 6, seconds, repeats, backend="numpy"
@@ -260,6 +270,7 @@ def main(argv: Optional[List[str]] = None) -> Dict:
         (f"formation batched B={large} N=6, random", results[batched_key + " random"], flocking, flocking_reference, "VMAS flocking (goal 15x)"),
         (f"formation batched B={large} N=6, LimitCycleExpert", results[batched_key + " expert"], flocking, flocking_reference, "VMAS flocking (goal 10x)"),
         (f"formation batched B={large} N=6, random, numpy fallback", results[batched_key + " random (numpy fallback)"], flocking, flocking_reference, "VMAS flocking"),
+        (f"formation batched B={large} N=6, random, noise 0.01 + delay 2", results[batched_key + " random, noise 0.01 + delay 2"], results[batched_key + " random"], None, "formation batched, random (goal 0.5x)"),
         (f"VMAS flocking N=6 B={large} (no obstacles)", flocking, flocking, flocking_reference, "VMAS flocking"),
         ("VMAS flocking N=6 B=1", results.get("VMAS flocking N=6 B=1"), flocking, flocking_reference, "VMAS flocking B=4096"),
         (f"VMAS wheel N=6 B={large}", results.get(f"VMAS wheel N=6 B={large}"), flocking, flocking_reference, "VMAS flocking B=4096"),
@@ -270,7 +281,9 @@ def main(argv: Optional[List[str]] = None) -> Dict:
     for name, rate, peer, reference, against in rows:
         if args.no_peers and rate is None:
             continue
-        print(f"| {name} | {rate_text(rate)} | {ratio(rate, peer)} | {ratio(rate, reference)} | {against} |")
+        digits = 2 if rate is not None and peer is not None and rate < peer else 1
+        ratios = f"{ratio(rate, peer, digits)} | {ratio(rate, reference, digits)}"
+        print(f"| {name} | {rate_text(rate)} | {ratios} | {against} |")
 
     # Scaling sweeps: cost per agent-step.
     total_agents = 25_000
@@ -318,6 +331,7 @@ def main(argv: Optional[List[str]] = None) -> Dict:
         "seconds": seconds,
         "repeats": repeats,
         "rates": results,
+        "perturbed_ratio": results[batched_key + " random, noise 0.01 + delay 2"] / results[batched_key + " random"],
         "by_agents": by_agents,
         "by_envs": by_envs,
     }

@@ -46,6 +46,7 @@ __all__ = [
     "error_components",
     "local_observation",
     "measured_observation",
+    "measured_observation_of_angles",
     "limit_cycle_components",
     "observed_limit_cycle",
 ]
@@ -222,7 +223,45 @@ def measured_observation(
     velocity relative to the target (world-frame components, e.g. with sensing noise).
     Every derived field (distance, heading, gaps, rates) comes from those measurements.
 
-    Returns the measured Frenet heading ``(cos, sin)``."""
+    Returns the measured Frenet heading ``(cos, sin)``. The three polar angles go through
+    :func:`measured_observation_of_angles`, which the compiled path calls with angles from
+    the same vectorised ``np.arctan2``."""
+    return measured_observation_of_angles(
+        out, columns, position_x, position_y, velocity_x, velocity_y, next_position_x, next_position_y,
+        next_velocity_x, next_velocity_y, prev_position_x, prev_position_y, prev_velocity_x, prev_velocity_y,
+        target_acceleration_x, target_acceleration_y, radius, gap, previous_gap, omega,
+        np.arctan2(position_y, position_x), np.arctan2(next_position_y, next_position_x),
+        np.arctan2(prev_position_y, prev_position_x),
+    )  # fmt: skip
+
+
+def measured_observation_of_angles(
+    out,
+    columns,
+    position_x,
+    position_y,
+    velocity_x,
+    velocity_y,
+    next_position_x,
+    next_position_y,
+    next_velocity_x,
+    next_velocity_y,
+    prev_position_x,
+    prev_position_y,
+    prev_velocity_x,
+    prev_velocity_y,
+    target_acceleration_x,
+    target_acceleration_y,
+    radius,
+    gap,
+    previous_gap,
+    omega,
+    angle,
+    next_angle,
+    prev_angle,
+):
+    """:func:`measured_observation` given the polar angles ``arctan2(y, x)`` of the three
+    measured positions (own, successor's, predecessor's)."""
     distance = vector_norm(position_x, position_y)
     cos, sin, safe_distance = frenet_heading(position_x, position_y, distance)
     rate = angular_rate_of(position_x, position_y, velocity_x, velocity_y, safe_distance)
@@ -230,7 +269,6 @@ def measured_observation(
     next_rate = angular_rate_of(next_position_x, next_position_y, next_velocity_x, next_velocity_y, next_safe)
     prev_safe = frenet_heading(prev_position_x, prev_position_y, vector_norm(prev_position_x, prev_position_y))[2]
     prev_rate = angular_rate_of(prev_position_x, prev_position_y, prev_velocity_x, prev_velocity_y, prev_safe)
-    angle = np.arctan2(position_y, position_x)
     local_observation(
         out,
         columns,
@@ -253,8 +291,8 @@ def measured_observation(
         gap=gap,
         previous_gap=previous_gap,
         omega=omega,
-        gap_next=wrap_angle_difference(np.arctan2(next_position_y, next_position_x) - angle),
-        gap_prev=wrap_angle_difference(angle - np.arctan2(prev_position_y, prev_position_x)),
+        gap_next=wrap_angle_difference(next_angle - angle),
+        gap_prev=wrap_angle_difference(angle - prev_angle),
         gap_rate_next=next_rate - rate,
         gap_rate_prev=rate - prev_rate,
         angular_rate=rate,

@@ -55,7 +55,7 @@ from formation_marl.formulas import (
     limit_cycle_components,
     local_observation,
     local_reward,
-    measured_observation,
+    measured_observation_of_angles,
     observed_limit_cycle,
     zero_order_hold,
 )
@@ -83,9 +83,12 @@ __all__ = ["numba_available", "FusedKernels", "KernelOutputs", "compiled_expert_
 # than waking the thread pool; threads split the environments, never one environment.
 PARALLEL_MIN_AGENTS = 384
 
-# Columns of the per-agent scratch array (B, N, WORK_COLUMNS) of the refresh.
+# Planes of the refresh's scratch array (WORK_COLUMNS, B, N); with sensing noise NOISY_COLUMNS
+# more: the measured positions (own, next, prev) and their angles (arctan2 between passes).
 _REL_X, _REL_Y, _VEL_X, _VEL_Y, _DISTANCE, _COS, _SIN, _ANGLE, _RATE = range(9)
 WORK_COLUMNS = 9
+_MEASURED_X, _MEASURED_Y, _MEASURED_ANGLE = (9, 10, 11), (12, 13, 14), (15, 16, 17)
+NOISY_COLUMNS = 9
 ERROR_COUNT = len(ERROR_NAMES)
 
 # The layout's columns as module-level constants: numba freezes a global (named) tuple into
@@ -223,7 +226,7 @@ if numba is not None:
     _frenet_components = _jit(frenet_components)
     _world_components = _jit(world_components)
     _local_observation = _jit(local_observation)
-    _measured_observation = _jit(measured_observation)
+    _measured_observation = _jit(measured_observation_of_angles)
     _error_components = _jit(error_components)
     _limit_cycle_components = _jit(limit_cycle_components)
     _observed_limit_cycle = _jit(observed_limit_cycle)
@@ -265,15 +268,28 @@ if numba is not None:
         non_finite[env] = not finite
 
     @_kernel
+    def _measure_env(env, work, noise, noise_scale):
+        """With sensing noise, after :func:`_geometry_env`: the positions each agent of ``env``
+        measures (its own, its successor's, its predecessor's, plus ``noise_scale ·
+        noise[env, agent]`` at columns 0-1, 4-5, 8-9) into the ``_MEASURED_*`` planes."""
+        count = work.shape[2]
+        for agent in range(count):
+            sources = (agent, (agent + 1) % count, (agent - 1 + count) % count)
+            for which in range(3):
+                x, y, source = _MEASURED_X[which], _MEASURED_Y[which], sources[which]
+                work[x, env, agent] = work[_REL_X, env, source] + noise_scale * noise[env, agent, 4 * which]
+                work[y, env, agent] = work[_REL_Y, env, source] + noise_scale * noise[env, agent, 4 * which + 1]
+
+    @_kernel
     def _features_env(
         env, target_acceleration, radii, gaps, omega, with_heading, bound, gains, limits, with_expert,
-        work, observations, errors, expert, out_of_bounds, non_finite, with_noise, noise,
+        work, observations, errors, expert, out_of_bounds, non_finite, with_noise, noise, noise_scale,
     ):  # fmt: skip
         """Second pass, once the angles are in ``work``: observations ``(N, obs_dim)``, errors
         ``(5, N)``, bounds and (if asked) the clipped expert of environment ``env``; marks
         ``non_finite[env]`` when an output overflowed. With ``with_noise`` the observations
         are those of the measurements ``(p̄, v̄)`` of self, successor and predecessor plus
-        ``noise[env, agent]`` ``(12,)`` (the numpy path's order)."""
+        ``noise_scale · noise[env, agent]`` ``(12,)`` (the numpy path's order and products)."""
         num_agents = observations.shape[1]
         acceleration_x = target_acceleration[env, 0]
         acceleration_y = target_acceleration[env, 1]
@@ -291,17 +307,19 @@ if numba is not None:
             gap_prev = _wrap_angle_difference(angle - work[_ANGLE, env, predecessor])
             radius, gap, previous_gap = radii[agent], gaps[agent], gaps[predecessor]
             if with_noise:
+                x, y, angles, scale = _MEASURED_X, _MEASURED_Y, _MEASURED_ANGLE, noise_scale
                 cos, sin = _measured_observation(
                     observations[env, agent], FIELD_COLUMNS,
-                    rel_x + noise[env, agent, 0], rel_y + noise[env, agent, 1],
-                    vel_x + noise[env, agent, 2], vel_y + noise[env, agent, 3],
-                    work[_REL_X, env, successor] + noise[env, agent, 4], work[_REL_Y, env, successor] + noise[env, agent, 5],
-                    work[_VEL_X, env, successor] + noise[env, agent, 6], work[_VEL_Y, env, successor] + noise[env, agent, 7],
-                    work[_REL_X, env, predecessor] + noise[env, agent, 8],
-                    work[_REL_Y, env, predecessor] + noise[env, agent, 9],
-                    work[_VEL_X, env, predecessor] + noise[env, agent, 10],
-                    work[_VEL_Y, env, predecessor] + noise[env, agent, 11],
+                    work[x[0], env, agent], work[y[0], env, agent],
+                    vel_x + scale * noise[env, agent, 2], vel_y + scale * noise[env, agent, 3],
+                    work[x[1], env, agent], work[y[1], env, agent],
+                    work[_VEL_X, env, successor] + scale * noise[env, agent, 6],
+                    work[_VEL_Y, env, successor] + scale * noise[env, agent, 7],
+                    work[x[2], env, agent], work[y[2], env, agent],
+                    work[_VEL_X, env, predecessor] + scale * noise[env, agent, 10],
+                    work[_VEL_Y, env, predecessor] + scale * noise[env, agent, 11],
                     acceleration_x, acceleration_y, radius, gap, previous_gap, omega,
+                    work[angles[0], env, agent], work[angles[1], env, agent], work[angles[2], env, agent],
                 )  # fmt: skip
             else:
                 _local_observation(
@@ -435,7 +453,7 @@ if numba is not None:
         def first_pass(
             with_step, positions, velocities, actions, frenet_actions, limits, dt, old_target_acceleration, omega,
             reward_code, expert, rewards, steps, target_position, target_velocity, work, non_finite, envs,
-            with_disturbance, disturbance,
+            with_disturbance, disturbance, with_noise, noise, noise_scale,
         ):  # fmt: skip
             for position in loop_range(envs.shape[0]):
                 env = envs[position]
@@ -445,17 +463,20 @@ if numba is not None:
                         omega, reward_code, expert, rewards, steps, work, with_disturbance, disturbance,
                     )  # fmt: skip
                 _geometry_env(env, positions, velocities, target_position, target_velocity, work, non_finite)
+                if with_noise:
+                    _measure_env(env, work, noise, noise_scale)
 
         def second_pass(
             with_finish, target_acceleration, radii, gaps, omega, with_heading, bound, gains, limits,
             with_expert, work, observations, errors, expert, out_of_bounds, non_finite, reward_code,
-            weights, rewards, steps, max_steps, terminated, truncated, envs, with_noise, noise,
+            weights, rewards, steps, max_steps, terminated, truncated, envs, with_noise, noise, noise_scale,
         ):  # fmt: skip
             for position in loop_range(envs.shape[0]):
                 env = envs[position]
                 _features_env(
                     env, target_acceleration, radii, gaps, omega, with_heading, bound, gains, limits,
-                    with_expert, work, observations, errors, expert, out_of_bounds, non_finite, with_noise, noise,
+                    with_expert, work, observations, errors, expert, out_of_bounds, non_finite, with_noise,
+                    noise, noise_scale,
                 )  # fmt: skip
                 if with_finish:
                     _finish_env(
@@ -555,7 +576,10 @@ class FusedKernels:
         self.with_expert = self.reward_code == IMITATION_REWARD
         self.frenet_actions = config.action_frame == "frenet"
         self.observation_size = layout.size
-        self.work = padded_planes(WORK_COLUMNS, self.num_envs, self.num_agents, np.float64)
+        # One block for all planes, so that the noisy ones are skewed against the others too.
+        planes = WORK_COLUMNS + (NOISY_COLUMNS if config.observation_noise else 0)
+        self.work = padded_planes(planes, self.num_envs, self.num_agents, np.float64)
+        self.noise_scale = float(config.observation_noise)
         parallel = self.num_envs >= 2 and self.num_envs * self.num_agents >= PARALLEL_MIN_AGENTS
         self.first_pass, self.second_pass = _PARALLEL if parallel else _SERIAL
         self.all_envs = np.arange(self.num_envs)
@@ -563,7 +587,7 @@ class FusedKernels:
         # Stand-ins for the step-only actions of a refresh and for perturbations that are off.
         self._no_actions = np.zeros((1, 1, 2), dtype=self.dtype)
         self._no_disturbance = np.zeros((1, 1, 2))
-        self._no_noise = np.zeros((1, 1, 12))
+        self._no_noise = np.zeros((1, 1, 12), dtype=np.float32)
 
     def _run(
         self,
@@ -608,16 +632,20 @@ class FusedKernels:
             self.limits, config.dt, old_acceleration, self.omega, self.reward_code, expert_cache,
             rewards, steps, position, velocity, work, non_finite, envs,
             disturbance is not None, self._no_disturbance if disturbance is None else disturbance,
+            noise is not None, self._no_noise if noise is None else noise, self.noise_scale,
         )  # fmt: skip
         # numpy's arctan2 is vectorised (SIMD), several times faster than the scalar libm
         # call a compiled loop makes, and it is the very function the numpy path uses.
         np.arctan2(work[_REL_Y], work[_REL_X], out=work[_ANGLE])
+        if noise is not None:
+            for x, y, angle in zip(_MEASURED_X, _MEASURED_Y, _MEASURED_ANGLE):
+                np.arctan2(work[y], work[x], out=work[angle])
         self.second_pass(
             with_step, acceleration, self.radii, self.gaps, self.omega, self.with_heading,
             config.bound, self.gains, self.limits, self.with_expert, work,
             observations, errors, expert_cache, out_of_bounds, non_finite, self.reward_code, self.weights,
             rewards, steps, config.max_steps, terminated, truncated, envs,
-            noise is not None, self._no_noise if noise is None else noise,
+            noise is not None, self._no_noise if noise is None else noise, self.noise_scale,
         )  # fmt: skip
         return KernelOutputs(observations, errors, out_of_bounds, non_finite, rewards, terminated, truncated)
 
@@ -639,7 +667,8 @@ class FusedKernels:
         and ``current`` (observations, the five error arrays, out_of_bounds, non_finite of
         the other environments), only those environments are recomputed; the other rows
         are copies of ``current`` (``in_place``: its observation array itself is written).
-        ``noise`` ``(B, N, 12)``: measurement noise (see :func:`_features_env`)."""
+        ``noise`` ``(B, N, 12)``: the standard normal draws of the measurement noise, scaled
+        by ``observation_noise`` here (see :func:`_features_env`)."""
         if env_mask is None or env_mask.all() or current is None:
             return self._run(positions, velocities, steps, expert_cache, None, target_state, target_state, noise=noise)
         return self._run(

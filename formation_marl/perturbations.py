@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Dict, Mapping, Optional, Tuple
+from typing import Any, Dict, List, Mapping, Optional, Tuple
 
 import numpy as np
 
@@ -199,9 +199,17 @@ class Perturbations:
         self.wind = np.zeros(shape)
         if self.disturbance is not None and self.disturbance.kind == "constant":
             self.wind[...] = np.array(self.disturbance.acceleration)
-        # Slot s of the ring holds the observation of the step s (mod k+1) was written at.
-        self.history = np.zeros((self.delay + 1, num_envs, self.num_agents, observation_size), dtype) if self.delay else None
+        # The ring of the last k+1 observation arrays (see delayed), and one reused buffer
+        # for the measurement draws (they are consumed within the call that draws them).
+        self.history: Optional[List[Optional[np.ndarray]]] = None
+        if self.delay:
+            observation_shape = (num_envs, self.num_agents, observation_size)
+            self.history = [np.zeros(observation_shape, dtype) for _ in range(self.delay + 1)]
+            self.history[1] = None
         self.slot = 0
+        self._draws = None
+        if self.observation_noise:
+            self._draws = np.empty((num_envs, self.num_agents, MEASUREMENT_SIZE), np.float32)
 
     @property
     def gusts(self) -> bool:
@@ -234,23 +242,36 @@ class Perturbations:
         return held
 
     def measurement_noise(self, rng: np.random.Generator) -> Optional[np.ndarray]:
-        """Noise ``(B, N, MEASUREMENT_SIZE)`` on each agent's measurements of its own and its
-        neighbours' ``(p̄, v̄)`` (``None`` when off)."""
+        """Standard normal draws ``(B, N, MEASUREMENT_SIZE)`` (float32) for each agent's
+        measurements of its own and its neighbours' ``(p̄, v̄)``, to be scaled by
+        :meth:`scaled_noise` (``None`` when off). The array is reused by the next call."""
         if not self.observation_noise:
             return None
-        # float32 draws take half the time of float64 ones (12 per agent and step), and
-        # both backends add the very same values.
-        draws = rng.standard_normal((self.num_envs, self.num_agents, MEASUREMENT_SIZE), dtype=np.float32)
+        # float32 draws take half the time of float64 ones (12 per agent and step), drawn in
+        # one call into one buffer; both backends scale the very same values in float64.
+        rng.standard_normal(out=self._draws, dtype=np.float32)
+        return self._draws
+
+    def scaled_noise(self, draws: np.ndarray) -> np.ndarray:
+        """The noise ``σ · draws`` in float64 (the fused kernel does this product per element)."""
         return self.observation_noise * draws.astype(np.float64)
 
     def delayed(self, observations: np.ndarray) -> np.ndarray:
-        """Store the current observations ``(B, N, obs_dim)`` and return those of ``k`` steps
-        ago (a new array; ``observations`` itself when there is no delay)."""
+        """Keep the current observations ``(B, N, obs_dim)`` and return those of ``k`` steps
+        ago (``observations`` itself when there is no delay).
+
+        Index-based, without copies: the ring holds the arrays themselves (each step's is new
+        and nobody else holds it), and the one returned leaves the ring, so nothing here
+        writes into an array once it is returned. Its place, :attr:`slot` + 1, stays empty
+        until the next step's array takes it."""
         if self.history is None:
             return observations
-        self.slot = (self.slot + 1) % (self.delay + 1)
+        size = self.delay + 1
+        self.slot = (self.slot + 1) % size
         self.history[self.slot] = observations
-        return self.history[(self.slot + 1) % (self.delay + 1)].copy()
+        oldest = (self.slot + 1) % size
+        delayed, self.history[oldest] = self.history[oldest], None
+        return delayed
 
     # ------------------------------------------------------------------ reset
     def reset(self, env_mask: np.ndarray, observations: np.ndarray, rng: Optional[np.random.Generator]) -> None:
@@ -259,13 +280,21 @@ class Perturbations:
         if self.gusts and rng is not None:
             self.wind[env_mask] = self.disturbance.scale * self._gust_rows(rng, int(env_mask.sum()))
         if self.history is not None:
-            self.history[:, env_mask] = observations[env_mask]
+            for stored in self.history:
+                if stored is not None:
+                    stored[env_mask] = observations[env_mask]
 
     def get_state(self) -> Dict[str, Any]:
-        return {"wind": self.wind.copy(), "slot": self.slot, "history": None if self.history is None else self.history.copy()}
+        history = None
+        if self.history is not None:
+            template = next(stored for stored in self.history if stored is not None)
+            history = np.stack([np.zeros_like(template) if stored is None else stored for stored in self.history])
+        return {"wind": self.wind.copy(), "slot": self.slot, "history": history}
 
     def set_state(self, state: Mapping[str, Any]) -> None:
         self.wind = np.array(state["wind"])
         self.slot = int(state["slot"])
         if self.history is not None:
-            self.history = np.array(state["history"])
+            self.history = [np.array(stored) for stored in state["history"]]
+            # The slot the next step writes holds nothing that is read.
+            self.history[(self.slot + 1) % (self.delay + 1)] = None

@@ -38,6 +38,7 @@ import numpy as np
 from formation_marl.backend import BACKEND_VARIABLE, resolve_backend
 from formation_marl.config import EnvConfig
 from formation_marl.controller import ExpertGains, expert_action
+from formation_marl.failures import RingLinks, failure_steps, linked_geometry, ring_links
 from formation_marl.formulas import (
     ERROR_NAMES,
     MIN_REWARD,
@@ -50,7 +51,6 @@ from formation_marl.formulas import (
     local_reward,
     zero_order_hold,
 )
-from formation_marl.failures import RingLinks, failure_steps, linked_geometry, ring_links
 from formation_marl.fused import FusedKernels, KernelOutputs
 from formation_marl.geometry import (
     Geometry,
@@ -239,7 +239,8 @@ class FormationSimulator:
         """Geometry, observations, errors and bounds of the current state, once per change
         (new arrays). ``env_mask`` ``(B,)`` says which environments changed: the fused kernel
         recomputes only those, the numpy path all of them. ``noise`` ``(B, N, 12)``: the
-        measurement noise of :class:`~formation_marl.perturbations.Perturbations`."""
+        standard normal draws of :meth:`~formation_marl.perturbations.Perturbations.measurement_noise`,
+        which each backend scales by ``observation_noise`` alike."""
         self.target_state = self._target_at(self.time)
         if self._kernels is not None:
             # Before the first refresh there are no current outputs to keep.
@@ -260,7 +261,7 @@ class FormationSimulator:
         if noise is None:
             build_observations(self.layout, geometry, *parts)
         else:
-            build_measured_observations(self.layout, geometry, noise, *parts)
+            build_measured_observations(self.layout, geometry, self.perturbations.scaled_noise(noise), *parts)
         same_shape = self.observations.shape == observations.shape
         if self.perturbations is not None and env_mask is not None and same_shape:
             # Fresh noise (or a delayed view) must not replace the rows of the other envs.

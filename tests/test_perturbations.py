@@ -124,6 +124,26 @@ def test_delayed_observation_equals_the_clean_one_k_steps_back_in_a_twin(backend
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
+def test_returned_observations_are_never_written_afterwards(backend):
+    # The delay ring holds the arrays themselves (no copies): an array it has returned must
+    # leave it, through steps, auto-resets, partial and full resets.
+    env = fm.batched_env(3, backend=backend, observation_delay=2, observation_noise=0.02, max_steps=7)
+    held = [env.reset(seed=1)[0]]
+    copies = [held[0].copy()]
+    rng = np.random.default_rng(1)
+    for step in range(30):
+        held.append(env.step(rng.uniform(-1, 1, size=(3, 6, 2)))[0])
+        copies.append(held[-1].copy())
+        if step == 10:
+            env.reset_envs(np.array([True, False, True]))
+        if step == 20:
+            env.reset(seed=2)
+    assert len({id(array) for array in held}) == len(held)
+    for step, (array, copy) in enumerate(zip(held, copies)):
+        np.testing.assert_array_equal(array, copy, err_msg=f"step {step}")
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
 def test_constant_disturbance_adds_a_t_to_the_velocities_under_zero_action(backend):
     wind = np.array([0.3, -0.2])
     env = fm.batched_env(2, backend=backend, disturbance={"kind": "constant", "acceleration": wind.tolist()})
