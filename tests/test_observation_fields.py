@@ -233,6 +233,6 @@ def test_a_new_field_needs_its_entry_and_its_formula_only(tmp_path):
          '    ("speed", 1, "‖v̄_i‖"),\n')  # fmt: skip
     edit(tmp_path / "formation_marl" / "formulas.py", "    out[columns.angular_rate] = angular_rate\n",
          "    out[columns.speed] = vector_norm(velocity_x, velocity_y)\n")  # fmt: skip
-    edit(tmp_path / "formation_marl" / "formulas.py", "from formation_marl.geometry import frenet_components",
-         ", vector_norm")  # fmt: skip
+    # The formula line uses vector_norm, which formulas.py imports already.
+    assert "    vector_norm,\n" in (tmp_path / "formation_marl" / "formulas.py").read_text(encoding="utf-8")
     assert run("with-speed") == size + 1
