@@ -33,12 +33,7 @@ from typing import Any, Dict, List
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
-
-def _uptime() -> str:
-    try:
-        return subprocess.run(["uptime"], capture_output=True, text=True, timeout=5).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return ""
+from machine_load import uptime  # noqa: E402  (beside this script)
 
 
 def _rllib_run(task: str, env: str, runners: int, iterations: int, batch: int, minibatch: int, epochs: int,
@@ -50,7 +45,7 @@ def _rllib_run(task: str, env: str, runners: int, iterations: int, batch: int, m
     with open(config_path, "w", encoding="utf-8") as handle:
         json.dump(config, handle)
     out = os.path.join(folder, f"run-{env}-{runners}")
-    load = _uptime()
+    load = uptime()
     started = time.perf_counter()
     result = subprocess.run(
         [sys.executable, "-m", "formation_marl_cli.main", "train", "rllib", "--task", task, "--iterations",
@@ -90,7 +85,7 @@ def _sb3_run(task: str, agent_steps: int, batch: int, minibatch: int, epochs: in
     model = PPO("MlpPolicy", env, n_steps=max(1, batch // rows), batch_size=minibatch, n_epochs=epochs,
                 learning_rate=3e-4, gamma=0.99, gae_lambda=0.95, seed=0, device="cpu",
                 policy_kwargs={"net_arch": [64, 64], "activation_fn": torch.nn.Tanh}, verbose=0)
-    load = _uptime()
+    load = uptime()
     started = time.perf_counter()
     model.learn(total_timesteps=agent_steps)
     seconds = time.perf_counter() - started

@@ -24,7 +24,6 @@ import argparse
 import json
 import os
 import platform
-import subprocess
 import sys
 import time
 import warnings
@@ -33,12 +32,7 @@ from typing import Any, Callable, Dict, List
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
-
-def _uptime() -> str:
-    try:
-        return subprocess.run(["uptime"], capture_output=True, text=True, timeout=5).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return ""
+from machine_load import uptime  # noqa: E402  (beside this script)
 
 
 def _frames_per_second(make_env: Callable[[], Any], steps: int, repeats: int) -> float:
@@ -78,7 +72,7 @@ def main(argv: List[str] | None = None) -> int:
     results: Dict[str, Any] = {
         "task": args.task, "max_steps": args.max_steps, "python": platform.python_version(),
         "torch": torch.__version__, "torchrl": torchrl.__version__, "cpus": os.cpu_count(),
-        "uptime_before": _uptime(), "runs": [],
+        "uptime_before": uptime(), "runs": [],
     }
     for backend in args.backends.split(","):
         wrapper = _frames_per_second(
@@ -94,7 +88,7 @@ def main(argv: List[str] | None = None) -> int:
             results["runs"].append({"env": "native", "backend": backend, "num_envs": num_envs,
                                     "frames_per_second": native, "ratio_to_pettingzoo": native / wrapper})
             print(f"native      {backend:6s} B={num_envs:<4d} {native:10.0f} frames/s  {native / wrapper:6.1f}x", flush=True)
-    results["uptime_after"] = _uptime()
+    results["uptime_after"] = uptime()
     with open(args.out, "w", encoding="utf-8") as stream:
         json.dump(results, stream, indent=2)
         stream.write("\n")

@@ -19,7 +19,7 @@ from formation_marl.perturbations import (
 )
 from formation_marl.spec import FormationSpec, make_formation
 from formation_marl.targets import Target, make_target
-from formation_marl.validation import is_integer, is_real_number
+from formation_marl.validation import is_integer, is_real_number, positive_number
 
 __all__ = ["EnvConfig", "ACTION_FRAMES", "REWARD_MODES", "RENDER_MODES"]
 
@@ -29,14 +29,6 @@ RENDER_MODES = (None, "human", "rgb_array")
 DTYPES = ("float64", "float32")
 BACKENDS = ("auto", "numba", "numpy")
 
-
-def _positive(name: str, value: Any) -> float:
-    if not is_real_number(value):
-        raise TypeError(f"{name} must be a number, got {value!r}")
-    value = float(value)
-    if not math.isfinite(value) or value <= 0.0:
-        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
-    return value
 
 
 def _non_negative(name: str, value: Any) -> float:
@@ -133,7 +125,7 @@ class EnvConfig:
         object.__setattr__(self, "spec", make_formation(self.formation))
         object.__setattr__(self, "target_trajectory", make_target(self.target))
         for name in ("dt", "bound"):
-            object.__setattr__(self, name, _positive(name, getattr(self, name)))
+            object.__setattr__(self, name, positive_number(name, getattr(self, name)))
         num_agents = self.spec.num_agents
         limit, limits = check_acceleration_limits(self.max_acceleration, num_agents)
         object.__setattr__(self, "max_acceleration", limit)

@@ -17,7 +17,7 @@ from typing import Any, Dict, List, Mapping, Optional, Tuple
 
 import numpy as np
 
-from formation_marl.validation import as_real_array, is_integer, is_real_number
+from formation_marl.validation import as_real_array, is_integer, is_real_number, positive_number
 
 __all__ = [
     "Disturbance",
@@ -37,20 +37,12 @@ FAILED_AGENT_MODES = ("vanish", "drift")
 MEASUREMENT_SIZE = 12
 
 
-def _positive_number(name: str, value: Any) -> float:
-    if not is_real_number(value):
-        raise TypeError(f"{name} must be a number, got {value!r}")
-    value = float(value)
-    if not math.isfinite(value) or value <= 0.0:
-        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
-    return value
-
 
 def check_acceleration_limits(value: Any, num_agents: int) -> Tuple[Any, np.ndarray]:
     """``max_acceleration`` as given (a float, or a tuple of ``N`` floats) and as the
     read-only ``(N,)`` array of per-agent limits."""
     if is_real_number(value):
-        limit = _positive_number("max_acceleration", value)
+        limit = positive_number("max_acceleration", value)
         limits = np.full(num_agents, limit)
     else:
         if isinstance(value, (str, bytes, Mapping)) or not hasattr(value, "__len__"):
@@ -144,7 +136,7 @@ def check_disturbance(value: Any, num_agents: int) -> Optional[Disturbance]:
         raise TypeError(f"disturbance['scale'] must be a number, got {scale!r}")
     if not math.isfinite(float(scale)) or float(scale) < 0.0:
         raise ValueError(f"disturbance['scale'] must be a finite number >= 0, got {scale!r}")
-    correlation_time = _positive_number("disturbance['correlation_time']", value["correlation_time"])
+    correlation_time = positive_number("disturbance['correlation_time']", value["correlation_time"])
     per_agent = value.get("per_agent", False)
     if not isinstance(per_agent, (bool, np.bool_)):
         raise TypeError(f"disturbance['per_agent'] must be a bool, got {per_agent!r}")

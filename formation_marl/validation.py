@@ -7,11 +7,12 @@ Python treats it as an ``int``: ``dt=True`` is a typo, not a control period of 1
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
 
-__all__ = ["is_real_number", "is_integer", "as_real_array"]
+__all__ = ["is_real_number", "is_integer", "positive_number", "as_real_array"]
 
 
 def is_real_number(value: Any) -> bool:
@@ -22,6 +23,17 @@ def is_real_number(value: Any) -> bool:
 def is_integer(value: Any) -> bool:
     """Whether ``value`` is an integer scalar (Python or numpy), not a ``bool``."""
     return not isinstance(value, (bool, np.bool_)) and isinstance(value, (int, np.integer))
+
+
+def positive_number(name: str, value: Any) -> float:
+    """``value`` as a float; ``TypeError`` if it is not a real number, ``ValueError`` naming
+    ``name`` unless it is finite and > 0."""
+    if not is_real_number(value):
+        raise TypeError(f"{name} must be a number, got {value!r}")
+    value = float(value)
+    if not math.isfinite(value) or value <= 0.0:
+        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+    return value
 
 
 def as_real_array(value: Any, what: str, dtype: Any = np.float64, expected: str = "a numeric array") -> np.ndarray:
