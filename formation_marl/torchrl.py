@@ -1,7 +1,8 @@
 """TorchRL ``EnvBase`` over the batched simulator: ``B`` formations in one call.
 
 :class:`FormationTorchRLEnv` (made by :func:`formation_marl.torchrl_env`) is a view of one
-:class:`~formation_marl.simulator.FormationSimulator`, with the keys and shapes of TorchRL's
+:class:`~formation_marl.simulator.FormationSimulator` (or, given a list of configs, of a
+:class:`~formation_marl.simulator_group.SimulatorGroup`: a family of formations of one ``N``), with the keys and shapes of TorchRL's
 ``PettingZooWrapper(formation_marl.parallel_env(...), use_mask=False, return_state=True)``
 and a leading batch dimension ``B = num_envs``, so a policy, loss or BenchMARL task written
 for the wrapper runs unchanged, without the wrapper's per-agent Python loop. This module is
@@ -40,7 +41,7 @@ converted once per call, to ``device``.
 
 from __future__ import annotations
 
-from typing import Any, Optional
+from typing import Any, Optional, Sequence, Union
 
 import numpy as np
 import torch
@@ -50,6 +51,7 @@ from torchrl.envs import EnvBase
 
 from formation_marl.config import EnvConfig
 from formation_marl.simulator import FormationSimulator
+from formation_marl.simulator_group import SimulatorGroup
 
 __all__ = ["FormationTorchRLEnv", "torchrl_env", "GROUP", "DONE_KEYS"]
 
@@ -62,28 +64,33 @@ class FormationTorchRLEnv(EnvBase):
 
     Args:
         num_envs: ``B``, the batch size.
-        config: an :class:`~formation_marl.config.EnvConfig`.
+        config: an :class:`~formation_marl.config.EnvConfig`, or a list of them with the same
+            number of agents (a family of formations: rows split evenly over them, see
+            :class:`~formation_marl.simulator_group.SimulatorGroup`).
         seed: seeds the first reset's starts (``None``: fresh entropy).
         device: where the tensors live.
         return_state: add the centralised ``"state"`` for critics.
 
     Attributes:
-        simulator: the :class:`FormationSimulator` stepped by this env.
+        simulator: the :class:`FormationSimulator` (or :class:`SimulatorGroup`) stepped by this env.
         group_map: ``{"agent": ["agent_0", ...]}``, as ``PettingZooWrapper`` names the group.
     """
 
     def __init__(
         self,
         num_envs: int,
-        config: EnvConfig,
+        config: Union[EnvConfig, Sequence[EnvConfig]],
         seed: Optional[int] = None,
         device: Any = "cpu",
         return_state: bool = True,
     ):
-        if not isinstance(config, EnvConfig):
-            raise TypeError(f"config must be an EnvConfig, got {config!r}")
-        # The simulator validates num_envs with a message naming it.
-        simulator = FormationSimulator(num_envs, config, autoreset=False)
+        # The simulator validates num_envs and the configs with messages naming them.
+        if isinstance(config, EnvConfig):
+            simulator = FormationSimulator(num_envs, config, autoreset=False)
+        elif isinstance(config, (list, tuple)):
+            simulator = SimulatorGroup(num_envs, config, autoreset=False)
+        else:
+            raise TypeError(f"config must be an EnvConfig or a list of them, got {config!r}")
         super().__init__(batch_size=torch.Size([simulator.num_envs]), device=device)
         self.simulator = simulator
         self.return_state = bool(return_state)

@@ -108,3 +108,18 @@ def test_train_benchmarl_writes_a_policy_that_eval_scores(tmp_path, capsys):
     assert formation_marl(["train", "--resume", str(out)]) == 2
     assert "a BenchMARL run starts again" in capsys.readouterr().err
     assert RunFolder(str(out)).trainer_name() == "benchmarl"
+
+
+def test_train_benchmarl_on_a_family_trains_on_its_formations_of_one_agent_count(tmp_path):
+    config = _config(family="small", family_agents=5, family_formations=3)
+    scenarios = config.scenarios()
+    assert config.name == "small-family-n5" and len(scenarios) == 3
+    assert all(scenario.formation.num_agents == 5 and scenario.name.startswith("small/") for scenario in scenarios)
+    out = tmp_path / "family"
+    assert formation_marl(["train", "benchmarl", "--algorithm", "ippo", "--family", "small", "--family-agents", "5",
+                           "--family-formations", "3", *TINY, "--out", str(out), "--no-progress"]) == 0
+    assert "small-family-n5" in json.loads((out / "benchmarl.marl-eval.json").read_text())["formation_marl"]
+    policy = TorchMLPPolicy(str(out / "policy.pt"), 23)
+    assert policy.extra["task"] == "small-family-n5"
+    with pytest.raises(ConfigError, match="family_agents must be an integer in 3..12, got 40"):
+        _config(family="small", family_agents=40)

@@ -19,6 +19,9 @@ pytest.importorskip("torchrl", reason="torchrl is not installed (pip install -e 
 from torchrl.envs.libs.pettingzoo import PettingZooWrapper  # noqa: E402
 from torchrl.envs.utils import check_env_specs  # noqa: E402
 
+from formation_marl.simulator_group import member_seed  # noqa: E402
+from formation_marl.torchrl import FormationTorchRLEnv  # noqa: E402
+
 TASK_IDS = [fm.task_id(name) for name in fm.PAPER_TASKS]
 MAX_STEPS = 7
 
@@ -188,6 +191,19 @@ def test_native_env_seed_reproduces_the_starts_and_set_seed_restarts_the_stream(
     assert not torch.equal(other[:, 0], first[:, 0])
     again.set_seed(11)
     assert torch.equal(observations(again, 12), first)
+
+
+def test_native_env_over_a_family_passes_the_spec_check_and_its_rows_follow_their_formations():
+    configs = [fm.EnvConfig.from_kwargs({"formation": "paper-1", "target": target, "max_steps": MAX_STEPS})
+               for target in ("static", "circle", "figure-eight")]
+    check_env_specs(FormationTorchRLEnv(6, configs, seed=4))
+    env = FormationTorchRLEnv(6, configs, seed=4)
+    rollout = env.rollout(2 * MAX_STEPS, break_when_any_done=False)
+    assert rollout.batch_size == torch.Size([6, 2 * MAX_STEPS])
+    # Rows 2 and 3 are the circle target's: the same starts as its simulator alone, seeded as a member.
+    alone = fm.FormationSimulator(2, configs[1], autoreset=False)
+    observations, _ = alone.reset(seed=member_seed(4, 1))
+    assert torch.equal(rollout["agent", "observation"][2:4, 0], torch.as_tensor(observations, dtype=torch.float32))
 
 
 def test_native_env_refuses_a_non_finite_action_naming_the_agent():

@@ -8,6 +8,9 @@ from dataclasses import dataclass, field
 from typing import List, Optional
 
 from baselines.normaliser import OBS_STD_FLOOR
+from formation_marl.validation import is_integer
+from train.family import FAMILIES, FORMATION_BLOCKS, SMALL_N_RANGE, TrainingScenario, family_scenarios
+from train.rllib_config import training_task_scenario
 from train.shell import ConfigError, check_integers, check_network, check_numbers
 
 __all__ = ["BenchMARLConfig", "ALGORITHMS", "OVERRIDE_SECTIONS", "BENCHMARL_EXTRA_MESSAGE"]
@@ -16,6 +19,8 @@ __all__ = ["BenchMARLConfig", "ALGORITHMS", "OVERRIDE_SECTIONS", "BENCHMARL_EXTR
 ALGORITHMS = {"mappo": "MappoConfig", "ippo": "IppoConfig", "masac": "MasacConfig", "isac": "IsacConfig",
               "maddpg": "MaddpgConfig", "iddpg": "IddpgConfig"}
 OVERRIDE_SECTIONS = ("experiment", "algorithm", "model", "critic_model")
+# Family formations are drawn in blocks of this many until enough have the chosen agent count.
+FAMILY_DRAW_BLOCK = 200
 BENCHMARL_EXTRA_MESSAGE = ("the benchmarl trainer needs BenchMARL, which pins torchrl<0.12: install it in a venv of its "
                            "own (pip install torch==2.13.0 && pip install -e '.[benchmarl]')")
 
@@ -28,6 +33,13 @@ class BenchMARLConfig:
     """A continuous-action BenchMARL algorithm: mappo, ippo, masac, isac, maddpg, iddpg."""
     task: str = "paper-1-v0"
     """A training task: ``paper-K-v0`` or a suite moving-target task ``paper-K-TARGET-v0``."""
+    family: Optional[str] = None
+    """A training family (``small``, ``general``) to train on instead of ``task``: its first
+    ``family_formations`` formations of ``family_agents`` agents, their targets and random starts."""
+    family_agents: int = 6
+    """The agent count of the family's formations (BenchMARL's group has one size)."""
+    family_formations: int = 12
+    """Formations of the family; the env's rows are split over them as evenly as they divide."""
     frames: int = 1_200_000
     """Environment frames in total (BenchMARL's ``max_n_frames``: one frame is one step of a formation)."""
     seed: int = 0
@@ -69,14 +81,19 @@ class BenchMARLConfig:
 
     def validate(self) -> BenchMARLConfig:
         """Check every field; :class:`ConfigError` naming the first bad one."""
-        from train.rllib_config import training_task_scenario
-
         if self.algorithm not in ALGORITHMS:
             raise ConfigError(f"algorithm must be one of {', '.join(ALGORITHMS)}, got {self.algorithm!r}")
         try:
             training_task_scenario(self.task)
         except ValueError as error:
             raise ConfigError(f"task: {error}") from None
+        if self.family is not None:
+            if self.family not in FAMILIES:
+                raise ConfigError(f"family must be one of {', '.join(FAMILIES)} or None, got {self.family!r}")
+            if not is_integer(self.family_agents) or not SMALL_N_RANGE[0] <= self.family_agents <= SMALL_N_RANGE[1]:
+                raise ConfigError(f"family_agents must be an integer in {SMALL_N_RANGE[0]}..{SMALL_N_RANGE[1]}, "
+                                  f"got {self.family_agents!r}")
+            check_integers(self, ("family_formations",), 1)
         check_integers(self, ("frames", "horizon", "num_envs", "frames_per_batch", "evaluation_every",
                               "evaluation_episodes", "threads"), 1)
         check_integers(self, ("seed", "normaliser_episodes"), 0)
@@ -101,3 +118,22 @@ class BenchMARLConfig:
                 raise ConfigError(f"overrides: {entry!r} is not SECTION.FIELD=VALUE with SECTION one of "
                                   f"{', '.join(OVERRIDE_SECTIONS)}")
         return self
+
+    def scenarios(self) -> List[TrainingScenario]:
+        """The training formations: the task's one, or the family's first ``family_formations``
+        formations of ``family_agents`` agents (in the family's order, from its training block)."""
+        if self.family is None:
+            return [training_task_scenario(self.task)]
+        chosen: List[TrainingScenario] = []
+        first = FORMATION_BLOCKS["training"]
+        while len(chosen) < self.family_formations:
+            block = family_scenarios(self.family, FAMILY_DRAW_BLOCK, first=first)
+            chosen += [scenario for scenario in block if scenario.formation.num_agents == self.family_agents
+                       and scenario.start_spread is None]
+            first += FAMILY_DRAW_BLOCK
+        return chosen[: self.family_formations]
+
+    @property
+    def name(self) -> str:
+        """The task's name in BenchMARL's folders and JSON: the task id or ``small-family-n6``."""
+        return self.task if self.family is None else f"{self.family}-family-n{self.family_agents}"

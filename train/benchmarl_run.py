@@ -27,9 +27,8 @@ from baselines.normaliser import ObservationNormaliser
 from formation_marl import FormationSimulator, __version__
 from formation_marl.torchrl import GROUP
 from train.benchmarl_config import ALGORITHMS, BenchMARLConfig
-from train.benchmarl_task import FormationTaskClass, make_task
+from train.benchmarl_task import FormationTaskClass, make_family_task, make_task
 from train.family import START_ROUNDS, reset_seed
-from train.rllib_config import training_task_scenario
 from train.run_logger import RunLogger
 from train.shell import ConfigError, RunFolder
 
@@ -74,29 +73,34 @@ def _model_config(config: BenchMARLConfig, path: Optional[str]) -> MlpConfig:
 
 def fit_normaliser(config: BenchMARLConfig, env_config: Dict[str, Any]) -> Optional[ObservationNormaliser]:
     """The normaliser of the observations along ``normaliser_episodes`` expert episodes of
-    ``horizon`` steps from the trainer's own starts; ``None`` for no episodes."""
+    ``horizon`` steps of each training formation, from the trainer's own starts; ``None`` for
+    no episodes."""
     if config.normaliser_episodes == 0:
         return None
-    scenario = training_task_scenario(config.task)
-    simulator = FormationSimulator(config.normaliser_episodes, scenario.env_config(config.horizon, **env_config),
-                                   autoreset=False)
-    observations, _ = simulator.reset(seed=reset_seed(scenario, config.seed, START_ROUNDS["benchmarl_normaliser"]))
-    expert = LimitCycleExpert(simulator)
     seen = []
-    for _ in range(config.horizon):
-        seen.append(observations.copy())
-        observations, _, terminated, truncated, _ = simulator.step(expert.act(observations))
-        if np.all(terminated | truncated):
-            break
+    for scenario in config.scenarios():
+        simulator = FormationSimulator(config.normaliser_episodes, scenario.env_config(config.horizon, **env_config),
+                                       autoreset=False)
+        observations, _ = simulator.reset(seed=reset_seed(scenario, config.seed, START_ROUNDS["benchmarl_normaliser"]))
+        expert = LimitCycleExpert(simulator)
+        for _ in range(config.horizon):
+            seen.append(observations.copy())
+            observations, _, terminated, truncated, _ = simulator.step(expert.act(observations))
+            if np.all(terminated | truncated):
+                break
     return ObservationNormaliser.fit(np.concatenate(seen), config.obs_std_floor)
 
 
 def build_experiment(config: BenchMARLConfig, save_folder: str, callbacks: List[Callback]) -> Experiment:
     """The BenchMARL experiment of ``config``, logging into ``save_folder``."""
-    scenario = training_task_scenario(config.task)
-    env_config = {"formation": scenario.formation, "target": scenario.target, "max_steps": config.horizon,
-                  "initial_speed": scenario.initial_speed, "backend": config.backend}
-    task = make_task(config.task, env_config, fit_normaliser(config, {"backend": config.backend}))
+    env_configs = [{"formation": scenario.formation, "target": scenario.target, "max_steps": config.horizon,
+                    "initial_speed": scenario.initial_speed, "backend": config.backend}
+                   for scenario in config.scenarios()]
+    normaliser = fit_normaliser(config, {"backend": config.backend})
+    if config.family is None:
+        task = make_task(config.name, env_configs[0], normaliser)
+    else:
+        task = make_family_task(config.name, env_configs, normaliser)
     experiment = ExperimentConfig.get_from_yaml(config.experiment_file)
     for prefix in ("on_policy", "off_policy"):
         setattr(experiment, f"{prefix}_collected_frames_per_batch", config.frames_per_batch)
@@ -165,7 +169,7 @@ def export_policy(path: str, experiment: Experiment, config: BenchMARLConfig, ex
     """Write the actor's deterministic action to ``path`` as a ``.pt`` checkpoint (with the task's normaliser)."""
     network, sizes, activation = export_network(experiment)
     normaliser = experiment.task.normaliser() if isinstance(experiment.task, FormationTaskClass) else None
-    metadata = {"algorithm": f"benchmarl-{config.algorithm}", "task": config.task,
+    metadata = {"algorithm": f"benchmarl-{config.algorithm}", "task": config.name,
                 "config": dataclasses.asdict(config), "package_version": __version__, **extra}
     save_mlp_checkpoint(path, network, network[0].in_features, sizes, activation,
                         obs_mean=None if normaliser is None else normaliser.mean,
@@ -251,7 +255,7 @@ def train_benchmarl(config: BenchMARLConfig, folder: RunFolder, show_progress: b
     torch.set_num_threads(config.threads)
     save_folder = folder.file("benchmarl")
     os.makedirs(save_folder, exist_ok=True)
-    num_agents = training_task_scenario(config.task).formation.num_agents
+    num_agents = config.scenarios()[0].formation.num_agents
     logger = RunLogger(folder, LOG_COLUMNS)
     callback = _RunCallback(config, folder, logger, num_agents)
     experiment = build_experiment(config, save_folder, [callback])
@@ -266,6 +270,6 @@ def train_benchmarl(config: BenchMARLConfig, folder: RunFolder, show_progress: b
         raise RuntimeError(f"the exported checkpoint does not reproduce the actor (largest difference {difference:.2e})")
     for json_path in glob.glob(str(experiment.folder_name / "*.json")):
         shutil.copyfile(json_path, folder.file("benchmarl.marl-eval.json"))
-    print(f"{config.algorithm} on {config.task}: {frames} frames in {callback.seconds:.0f} s; "
+    print(f"{config.algorithm} on {config.name}: {frames} frames in {callback.seconds:.0f} s; "
           f"checkpoint vs actor: max |difference| {difference:.2e}")
     return path

@@ -2,7 +2,8 @@
 
 :class:`FormationTaskClass` is a BenchMARL ``TaskClass`` whose config holds the
 :class:`formation_marl.EnvConfig` keywords of one task (``"env"``: formation, target,
-``max_steps``, any other field) and, optionally, the observation normaliser
+``max_steps``, any other field), or of a family of formations with one agent count
+(``"envs"``: a list of such keyword sets, the env's rows split evenly over them) and, optionally, the observation normaliser
 (``"normaliser"``: ``{"mean": [...], "divisor": [...]}``, see :mod:`baselines.normaliser`),
 applied to ``("agent", "observation")`` as a fixed ``ObservationNorm``. BenchMARL gets
 ``num_envs`` formations in one :class:`~formation_marl.torchrl.FormationTorchRLEnv` (no
@@ -12,6 +13,7 @@ applied to ``("agent", "observation")`` as a fixed ``ObservationNorm``. BenchMAR
     from train.benchmarl_task import FormationTask, make_task
     task = FormationTask.PAPER_1.get_task()                 # paper-1-v0, episodes of 200 steps
     task = make_task("random-n6-v0", {"formation": spec, "target": "static", "max_steps": 200})
+    task = make_family_task("small-family-n6", [config_a, config_b, ...])   # same N in each
 
 This module imports BenchMARL (the ``[benchmarl]`` extra).
 """
@@ -19,7 +21,7 @@ This module imports BenchMARL (the ``[benchmarl]`` extra).
 from __future__ import annotations
 
 import copy
-from typing import Any, Callable, Dict, List, Mapping, Optional
+from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence
 
 import torch
 from benchmarl.environments.common import Task, TaskClass
@@ -30,7 +32,7 @@ from baselines.normaliser import ObservationNormaliser
 from formation_marl import PAPER_TASKS, EnvConfig
 from formation_marl.torchrl import GROUP, FormationTorchRLEnv
 
-__all__ = ["FormationTaskClass", "FormationTask", "make_task", "DEFAULT_MAX_STEPS", "ENV_NAME"]
+__all__ = ["FormationTaskClass", "FormationTask", "make_task", "make_family_task", "DEFAULT_MAX_STEPS", "ENV_NAME"]
 
 ENV_NAME = "formation_marl"
 # The training horizon when a task config does not set max_steps (the suite evaluates 600).
@@ -40,8 +42,12 @@ DEFAULT_MAX_STEPS = 200
 class FormationTaskClass(TaskClass):
     """One formation task for BenchMARL (see the module doc for its config)."""
 
+    def _env_configs(self) -> List[Dict[str, Any]]:
+        members = self.config["envs"] if "envs" in self.config else [self.config.get("env", {})]
+        return [{"max_steps": DEFAULT_MAX_STEPS, **copy.deepcopy(dict(member))} for member in members]
+
     def _env_config(self) -> Dict[str, Any]:
-        return {"max_steps": DEFAULT_MAX_STEPS, **copy.deepcopy(dict(self.config.get("env", {})))}
+        return self._env_configs()[0]
 
     def normaliser(self) -> Optional[ObservationNormaliser]:
         """The task's observation normaliser, ``None`` when it has none."""
@@ -50,7 +56,8 @@ class FormationTaskClass(TaskClass):
 
     def get_env_fun(self, num_envs: int, continuous_actions: bool, seed: Optional[int],
                     device: Any) -> Callable[[], EnvBase]:
-        config = EnvConfig.from_kwargs(self._env_config())
+        configs = [EnvConfig.from_kwargs(member) for member in self._env_configs()]
+        config = configs[0] if "envs" not in self.config else configs
         return lambda: FormationTorchRLEnv(num_envs, config, seed=seed, device=device)
 
     def supports_continuous_actions(self) -> bool:
@@ -118,12 +125,29 @@ class FormationTask(Task):
         return FormationTaskClass(name=f"{name}-v0", config=config)
 
 
+def _with_normaliser(config: Dict[str, Any], normaliser: Optional[ObservationNormaliser]) -> Dict[str, Any]:
+    if normaliser is not None:
+        config["normaliser"] = {"mean": normaliser.mean.tolist(), "divisor": normaliser.divisor.tolist()}
+    return config
+
+
 def make_task(name: str, env_config: Mapping[str, Any],
               normaliser: Optional[ObservationNormaliser] = None) -> FormationTaskClass:
     """A BenchMARL task named ``name`` (BenchMARL's run and JSON names) on the env of
     ``env_config`` (:class:`EnvConfig` keywords), with ``normaliser`` if given."""
     EnvConfig.from_kwargs(dict(env_config))  # a bad field fails here, naming it
-    config: Dict[str, Any] = {"env": dict(env_config)}
-    if normaliser is not None:
-        config["normaliser"] = {"mean": normaliser.mean.tolist(), "divisor": normaliser.divisor.tolist()}
-    return FormationTaskClass(name=name, config=config)
+    return FormationTaskClass(name=name, config=_with_normaliser({"env": dict(env_config)}, normaliser))
+
+
+def make_family_task(name: str, env_configs: Sequence[Mapping[str, Any]],
+                     normaliser: Optional[ObservationNormaliser] = None) -> FormationTaskClass:
+    """A BenchMARL task named ``name`` on a family of formations with one agent count: the
+    env's rows are split evenly over ``env_configs`` (:class:`EnvConfig` keywords each)."""
+    members = [dict(member) for member in env_configs]
+    configs = [EnvConfig.from_kwargs(member) for member in members]  # a bad field fails here, naming it
+    if not configs:
+        raise ValueError("env_configs must hold at least one config, got an empty list")
+    counts = sorted({config.num_agents for config in configs})
+    if len(counts) > 1:
+        raise ValueError(f"env_configs must share one number of agents, got {counts}")
+    return FormationTaskClass(name=name, config=_with_normaliser({"envs": members}, normaliser))
