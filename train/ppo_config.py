@@ -11,7 +11,7 @@ from baselines.checkpoints import PolicyLoadError, read_mlp_checkpoint
 from baselines.normaliser import OBS_STD_FLOOR
 from formation_marl.validation import is_integer, is_real_number
 from train.family import FAMILIES, resolve_task_name
-from train.shell import ConfigError, check_integers, check_network, check_numbers
+from train.shell import ConfigError, check_integers, check_network, check_numbers, parse_env_fields
 
 __all__ = ["PPOConfig", "env_overrides"]
 
@@ -55,6 +55,9 @@ class PPOConfig:
     """The reward's weight on the squared angular-rate error."""
     effort_weight: float = 0.01
     """The reward's weight on the excess control effort."""
+    env_fields: List[str] = field(default_factory=list)
+    """Other ``EnvConfig`` fields of every training env, ``FIELD=VALUE`` with VALUE read as JSON: the
+    challenge conditions, e.g. ``observation_delay=5`` or ``disturbance={"kind": "constant", "acceleration": [0.2, 0]}``."""
     reward_transform: str = "none"
     """``log``: PPO sees ``-log(1 + c/reward_log_floor²)`` of the environment's cost ``c = -reward``,
     so halving a small error pays as much as halving a large one (the score's log scale);
@@ -164,12 +167,18 @@ class PPOConfig:
                 read_mlp_checkpoint(self.init)
             except PolicyLoadError as error:
                 raise ConfigError(f"init: {error}") from None
+        parse_env_fields(self.env_fields, OWNED_ENV_FIELDS)
         return self
 
 
 
+# The env fields that PPO's own fields (and each training scenario) set; env_fields sets the others.
+OWNED_ENV_FIELDS = ("formation", "target", "max_steps", "initial_speed", "dt", "reward", "effort_weight",
+                    "radial_weight", "gap_weight", "rate_weight")
+
+
 def env_overrides(config: PPOConfig) -> Dict[str, Any]:
-    """The environment fields a PPO config sets (control period and reward)."""
+    """The environment fields a PPO config sets (control period, reward and ``env_fields``)."""
     return {"dt": float(config.dt), "reward": config.reward, "effort_weight": float(config.effort_weight),
             "radial_weight": float(config.radial_weight), "gap_weight": float(config.gap_weight),
-            "rate_weight": float(config.rate_weight)}
+            "rate_weight": float(config.rate_weight), **parse_env_fields(config.env_fields, OWNED_ENV_FIELDS)}

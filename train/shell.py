@@ -37,7 +37,7 @@ from typing import Any, Callable, Dict, Generic, Mapping, Optional, Sequence, Tu
 import tyro
 from typing_extensions import Annotated
 
-from formation_marl import __version__
+from formation_marl import EnvConfig, __version__
 from formation_marl.io import atomic_write, atomic_write_text
 from formation_marl.validation import is_integer, is_real_number
 
@@ -54,6 +54,7 @@ __all__ = [
     "check_integers",
     "check_numbers",
     "check_network",
+    "parse_env_fields",
     "parse_trainer_command",
     "run_trainer_command",
     "resume_command",
@@ -244,6 +245,31 @@ def check_network(config: Any) -> None:
     config.hidden_sizes = [int(size) for size in sizes]
     if config.activation not in ("tanh", "relu"):
         raise ConfigError(f"activation must be 'tanh' or 'relu', got {config.activation!r}")
+
+
+def parse_env_fields(entries: Sequence[str], owned: Sequence[str]) -> Dict[str, Any]:
+    """The :class:`~formation_marl.EnvConfig` fields of ``FIELD=VALUE`` entries (VALUE read as
+    JSON, else kept as a string), e.g. ``observation_delay=5`` or
+    ``disturbance={"kind": "constant", "acceleration": [0.2, 0]}``; :class:`ConfigError` naming the
+    entry for a bad form, a field in ``owned`` (the trainer sets it from its own fields) or a
+    value the env refuses (checked on paper-1, so per-agent lists need its 6 agents there)."""
+    values: Dict[str, Any] = {}
+    for entry in entries:
+        name, separator, text = str(entry).partition("=")
+        if not separator or not name:
+            raise ConfigError(f"env_fields: {entry!r} is not FIELD=VALUE")
+        if name in owned:
+            raise ConfigError(f"env_fields: {name} is set by the trainer's own fields ({', '.join(owned)}), "
+                              "not by env_fields")
+        try:
+            values[name] = json.loads(text)
+        except json.JSONDecodeError:
+            values[name] = text
+    try:
+        EnvConfig.from_kwargs({"formation": "paper-1", **values})
+    except (TypeError, ValueError) as error:
+        raise ConfigError(f"env_fields: {error}") from None
+    return values
 
 
 def config_from_values(config_class: Type[ConfigT], values: Mapping[str, Any]) -> ConfigT:
