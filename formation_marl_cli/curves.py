@@ -2,6 +2,11 @@
 
     formation-marl curves --run runs/ppo-s0 --run runs/ppo-s1 --run runs/ppo-s2 --task paper-1-v0 \\
         --label ppo --out docs/figures/ppo-paper-1
+    formation-marl curves --run mappo=runs/mappo-s0 --run mappo=runs/mappo-s1 --run masac=runs/masac-s0 \\
+        --task paper-1-v0 --out docs/figures/benchmarl-paper-1     # several algorithms, one file
+
+A ``--run LABEL=DIR`` names the run's algorithm (runs without one get ``--label``); every
+algorithm's seeds go into the same files, as marl-eval reads them.
 
 Training (``formation-marl train ppo``) saves policy snapshots in ``RUN/snapshots/`` with
 their agent-step count and training wall clock; this command scores every snapshot of
@@ -35,11 +40,12 @@ __all__ = ["run_curves"]
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="formation-marl curves",
                                      description="Score training snapshots on held-out starts: learning curves.")
-    parser.add_argument("--run", action="append", required=True, metavar="DIR",
-                        help="a training output folder with snapshots/ (repeat: one per seed)")
+    parser.add_argument("--run", action="append", required=True, metavar="[LABEL=]DIR",
+                        help="a training output folder with snapshots/ (repeat: one per seed), optionally "
+                             "LABEL=DIR to name its algorithm")
     parser.add_argument("--task", required=True, help="evaluation task ids or suite names, comma-separated")
     parser.add_argument("--episodes", type=int, default=None, metavar="K", help="starts per task (default: the task's)")
-    parser.add_argument("--label", default="ppo", help="the algorithm name in the files and the legend")
+    parser.add_argument("--label", default="ppo", help="the algorithm name of runs given without LABEL=")
     parser.add_argument("--out", required=True, metavar="PREFIX", help="writes PREFIX.curves.json, .marl-eval.json, .png")
     parser.add_argument("--every", type=int, default=1, metavar="M", help="score every M-th snapshot (and the last)")
     return parser
@@ -50,6 +56,28 @@ def _snapshots(run: str) -> List[str]:
     if not os.path.isdir(folder):
         return []
     return sorted(os.path.join(folder, name) for name in os.listdir(folder) if name.startswith("step_") and name.endswith(".pt"))
+
+
+def _labelled_runs(entries: Sequence[str], default_label: str) -> List[Tuple[str, str]]:
+    """``(label, folder)`` of each ``--run``: ``LABEL=DIR`` unless the whole entry is a folder."""
+    runs = []
+    for entry in entries:
+        label, separator, folder = entry.partition("=")
+        if separator and label and not os.path.isdir(entry):
+            runs.append((label, folder))
+        else:
+            runs.append((default_label, entry))
+    return runs
+
+
+def _step_unit(run: str) -> str:
+    """What a snapshot's ``step`` counts: frames for BenchMARL runs, agent-steps otherwise."""
+    try:
+        with open(os.path.join(run, "run.json"), encoding="utf-8") as stream:
+            trainer = json.load(stream).get("trainer")
+    except (OSError, ValueError):
+        trainer = None
+    return "frames" if trainer == "benchmarl" else "agent_steps"
 
 
 def _run_seed(run: str) -> int:
@@ -68,7 +96,7 @@ def run_curves(argv: Sequence[str]) -> int:
     from eval.policies import PolicyLoadError, make_policy
     from eval.scores import evaluate_policy, expert_ratios, log_scores
     from eval.suite import UnknownTaskError, resolve_tasks
-    from train.curves import LearningCurve, plot_curves, save_curves, write_marl_eval
+    from train.curves import LearningCurve, plot_curves, save_curves, to_marl_eval, write_marl_eval
 
     parser = _parser()
     args = parser.parse_args(list(argv))
@@ -81,7 +109,8 @@ def run_curves(argv: Sequence[str]) -> int:
     except (UnknownTaskError, ValueError) as error:
         print(f"formation-marl curves: error: {error.args[0] if error.args else error}", file=sys.stderr)
         return 2
-    snapshots = {run: _snapshots(run) for run in args.run}
+    runs = _labelled_runs(args.run, args.label)
+    snapshots = {run: _snapshots(run) for _, run in runs}
     for run, paths in snapshots.items():
         if not paths:
             print(f"formation-marl curves: error: {run} has no snapshots/step_*.pt", file=sys.stderr)
@@ -93,12 +122,13 @@ def run_curves(argv: Sequence[str]) -> int:
         zero = evaluate_policy(task, "zero", lambda sim: make_policy("zero", sim), args.episodes)
         references[task.task_id] = (expert, zero)
     task_name = tasks[0].task_id if len(tasks) == 1 else args.task
-    curves = []
-    for run, paths in snapshots.items():
+    groups: Dict[str, List[LearningCurve]] = {}
+    for label, run in runs:
+        paths = snapshots[run]
         chosen = paths[:: args.every]
         if chosen[-1] != paths[-1]:
             chosen.append(paths[-1])
-        curve = LearningCurve(args.label, task_name, _run_seed(run))
+        curve = LearningCurve(label, task_name, _run_seed(run), step_unit=_step_unit(run))
         for path in chosen:
             extra = read_mlp_checkpoint(path).get("extra", {})
             values: Dict[str, List[float]] = {"score": [], "converged": [], "wound": [], "collided": [], "error_ratio": []}
@@ -119,9 +149,15 @@ def run_curves(argv: Sequence[str]) -> int:
             point = curve.add(int(extra.get("step", 0)), float(extra.get("train_seconds", 0.0)), **values)
             print(f"{run} step {point.step}: score {point.mean('score'):.3f}, converged {point.mean('converged'):.2f}, "
                   f"wound {point.mean('wound'):.2f}", file=sys.stderr)
-        curves.append(curve)
+        groups.setdefault(label, []).append(curve)
+    curves = [curve for group in groups.values() for curve in group]
+    try:
+        to_marl_eval(curves)  # refuses two runs of one algorithm and seed before any file is written
+    except ValueError as error:
+        print(f"formation-marl curves: error: {error}", file=sys.stderr)
+        return 2
     written = [save_curves(f"{args.out}.curves.json", curves), write_marl_eval(f"{args.out}.marl-eval.json", curves)]
-    written.append(plot_curves(f"{args.out}.png", {args.label: curves}, title=f"{args.label} on {task_name}",
+    written.append(plot_curves(f"{args.out}.png", groups, title=f"{', '.join(groups)} on {task_name}",
                                references={"expert": 1.0}))
     print("wrote " + ", ".join(written))
     return 0

@@ -15,6 +15,7 @@ torch = pytest.importorskip("torch")
 import formation_marl as fm  # noqa: E402
 from baselines.checkpoints import PolicyLoadError, SB3Policy, TorchMLPPolicy, build_mlp, save_mlp_checkpoint  # noqa: E402
 from train.curves import LearningCurve, read_marl_eval, summarize, to_marl_eval  # noqa: E402
+from formation_marl_cli.curves import run_curves  # noqa: E402
 from train.cli import run_train  # noqa: E402
 from train.ppo import PPOConfig, train_ppo  # noqa: E402
 
@@ -203,3 +204,19 @@ def test_marl_eval_layout_and_round_trip(tmp_path):
     summary = summarize(curves)
     np.testing.assert_allclose(summary.mean, [0.01, 0.11, 0.21, 0.31])
     assert np.all(summary.low < summary.mean) and np.all(summary.high > summary.mean) and summary.seeds == 3
+
+
+def test_curves_of_labelled_runs_put_every_algorithm_in_one_marl_eval_file(trained_run, tmp_path, capsys):
+    out = str(tmp_path / "both")
+    assert run_curves(["--run", f"first={trained_run}", "--run", f"second={trained_run}", "--task", "paper-1-v0",
+                       "--episodes", "1", "--every", "99", "--out", out]) == 0
+    data = json.loads(open(out + ".marl-eval.json").read())
+    runs = data["formation_marl"]["paper-1-v0"]
+    assert sorted(runs) == ["first", "second"]
+    assert runs["first"] == runs["second"] and list(runs["first"]) == ["seed_3"]
+    assert os.path.getsize(out + ".png") > 0
+    # The same algorithm and seed twice cannot go into one marl-eval file.
+    assert run_curves(["--run", trained_run, "--run", trained_run, "--task", "paper-1-v0", "--episodes", "1",
+                       "--every", "99", "--out", str(tmp_path / "twice")]) == 2
+    assert "two curves for formation_marl/paper-1-v0/ppo/seed_3" in capsys.readouterr().err
+    assert not os.path.exists(str(tmp_path / "twice.curves.json"))
