@@ -258,6 +258,43 @@ def test_batched_env_reports_each_formation_until_it_ends():
 
 
 @needs_ray
+def test_batched_env_terminates_a_failed_agent_alone_and_drops_it():
+    from train.rllib import RLlibConfig, measure_normalizer
+    from train.rllib_envs import make_env
+
+    # paper-1 at dt = 0.05: agent 2 fails at t = 0.1, the end of step 2.
+    config = RLlibConfig(task="paper-1-v0", horizon=6, batch_formations=2, normalizer_episodes=1,
+                         env_fields=["agent_failures=[[0.1, 2]]", 'failed_agents="vanish"'])
+    env = make_env({"run": dataclasses.asdict(config), **measure_normalizer(config).checkpoint_fields()})
+    observations, _ = env.reset()
+    everyone = {f"f{b}/agent_{i}" for b in range(2) for i in range(6)}
+    assert set(observations) == everyone
+    reported = []
+    for _ in range(6):
+        observations, rewards, terminateds, truncateds, _ = env.step({name: np.zeros(2) for name in env.agents})
+        reported.append((set(rewards), {name for name, done in terminateds.items() if done and name != "__all__"}))
+        assert set(observations) == set(rewards) == set(terminateds) - {"__all__"} == set(truncateds) - {"__all__"}
+    failed = {"f0/agent_2", "f1/agent_2"}
+    assert reported[0] == (everyone, set()) and reported[1] == (everyone, failed)
+    assert all(names == everyone - failed and not done for names, done in reported[2:])
+    assert truncateds["__all__"] and not terminateds["__all__"] and env.agents == []
+    assert all(truncateds[name] for name in everyone - failed)
+
+
+@needs_ray
+def test_env_fields_reach_the_training_envs_and_bad_ones_name_the_entry():
+    from train.rllib import RLlibConfig
+    from train.shell import ConfigError
+
+    config = RLlibConfig(task="paper-1-v0", env_fields=["observation_delay=3"]).validate()
+    assert config.env_config(config.scenarios()[0]).observation_delay == 3
+    with pytest.raises(ConfigError, match="env_fields: formation is set by the trainer's own fields"):
+        RLlibConfig(task="paper-1-v0", env_fields=["formation=paper-2"]).validate()
+    with pytest.raises(ConfigError, match="env_fields: observation_noise must be"):
+        RLlibConfig(task="paper-1-v0", env_fields=["observation_noise=-1"]).validate()
+
+
+@needs_ray
 def test_batched_env_cycles_the_family_formations():
     from train.rllib import RLlibConfig, measure_normalizer
     from train.rllib_envs import make_env

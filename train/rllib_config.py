@@ -10,7 +10,7 @@ import numpy as np
 
 from baselines import LimitCycleExpert
 from baselines.normaliser import OBS_STD_FLOOR, ObservationNormaliser
-from formation_marl import FormationSimulator
+from formation_marl import EnvConfig, FormationSimulator
 from formation_marl.validation import is_real_number
 from train.family import (
     FAMILIES,
@@ -22,11 +22,13 @@ from train.family import (
     scenario_starts,
     task_scenario,
 )
-from train.shell import ConfigError, check_integers, check_network
+from train.shell import ConfigError, check_integers, check_network, parse_env_fields
 
 __all__ = ["RLlibConfig", "ENV_KINDS", "training_task_scenario", "measure_normalizer"]
 
 ENV_KINDS = ("batched", "pettingzoo")
+# The env fields that each training scenario and the horizon set; env_fields sets the others.
+OWNED_ENV_FIELDS = ("formation", "target", "max_steps", "initial_speed")
 
 
 @dataclass
@@ -51,6 +53,9 @@ class RLlibConfig:
     """Formations in one ``batched`` environment."""
     horizon: int = 200
     """Training episodes are truncated after this many control steps (bootstrapped, not terminal)."""
+    env_fields: List[str] = field(default_factory=list)
+    """Other ``EnvConfig`` fields of every training env, ``FIELD=VALUE`` with VALUE read as JSON: the
+    challenge conditions, e.g. ``agent_failures=[[10, 2]]`` or ``observation_noise=0.01``."""
     seed: int = 0
     """Seeds the network, the sampling and the training starts."""
     hidden_sizes: List[int] = field(default_factory=lambda: [64, 64])
@@ -97,6 +102,7 @@ class RLlibConfig:
                 raise ConfigError(str(error)) from None
         if self.env not in ENV_KINDS:
             raise ConfigError(f"env must be one of {list(ENV_KINDS)}, got {self.env!r}")
+        parse_env_fields(self.env_fields, OWNED_ENV_FIELDS)
         if self.env == "pettingzoo" and self.family is not None:
             raise ConfigError("a family changes the number of agents between episodes: use env 'batched' with family")
         check_integers(self, ("family_formations", "iterations", "num_env_runners", "num_envs_per_env_runner", "batch_formations",
@@ -114,6 +120,10 @@ class RLlibConfig:
         if not 0 < self.gamma <= 1 or not 0 <= self.gae_lambda <= 1:
             raise ConfigError(f"gamma must be in (0, 1] and gae_lambda in [0, 1], got {self.gamma!r}, {self.gae_lambda!r}")
         return self
+
+    def env_config(self, scenario: TrainingScenario) -> EnvConfig:
+        """The env of ``scenario`` with this run's horizon and ``env_fields``."""
+        return scenario.env_config(self.horizon, **parse_env_fields(self.env_fields, OWNED_ENV_FIELDS))
 
     def scenarios(self) -> List[TrainingScenario]:
         """The training formations: the task's one, or the first ``family_formations`` of the family."""
@@ -157,7 +167,7 @@ def measure_normalizer(config: RLlibConfig) -> ObservationNormaliser:
     total_square = None
     count = 0
     for scenario in config.scenarios()[:8]:
-        env_config = scenario.env_config(config.horizon)
+        env_config = config.env_config(scenario)
         simulator = FormationSimulator(config.normalizer_episodes, env_config, autoreset=False)
         starts = scenario_starts(scenario, env_config, config.seed, config.normalizer_episodes, START_ROUNDS["rllib_normaliser"])
         options = None if starts is None else {"positions": starts[0], "velocities": starts[1]}

@@ -20,7 +20,8 @@ from ray.tune.registry import register_env
 from baselines.normaliser import ObservationNormaliser
 from formation_marl import FormationSimulator, parallel_env
 from train.family import START_ROUNDS, reset_seed, scenario_starts
-from train.rllib_config import RLlibConfig
+from train.rllib_config import OWNED_ENV_FIELDS, RLlibConfig
+from train.shell import parse_env_fields
 
 __all__ = ["ENV_NAME", "BatchedFormationEnv", "FormationPettingZooEnv", "make_pettingzoo_env", "make_env", "register"]
 
@@ -41,7 +42,9 @@ class BatchedFormationEnv(MultiAgentEnv):
 
     Agent ``f{b}/agent_{i}`` is agent ``i`` of formation ``b``; a formation that ends early
     (an agent out of bounds) drops its agents and the others go on to the horizon, where
-    every formation is truncated together. Each reset takes the next training formation
+    every formation is truncated together. With ``agent_failures`` in ``env_fields`` a failed
+    agent is terminated alone at its failure step (its last observation and reward reported)
+    and leaves ``agents``; the others of its formation go on. Each reset takes the next training formation
     (family runs cycle through them) and the next start of this env's own seeded stream.
     """
 
@@ -71,13 +74,13 @@ class BatchedFormationEnv(MultiAgentEnv):
         if index not in self._simulators:
             scenario = self.scenarios[index]
             self._simulators[index] = FormationSimulator(
-                self.num_formations, scenario.env_config(self.run_config.horizon), autoreset=False)
+                self.num_formations, self.run_config.env_config(scenario), autoreset=False)
         return self._simulators[index]
 
-    def _observations(self, observations: np.ndarray, formations: np.ndarray) -> Dict[str, np.ndarray]:
-        normalised = self.normaliser.apply(observations[formations]).astype(np.float32)
-        names = self._names[formations].reshape(-1)
-        return dict(zip(names.tolist(), normalised.reshape(-1, normalised.shape[-1])))
+    def _observations(self, observations: np.ndarray, agents: np.ndarray) -> Dict[str, np.ndarray]:
+        """The normalised observations of the agents where ``agents`` ``(B, N)`` is true."""
+        normalised = self.normaliser.apply(observations[agents]).astype(np.float32)
+        return dict(zip(self._names[agents].tolist(), normalised))
 
     def reset(self, *, seed: Optional[int] = None, options: Optional[dict] = None):
         index = self._scenario_index()
@@ -92,7 +95,7 @@ class BatchedFormationEnv(MultiAgentEnv):
         count = scenario.formation.num_agents
         self._names = np.array([[f"f{b}/agent_{i}" for i in range(count)] for b in range(self.num_formations)])
         self._index = {name: divmod(k, count) for k, name in enumerate(self._names.reshape(-1).tolist())}
-        self.active = np.ones(self.num_formations, dtype=bool)
+        self.active = np.ones(self._names.shape, dtype=bool)
         self.agents = self._names.reshape(-1).tolist()
         return self._observations(observations, self.active), {}
 
@@ -101,21 +104,22 @@ class BatchedFormationEnv(MultiAgentEnv):
         for name, action in action_dict.items():
             formation, agent = self._index[name]
             actions[formation, agent] = action
-        observations, rewards, terminated, truncated, _ = self.simulator.step(actions)
+        observations, rewards, terminated, truncated, infos = self.simulator.step(actions)
         reporting = self.active.copy()
-        ended = reporting & (terminated | truncated)
-        names = self._names[reporting].reshape(-1).tolist()
-        reward_rows = rewards[reporting].reshape(-1).tolist()
-        terminated_rows = np.repeat(terminated[reporting], self._names.shape[1]).tolist()
-        truncated_rows = np.repeat(truncated[reporting] & ~terminated[reporting], self._names.shape[1]).tolist()
-        self.active &= ~ended
-        terminateds = dict(zip(names, terminated_rows))
-        truncateds = dict(zip(names, truncated_rows))
-        terminateds["__all__"] = not self.active.any() and not truncated[reporting].any()
-        truncateds["__all__"] = not self.active.any() and bool(truncated[reporting].any())
-        self.agents = self._names[self.active].reshape(-1).tolist()
-        return (self._observations(observations, reporting), dict(zip(names, reward_rows)),
+        failed = infos["failed"] & reporting if "failed" in infos else np.zeros_like(reporting)
+        agent_terminated = (terminated[:, None] | failed)[reporting]
+        agent_truncated = (truncated[:, None] & ~terminated[:, None] & ~failed)[reporting]
+        self.active &= ~failed & ~(terminated | truncated)[:, None]
+        names = self._names[reporting].tolist()
+        terminateds = dict(zip(names, agent_terminated.tolist()))
+        truncateds = dict(zip(names, agent_truncated.tolist()))
+        ended_by_time = bool((truncated & reporting.any(axis=1)).any())
+        terminateds["__all__"] = not self.active.any() and not ended_by_time
+        truncateds["__all__"] = not self.active.any() and ended_by_time
+        self.agents = self._names[self.active].tolist()
+        return (self._observations(observations, reporting), dict(zip(names, rewards[reporting].tolist())),
                 terminateds, truncateds, {})
+
 
 class FormationPettingZooEnv(ParallelPettingZooEnv):
     """``formation_marl.parallel_env`` through RLlib's ``ParallelPettingZooEnv``, with two fixes.
@@ -158,7 +162,8 @@ def make_pettingzoo_env(env_config: Mapping[str, Any]) -> FormationPettingZooEnv
     run_config, normaliser, worker, vector = _env_settings(env_config)
     scenario = run_config.scenarios()[0]
     env_kwargs = {"formation": scenario.formation, "target": scenario.target, "max_steps": run_config.horizon,
-                  "initial_speed": scenario.initial_speed}
+                  "initial_speed": scenario.initial_speed,
+                  **parse_env_fields(run_config.env_fields, OWNED_ENV_FIELDS)}
     # A distinct, reproducible simulator stream for each env of each runner.
     seed = reset_seed(scenario, run_config.seed, START_ROUNDS["rllib_training"] * (1 + worker * 1_000 + vector))
     return FormationPettingZooEnv(parallel_env(**env_kwargs), seed=seed, normaliser=normaliser)
