@@ -56,7 +56,10 @@ def rollout(
     simulator = task.make_simulator(episodes, horizon)
     policy = policy_factory(simulator)
     start_positions, start_velocities = task.initial_states(episodes)
-    observations, _ = simulator.reset(options={"positions": start_positions, "velocities": start_velocities})
+    # The task's seed fixes the perturbations' draws (sensing and actuator noise, gusts), so every
+    # policy meets the same noise on the same starts and a score is reproducible.
+    observations, _ = simulator.reset(seed=task.seed, options={"positions": start_positions,
+                                                               "velocities": start_velocities})
     num_agents = simulator.num_agents
     positions = np.empty((horizon + 1, episodes, num_agents, 2))
     velocities = np.empty_like(positions)

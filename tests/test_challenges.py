@@ -3,6 +3,8 @@
 import numpy as np
 
 from eval.cli import run_eval
+from eval.policies import make_policy
+from eval.scores import evaluate_policy
 from eval.suite import PERTURBATION_KEYS, SUITES, TASKS, resolve_tasks
 
 
@@ -32,3 +34,15 @@ def test_eval_runs_the_challenge_suite(tmp_path, capsys):
     )  # fmt: skip
     assert code == 0
     assert "challenge-failures-v0" in (tmp_path / "scores.md").read_text()
+
+
+def test_a_noisy_task_scores_every_policy_on_the_same_draws_in_every_run():
+    # Gusts and noise come from the simulator's generator, seeded by the task: two runs of the
+    # expert are the same run, whatever ran before them.
+    for task_id in ("challenge-gusts-v0", "challenge-sensing-noise-high-v0", "challenge-actuator-noise-v0"):
+        task = TASKS[task_id]
+        first, second = (evaluate_policy(task, "expert", lambda sim: make_policy("expert", sim), 2, 40)
+                         for _ in range(2))
+        np.testing.assert_array_equal(first.step_errors, second.step_errors)
+        zero = evaluate_policy(task, "zero", lambda sim: make_policy("zero", sim), 2, 40)
+        assert not np.array_equal(zero.step_errors, first.step_errors)
