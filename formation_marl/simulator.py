@@ -153,7 +153,7 @@ class FormationSimulator:
             )
         self.perturbations: Optional[Perturbations] = None
         if config.perturbed:
-            self.perturbations = Perturbations(config, self.num_envs, self.layout.size, self.dtype)
+            self.perturbations = Perturbations(config, self.num_envs, self.layout.size, self.dtype, self.rng)
         self._has_reset = False
 
     # ------------------------------------------------------------------ state
@@ -308,6 +308,8 @@ class FormationSimulator:
             if seed < 0:
                 raise ValueError(f"seed must be >= 0, got {seed!r}")
             self.rng = np.random.default_rng(int(seed))
+            if self.perturbations is not None:
+                self.perturbations.seed_noise(self.rng)
         self.reset_envs(np.ones(self.num_envs, dtype=bool), options)
         self._has_reset = True
         infos = self._error_infos()
@@ -366,7 +368,7 @@ class FormationSimulator:
         if perturbations is None:
             self._refresh(env_mask, in_place)
         else:
-            self._refresh(env_mask, in_place, perturbations.measurement_noise(self.rng))
+            self._refresh(env_mask, in_place, perturbations.measurement_noise())
             perturbations.reset(env_mask, self.observations, self.rng)
         if "positions" in options:
             too_large = self._non_finite_outputs() & env_mask
@@ -458,7 +460,7 @@ class FormationSimulator:
             # One order of draws for both backends: actuator, disturbance, measurements.
             actions = perturbations.noisy_actions(actions, self.rng)
             disturbance = perturbations.step_disturbance(self.rng)
-            noise = perturbations.measurement_noise(self.rng)
+            noise = perturbations.measurement_noise()
         if self._kernels is not None:
             # The fused kernel also counts the step, checks its outputs, floors its rewards
             # and sets the episode-end flags as it writes them.
