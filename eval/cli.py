@@ -121,7 +121,7 @@ def run_eval(argv: Sequence[str]) -> int:
     # Load every policy once on a small simulator first, so a bad path fails before any rollout.
     try:
         for name in requested:
-            make_policy(name, tasks[0].make_simulator(1, 1), seed=args.seed)
+            make_policy(name, tasks[0].make_simulator(1), seed=args.seed)
     except PolicyLoadError as error:
         return _error(str(error))
 

@@ -46,3 +46,10 @@ def test_a_noisy_task_scores_every_policy_on_the_same_draws_in_every_run():
         np.testing.assert_array_equal(first.step_errors, second.step_errors)
         zero = evaluate_policy(task, "zero", lambda sim: make_policy("zero", sim), 2, 40)
         assert not np.array_equal(zero.step_errors, first.step_errors)
+
+
+def test_eval_starts_with_a_delayed_task(tmp_path):
+    # The policies are loaded on the first task before any rollout: its delay must fit that env.
+    code = run_eval(["--task", "challenge-delay-5-v0", "--policy", "expert", "--episodes", "1", "--horizon", "30",
+                     "--no-plots", "--out", str(tmp_path), "--no-progress"])
+    assert code == 0
