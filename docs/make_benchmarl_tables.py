@@ -1,0 +1,104 @@
+"""Score BenchMARL runs on held-out starts: the reference table and learning curves of docs/learning.md.
+
+    python docs/make_benchmarl_tables.py --runs runs/benchmarl --task paper-1-v0 \\
+        --algorithms mappo ippo masac isac maddpg --seeds 0 1 2 --out docs/figures/benchmarl-paper-1
+
+``RUNS/ALGORITHM-sSEED`` are ``formation-marl train benchmarl`` folders. One
+``formation-marl eval`` over every run's ``policy.pt`` (``OUT-eval/scores.json``), then per
+algorithm the seeds' starts pooled: IQM and mean score with 95% bootstrap intervals, the
+geometric-mean error ratio to the expert, the converged and wound fractions, the mean
+collision fraction and effort over seeds, and the frames and training wall clock of a run.
+Prints the markdown table and writes it to ``OUT.md``; ``formation-marl curves`` on every
+run's snapshots writes ``OUT.curves.json``, ``OUT.marl-eval.json`` (every algorithm in one
+file) and ``OUT.png``. With ``--no-curves`` only the table is made.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import pathlib
+import sys
+from typing import Dict, List, Sequence
+
+import numpy as np
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from baselines.checkpoints import read_mlp_checkpoint  # noqa: E402
+from eval.cli import run_eval  # noqa: E402
+from eval.scores import aggregate, geometric_mean  # noqa: E402
+from formation_marl_cli.curves import run_curves  # noqa: E402
+
+
+def _interval(entry: Dict[str, float]) -> str:
+    return f"{entry['value']:.3f} [{entry['ci_low']:.3f}, {entry['ci_high']:.3f}]"
+
+
+def algorithm_row(report: Dict, task: str, algorithm: str, runs: Sequence[str]) -> str:
+    """The table row of ``algorithm`` from its ``runs``' policies in the eval ``report``."""
+    policies = report["tasks"][task]["policies"]
+    expert = policies["expert"]["per_episode"]["formation_error"]
+    scores: List[float] = []
+    ratios: List[float] = []
+    converged: List[bool] = []
+    wound: List[bool] = []
+    collisions, effort, frames, seconds = [], [], [], []
+    for run in runs:
+        entry = policies[str(pathlib.Path(run) / "policy.pt")]
+        episodes = entry["per_episode"]
+        scores += episodes["score"]
+        ratios += (np.asarray(episodes["formation_error"]) / np.asarray(expert)).tolist()
+        converged += [value is not None and math.isfinite(value) for value in episodes["convergence_time"]]
+        wound += [value != 1 for value in episodes["winding_number"]]
+        collisions.append(entry["collision_fraction"])
+        effort.append(entry["control_effort"])
+        extra = read_mlp_checkpoint(str(pathlib.Path(run) / "policy.pt")).get("extra", {})
+        frames.append(extra.get("frames", 0))
+        seconds.append(extra.get("train_seconds", math.nan))
+    pooled = aggregate({task: np.asarray(scores, dtype=float)})
+    ratio = geometric_mean({task: np.asarray(ratios)})
+    return (f"| {algorithm} | {len(runs)} | {_interval(pooled['iqm'])} | {_interval(pooled['mean'])} | {ratio['value']:.2f} | "
+            f"{np.mean(converged):.2f} | {np.mean(wound):.2f} | {np.mean(collisions):.2f} | {np.mean(effort):.3f} | "
+            f"{int(np.mean(frames)):,} | {np.mean(seconds) / 60:.1f} min |")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--runs", required=True, help="the folder of the ALGORITHM-sSEED run folders")
+    parser.add_argument("--task", default="paper-1-v0", help="the evaluation task or suite (eval's --task)")
+    parser.add_argument("--algorithms", nargs="+", required=True)
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--out", required=True, help="PREFIX of the table, the eval report and the curves")
+    parser.add_argument("--no-curves", action="store_true", help="the table only")
+    args = parser.parse_args(argv)
+    runs = {algorithm: [str(pathlib.Path(args.runs) / f"{algorithm}-s{seed}") for seed in args.seeds]
+            for algorithm in args.algorithms}
+    missing = [run for group in runs.values() for run in group if not (pathlib.Path(run) / "policy.pt").is_file()]
+    if missing:
+        parser.error(f"no policy.pt in {', '.join(missing)}")
+    eval_folder = f"{args.out}-eval"
+    policies = [argument for group in runs.values() for run in group for argument in ("--policy", f"{run}/policy.pt")]
+    if run_eval([*policies, "--task", args.task, "--no-plots", "--out", eval_folder, "--no-progress"]) != 0:
+        return 1
+    report = json.loads((pathlib.Path(eval_folder) / "scores.json").read_text())
+    tasks = list(report["tasks"])
+    if len(tasks) != 1:
+        parser.error(f"--task must name one task for this table, got {tasks}")
+    lines = ["| algorithm | seeds | score IQM [95% CI] | mean [95% CI] | error ratio | converged | wound | collisions | "
+             "effort | frames | wall clock per run |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines += [algorithm_row(report, tasks[0], algorithm, group) for algorithm, group in runs.items()]
+    table = "\n".join(lines) + "\n"
+    pathlib.Path(f"{args.out}.md").write_text(table)
+    print(table)
+    if not args.no_curves:
+        labelled = [argument for algorithm, group in runs.items() for run in group
+                    for argument in ("--run", f"{algorithm}={run}")]
+        return run_curves([*labelled, "--task", args.task, "--out", args.out])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
