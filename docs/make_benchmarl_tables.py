@@ -3,11 +3,15 @@
     python docs/make_benchmarl_tables.py --runs runs/benchmarl --task paper-1-v0 \\
         --algorithms mappo ippo masac isac maddpg --seeds 0 1 2 --out docs/figures/benchmarl-paper-1
 
-``RUNS/ALGORITHM-sSEED`` are ``formation-marl train benchmarl`` folders. One
+    python docs/make_benchmarl_tables.py --runs runs/benchmarl --prefix family- --task default \\
+        --algorithms ippo mappo --seeds 0 --out docs/figures/benchmarl-small-family --no-curves
+
+``RUNS/PREFIXALGORITHM-sSEED`` are ``formation-marl train benchmarl`` folders. One
 ``formation-marl eval`` over every run's ``policy.pt`` (``OUT-eval/scores.json``), then per
-algorithm the seeds' starts pooled: IQM and mean score with 95% bootstrap intervals, the
-geometric-mean error ratio to the expert, the converged and wound fractions, the mean
-collision fraction and effort over seeds, and the frames and training wall clock of a run.
+algorithm the seeds' starts pooled per task: IQM and mean score (stratified over the tasks)
+with 95% bootstrap intervals, the geometric-mean error ratio to the expert, the converged and
+wound fractions, the mean collision fraction and effort over tasks and seeds, and the frames
+and training wall clock of a run.
 Prints the markdown table and writes it to ``OUT.md``; ``formation-marl curves`` on every
 run's snapshots writes ``OUT.curves.json``, ``OUT.marl-eval.json`` (every algorithm in one
 file) and ``OUT.png``. With ``--no-curves`` only the table is made.
@@ -37,29 +41,31 @@ def _interval(entry: Dict[str, float]) -> str:
     return f"{entry['value']:.3f} [{entry['ci_low']:.3f}, {entry['ci_high']:.3f}]"
 
 
-def algorithm_row(report: Dict, task: str, algorithm: str, runs: Sequence[str]) -> str:
-    """The table row of ``algorithm`` from its ``runs``' policies in the eval ``report``."""
-    policies = report["tasks"][task]["policies"]
-    expert = policies["expert"]["per_episode"]["formation_error"]
-    scores: List[float] = []
-    ratios: List[float] = []
+def algorithm_row(report: Dict, algorithm: str, runs: Sequence[str]) -> str:
+    """The table row of ``algorithm`` from its ``runs``' policies in the eval ``report``: the
+    seeds' starts pooled per task, the score's IQM and mean stratified over the tasks."""
+    scores: Dict[str, List[float]] = {}
+    ratios: Dict[str, List[float]] = {}
     converged: List[bool] = []
     wound: List[bool] = []
     collisions, effort, frames, seconds = [], [], [], []
+    for task, entry in report["tasks"].items():
+        expert = np.asarray(entry["policies"]["expert"]["per_episode"]["formation_error"])
+        for run in runs:
+            result = entry["policies"][str(pathlib.Path(run) / "policy.pt")]
+            episodes = result["per_episode"]
+            scores.setdefault(task, []).extend(episodes["score"])
+            ratios.setdefault(task, []).extend((np.asarray(episodes["formation_error"]) / expert).tolist())
+            converged += [value is not None and math.isfinite(value) for value in episodes["convergence_time"]]
+            wound += [value != 1 for value in episodes["winding_number"]]
+            collisions.append(result["collision_fraction"])
+            effort.append(result["control_effort"])
     for run in runs:
-        entry = policies[str(pathlib.Path(run) / "policy.pt")]
-        episodes = entry["per_episode"]
-        scores += episodes["score"]
-        ratios += (np.asarray(episodes["formation_error"]) / np.asarray(expert)).tolist()
-        converged += [value is not None and math.isfinite(value) for value in episodes["convergence_time"]]
-        wound += [value != 1 for value in episodes["winding_number"]]
-        collisions.append(entry["collision_fraction"])
-        effort.append(entry["control_effort"])
         extra = read_mlp_checkpoint(str(pathlib.Path(run) / "policy.pt")).get("extra", {})
         frames.append(extra.get("frames", 0))
         seconds.append(extra.get("train_seconds", math.nan))
-    pooled = aggregate({task: np.asarray(scores, dtype=float)})
-    ratio = geometric_mean({task: np.asarray(ratios)})
+    pooled = aggregate({task: np.asarray(values, dtype=float) for task, values in scores.items()})
+    ratio = geometric_mean({task: np.asarray(values) for task, values in ratios.items()})
     return (f"| {algorithm} | {len(runs)} | {_interval(pooled['iqm'])} | {_interval(pooled['mean'])} | {ratio['value']:.2f} | "
             f"{np.mean(converged):.2f} | {np.mean(wound):.2f} | {np.mean(collisions):.2f} | {np.mean(effort):.3f} | "
             f"{int(np.mean(frames)):,} | {np.mean(seconds) / 60:.1f} min |")
@@ -67,14 +73,15 @@ def algorithm_row(report: Dict, task: str, algorithm: str, runs: Sequence[str]) 
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--runs", required=True, help="the folder of the ALGORITHM-sSEED run folders")
-    parser.add_argument("--task", default="paper-1-v0", help="the evaluation task or suite (eval's --task)")
+    parser.add_argument("--runs", required=True, help="the folder of the PREFIXALGORITHM-sSEED run folders")
+    parser.add_argument("--prefix", default="", help="the run folders' common prefix (e.g. family-)")
+    parser.add_argument("--task", default="paper-1-v0", help="the evaluation tasks or suite (eval's --task)")
     parser.add_argument("--algorithms", nargs="+", required=True)
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--out", required=True, help="PREFIX of the table, the eval report and the curves")
     parser.add_argument("--no-curves", action="store_true", help="the table only")
     args = parser.parse_args(argv)
-    runs = {algorithm: [str(pathlib.Path(args.runs) / f"{algorithm}-s{seed}") for seed in args.seeds]
+    runs = {algorithm: [str(pathlib.Path(args.runs) / f"{args.prefix}{algorithm}-s{seed}") for seed in args.seeds]
             for algorithm in args.algorithms}
     missing = [run for group in runs.values() for run in group if not (pathlib.Path(run) / "policy.pt").is_file()]
     if missing:
@@ -84,12 +91,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if run_eval([*policies, "--task", args.task, "--no-plots", "--out", eval_folder, "--no-progress"]) != 0:
         return 1
     report = json.loads((pathlib.Path(eval_folder) / "scores.json").read_text())
-    tasks = list(report["tasks"])
-    if len(tasks) != 1:
-        parser.error(f"--task must name one task for this table, got {tasks}")
     lines = ["| algorithm | seeds | score IQM [95% CI] | mean [95% CI] | error ratio | converged | wound | collisions | "
              "effort | frames | wall clock per run |", "|---|---|---|---|---|---|---|---|---|---|---|"]
-    lines += [algorithm_row(report, tasks[0], algorithm, group) for algorithm, group in runs.items()]
+    lines += [algorithm_row(report, algorithm, group) for algorithm, group in runs.items()]
     table = "\n".join(lines) + "\n"
     pathlib.Path(f"{args.out}.md").write_text(table)
     print(table)
