@@ -5,18 +5,13 @@ fields and the per-simulator state that applies them.
 Every random draw comes from the simulator's own generator, in a fixed order per step
 (action noise, then the disturbance's update, then the measurement noise of the new
 state), in numpy, before the backend runs: both backends receive the same draws and
-agree to rounding. The measurement noise, the largest draw (12 per agent and step), comes
-from :data:`NOISE_STREAMS` streams spawned from the generator's seed sequence, one per fixed
-block of environments, so that it can be drawn on as many threads; its values depend on
-the seed and ``B``, never on the threads. With every field off nothing here runs, so the nominal environment is
+agree to rounding. With every field off nothing here runs, so the nominal environment is
 unchanged bit for bit. Failing agents are in :mod:`formation_marl.failures`.
 """
 
 from __future__ import annotations
 
 import math
-import os
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any, Dict, List, Mapping, Optional, Tuple
 
@@ -29,7 +24,6 @@ __all__ = [
     "DISTURBANCE_KINDS",
     "FAILED_AGENT_MODES",
     "MEASUREMENT_SIZE",
-    "NOISE_STREAMS",
     "Perturbations",
     "check_acceleration_limits",
     "check_observation_delay",
@@ -41,19 +35,6 @@ DISTURBANCE_KINDS = ("constant", "gusts")
 FAILED_AGENT_MODES = ("vanish", "drift")
 # Per observing agent: its own, its successor's and its predecessor's (p̄_x, p̄_y, v̄_x, v̄_y).
 MEASUREMENT_SIZE = 12
-# Blocks of environments whose measurement noise has a stream of its own (drawn in parallel).
-NOISE_STREAMS = 2
-# Below this many draws a block is drawn in the calling thread: a thread hand-off costs more.
-PARALLEL_DRAWS = 1 << 15
-_draw_pool: Dict[int, ThreadPoolExecutor] = {}
-
-
-def _pool() -> ThreadPoolExecutor:
-    """The draw threads of this process (a forked child makes its own)."""
-    pid = os.getpid()
-    if pid not in _draw_pool:
-        _draw_pool[pid] = ThreadPoolExecutor(max_workers=NOISE_STREAMS, thread_name_prefix="formation-noise")
-    return _draw_pool[pid]
 
 
 
@@ -199,8 +180,7 @@ class Perturbations:
         dtype: the observations' dtype.
     """
 
-    def __init__(self, config: Any, num_envs: int, observation_size: int, dtype: np.dtype,
-                 rng: np.random.Generator):
+    def __init__(self, config: Any, num_envs: int, observation_size: int, dtype: np.dtype):
         self.num_envs, self.num_agents = num_envs, config.num_agents
         self.dt = config.dt
         self.action_noise = config.action_noise
@@ -220,20 +200,8 @@ class Perturbations:
             self.history[1] = None
         self.slot = 0
         self._draws = None
-        self.noise_streams: List[np.random.Generator] = []
-        self._blocks: List[np.ndarray] = []
         if self.observation_noise:
             self._draws = np.empty((num_envs, self.num_agents, MEASUREMENT_SIZE), np.float32)
-            bounds = np.linspace(0, num_envs, NOISE_STREAMS + 1).round().astype(int)
-            self._blocks = [self._draws[start:stop] for start, stop in zip(bounds[:-1], bounds[1:]) if stop > start]
-            self.seed_noise(rng)
-
-    def seed_noise(self, rng: np.random.Generator) -> None:
-        """Spawn the measurement-noise streams from ``rng``'s seed sequence (at construction
-        and at every seeded reset), without drawing from ``rng``."""
-        if self.observation_noise:
-            children = rng.bit_generator.seed_seq.spawn(len(self._blocks))
-            self.noise_streams = [np.random.default_rng(child) for child in children]
 
     @property
     def gusts(self) -> bool:
@@ -265,21 +233,15 @@ class Perturbations:
             self.wind = decay * self.wind + spread * self._gust_rows(rng, self.num_envs)
         return held
 
-    def measurement_noise(self) -> Optional[np.ndarray]:
+    def measurement_noise(self, rng: np.random.Generator) -> Optional[np.ndarray]:
         """Standard normal draws ``(B, N, MEASUREMENT_SIZE)`` (float32) for each agent's
-        measurements of its own and its neighbours' ``(p̄, v̄)``, from the noise streams (see
-        the module doc), to be scaled by :meth:`scaled_noise` (``None`` when off). The array
-        is reused by the next call."""
+        measurements of its own and its neighbours' ``(p̄, v̄)``, to be scaled by
+        :meth:`scaled_noise` (``None`` when off). The array is reused by the next call."""
         if not self.observation_noise:
             return None
-        # float32 draws take half the time of float64 ones (12 per agent and step), drawn into
-        # one buffer, a block per stream; both backends scale the very same values in float64.
-        pairs = list(zip(self.noise_streams, self._blocks))
-        if len(pairs) > 1 and self._draws.size >= PARALLEL_DRAWS:
-            list(_pool().map(lambda pair: pair[0].standard_normal(out=pair[1], dtype=np.float32), pairs))
-        else:
-            for stream, block in pairs:
-                stream.standard_normal(out=block, dtype=np.float32)
+        # float32 draws take half the time of float64 ones (12 per agent and step), drawn in
+        # one call into one buffer; both backends scale the very same values in float64.
+        rng.standard_normal(out=self._draws, dtype=np.float32)
         return self._draws
 
     def scaled_noise(self, draws: np.ndarray) -> np.ndarray:
@@ -319,12 +281,9 @@ class Perturbations:
         if self.history is not None:
             template = next(stored for stored in self.history if stored is not None)
             history = np.stack([np.zeros_like(template) if stored is None else stored for stored in self.history])
-        return {"wind": self.wind.copy(), "slot": self.slot, "history": history,
-                "noise_streams": [stream.bit_generator.state for stream in self.noise_streams]}
+        return {"wind": self.wind.copy(), "slot": self.slot, "history": history}
 
     def set_state(self, state: Mapping[str, Any]) -> None:
-        for stream, saved in zip(self.noise_streams, state["noise_streams"]):
-            stream.bit_generator.state = saved
         self.wind = np.array(state["wind"])
         self.slot = int(state["slot"])
         if self.history is not None:

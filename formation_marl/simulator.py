@@ -153,7 +153,7 @@ class FormationSimulator:
             )
         self.perturbations: Optional[Perturbations] = None
         if config.perturbed:
-            self.perturbations = Perturbations(config, self.num_envs, self.layout.size, self.dtype, self.rng)
+            self.perturbations = Perturbations(config, self.num_envs, self.layout.size, self.dtype)
         self._has_reset = False
 
     # ------------------------------------------------------------------ state
@@ -308,8 +308,6 @@ class FormationSimulator:
             if seed < 0:
                 raise ValueError(f"seed must be >= 0, got {seed!r}")
             self.rng = np.random.default_rng(int(seed))
-            if self.perturbations is not None:
-                self.perturbations.seed_noise(self.rng)
         self.reset_envs(np.ones(self.num_envs, dtype=bool), options)
         self._has_reset = True
         infos = self._error_infos()
@@ -368,7 +366,7 @@ class FormationSimulator:
         if perturbations is None:
             self._refresh(env_mask, in_place)
         else:
-            self._refresh(env_mask, in_place, perturbations.measurement_noise())
+            self._refresh(env_mask, in_place, perturbations.measurement_noise(self.rng))
             perturbations.reset(env_mask, self.observations, self.rng)
         if "positions" in options:
             too_large = self._non_finite_outputs() & env_mask
@@ -460,7 +458,7 @@ class FormationSimulator:
             # One order of draws for both backends: actuator, disturbance, measurements.
             actions = perturbations.noisy_actions(actions, self.rng)
             disturbance = perturbations.step_disturbance(self.rng)
-            noise = perturbations.measurement_noise()
+            noise = perturbations.measurement_noise(self.rng)
         if self._kernels is not None:
             # The fused kernel also counts the step, checks its outputs, floors its rewards
             # and sets the episode-end flags as it writes them.

@@ -9,7 +9,6 @@ import pytest
 from pettingzoo.test import parallel_api_test
 
 import formation_marl as fm
-from formation_marl import perturbations
 from baselines.policies import LimitCycleExpert
 from formation_marl.geometry import compute_geometry, to_frenet
 
@@ -209,24 +208,6 @@ def test_same_seed_same_run_and_state_resumes_bit_for_bit(config):
     for _ in range(12):
         expected = env.step(zeros)[0]
         np.testing.assert_array_equal(resumed.step(zeros)[0], expected)
-
-
-def test_measurement_noise_is_the_same_drawn_on_threads_or_in_one(monkeypatch):
-    # 600 formations: 43,200 draws, above the parallel threshold; each block has its own stream.
-    def observations():
-        env = fm.batched_env(600, max_steps=20, observation_noise=0.05)
-        env.reset(seed=2)
-        return [env.step(np.zeros((600, 6, 2)))[0] for _ in range(3)]
-
-    assert 600 * 6 * perturbations.MEASUREMENT_SIZE >= perturbations.PARALLEL_DRAWS
-    threaded = observations()
-    monkeypatch.setattr(perturbations, "PARALLEL_DRAWS", 10**9)
-    for first, second in zip(threaded, observations()):
-        np.testing.assert_array_equal(first, second)
-    env = fm.batched_env(600, max_steps=20, observation_noise=0.05)
-    env.reset(seed=2)
-    blocks = env.perturbations.measurement_noise().reshape(2, -1)
-    assert abs(np.corrcoef(blocks)[0, 1]) < 0.01  # the two streams are independent
 
 
 @pytest.mark.parametrize(
