@@ -14,7 +14,8 @@ wound fractions, the mean collision fraction and effort over tasks and seeds, an
 and training wall clock of a run.
 Prints the markdown table and writes it to ``OUT.md``; ``formation-marl curves`` on every
 run's snapshots writes ``OUT.curves.json``, ``OUT.marl-eval.json`` (every algorithm in one
-file) and ``OUT.png``. With ``--no-curves`` only the table is made.
+file) and ``OUT.png``. With ``--no-curves`` only the table is made. A run that stopped before
+writing ``policy.pt`` (a diverged one) is scored by its last snapshot, and the script says so.
 """
 
 from __future__ import annotations
@@ -41,6 +42,19 @@ def _interval(entry: Dict[str, float]) -> str:
     return f"{entry['value']:.3f} [{entry['ci_low']:.3f}, {entry['ci_high']:.3f}]"
 
 
+def run_policy(run: str) -> str:
+    """The run's ``policy.pt``; for a run that diverged before writing it, its last snapshot."""
+    policy = pathlib.Path(run) / "policy.pt"
+    if policy.is_file():
+        return str(policy)
+    snapshots = sorted((pathlib.Path(run) / "snapshots").glob("step_*.pt"))
+    if not snapshots:
+        raise SystemExit(f"no policy.pt and no snapshot in {run}")
+    print(f"note: {run} has no policy.pt (the run did not finish); scoring its last snapshot {snapshots[-1]}",
+          file=sys.stderr)
+    return str(snapshots[-1])
+
+
 def algorithm_row(report: Dict, algorithm: str, runs: Sequence[str]) -> str:
     """The table row of ``algorithm`` from its ``runs``' policies in the eval ``report``: the
     seeds' starts pooled per task, the score's IQM and mean stratified over the tasks."""
@@ -52,7 +66,7 @@ def algorithm_row(report: Dict, algorithm: str, runs: Sequence[str]) -> str:
     for task, entry in report["tasks"].items():
         expert = np.asarray(entry["policies"]["expert"]["per_episode"]["formation_error"])
         for run in runs:
-            result = entry["policies"][str(pathlib.Path(run) / "policy.pt")]
+            result = entry["policies"][run_policy(run)]
             episodes = result["per_episode"]
             scores.setdefault(task, []).extend(episodes["score"])
             ratios.setdefault(task, []).extend((np.asarray(episodes["formation_error"]) / expert).tolist())
@@ -61,8 +75,8 @@ def algorithm_row(report: Dict, algorithm: str, runs: Sequence[str]) -> str:
             collisions.append(result["collision_fraction"])
             effort.append(result["control_effort"])
     for run in runs:
-        extra = read_mlp_checkpoint(str(pathlib.Path(run) / "policy.pt")).get("extra", {})
-        frames.append(extra.get("frames", 0))
+        extra = read_mlp_checkpoint(run_policy(run)).get("extra", {})
+        frames.append(extra.get("frames", extra.get("step", 0)))
         seconds.append(extra.get("train_seconds", math.nan))
     pooled = aggregate({task: np.asarray(values, dtype=float) for task, values in scores.items()})
     ratio = geometric_mean({task: np.asarray(values) for task, values in ratios.items()})
@@ -83,11 +97,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     runs = {algorithm: [str(pathlib.Path(args.runs) / f"{args.prefix}{algorithm}-s{seed}") for seed in args.seeds]
             for algorithm in args.algorithms}
-    missing = [run for group in runs.values() for run in group if not (pathlib.Path(run) / "policy.pt").is_file()]
-    if missing:
-        parser.error(f"no policy.pt in {', '.join(missing)}")
     eval_folder = f"{args.out}-eval"
-    policies = [argument for group in runs.values() for run in group for argument in ("--policy", f"{run}/policy.pt")]
+    policies = [argument for group in runs.values() for run in group for argument in ("--policy", run_policy(run))]
     if run_eval([*policies, "--task", args.task, "--no-plots", "--out", eval_folder, "--no-progress"]) != 0:
         return 1
     report = json.loads((pathlib.Path(eval_folder) / "scores.json").read_text())

@@ -16,6 +16,9 @@ from torchrl.envs.utils import check_env_specs  # noqa: E402
 from baselines.checkpoints import TorchMLPPolicy  # noqa: E402
 from eval.suite import DEFAULT_SUITE, get_task  # noqa: E402
 from formation_marl_cli.main import main as formation_marl  # noqa: E402
+from benchmarl.experiment import Experiment  # noqa: E402
+
+from train import benchmarl_run  # noqa: E402
 from train.benchmarl_config import BenchMARLConfig  # noqa: E402
 from train.benchmarl_run import EXPORT_TOLERANCE, build_experiment, export_difference, export_policy  # noqa: E402
 from train.benchmarl_task import FormationTask, make_task  # noqa: E402
@@ -123,3 +126,18 @@ def test_train_benchmarl_on_a_family_trains_on_its_formations_of_one_agent_count
     assert policy.extra["task"] == "small-family-n5"
     with pytest.raises(ConfigError, match="family_agents must be an integer in 3..12, got 40"):
         _config(family="small", family_agents=40)
+
+
+def test_a_diverged_run_says_so_and_names_its_last_finite_snapshot(tmp_path, monkeypatch):
+    def diverge(experiment):
+        for parameter in experiment.policy.parameters():
+            parameter.data.fill_(float("nan"))
+        raise ValueError("action for agent_0 (env 0) must be finite, got [nan, nan]")
+
+    monkeypatch.setattr(Experiment, "run", diverge)
+    folder = RunFolder(str(tmp_path / "run"))
+    config = _config()
+    folder.start("benchmarl", config, [])
+    with pytest.raises(RuntimeError, match=r"training diverged: .* the last finite policy is .*step_0000000000\.pt"):
+        benchmarl_run.train_benchmarl(config, folder, show_progress=False)
+    assert (tmp_path / "run" / "snapshots" / "step_0000000000.pt").is_file()

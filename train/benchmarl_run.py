@@ -260,8 +260,17 @@ def train_benchmarl(config: BenchMARLConfig, folder: RunFolder, show_progress: b
     callback = _RunCallback(config, folder, logger, num_agents)
     experiment = build_experiment(config, save_folder, [callback])
     callback.snapshot()
-    experiment.run()
-    logger.close()
+    try:
+        experiment.run()
+    except ValueError as error:
+        if all(bool(torch.isfinite(parameter).all()) for parameter in experiment.policy.parameters()):
+            raise
+        snapshots = sorted(glob.glob(folder.file("snapshots", "step_*.pt")))
+        raise RuntimeError(f"training diverged: the policy's parameters are not finite after "
+                           f"{int(experiment.total_frames)} frames ({error}); the last finite policy is "
+                           f"{snapshots[-1] if snapshots else 'none'}") from None
+    finally:
+        logger.close()
     frames = int(experiment.total_frames)
     extra = {"step": frames, "frames": frames, "train_seconds": round(callback.seconds, 1)}
     path = export_policy(folder.file(TRAINING_CHECKPOINT), experiment, config, extra)
