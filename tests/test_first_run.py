@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 import eval.plots as plots
+from baselines.checkpoints import RESIDUAL_FORMAT, read_mlp_checkpoint
 from eval.policies import BUILTIN_REGISTRY, builtin_policy_names, make_policy
 from eval.report_files import COLUMN_LEGEND
 from eval.scores import build_report, evaluate_policy, policy_seed
@@ -267,3 +268,16 @@ def test_pyproject_license_is_an_spdx_string():
     # The SPDX string form needs setuptools 77 (PEP 639).
     assert "setuptools>=77" in project["build-system"]["requires"]
     assert not [c for c in project["project"].get("classifiers", []) if c.startswith("License ::")]
+
+
+def test_every_shipped_checkpoint_acts_on_a_suite_task_from_this_checkout():
+    folder = os.path.join(ROOT, "checkpoints")
+    shipped = sorted(name for name in os.listdir(folder) if name.endswith((".pt", ".zip")))
+    assert "residual-small-rings.pt" in shipped and len(shipped) >= 8
+    task = get_task("random-n5-v0")
+    for name in shipped:
+        simulator = task.make_simulator(2)
+        observations, _ = simulator.reset(seed=0)
+        actions = make_policy(os.path.join(folder, name), simulator).act(observations)
+        assert actions.shape == (2, 5, 2) and np.isfinite(actions).all(), name
+    assert read_mlp_checkpoint(os.path.join(folder, "residual-small-rings.pt"))["format"] == RESIDUAL_FORMAT
