@@ -65,7 +65,7 @@ class FormationTorchRLEnv(EnvBase):
     Args:
         num_envs: ``B``, the batch size.
         config: an :class:`~formation_marl.config.EnvConfig`, or a list of them with the same
-            number of agents (a family of formations: rows split evenly over them, see
+            number of agents (a family of formations: rows split over them as evenly as they divide, see
             :class:`~formation_marl.simulator_group.SimulatorGroup`).
         seed: seeds the first reset's starts (``None``: fresh entropy).
         device: where the tensors live.

@@ -3,7 +3,7 @@
 :class:`FormationTaskClass` is a BenchMARL ``TaskClass`` whose config holds the
 :class:`formation_marl.EnvConfig` keywords of one task (``"env"``: formation, target,
 ``max_steps``, any other field), or of a family of formations with one agent count
-(``"envs"``: a list of such keyword sets, the env's rows split evenly over them) and, optionally, the observation normaliser
+(``"envs"``: a list of such keyword sets, the env's rows split over them as evenly as they divide) and, optionally, the observation normaliser
 (``"normaliser"``: ``{"mean": [...], "divisor": [...]}``, see :mod:`baselines.normaliser`),
 applied to ``("agent", "observation")`` as a fixed ``ObservationNorm``. BenchMARL gets
 ``num_envs`` formations in one :class:`~formation_marl.torchrl.FormationTorchRLEnv` (no
@@ -142,7 +142,7 @@ def make_task(name: str, env_config: Mapping[str, Any],
 def make_family_task(name: str, env_configs: Sequence[Mapping[str, Any]],
                      normaliser: Optional[ObservationNormaliser] = None) -> FormationTaskClass:
     """A BenchMARL task named ``name`` on a family of formations with one agent count: the
-    env's rows are split evenly over ``env_configs`` (:class:`EnvConfig` keywords each)."""
+    env's rows are split over ``env_configs`` as evenly as they divide (:class:`EnvConfig` keywords each)."""
     members = [dict(member) for member in env_configs]
     configs = [EnvConfig.from_kwargs(member) for member in members]  # a bad field fails here, naming it
     if not configs:

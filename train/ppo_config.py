@@ -11,7 +11,7 @@ from baselines.checkpoints import PolicyLoadError, read_mlp_checkpoint
 from baselines.normaliser import OBS_STD_FLOOR
 from formation_marl.validation import is_integer, is_real_number
 from train.family import FAMILIES, resolve_task_name
-from train.shell import ConfigError, check_integers, check_network, check_numbers, parse_env_fields
+from train.shell import ConfigError, check_env_fields, check_integers, check_network, check_numbers, parse_env_fields
 
 __all__ = ["PPOConfig", "env_overrides"]
 
@@ -167,7 +167,7 @@ class PPOConfig:
                 read_mlp_checkpoint(self.init)
             except PolicyLoadError as error:
                 raise ConfigError(f"init: {error}") from None
-        parse_env_fields(self.env_fields, OWNED_ENV_FIELDS)
+        check_env_fields(self.env_fields, OWNED_ENV_FIELDS)
         return self
 
 

@@ -22,7 +22,7 @@ from train.family import (
     scenario_starts,
     task_scenario,
 )
-from train.shell import ConfigError, check_integers, check_network, parse_env_fields
+from train.shell import ConfigError, check_env_fields, check_integers, check_network, parse_env_fields
 
 __all__ = ["RLlibConfig", "ENV_KINDS", "training_task_scenario", "measure_normalizer"]
 
@@ -102,7 +102,7 @@ class RLlibConfig:
                 raise ConfigError(str(error)) from None
         if self.env not in ENV_KINDS:
             raise ConfigError(f"env must be one of {list(ENV_KINDS)}, got {self.env!r}")
-        parse_env_fields(self.env_fields, OWNED_ENV_FIELDS)
+        check_env_fields(self.env_fields, OWNED_ENV_FIELDS)
         if self.env == "pettingzoo" and self.family is not None:
             raise ConfigError("a family changes the number of agents between episodes: use env 'batched' with family")
         check_integers(self, ("family_formations", "iterations", "num_env_runners", "num_envs_per_env_runner", "batch_formations",

@@ -55,6 +55,7 @@ __all__ = [
     "check_numbers",
     "check_network",
     "parse_env_fields",
+    "check_env_fields",
     "parse_trainer_command",
     "run_trainer_command",
     "resume_command",
@@ -251,8 +252,8 @@ def parse_env_fields(entries: Sequence[str], owned: Sequence[str]) -> Dict[str, 
     """The :class:`~formation_marl.EnvConfig` fields of ``FIELD=VALUE`` entries (VALUE read as
     JSON, else kept as a string), e.g. ``observation_delay=5`` or
     ``disturbance={"kind": "constant", "acceleration": [0.2, 0]}``; :class:`ConfigError` naming the
-    entry for a bad form, a field in ``owned`` (the trainer sets it from its own fields) or a
-    value the env refuses (checked on paper-1, so per-agent lists need its 6 agents there)."""
+    entry for a bad form or a field in ``owned`` (the trainer sets it from its own fields).
+    A config's ``validate`` checks the values once with :func:`check_env_fields`."""
     values: Dict[str, Any] = {}
     for entry in entries:
         name, separator, text = str(entry).partition("=")
@@ -265,11 +266,17 @@ def parse_env_fields(entries: Sequence[str], owned: Sequence[str]) -> Dict[str, 
             values[name] = json.loads(text)
         except json.JSONDecodeError:
             values[name] = text
+    return values
+
+
+def check_env_fields(entries: Sequence[str], owned: Sequence[str]) -> None:
+    """:func:`parse_env_fields`, and the values built into an env (on paper-1, so per-agent lists
+    need its 6 agents here); :class:`ConfigError` naming the field and value the env refuses."""
+    values = parse_env_fields(entries, owned)
     try:
         EnvConfig.from_kwargs({"formation": "paper-1", **values})
     except (TypeError, ValueError) as error:
         raise ConfigError(f"env_fields: {error}") from None
-    return values
 
 
 def config_from_values(config_class: Type[ConfigT], values: Mapping[str, Any]) -> ConfigT:
