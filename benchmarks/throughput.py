@@ -77,24 +77,36 @@ class Timing:
         return 1e9 / (self.rate * self.agents)
 
 
+def _window_rate(step: Callable[[], None], envs_per_call: int, seconds: float) -> float:
+    """Env-steps/s of one window of about ``seconds``."""
+    calls_per_check = 1
+    calls = 0
+    start = time.perf_counter()
+    while True:
+        for _ in range(calls_per_check):
+            step()
+        calls += calls_per_check
+        elapsed = time.perf_counter() - start
+        if elapsed >= seconds:
+            return calls * envs_per_call / elapsed
+        # Check the clock about every 10 ms, not after every call.
+        calls_per_check = max(1, int(calls / elapsed * 0.01))
+
+
 def best_rate(step: Callable[[], None], envs_per_call: int, seconds: float, repeats: int) -> float:
     """Best env-steps/s of ``repeats`` windows of about ``seconds`` each (after a warm-up)."""
-    step()
-    calls_per_check = 1
-    best = 0.0
+    return best_rates([step], envs_per_call, seconds, repeats)[0]
+
+
+def best_rates(steps: List[Callable[[], None]], envs_per_call: int, seconds: float, repeats: int) -> List[float]:
+    """:func:`best_rate` of several contenders whose windows alternate (a, b, a, b, ...), so
+    that a ratio between them sees the same load on the machine in every window."""
+    for step in steps:
+        step()
+    best = [0.0] * len(steps)
     for _ in range(repeats):
-        calls = 0
-        start = time.perf_counter()
-        while True:
-            for _ in range(calls_per_check):
-                step()
-            calls += calls_per_check
-            elapsed = time.perf_counter() - start
-            if elapsed >= seconds:
-                break
-            # Check the clock about every 10 ms, not after every call.
-            calls_per_check = max(1, int(calls / elapsed * 0.01))
-        best = max(best, calls * envs_per_call / elapsed)
+        for index, step in enumerate(steps):
+            best[index] = max(best[index], _window_rate(step, envs_per_call, seconds))
     return best
 
 
@@ -134,8 +146,10 @@ def formation_parallel_env(seconds: float, repeats: int, backend: str = "auto") 
 PERTURBED = {"observation_noise": 0.01, "observation_delay": 2}
 
 
-def formation_batched(num_envs: int, num_agents: int, seconds: float, repeats: int, expert: bool = False,
-                      backend: str = "auto", **config: Any) -> float:  # fmt: skip
+def batched_step(num_envs: int, num_agents: int, expert: bool = False, backend: str = "auto",
+                 **config: Any) -> Callable[[], None]:  # fmt: skip
+    """One step of a reset ``batched_env`` of paper-1 (or an N-agent polygon), with random
+    actions from a pre-drawn pool or with the expert in the loop."""
     formation = "paper-1" if num_agents == 6 else fm.FormationSpec.regular_polygon(num_agents, omega=-0.2)
     env = fm.batched_env(num_envs, formation=formation, backend=backend, **config)
     observations = [env.reset(seed=0)[0]]
@@ -153,6 +167,12 @@ def formation_batched(num_envs: int, num_agents: int, seconds: float, repeats: i
             counter[0] += 1
             env.step(pool[counter[0] % len(pool)])
 
+    return step
+
+
+def formation_batched(num_envs: int, num_agents: int, seconds: float, repeats: int, expert: bool = False,
+                      backend: str = "auto", **config: Any) -> float:  # fmt: skip
+    step = batched_step(num_envs, num_agents, expert, backend, **config)
     return best_rate(step, num_envs, seconds, repeats)
 
 
@@ -241,11 +261,12 @@ def main(argv: Optional[List[str]] = None) -> Dict:
     results: Dict[str, Optional[float]] = {}
     results["formation parallel_env N=6"] = formation_parallel_env(seconds, repeats)
     results["formation parallel_env N=6 (numpy fallback)"] = formation_parallel_env(seconds, repeats, backend="numpy")
-    results[f"formation batched B={large} N=6 random"] = formation_batched(large, 6, seconds, repeats)
-    # Right after the nominal row, so that both see the same load.
-    results[f"formation batched B={large} N=6 random, noise 0.01 + delay 2"] = formation_batched(
-        large, 6, seconds, repeats, **PERTURBED
+    # The nominal and perturbed rows in alternating windows, so that their ratio sees one load.
+    nominal, perturbed = best_rates(
+        [batched_step(large, 6), batched_step(large, 6, **PERTURBED)], large, seconds, repeats
     )
+    results[f"formation batched B={large} N=6 random"] = nominal
+    results[f"formation batched B={large} N=6 random, noise 0.01 + delay 2"] = perturbed
     results[f"formation batched B={large} N=6 expert"] = formation_batched(large, 6, seconds, repeats, expert=True)
     results[f"formation batched B={large} N=6 random (numpy fallback)"] = formation_batched(
         large, 6, seconds, repeats, backend="numpy"

@@ -32,12 +32,13 @@ import functools
 import hashlib
 import inspect
 import types
-from typing import NamedTuple, Optional, Sequence, Tuple
+from typing import Any, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
 
 import formation_marl.formulas
 import formation_marl.geometry
+import formation_marl.normals
 import formation_marl.observation
 from formation_marl.config import EnvConfig
 from formation_marl.formulas import (
@@ -67,6 +68,7 @@ from formation_marl.geometry import (
     world_components,
     wrap_angle_difference,
 )
+from formation_marl.normals import normal_of_bits, pair_bits
 from formation_marl.observation import OBSERVATION_FIELDS, WORLD_HEADING_FIELD, FieldColumns, ObservationLayout
 
 try:
@@ -111,7 +113,7 @@ def _sources_digest(*modules: types.ModuleType) -> str:
 # compile in the formulas and freeze the layout's columns. Every cached kernel's name
 # carries a digest of those files, so an edited formula or a new field compiles afresh
 # instead of loading a kernel that writes the old columns.
-KERNEL_SOURCES = (formation_marl.geometry, formation_marl.formulas, formation_marl.observation)
+KERNEL_SOURCES = (formation_marl.geometry, formation_marl.formulas, formation_marl.observation, formation_marl.normals)
 SOURCES_DIGEST = _sources_digest(*KERNEL_SOURCES)
 
 
@@ -237,6 +239,8 @@ if numba is not None:
     _local_reward = _jit(local_reward)
     _clip_acceleration = _jit(clip_acceleration)
     _floor_reward = _jit(floor_reward)
+    _pair_bits = _jit(pair_bits)
+    _normal_of_bits = _jit(normal_of_bits)
 
     @_kernel
     def _expert_of_row(row, gains):
@@ -268,11 +272,25 @@ if numba is not None:
         non_finite[env] = not finite
 
     @_kernel
-    def _measure_env(env, work, noise, noise_scale):
-        """With sensing noise, after :func:`_geometry_env`: the positions each agent of ``env``
-        measures (its own, its successor's, its predecessor's, plus ``noise_scale ·
-        noise[env, agent]`` at columns 0-1, 4-5, 8-9) into the ``_MEASURED_*`` planes."""
+    def _measure_env(env, work, noise, noise_scale, noise_keys):
+        """With sensing noise, after :func:`_geometry_env`: the standard normal draws of
+        ``env`` (:mod:`formation_marl.normals` of ``noise_keys`` ``(key, derived key)``, at
+        element ``(env · N + agent) · 12 + column``) into ``noise[env]``, then the positions
+        each agent measures (its own, its successor's, its predecessor's, plus
+        ``noise_scale · noise[env, agent]`` at columns 0-1, 4-5, 8-9) into the
+        ``_MEASURED_*`` planes."""
         count = work.shape[2]
+        columns = noise.shape[2]
+        key, key2 = noise_keys[0], noise_keys[1]
+        for agent in range(count):
+            first = np.uint64((env * count + agent) * columns)
+            for pair in range(columns // 2):
+                element = first + np.uint64(2 * pair)
+                bits = _pair_bits(key, element >> np.uint64(1))
+                low = np.uint32(bits & np.uint64(0xFFFFFFFF))
+                high = np.uint32(bits >> np.uint64(32))
+                noise[env, agent, 2 * pair] = _normal_of_bits(low, key2, element)
+                noise[env, agent, 2 * pair + 1] = _normal_of_bits(high, key2, element + np.uint64(1))
         for agent in range(count):
             sources = (agent, (agent + 1) % count, (agent - 1 + count) % count)
             for which in range(3):
@@ -453,7 +471,7 @@ if numba is not None:
         def first_pass(
             with_step, positions, velocities, actions, frenet_actions, limits, dt, old_target_acceleration, omega,
             reward_code, expert, rewards, steps, target_position, target_velocity, work, non_finite, envs,
-            with_disturbance, disturbance, with_noise, noise, noise_scale,
+            with_disturbance, disturbance, with_noise, noise, noise_scale, noise_keys,
         ):  # fmt: skip
             for position in loop_range(envs.shape[0]):
                 env = envs[position]
@@ -464,7 +482,7 @@ if numba is not None:
                     )  # fmt: skip
                 _geometry_env(env, positions, velocities, target_position, target_velocity, work, non_finite)
                 if with_noise:
-                    _measure_env(env, work, noise, noise_scale)
+                    _measure_env(env, work, noise, noise_scale, noise_keys)
 
         def second_pass(
             with_finish, target_acceleration, radii, gaps, omega, with_heading, bound, gains, limits,
@@ -588,6 +606,7 @@ class FusedKernels:
         self._no_actions = np.zeros((1, 1, 2), dtype=self.dtype)
         self._no_disturbance = np.zeros((1, 1, 2))
         self._no_noise = np.zeros((1, 1, 12), dtype=np.float32)
+        self._no_noise_keys = np.zeros(2, dtype=np.uint64)
 
     def _run(
         self,
@@ -602,7 +621,7 @@ class FusedKernels:
         current: Optional[Tuple[np.ndarray, Sequence[np.ndarray], np.ndarray, np.ndarray]] = None,
         in_place: bool = False,
         disturbance: Optional[np.ndarray] = None,
-        noise: Optional[np.ndarray] = None,
+        noise: Optional[Any] = None,
     ) -> KernelOutputs:
         config = self.config
         with_step = actions is not None
@@ -632,7 +651,8 @@ class FusedKernels:
             self.limits, config.dt, old_acceleration, self.omega, self.reward_code, expert_cache,
             rewards, steps, position, velocity, work, non_finite, envs,
             disturbance is not None, self._no_disturbance if disturbance is None else disturbance,
-            noise is not None, self._no_noise if noise is None else noise, self.noise_scale,
+            noise is not None, self._no_noise if noise is None else noise.values, self.noise_scale,
+            self._no_noise_keys if noise is None else noise.keys,
         )  # fmt: skip
         # numpy's arctan2 is vectorised (SIMD), several times faster than the scalar libm
         # call a compiled loop makes, and it is the very function the numpy path uses.
@@ -645,7 +665,7 @@ class FusedKernels:
             config.bound, self.gains, self.limits, self.with_expert, work,
             observations, errors, expert_cache, out_of_bounds, non_finite, self.reward_code, self.weights,
             rewards, steps, config.max_steps, terminated, truncated, envs,
-            noise is not None, self._no_noise if noise is None else noise, self.noise_scale,
+            noise is not None, self._no_noise if noise is None else noise.values, self.noise_scale,
         )  # fmt: skip
         return KernelOutputs(observations, errors, out_of_bounds, non_finite, rewards, terminated, truncated)
 
@@ -659,7 +679,7 @@ class FusedKernels:
         env_mask: Optional[np.ndarray] = None,
         current: Optional[Tuple[np.ndarray, Sequence[np.ndarray], np.ndarray, np.ndarray]] = None,
         in_place: bool = False,
-        noise: Optional[np.ndarray] = None,
+        noise: Optional[Any] = None,
     ) -> KernelOutputs:
         """Outputs of the current state ``positions``, ``velocities`` ``(B, N, 2)`` about
         ``target_state`` (new arrays; ``rewards`` and the flags are not set); fills
@@ -667,8 +687,10 @@ class FusedKernels:
         and ``current`` (observations, the five error arrays, out_of_bounds, non_finite of
         the other environments), only those environments are recomputed; the other rows
         are copies of ``current`` (``in_place``: its observation array itself is written).
-        ``noise`` ``(B, N, 12)``: the standard normal draws of the measurement noise, scaled
-        by ``observation_noise`` here (see :func:`_features_env`)."""
+        ``noise``: the :class:`~formation_marl.perturbations.MeasurementDraws` of the
+        measurement noise (its keys; the kernel writes the draws of the environments it
+        recomputes into its ``values`` ``(B, N, 12)`` and scales them by
+        ``observation_noise``, see :func:`_measure_env`)."""
         if env_mask is None or env_mask.all() or current is None:
             return self._run(positions, velocities, steps, expert_cache, None, target_state, target_state, noise=noise)
         return self._run(
@@ -686,7 +708,7 @@ class FusedKernels:
         old_target_state: TargetState,
         new_target_state: TargetState,
         disturbance: Optional[np.ndarray] = None,
-        noise: Optional[np.ndarray] = None,
+        noise: Optional[Any] = None,
     ) -> KernelOutputs:
         """Count the step (``steps`` ``(B,)`` in place) and advance ``positions`` and
         ``velocities`` in place by one period with validated ``actions`` ``(B, N, 2)``;

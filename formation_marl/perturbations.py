@@ -3,9 +3,10 @@ delay and unobserved disturbances, as checks of the :class:`~formation_marl.conf
 fields and the per-simulator state that applies them.
 
 Every random draw comes from the simulator's own generator, in a fixed order per step
-(action noise, then the disturbance's update, then the measurement noise of the new
-state), in numpy, before the backend runs: both backends receive the same draws and
-agree to rounding. With every field off nothing here runs, so the nominal environment is
+(action noise, then the disturbance's update, then the key of the measurement noise of
+the new state), in numpy, before the backend runs: both backends receive the same draws
+and agree to rounding. The measurement draws themselves are a function of their key
+(:mod:`formation_marl.normals`), which the compiled kernel evaluates in its own loop. With every field off nothing here runs, so the nominal environment is
 unchanged bit for bit. Failing agents are in :mod:`formation_marl.failures`.
 """
 
@@ -13,10 +14,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Dict, List, Mapping, Optional, Tuple
+from typing import Any, Dict, List, Mapping, NamedTuple, Optional, Tuple
 
 import numpy as np
 
+from formation_marl.normals import derived_key, standard_normals
 from formation_marl.validation import as_real_array, is_integer, is_real_number, positive_number
 
 __all__ = [
@@ -24,6 +26,7 @@ __all__ = [
     "DISTURBANCE_KINDS",
     "FAILED_AGENT_MODES",
     "MEASUREMENT_SIZE",
+    "MeasurementDraws",
     "Perturbations",
     "check_acceleration_limits",
     "check_observation_delay",
@@ -36,6 +39,15 @@ FAILED_AGENT_MODES = ("vanish", "drift")
 # Per observing agent: its own, its successor's and its predecessor's (p̄_x, p̄_y, v̄_x, v̄_y).
 MEASUREMENT_SIZE = 12
 
+
+class MeasurementDraws(NamedTuple):
+    """The sensing noise of one refresh: ``keys`` ``(2,)`` uint64, the step's key and its
+    :func:`~formation_marl.normals.derived_key`, and ``values`` ``(B, N, MEASUREMENT_SIZE)``
+    float32, where the standard normal draws of element ``(env · N + agent) · 12 + column``
+    are written (by whichever backend runs)."""
+
+    keys: np.ndarray
+    values: np.ndarray
 
 
 def check_acceleration_limits(value: Any, num_agents: int) -> Tuple[Any, np.ndarray]:
@@ -233,20 +245,22 @@ class Perturbations:
             self.wind = decay * self.wind + spread * self._gust_rows(rng, self.num_envs)
         return held
 
-    def measurement_noise(self, rng: np.random.Generator) -> Optional[np.ndarray]:
-        """Standard normal draws ``(B, N, MEASUREMENT_SIZE)`` (float32) for each agent's
-        measurements of its own and its neighbours' ``(p̄, v̄)``, to be scaled by
-        :meth:`scaled_noise` (``None`` when off). The array is reused by the next call."""
+    def measurement_noise(self, rng: np.random.Generator) -> Optional[MeasurementDraws]:
+        """The measurement draws of one refresh (``None`` when off): a key from ``rng``
+        and the buffer their values go to, reused by the next call. The compiled kernel
+        computes the values of the environments it recomputes; the numpy path all of them
+        in :meth:`scaled_noise`."""
         if not self.observation_noise:
             return None
-        # float32 draws take half the time of float64 ones (12 per agent and step), drawn in
-        # one call into one buffer; both backends scale the very same values in float64.
-        rng.standard_normal(out=self._draws, dtype=np.float32)
-        return self._draws
+        key = rng.integers(0, 2**64, dtype=np.uint64)
+        return MeasurementDraws(np.array([key, derived_key(key)], dtype=np.uint64), self._draws)
 
-    def scaled_noise(self, draws: np.ndarray) -> np.ndarray:
-        """The noise ``σ · draws`` in float64 (the fused kernel does this product per element)."""
-        return self.observation_noise * draws.astype(np.float64)
+    def scaled_noise(self, draws: MeasurementDraws) -> np.ndarray:
+        """The noise ``σ · z`` in float64 of every environment, with the float32 draws ``z``
+        that the compiled kernel stores and scales (see :mod:`formation_marl.normals`)."""
+        values = standard_normals(int(draws.keys[0]), draws.values.size).astype(np.float32)
+        draws.values[...] = values.reshape(draws.values.shape)
+        return self.observation_noise * draws.values.astype(np.float64)
 
     def delayed(self, observations: np.ndarray) -> np.ndarray:
         """Keep the current observations ``(B, N, obs_dim)`` and return those of ``k`` steps

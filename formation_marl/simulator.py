@@ -61,7 +61,7 @@ from formation_marl.geometry import (
     world_components,
 )
 from formation_marl.observation import ObservationLayout, build_measured_observations, build_observations
-from formation_marl.perturbations import Perturbations
+from formation_marl.perturbations import MeasurementDraws, Perturbations
 from formation_marl.starts import label_by_paper_rule, random_relative_start
 from formation_marl.targets import StaticTarget
 from formation_marl.validation import as_real_array, is_integer
@@ -234,13 +234,13 @@ class FormationSimulator:
         return state
 
     def _refresh(
-        self, env_mask: Optional[np.ndarray] = None, in_place: bool = False, noise: Optional[np.ndarray] = None
+        self, env_mask: Optional[np.ndarray] = None, in_place: bool = False, noise: Optional[MeasurementDraws] = None
     ) -> None:
         """Geometry, observations, errors and bounds of the current state, once per change
         (new arrays). ``env_mask`` ``(B,)`` says which environments changed: the fused kernel
-        recomputes only those, the numpy path all of them. ``noise`` ``(B, N, 12)``: the
-        standard normal draws of :meth:`~formation_marl.perturbations.Perturbations.measurement_noise`,
-        which each backend scales by ``observation_noise`` alike."""
+        recomputes only those, the numpy path all of them. ``noise``: the measurement draws
+        of :meth:`~formation_marl.perturbations.Perturbations.measurement_noise`, which each
+        backend computes from their key and scales by ``observation_noise`` alike."""
         self.target_state = self._target_at(self.time)
         if self._kernels is not None:
             # Before the first refresh there are no current outputs to keep.
@@ -504,7 +504,7 @@ class FormationSimulator:
         return observations, rewards, terminated, truncated, infos
 
     def _numpy_step(
-        self, actions: np.ndarray, disturbance: Optional[np.ndarray] = None, noise: Optional[np.ndarray] = None
+        self, actions: np.ndarray, disturbance: Optional[np.ndarray] = None, noise: Optional[MeasurementDraws] = None
     ) -> np.ndarray:
         """The numpy path of :meth:`step`: integrate (with the unobserved ``disturbance``
         ``(B, N, 2)``), refresh (with the measurement ``noise``), and return rewards ``(B, N)``."""
