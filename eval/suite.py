@@ -18,11 +18,16 @@ agents are then labelled counter-clockwise by the paper's rule. Task seeds start
 | random | ``random-n{3..12}-v0`` | random admissible general formations (fixed generator seed) |
 | scale | ``scale-n50-v0``, ``scale-n200-v0`` | regular polygons of 50 and 200 agents |
 | challenge | ``challenge-*-v0`` | one perturbation at one level each (saturation, noise, delay, wind, gusts, failures, a 64-agent ring from random starts, a combination): in ``all``, not in ``default`` (docs/challenges.md) |
+
+Beyond the named tasks, ``fresh:K[:S]`` (in :func:`resolve_tasks`, so on every ``--task``)
+draws ``K`` formations that no suite or training family holds (:func:`fresh_tasks`): how a
+policy does on formations nobody has seen, reproducible from the seed ``S``.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import zlib
 from dataclasses import dataclass, field
 from typing import Any, Dict, List, Mapping, Sequence, Tuple
@@ -32,6 +37,7 @@ import numpy as np
 from formation_marl import PAPER_TASKS, EnvConfig, FormationSimulator, FormationSpec
 from formation_marl.spec import gaps_from_weights
 from formation_marl.starts import label_by_paper_rule, near_ring_relative_start, random_relative_start
+from formation_marl.validation import is_integer
 
 __all__ = [
     "EvalTask",
@@ -42,11 +48,18 @@ __all__ = [
     "get_task",
     "resolve_tasks",
     "random_formation",
+    "fresh_formation",
+    "fresh_tasks",
     "PERTURBATION_KEYS",
 ]
 
 SEED_OFFSET = 1_000_000
 RANDOM_FORMATION_SEED = 20_240_401
+# Fresh formations: their own generator key, away from the suite's and the training families'.
+FRESH_FORMATION_KEY = 7_350_001
+FRESH_AGENT_RANGE = (5, 64)
+FRESH_TARGETS = ("static", "circle", "figure-eight", "constant-velocity")
+FRESH_PATTERN = "fresh:K[:S]"
 # The EnvConfig fields a challenge task perturbs (EvalTask.without_perturbations drops them).
 PERTURBATION_KEYS = (
     "max_acceleration",
@@ -72,7 +85,7 @@ class EvalTask:
 
     Attributes:
         task_id: versioned id, e.g. ``paper-1-v0``.
-        family: ``paper``, ``moving``, ``random``, ``scale`` or ``challenge``.
+        family: ``paper``, ``moving``, ``random``, ``scale``, ``challenge`` or ``fresh``.
         config: :class:`~formation_marl.EnvConfig` keywords (``formation``, ``target``, ...);
             ``max_steps`` is set from ``horizon``.
         horizon: steps per evaluation episode.
@@ -176,6 +189,59 @@ def random_formation(num_agents: int, seed: int = RANDOM_FORMATION_SEED) -> Form
     gaps = gaps_from_weights(weights)
     omega = round(float(np.round(rng.uniform(-1.0, 1.0) / 0.05) * 0.05), 2)
     return FormationSpec(R=radii, d=gaps, omega=omega, name=f"random-n{num_agents}")
+
+
+def fresh_formation(index: int, seed: int = 0) -> FormationSpec:
+    """Fresh formation ``index`` of seed ``seed``: N log-uniform in 5..64, radii uniform in
+    [0.5, 2.5], gaps proportional to uniform draws in [0.3, 1.7] (a gap up to 5.7 times
+    another), Ω uniform in [-1, 1] rounded to 0.05 (so some are static): more irregular than
+    the suite's random formations, and drawn from a generator key of their own."""
+    rng = np.random.default_rng([FRESH_FORMATION_KEY, seed, index])
+    low, high = FRESH_AGENT_RANGE
+    num_agents = int(np.clip(round(math.exp(rng.uniform(math.log(low), math.log(high)))), low, high))
+    radii = np.round(rng.uniform(0.5, 2.5, size=num_agents), 3)
+    gaps = gaps_from_weights(rng.uniform(0.3, 1.7, size=num_agents))
+    omega = round(float(np.round(rng.uniform(-1.0, 1.0) / 0.05) * 0.05), 2)
+    return FormationSpec(R=radii, d=gaps, omega=omega, name=f"fresh-s{seed}-{index}-n{num_agents}")
+
+
+def fresh_tasks(count: int, seed: int = 0) -> List[EvalTask]:
+    """``count`` tasks on :func:`fresh_formation` ``0 .. count - 1`` of ``seed``, the targets
+    in turn (static, circle, figure-eight, constant velocity), random starts (8, or 4 above
+    32 agents); a pair closer than half the closest desired neighbours (at most 0.05) is a
+    collision."""
+    if not is_integer(count) or count < 1:
+        raise ValueError(f"fresh tasks: the count K of {FRESH_PATTERN} must be an integer >= 1, got {count!r}")
+    if not is_integer(seed) or seed < 0:
+        raise ValueError(f"fresh tasks: the seed S of {FRESH_PATTERN} must be an integer >= 0, got {seed!r}")
+    tasks = []
+    for index in range(count):
+        spec = fresh_formation(index, seed)
+        target = FRESH_TARGETS[index % len(FRESH_TARGETS)]
+        radii, gaps = np.asarray(spec.R), np.asarray(spec.d)
+        # Chord between desired neighbours i and i+1, on radii R_i and R_{i+1}, gap d_i.
+        neighbour = np.sqrt(radii**2 + np.roll(radii, -1) ** 2 - 2 * radii * np.roll(radii, -1) * np.cos(gaps))
+        tasks.append(
+            EvalTask(
+                f"{spec.name}-v0",
+                "fresh",
+                {"formation": spec, "target": target},
+                episodes=4 if spec.num_agents > 32 else 8,
+                safety_radius=float(min(0.05, 0.5 * neighbour.min())),
+                description=f"fresh general formation, N={spec.num_agents}, Ω={spec.omega:g}, {target} target",
+            )
+        )
+    return tasks
+
+
+def _fresh_entry(name: str) -> List[EvalTask]:
+    parts = name.split(":")
+    if len(parts) not in (2, 3) or not all(part.strip().isdigit() for part in parts[1:]):
+        raise UnknownTaskError(f"fresh tasks are written {FRESH_PATTERN} (K formations of seed S, default 0), got {name!r}")
+    try:
+        return fresh_tasks(*(int(part) for part in parts[1:]))
+    except ValueError as error:
+        raise UnknownTaskError(str(error)) from None
 
 
 def _build_tasks() -> Dict[str, EvalTask]:
@@ -305,11 +371,15 @@ def get_task(task_id: str) -> EvalTask:
 
 
 def resolve_tasks(names: Sequence[str]) -> List[EvalTask]:
-    """Tasks for a list of task ids and suite names (comma-separated entries allowed), in order."""
+    """Tasks for a list of task ids, suite names and ``fresh:K[:S]`` entries (comma-separated
+    entries allowed), in order."""
     resolved: List[EvalTask] = []
     for entry in names:
         for name in (part.strip() for part in entry.split(",")):
             if not name:
+                continue
+            if name.startswith("fresh:"):
+                resolved.extend(task for task in _fresh_entry(name) if task not in resolved)
                 continue
             ids = SUITES[name] if name in SUITES else (get_task(name).task_id,)
             resolved.extend(TASKS[task_id] for task_id in ids if TASKS[task_id] not in resolved)
