@@ -4,7 +4,7 @@
 ``formation-marl eval`` with no options scores the bundled baselines (expert, zero, random,
 and scaled-expert:0.5, the expert at half gain) on the default suite; ``--policy`` takes a
 built-in name or a checkpoint path (repeatable),
-``--task`` a task id or a suite name (repeatable or comma-separated). Exit codes: 0 on
+``--task`` a task id, a suite name or ``fresh:K[:S]`` (repeatable or comma-separated). Exit codes: 0 on
 success, 2 for a usage error (bad flag, unknown task or policy, missing or foreign checkpoint).
 
 The output folder holds one run: ``plots/`` belongs to eval, and the files in it that the run
@@ -41,7 +41,7 @@ def _eval_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--task", action="append", metavar="TASK",
-        help="task id (e.g. paper-1-v0) or suite (default, paper, moving, random, scale, challenge, all; default = all but challenge); repeatable",
+        help="task id (e.g. paper-1-v0), suite (default, paper, moving, random, scale, challenge, all; default = all but challenge) or fresh:K[:S] (K formations outside every suite and family, seed S); repeatable",
     )
     parser.add_argument("--episodes", type=int, default=None, metavar="K", help=f"starts per task, at most {MAX_EPISODES} (default: the task's)")
     parser.add_argument("--horizon", type=int, default=None, metavar="STEPS", help="steps per episode (default: the task's)")
