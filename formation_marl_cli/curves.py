@@ -9,7 +9,8 @@ A ``--run LABEL=DIR`` names the run's algorithm (runs without one get ``--label`
 algorithm's seeds go into the same files, as marl-eval reads them.
 
 Training (``formation-marl train ppo``) saves policy snapshots in ``RUN/snapshots/`` with
-their agent-step count and training wall clock; this command scores every snapshot of
+their agent-step count and training wall clock (``train dagger`` its ``round_K.pt``, with
+their count of expert-labelled agent-steps); this command scores every snapshot of
 every run on the fixed starts of the evaluation tasks (the same starts, expert and zero
 policy as ``formation-marl eval``) and writes, with :mod:`train.curves`:
 
@@ -29,12 +30,15 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import sys
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
 __all__ = ["run_curves"]
+
+ROUND_FILE = re.compile(r"round_(\d+)\.pt")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -52,10 +56,14 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _snapshots(run: str) -> List[str]:
+    """The run's ``snapshots/step_*.pt`` in step order, or else a DAgger run's ``round_K.pt``
+    in round order (one point per round)."""
     folder = os.path.join(run, "snapshots")
-    if not os.path.isdir(folder):
-        return []
-    return sorted(os.path.join(folder, name) for name in os.listdir(folder) if name.startswith("step_") and name.endswith(".pt"))
+    if os.path.isdir(folder):
+        return sorted(os.path.join(folder, name) for name in os.listdir(folder)
+                      if name.startswith("step_") and name.endswith(".pt"))  # fmt: skip
+    rounds = [name for name in os.listdir(run) if ROUND_FILE.fullmatch(name)] if os.path.isdir(run) else []
+    return [os.path.join(run, name) for name in sorted(rounds, key=lambda name: int(ROUND_FILE.fullmatch(name)[1]))]
 
 
 def _labelled_runs(entries: Sequence[str], default_label: str) -> List[Tuple[str, str]]:
@@ -71,13 +79,18 @@ def _labelled_runs(entries: Sequence[str], default_label: str) -> List[Tuple[str
 
 
 def _step_unit(run: str) -> str:
-    """What a snapshot's ``step`` counts: frames for BenchMARL runs, agent-steps otherwise."""
+    """What a snapshot's ``step`` counts: frames for BenchMARL runs, expert-labelled
+    agent-steps for DAgger's rounds, agent-steps otherwise."""
     try:
         with open(os.path.join(run, "run.json"), encoding="utf-8") as stream:
             trainer = json.load(stream).get("trainer")
     except (OSError, ValueError):
         trainer = None
-    return "frames" if trainer == "benchmarl" else "agent_steps"
+    if trainer == "benchmarl":
+        return "frames"
+    if not os.path.isdir(os.path.join(run, "snapshots")):
+        return "expert_labels"
+    return "agent_steps"
 
 
 def _run_seed(run: str) -> int:
@@ -113,7 +126,8 @@ def run_curves(argv: Sequence[str]) -> int:
     snapshots = {run: _snapshots(run) for _, run in runs}
     for run, paths in snapshots.items():
         if not paths:
-            print(f"formation-marl curves: error: {run} has no snapshots/step_*.pt", file=sys.stderr)
+            print(f"formation-marl curves: error: {run} has no snapshots/step_*.pt (nor DAgger's round_K.pt)",
+                  file=sys.stderr)
             return 2
     torch.set_num_threads(1)
     references: Dict[str, Tuple[object, object]] = {}
@@ -146,7 +160,8 @@ def run_curves(argv: Sequence[str]) -> int:
                 values["wound"] += (metrics["winding_number"] != 1).astype(float).tolist()
                 values["collided"] += np.asarray(metrics["collided"], dtype=float).tolist()
                 values["error_ratio"] += expert_ratios(metrics["formation_error"], expert.metrics["formation_error"]).tolist()
-            point = curve.add(int(extra.get("step", 0)), float(extra.get("train_seconds", 0.0)), **values)
+            step = extra.get("expert_labels", 0) if curve.step_unit == "expert_labels" else extra.get("step", 0)
+            point = curve.add(int(step), float(extra.get("train_seconds", 0.0)), **values)
             print(f"{run} step {point.step}: score {point.mean('score'):.3f}, converged {point.mean('converged'):.2f}, "
                   f"wound {point.mean('wound'):.2f}", file=sys.stderr)
         groups.setdefault(label, []).append(curve)

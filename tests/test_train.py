@@ -14,8 +14,10 @@ import pytest
 from baselines import LimitCycleExpert
 from baselines.checkpoints import TorchMLPPolicy, read_mlp_checkpoint
 from formation_marl import FormationSimulator
+from formation_marl_cli.curves import run_curves
 from formation_marl_cli.main import main
 from train.collect import collect
+from train.curves import load_curves
 from train.datasets import NATIVE_FILE, collect_dataset, write_native
 from train.family import task_scenario
 from train.imitation import TrainConfig, train
@@ -190,3 +192,16 @@ def test_eval_scores_a_training_output_folder(capsys, tmp_path):
                            "--no-plots", "--no-progress", "--out", str(tmp_path / "eval")], capsys)
     assert code == 0, error
     assert (tmp_path / "eval" / "scores.json").exists()
+
+
+def test_curves_of_a_dagger_run_have_one_point_per_round_against_expert_labels(tmp_path):
+    config = TrainConfig(**{**TINY, "algorithm": "dagger", "rounds": 2, "steps_per_round": 10, "beta": 0.5})
+    train(config, str(tmp_path / "run"), show_progress=False)
+    out = str(tmp_path / "dagger")
+    assert run_curves(["--run", f"dagger={tmp_path / 'run'}", "--task", "paper-1-v0", "--episodes", "1",
+                       "--out", out]) == 0
+    (curve,) = load_curves(out + ".curves.json")
+    labels = [int(read_mlp_checkpoint(str(tmp_path / "run" / f"round_{k}.pt"))["extra"]["expert_labels"])
+              for k in range(3)]
+    assert curve.step_unit == "expert_labels" and [point.step for point in curve.points] == labels
+    assert labels[0] < labels[1] < labels[2]
