@@ -11,6 +11,10 @@
   (:class:`ResidualPolicy`): the same payload, plus ``config["residual"] = {"gate_scale",
   "expert_gains"}``. Its action is the paper's law from the observation plus the network's
   correction scaled by :func:`correction_gate`, which vanishes at the agent's desired state.
+* ``*.pt`` with ``format = "formation-marl-gap-scaled-v1"`` — a learned policy whose network
+  is :class:`baselines.gap_scaled.GapScaledNetwork` (its feedback on the gaps scales with the
+  desired gaps); the same payload, ``config["architecture"] = "gap-scaled"``, the normaliser
+  required. No expert inside: it is loaded and scored as any :class:`TorchMLPPolicy`.
 * ``*.zip`` — a Stable-Baselines3 PPO model, run with ``predict(obs, deterministic=True)``
   on the ``(B·N, obs_dim)`` agent rows (parameter sharing, as in the SB3 adapter), on
   observations normalised by the ``VecNormalize`` statistics saved beside it when there are
@@ -32,6 +36,9 @@ from formation_marl.validation import is_integer
 __all__ = [
     "MLP_FORMAT",
     "RESIDUAL_FORMAT",
+    "GAP_SCALED_FORMAT",
+    "ARCHITECTURES",
+    "build_network",
     "ResidualPolicy",
     "correction_gate",
     "load_torch_policy",
@@ -51,7 +58,10 @@ __all__ = [
 
 MLP_FORMAT = "formation-marl-mlp-v1"
 RESIDUAL_FORMAT = "formation-marl-residual-v1"
-CHECKPOINT_FORMATS = (MLP_FORMAT, RESIDUAL_FORMAT)
+GAP_SCALED_FORMAT = "formation-marl-gap-scaled-v1"
+CHECKPOINT_FORMATS = (MLP_FORMAT, RESIDUAL_FORMAT, GAP_SCALED_FORMAT)
+# Network architectures of a .pt policy: a plain MLP, or GapScaledNetwork.
+ARCHITECTURES = ("mlp", "gap-scaled")
 # The checkpoint file inside a training output folder (``formation-marl train ... --out DIR``).
 TRAINING_CHECKPOINT = "policy.pt"
 ACTIVATIONS = ("tanh", "relu")
@@ -76,6 +86,27 @@ def build_mlp(obs_dim: int, hidden_sizes: Sequence[int], activation: str = "tanh
     return torch.nn.Sequential(*layers)
 
 
+def build_network(obs_dim: int, hidden_sizes: Sequence[int], activation: str = "tanh", architecture: str = "mlp",
+                  obs_mean: Optional[np.ndarray] = None, obs_divisor: Optional[np.ndarray] = None) -> Any:  # fmt: skip
+    """The policy network of ``architecture``: :func:`build_mlp`, or a
+    :class:`~baselines.gap_scaled.GapScaledNetwork` (which needs the normaliser's statistics)."""
+    if architecture not in ARCHITECTURES:
+        raise PolicyLoadError(f"architecture must be one of {list(ARCHITECTURES)}, got {architecture!r}")
+    if architecture == "mlp":
+        return build_mlp(obs_dim, hidden_sizes, activation)
+    if activation not in ACTIVATIONS:
+        raise PolicyLoadError(f"activation must be one of {list(ACTIVATIONS)}, got {activation!r}")
+    if obs_mean is None or obs_divisor is None:
+        raise PolicyLoadError("a gap-scaled network needs the observation normaliser (obs_mean and obs_std)")
+    # torch is imported only where a torch policy is built (the package runs without it).
+    from baselines.gap_scaled import GapScaledNetwork
+
+    try:
+        return GapScaledNetwork(obs_dim, hidden_sizes, activation, obs_mean, obs_divisor)
+    except ValueError as error:
+        raise PolicyLoadError(str(error)) from None
+
+
 def save_mlp_checkpoint(
     path: str,
     model: Any,
@@ -86,10 +117,12 @@ def save_mlp_checkpoint(
     obs_std: Optional[np.ndarray] = None,
     extra: Optional[Dict[str, Any]] = None,
     residual: Optional[Dict[str, Any]] = None,
+    architecture: str = "mlp",
 ) -> None:
     """Write a ``.pt`` checkpoint that :class:`TorchMLPPolicy` loads (normaliser statistics included);
     with ``residual`` (``{"gate_scale": s, "expert_gains": {"lam1", "lam2", "mu", "sigma"}}``)
-    a residual policy's checkpoint that :class:`ResidualPolicy` loads.
+    a residual policy's checkpoint that :class:`ResidualPolicy` loads; with ``architecture``
+    ``"gap-scaled"`` a ``formation-marl-gap-scaled-v1`` checkpoint of that network.
 
     The file is written to a temporary name and moved into place, so ``path`` holds the
     previous checkpoint or the new one, never a partial file. ``extra`` must hold only what
@@ -107,8 +140,13 @@ def save_mlp_checkpoint(
     if residual is not None:
         config["residual"] = {"gate_scale": float(residual["gate_scale"]),
                               "expert_gains": {name: float(value) for name, value in residual["expert_gains"].items()}}
-    payload = {"format": MLP_FORMAT if residual is None else RESIDUAL_FORMAT, "state_dict": model.state_dict(),
-               "config": config, "extra": extra or {}}
+    checkpoint_format = MLP_FORMAT if residual is None else RESIDUAL_FORMAT
+    if architecture == "gap-scaled":
+        if residual is not None:
+            raise ValueError("save_mlp_checkpoint: a residual policy's network is an MLP, got architecture 'gap-scaled'")
+        checkpoint_format = GAP_SCALED_FORMAT
+        config["architecture"] = architecture
+    payload = {"format": checkpoint_format, "state_dict": model.state_dict(), "config": config, "extra": extra or {}}
     atomic_write(path, lambda temporary: torch.save(payload, temporary))
 
 
@@ -196,7 +234,11 @@ class TorchMLPPolicy:
             raise PolicyLoadError(f"cannot load policy from {path}: config needs both obs_mean and obs_std, or neither")
         if obs_std is not None and np.any(obs_std < 0):
             raise PolicyLoadError(f"cannot load policy from {path}: config obs_std must be >= 0, got {obs_std.tolist()}")
-        self.network = build_mlp(obs_dim, hidden_sizes, activation)
+        architecture = "gap-scaled" if payload["format"] == GAP_SCALED_FORMAT else "mlp"
+        try:
+            self.network = build_network(obs_dim, hidden_sizes, activation, architecture, obs_mean, obs_std)
+        except PolicyLoadError as error:
+            raise PolicyLoadError(f"cannot load policy from {path}: {error}") from None
         try:
             self.network.load_state_dict(payload["state_dict"])
         except RuntimeError as error:

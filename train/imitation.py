@@ -40,7 +40,7 @@ from typing import Any, Callable, List, Optional, Sequence, Tuple
 import numpy as np
 from tqdm import tqdm
 
-from baselines.checkpoints import TRAINING_CHECKPOINT, build_mlp, save_mlp_checkpoint
+from baselines.checkpoints import TRAINING_CHECKPOINT, build_network, save_mlp_checkpoint
 from baselines.normaliser import ObservationNormaliser
 from formation_marl import ObservationLayout
 from train.collect import collect, flat_rows
@@ -161,7 +161,9 @@ class _ImitationRun:
     def build(self, obs_dim: int) -> None:
         torch = self.torch
         torch.manual_seed(self.config.seed)
-        self.network = build_mlp(obs_dim, self.config.hidden_sizes, self.config.activation)
+        config = self.config
+        self.network = build_network(obs_dim, config.hidden_sizes, config.activation, config.architecture,
+                                     self.normaliser.mean, self.normaliser.divisor)
         self.optimizer = torch.optim.Adam(self.network.parameters(), lr=self.config.learning_rate)
 
     def learning_rate(self, step: int) -> float:
@@ -269,7 +271,8 @@ class _ImitationRun:
         }
         path = self.folder.file(name)
         save_mlp_checkpoint(path, self.network, self.observations.shape[1], config.hidden_sizes, config.activation,
-                            obs_mean=self.normaliser.mean, obs_std=self.normaliser.divisor, extra=extra)
+                            obs_mean=self.normaliser.mean, obs_std=self.normaliser.divisor, extra=extra,
+                            architecture=config.architecture)
         return path
 
 

@@ -6,6 +6,7 @@ import math
 from dataclasses import dataclass, field
 from typing import List, Optional
 
+from baselines.checkpoints import ARCHITECTURES
 from baselines.normaliser import OBS_STD_FLOOR
 from formation_marl.validation import is_integer
 from train.datasets import DatasetError, load_dataset
@@ -47,6 +48,9 @@ class TrainConfig:
     """Widths of the MLP's hidden layers."""
     activation: str = "tanh"
     """``tanh`` or ``relu``."""
+    architecture: str = "mlp"
+    """``mlp``, or ``gap-scaled``: an MLP of the agent's own state plus an MLP of the whole observation and the
+    relative gap errors scaled by the desired gaps (:mod:`baselines.gap_scaled`), for rings of any size."""
     batch_size: int = 4096
     """Rows per minibatch."""
     learning_rate: float = 1e-3
@@ -110,6 +114,8 @@ class TrainConfig:
         if self.learning_rate <= 0.0:
             raise ConfigError(f"learning_rate must be > 0, got {self.learning_rate!r}")
         check_network(self)
+        if self.architecture not in ARCHITECTURES:
+            raise ConfigError(f"architecture must be one of {list(ARCHITECTURES)}, got {self.architecture!r}")
         if self.dataset is not None and self.algorithm == "bc":
             try:
                 load_dataset(self.dataset)
