@@ -20,6 +20,13 @@ for every formation. This network has that shape, with both parts learned:
 
 The network reads normalised observations (the checkpoint's normaliser, stored in the
 network too) and undoes the normalisation for the gaps it scales by.
+
+Trained on actions alone, the split is not identifiable: on small rings, where both parts
+are of order 1, ``own`` absorbs part of the gap feedback (through the own fields that
+correlate with it) and ``layout`` the opposite, which no longer cancels on a large ring.
+:func:`formation_marl.controller.expert_own_part` gives ``own`` a target of its own, the
+expert's action at the same own state with its layout term off, so that each part learns
+its own term (``own_weight`` of ``train bc`` / ``train dagger``).
 """
 
 from __future__ import annotations
@@ -98,3 +105,4 @@ class GapScaledNetwork(torch.nn.Module):
         scale = (d_next * d_prev / (d_next + d_prev))[..., None]
         own_rows = rows[..., self.own_columns]
         return self.own(own_rows) + scale * self.layout(torch.cat([own_rows, relative], dim=-1))
+

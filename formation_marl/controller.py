@@ -32,7 +32,7 @@ from formation_marl.fused import compiled_expert_action
 from formation_marl.observation import ObservationLayout
 from formation_marl.validation import is_real_number
 
-__all__ = ["ExpertGains", "limit_cycle_components", "limit_cycle_frenet_acceleration", "expert_action"]
+__all__ = ["ExpertGains", "limit_cycle_components", "limit_cycle_frenet_acceleration", "expert_action", "expert_own_part"]
 
 
 @dataclass(frozen=True)
@@ -119,3 +119,15 @@ def expert_action(observations: np.ndarray, layout: ObservationLayout, gains: Ex
         np.moveaxis(observations, -1, 0), layout.field_columns, gains.lam1, gains.lam2, gains.mu, gains.sigma
     )
     return np.stack([radial, tangential], axis=-1)
+
+
+def expert_own_part(observations: np.ndarray, layout: ObservationLayout, gains: ExpertGains) -> np.ndarray:
+    """The paper's law with its layout term off: :func:`expert_action` at each row's own
+    state with both gaps at their desired values and no gap rate, ``(..., 2)``. The layout
+    term is the law's only use of the neighbours, so the rest is this."""
+    settled = np.array(observations, dtype=np.float64, copy=True)
+    settled[..., layout["gap_next"]] = settled[..., layout["desired_gap_next"]]
+    settled[..., layout["gap_prev"]] = settled[..., layout["desired_gap_prev"]]
+    settled[..., layout["gap_rate_next"]] = 0.0
+    settled[..., layout["gap_rate_prev"]] = 0.0
+    return expert_action(settled, layout, gains)

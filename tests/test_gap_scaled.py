@@ -22,6 +22,7 @@ from baselines.gap_scaled import GapScaledNetwork  # noqa: E402
 from baselines.normaliser import ObservationNormaliser  # noqa: E402
 from eval.policies import make_policy  # noqa: E402
 from formation_marl import ObservationLayout  # noqa: E402
+from formation_marl.controller import ExpertGains, expert_action, expert_own_part  # noqa: E402
 from train.imitation import TrainConfig, train  # noqa: E402
 
 LAYOUT = ObservationLayout.for_action_frame("frenet")
@@ -87,3 +88,23 @@ def test_bc_trains_a_gap_scaled_policy_that_eval_loads(tmp_path):
     policy = load_torch_policy(path, LAYOUT.size)
     assert isinstance(policy.network, GapScaledNetwork)
     assert np.all(np.isfinite(policy.act(ring_observations(5))))
+
+
+def test_the_law_is_its_own_part_plus_the_gap_scaled_layout_term():
+    # expert - expert_own_part = (0, ρ s (λ1 (e_next - e_prev) + λ2 (r_next - r_prev))), the
+    # shape GapScaledNetwork gives its layout part: s = d d' / (d + d'), e = (α̂ - d) / d, r = rate / d.
+    gains = ExpertGains(lam1=0.7, lam2=1.3, mu=1.1, sigma=-1.0)
+    rows = np.concatenate([ring_observations(5, seed=2), ring_observations(40, seed=3)])
+    get = lambda name: rows[:, LAYOUT[name]][:, 0]  # noqa: E731
+    d_next, d_prev = get("desired_gap_next"), get("desired_gap_prev")
+    relative = gains.lam1 * ((get("gap_next") - d_next) / d_next - (get("gap_prev") - d_prev) / d_prev)
+    relative += gains.lam2 * (get("gap_rate_next") / d_next - get("gap_rate_prev") / d_prev)
+    layout_part = get("target_distance") * d_next * d_prev / (d_next + d_prev) * relative
+    difference = expert_action(rows, LAYOUT, gains) - expert_own_part(rows, LAYOUT, gains)
+    np.testing.assert_allclose(difference[:, 0], 0.0, atol=1e-12)
+    np.testing.assert_allclose(difference[:, 1], layout_part, rtol=1e-10, atol=1e-12)
+    # The own part ignores the neighbours.
+    moved = rows.copy()
+    for name in ("gap_next", "gap_prev", "gap_rate_next", "gap_rate_prev", "next_position", "prev_velocity"):
+        moved[:, LAYOUT[name]] += 0.3
+    np.testing.assert_array_equal(expert_own_part(moved, LAYOUT, gains), expert_own_part(rows, LAYOUT, gains))

@@ -43,6 +43,7 @@ from tqdm import tqdm
 from baselines.checkpoints import TRAINING_CHECKPOINT, build_network, save_mlp_checkpoint
 from baselines.normaliser import ObservationNormaliser
 from formation_marl import ObservationLayout
+from formation_marl.controller import ExpertGains, expert_own_part
 from train.collect import collect, flat_rows
 from train.datasets import load_dataset
 from train.family import (
@@ -61,6 +62,7 @@ __all__ = ["TrainConfig", "train", "BC_TRAINER", "DAGGER_TRAINER", "STATE_FILE",
 STATE_FILE = "state.pt"
 DATA_FOLDER = "data"
 REFERENCE_GAP = 2.0 * math.pi / 12.0
+FRENET_LAYOUT = ObservationLayout.for_action_frame("frenet")
 
 
 # ---------------------------------------------------------------------------- data
@@ -124,6 +126,7 @@ class _ImitationRun:
         self.network = None
         self.optimizer = None
         self.generator = torch.Generator().manual_seed(config.seed)
+        self.splits_parts = config.architecture == "gap-scaled" and config.own_weight > 0
         self.step = 0
         self.round = 0
         self.labels = 0
@@ -142,6 +145,9 @@ class _ImitationRun:
 
     def add_data(self, observations: np.ndarray, labels: np.ndarray) -> None:
         torch = self.torch
+        if self.splits_parts:
+            # Columns 2-3: the own part's target (see baselines.gap_scaled).
+            labels = np.concatenate([labels, expert_own_part(observations, FRENET_LAYOUT, ExpertGains())], axis=-1)
         new, targets = self._rows(observations), torch.as_tensor(labels.astype(np.float32))
         first = self.observations is None
         self.observations = new if first else torch.cat([self.observations, new])
@@ -184,7 +190,7 @@ class _ImitationRun:
         torch = self.torch
         with torch.no_grad():
             rows, targets = self.validation
-            return float(torch.mean((self.network(rows) - targets) ** 2))
+            return float(torch.mean((self.network(rows) - targets[:, :2]) ** 2))
 
     def train_until(self, last_step: int, stop_at_step: Optional[int], progress: Any) -> bool:
         """Minibatch steps up to ``last_step``; ``False`` when stopped at ``stop_at_step`` first."""
@@ -198,7 +204,11 @@ class _ImitationRun:
             for group in self.optimizer.param_groups:
                 group["lr"] = self.learning_rate(self.step)
             index = self.sample(config.batch_size)
-            loss = torch.mean((self.network(self.observations[index]) - self.targets[index]) ** 2)
+            rows, targets = self.observations[index], self.targets[index]
+            loss = torch.mean((self.network(rows) - targets[:, :2]) ** 2)
+            if self.splits_parts:
+                own = self.network.own(rows[:, self.network.own_columns])
+                loss = loss + config.own_weight * torch.mean((own - targets[:, 2:]) ** 2)
             self.optimizer.zero_grad()
             loss.backward()
             self.optimizer.step()

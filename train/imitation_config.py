@@ -51,6 +51,9 @@ class TrainConfig:
     architecture: str = "mlp"
     """``mlp``, or ``gap-scaled``: an MLP of the agent's own state plus an MLP of the whole observation and the
     relative gap errors scaled by the desired gaps (:mod:`baselines.gap_scaled`), for rings of any size."""
+    own_weight: float = 1.0
+    """Gap-scaled only: weight of the own part's loss against the expert's action with its layout term off
+    (:func:`formation_marl.controller.expert_own_part`), which makes the split into parts identifiable; 0: none."""
     batch_size: int = 4096
     """Rows per minibatch."""
     learning_rate: float = 1e-3
@@ -109,7 +112,7 @@ class TrainConfig:
         check_integers(self, ("rounds", "seed", "validation_episodes"), 0)
         if self.round_formations is not None and (not is_integer(self.round_formations) or self.round_formations < 1):
             raise ConfigError(f"round_formations must be an integer >= 1 or null, got {self.round_formations!r}")
-        check_numbers(self, (("noise", 0.0, math.inf), ("obs_std_floor", 0.0, math.inf), ("gap_weight_power", 0.0, 4.0), ("learning_rate", 0.0, math.inf),
+        check_numbers(self, (("noise", 0.0, math.inf), ("obs_std_floor", 0.0, math.inf), ("gap_weight_power", 0.0, 4.0), ("own_weight", 0.0, math.inf), ("learning_rate", 0.0, math.inf),
                                 ("final_lr_fraction", 0.0, 1.0), ("beta", 0.0, 1.0), ("beta_decay", 0.0, 1.0)))
         if self.learning_rate <= 0.0:
             raise ConfigError(f"learning_rate must be > 0, got {self.learning_rate!r}")
