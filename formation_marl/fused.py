@@ -68,8 +68,9 @@ from formation_marl.geometry import (
     world_components,
     wrap_angle_difference,
 )
-from formation_marl.normals import normal_of_bits, pair_bits
+from formation_marl.normals import fill_normals
 from formation_marl.observation import OBSERVATION_FIELDS, WORLD_HEADING_FIELD, FieldColumns, ObservationLayout
+from formation_marl.planes import padded_planes
 
 try:
     import numba
@@ -115,28 +116,6 @@ def _sources_digest(*modules: types.ModuleType) -> str:
 # instead of loading a kernel that writes the old columns.
 KERNEL_SOURCES = (formation_marl.geometry, formation_marl.formulas, formation_marl.observation, formation_marl.normals)
 SOURCES_DIGEST = _sources_digest(*KERNEL_SOURCES)
-
-
-# Planes of B·N values (the work planes, the error and reward rows) start this many bytes
-# apart modulo a 4 KiB page. When B·N is a multiple of 512 (B = 1,024, 4,096, ...) whole
-# planes would start at the same offset in a page, map to the same L1 cache sets and evict
-# one another at every agent (measured: 10x slower at B = 4,096); 448 spreads nine planes.
-PLANE_SKEW_BYTES = 448
-PAGE_BYTES = 4096
-
-
-def padded_planes(count: int, num_envs: int, num_agents: int, dtype: np.dtype) -> np.ndarray:
-    """An uninitialised ``(count, B, N)`` array whose planes are each C-contiguous and start
-    :data:`PLANE_SKEW_BYTES` apart modulo a page (see there)."""
-    itemsize = np.dtype(dtype).itemsize
-    plane_bytes = num_envs * num_agents * itemsize
-    if plane_bytes < PAGE_BYTES:
-        # Small planes share cache sets with nothing much; skip the reshapes (small B).
-        return np.empty((count, num_envs, num_agents), dtype=dtype)
-    stride_bytes = -(-plane_bytes // PAGE_BYTES) * PAGE_BYTES + PLANE_SKEW_BYTES
-    stride = stride_bytes // itemsize
-    flat = np.empty(count * stride, dtype=dtype)
-    return flat.reshape(count, stride)[:, : num_envs * num_agents].reshape(count, num_envs, num_agents)
 
 
 def numba_available() -> bool:
@@ -239,8 +218,7 @@ if numba is not None:
     _local_reward = _jit(local_reward)
     _clip_acceleration = _jit(clip_acceleration)
     _floor_reward = _jit(floor_reward)
-    _pair_bits = _jit(pair_bits)
-    _normal_of_bits = _jit(normal_of_bits)
+    _fill_normals = _jit(fill_normals)
 
     @_kernel
     def _expert_of_row(row, gains):
@@ -281,16 +259,8 @@ if numba is not None:
         ``_MEASURED_*`` planes."""
         count = work.shape[2]
         columns = noise.shape[2]
-        key, key2 = noise_keys[0], noise_keys[1]
         for agent in range(count):
-            first = np.uint64((env * count + agent) * columns)
-            for pair in range(columns // 2):
-                element = first + np.uint64(2 * pair)
-                bits = _pair_bits(key, element >> np.uint64(1))
-                low = np.uint32(bits & np.uint64(0xFFFFFFFF))
-                high = np.uint32(bits >> np.uint64(32))
-                noise[env, agent, 2 * pair] = _normal_of_bits(low, key2, element)
-                noise[env, agent, 2 * pair + 1] = _normal_of_bits(high, key2, element + np.uint64(1))
+            _fill_normals(noise[env, agent], noise_keys[0], noise_keys[1], np.uint64((env * count + agent) * columns))
         for agent in range(count):
             sources = (agent, (agent + 1) % count, (agent - 1 + count) % count)
             for which in range(3):

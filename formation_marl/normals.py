@@ -16,8 +16,8 @@ thread, and the numpy path computes the very same values with array operations.
   returns 98.8% of the draws; the wedges and the tail (Marsaglia's exponential method)
   draw their uniforms from a second key, at counters ``element · 2³² + round · 3 + k``.
 
-:func:`pair_bits` and :func:`normal_of_bits` are the scalar formulas the compiled kernel
-inlines; :func:`standard_normals` evaluates the same formulas on arrays.
+:func:`pair_bits`, :func:`normal_of_bits` and :func:`fill_normals` are the scalar formulas
+the compiled kernel inlines; :func:`standard_normals` evaluates the same formulas on arrays.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ import math
 
 import numpy as np
 
-__all__ = ["LAYERS", "TAIL_START", "derived_key", "pair_bits", "normal_of_bits", "standard_normals"]
+__all__ = ["LAYERS", "TAIL_START", "derived_key", "pair_bits", "normal_of_bits", "fill_normals", "standard_normals"]
 
 LAYERS = 256
 # The ziggurat's right edge r and the area v of each layer for 256 layers (each layer
@@ -123,6 +123,16 @@ def normal_of_bits(bits, key2, element):
         x = position * STEP[layer]
         return -x if (bits >> _SIGN_SHIFT) & np.uint32(1) else x
     return _wedge_or_tail(bits, key2, element)
+
+
+def fill_normals(out, key, key2, first):
+    """Draws ``first .. first + len(out) - 1`` (``first`` and the length even) into ``out``,
+    one :func:`pair_bits` word per two draws."""
+    for pair in range(out.shape[0] // 2):
+        element = first + np.uint64(2 * pair)
+        bits = pair_bits(key, element >> _ONE)
+        out[2 * pair] = normal_of_bits(np.uint32(bits & _LOW_32), key2, element)
+        out[2 * pair + 1] = normal_of_bits(np.uint32(bits >> _S32), key2, element + _ONE)
 
 
 def standard_normals(key: int, count: int, start: int = 0) -> np.ndarray:
