@@ -6,8 +6,9 @@ Every random draw comes from the simulator's own generator, in a fixed order per
 (action noise, then the disturbance's update, then the key of the measurement noise of
 the new state), in numpy, before the backend runs: both backends receive the same draws
 and agree to rounding. The measurement draws themselves are a function of their key
-(:mod:`formation_marl.normals`), which the compiled kernel evaluates in its own loop. With every field off nothing here runs, so the nominal environment is
-unchanged bit for bit. Failing agents are in :mod:`formation_marl.failures`.
+(:mod:`formation_marl.normals`), which the compiled kernel evaluates in its own loop.
+With every field off nothing here runs, so the nominal environment is unchanged bit for
+bit. Failing agents are in :mod:`formation_marl.failures`.
 """
 
 from __future__ import annotations
