@@ -73,17 +73,12 @@ class PolicyLoadError(ValueError):
 
 def build_mlp(obs_dim: int, hidden_sizes: Sequence[int], activation: str = "tanh") -> Any:
     """A torch MLP ``obs_dim → hidden_sizes → 2`` (the ``.pt`` checkpoint's network)."""
-    import torch
-
     if activation not in ACTIVATIONS:
         raise PolicyLoadError(f"activation must be one of {list(ACTIVATIONS)}, got {activation!r}")
-    layers = []
-    width = int(obs_dim)
-    for size in hidden_sizes:
-        layers += [torch.nn.Linear(width, int(size)), torch.nn.Tanh() if activation == "tanh" else torch.nn.ReLU()]
-        width = int(size)
-    layers.append(torch.nn.Linear(width, 2))
-    return torch.nn.Sequential(*layers)
+    # torch is imported only where a torch policy is built (the package runs without it).
+    from baselines.mlp import mlp
+
+    return mlp(obs_dim, hidden_sizes, activation)
 
 
 def build_network(obs_dim: int, hidden_sizes: Sequence[int], activation: str = "tanh", architecture: str = "mlp",

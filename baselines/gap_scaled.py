@@ -36,6 +36,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
+from baselines.mlp import mlp
 from formation_marl import ObservationLayout
 
 __all__ = ["GapScaledNetwork", "OWN_FIELDS", "RELATIVE_CLIP"]
@@ -53,16 +54,6 @@ OWN_FIELDS = (
 # Relative gap errors beyond a few desired gaps (a wound or overtaken neighbour) are clipped
 # smoothly: c · tanh(e / c).
 RELATIVE_CLIP = 4.0
-
-
-def _mlp(inputs: int, hidden_sizes: Sequence[int], activation: str, outputs: int) -> torch.nn.Sequential:
-    layers = []
-    width = int(inputs)
-    for size in hidden_sizes:
-        layers += [torch.nn.Linear(width, int(size)), torch.nn.Tanh() if activation == "tanh" else torch.nn.ReLU()]
-        width = int(size)
-    layers.append(torch.nn.Linear(width, outputs))
-    return torch.nn.Sequential(*layers)
 
 
 class GapScaledNetwork(torch.nn.Module):
@@ -88,8 +79,8 @@ class GapScaledNetwork(torch.nn.Module):
         columns = layout.field_columns
         self.columns = {name: getattr(columns, name) for name in (
             "desired_gap_next", "desired_gap_prev", "gap_next", "gap_prev", "gap_rate_next", "gap_rate_prev")}
-        self.own = _mlp(len(own), hidden_sizes, activation, 2)
-        self.layout = _mlp(len(own) + 4, hidden_sizes, activation, 2)
+        self.own = mlp(len(own), hidden_sizes, activation)
+        self.layout = mlp(len(own) + 4, hidden_sizes, activation)
 
     def forward(self, rows: torch.Tensor) -> torch.Tensor:
         raw = rows * self.obs_divisor + self.obs_mean

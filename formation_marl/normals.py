@@ -13,7 +13,7 @@ thread, and the numpy path computes the very same values with array operations.
   ratio), 64 bits per counter, two 32-bit halves for draws ``2c`` and ``2c + 1``.
 * Sampler: Marsaglia and Tsang's ziggurat with 256 layers (8 bits pick the layer, one the
   sign, 23 the position), exact up to the 23-bit position of the fast path, which
-  returns 98.8% of the draws; the wedges and the tail (Marsaglia's exponential method)
+  returns 98.5% of the draws; the wedges and the tail (Marsaglia's exponential method)
   draw their uniforms from a second key, at counters ``element · 2³² + round · 3 + k``.
 
 :func:`pair_bits`, :func:`normal_of_bits` and :func:`fill_normals` are the scalar formulas
