@@ -51,6 +51,7 @@ from train.family import (
     START_ROUNDS,
     TrainingScenario,
     family_scenarios,
+    sized_scenarios,
     task_scenario,
 )
 from train.imitation_config import TrainConfig
@@ -69,7 +70,10 @@ FRENET_LAYOUT = ObservationLayout.for_action_frame("frenet")
 def training_scenarios(config: TrainConfig, count: Optional[int] = None, first: int = 0) -> List[TrainingScenario]:
     if config.task is not None:
         return [task_scenario(config.task)]
-    return family_scenarios(config.family, config.formations if count is None else count, first, config.max_agents)
+    scenarios = family_scenarios(config.family, config.formations if count is None else count, first, config.max_agents)
+    for num_agents in config.large_agent_counts:
+        scenarios.extend(sized_scenarios(num_agents, config.rings_per_agent_count, first))
+    return scenarios
 
 
 def _episodes_for(config: TrainConfig, scenario: TrainingScenario) -> int:

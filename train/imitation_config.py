@@ -34,6 +34,11 @@ class TrainConfig:
     """How many formations of the family to collect (ignored for a task)."""
     max_agents: int = 320
     """The largest N of the family's large formations (log-uniform from 13)."""
+    large_agent_counts: List[int] = field(default_factory=list)
+    """Family: ring sizes N >= 13 collected beside the family's formations, ``rings_per_agent_count`` formations
+    of each (:func:`train.family.sized_scenarios`: irregular or regular, near-ring starts), in every round."""
+    rings_per_agent_count: int = 1
+    """Formations of each size in ``large_agent_counts``."""
     episodes: int = 16
     """Starts per formation with the paper's random starts (per round for DAgger)."""
     near_ring_episodes: int = 2
@@ -107,7 +112,13 @@ class TrainConfig:
             raise ConfigError(f"unknown training family {self.family!r}; known families: {', '.join(FAMILIES)}")
         if not is_integer(self.max_agents) or self.max_agents < 13:
             raise ConfigError(f"max_agents must be an integer >= 13, got {self.max_agents!r}")
-        check_integers(self, ("formations", "episodes", "near_ring_episodes", "horizon", "batch_size", "steps",
+        if not isinstance(self.large_agent_counts, (list, tuple)) or not all(
+                is_integer(count) and count >= 13 for count in self.large_agent_counts):
+            raise ConfigError(f"large_agent_counts must be a list of integers >= 13, got {self.large_agent_counts!r}")
+        if self.large_agent_counts and self.family is None:
+            raise ConfigError(f"large_agent_counts needs a family, got task {self.task!r}")
+        self.large_agent_counts = sorted({int(count) for count in self.large_agent_counts})
+        check_integers(self, ("formations", "rings_per_agent_count", "episodes", "near_ring_episodes", "horizon", "batch_size", "steps",
                      "checkpoint_every", "log_every", "threads", "steps_per_round"), 1)
         check_integers(self, ("rounds", "seed", "validation_episodes"), 0)
         if self.round_formations is not None and (not is_integer(self.round_formations) or self.round_formations < 1):
