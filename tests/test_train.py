@@ -5,6 +5,7 @@ weights, and bad flags or files exit 2 without overwriting anything."""
 from __future__ import annotations
 
 import csv
+import json
 import os
 from typing import Any, List, Tuple
 
@@ -13,14 +14,15 @@ import pytest
 
 from baselines import LimitCycleExpert
 from baselines.checkpoints import TorchMLPPolicy, read_mlp_checkpoint
-from formation_marl import FormationSimulator
+from formation_marl import FormationSimulator, ObservationLayout
+from formation_marl.controller import ExpertGains, expert_action
 from formation_marl_cli.curves import run_curves
 from formation_marl_cli.main import main
 from train.collect import collect
 from train.curves import load_curves
 from train.datasets import NATIVE_FILE, collect_dataset, write_native
 from train.family import task_scenario
-from train.imitation import TrainConfig, train
+from train.imitation import TrainConfig, round_errors, selection_scenarios, train, training_scenarios
 
 TINY = dict(task="paper-1", episodes=2, horizon=10, hidden_sizes=[16], batch_size=64, steps=30,
             checkpoint_every=10, log_every=10, seed=3)
@@ -102,6 +104,51 @@ def test_dagger_run_adds_expert_labelled_rounds(tmp_path):
     assert labels[0] == 2 * 10 * 6 and labels[-1] == 3 * labels[0]
 
 
+def test_rings_of_chosen_sizes_join_the_family_in_every_round(tmp_path):
+    config = TrainConfig(algorithm="dagger", family="small", formations=2, large_agent_counts=[16, 14],
+                         rings_per_agent_count=2, episodes=1, near_ring_episodes=1, horizon=4, hidden_sizes=[8],
+                         batch_size=32, steps=2, rounds=1, steps_per_round=2, log_every=1).validate()
+    assert config.large_agent_counts == [14, 16]
+    scenarios = training_scenarios(config)
+    assert [s.formation.num_agents for s in scenarios[2:]] == [14, 14, 16, 16]
+    assert all(s.start_spread is not None for s in scenarios[2:])
+    family_rows = sum(s.formation.num_agents for s in scenarios[:2]) * 4
+    train(config, str(tmp_path), show_progress=False)
+    with np.load(tmp_path / "data" / "round_1.npz") as data:
+        assert data["observations"].shape[0] == family_rows + (14 + 14 + 16 + 16) * 4
+
+
+SELECTION = dict(algorithm="dagger", family="small", formations=2, selection_agent_counts=[14], selection_episodes=1,
+                 episodes=1, near_ring_episodes=1, horizon=6, hidden_sizes=[8], batch_size=32, steps=3, rounds=2,
+                 steps_per_round=3, log_every=1, seed=1)
+
+
+def test_round_errors_are_one_for_the_expert_and_above_one_for_the_zero_policy():
+    config = TrainConfig(**{**SELECTION, "horizon": 100}).validate()
+    layout = ObservationLayout.for_action_frame("frenet")
+
+    def expert(observations: np.ndarray) -> np.ndarray:
+        return expert_action(observations, layout, ExpertGains())
+
+    def zero(observations: np.ndarray) -> np.ndarray:
+        return np.zeros(observations.shape[:-1] + (2,))
+
+    assert [s.formation.num_agents for s in selection_scenarios(config)][-1] == 14
+    ratios = round_errors(config, [expert, zero])
+    assert ratios[0] == 1.0 and ratios[1] > 1.5
+
+
+def test_round_selection_ships_the_round_with_the_lowest_error(tmp_path):
+    train(TrainConfig(**SELECTION, select_round=True), str(tmp_path), show_progress=False)
+    with open(tmp_path / "round_selection.json") as stream:
+        report = json.load(stream)
+    ratios = report["error_ratio_to_expert"]
+    assert sorted(ratios) == ["round_0.pt", "round_1.pt", "round_2.pt"]
+    assert report["selected"] == min(ratios, key=ratios.get)
+    assert len(set(ratios.values())) == 3
+    assert (tmp_path / "policy.pt").read_bytes() == (tmp_path / report["selected"]).read_bytes()
+
+
 @pytest.mark.parametrize("algorithm, stop", [("bc", 25), ("dagger", 45)])
 def test_killed_and_resumed_run_ends_with_the_same_weights(tmp_path, algorithm, stop):
     import torch
@@ -132,6 +179,13 @@ def tiny_flags(out: str) -> List[str]:
     (["train", "bc", "--noise", "nan"], "noise must be a number in [0.0, inf], got nan"),
     (["train", "bc", "--hidden-sizes", "8", "a"], "Error parsing --hidden-sizes"),
     (["train", "bc", "--stepz", "3"], "Unrecognized options: --stepz"),
+    (["train", "bc", "--family", "small", "--large-agent-counts", "12"],
+     "large_agent_counts must be a list of integers >= 13, got [12]"),
+    (["train", "bc", "--large-agent-counts", "20"], "large_agent_counts needs a family, got task 'paper-1'"),
+    (["train", "bc", "--family", "small", "--select-round"],
+     "select_round needs algorithm dagger on a family (its rounds, scored on the family's validation formations)"),
+    (["train", "dagger", "--family", "small", "--selection-agent-counts", "5"],
+     "selection_agent_counts must be a list of integers >= 13, got [5]"),
     (["train", "nope"], "unknown trainer 'nope'"),
     (["train", "bc", "--config", "missing.json"], "config file not found: missing.json"),
     (["dataset", "--task", "paper-1", "--episodes", "0", "--seed", "0"], "argument --episodes: must be >= 1, got 0"),

@@ -17,9 +17,11 @@ import numpy as np
 
 from baselines import LimitCycleExpert
 from formation_marl import FormationSimulator
+from formation_marl.metrics import formation_error, formation_errors
 from train.family import TrainingScenario, reset_seed, scenario_starts, seed_stream
 
-__all__ = ["Episode", "Behaviour", "flat_rows", "collect", "zero_behaviour", "reference_returns", "episode_return"]
+__all__ = ["Episode", "Behaviour", "flat_rows", "collect", "zero_behaviour", "reference_returns", "episode_return",
+           "closed_loop_errors"]
 
 Learner = Callable[[np.ndarray], np.ndarray]
 # behaviour(observations (B, N, obs_dim), expert actions (B, N, 2), rng) -> executed actions (B, N, 2)
@@ -187,3 +189,31 @@ def reference_returns(scenario: TrainingScenario, horizon: int, episodes: int, s
 def episode_return(episode: Episode) -> float:
     """The sum over the episode's steps of the agents' mean reward."""
     return float(episode.rewards.mean(axis=1).sum())
+
+
+def closed_loop_errors(scenario: TrainingScenario, horizon: int, episodes: int, seed: int, round_index: int,
+                       learner: Optional[Learner] = None) -> np.ndarray:
+    """The time-mean formation error ``E`` ``(episodes,)`` of ``learner`` acting alone (the expert
+    when ``None``) from the starts :func:`collect` draws for ``seed`` and ``round_index``; an episode
+    that terminates keeps its last error, as the evaluation freezes a finished episode."""
+    simulator = _make_simulator(scenario, horizon, episodes)
+    expert = LimitCycleExpert(simulator)
+    observations = _reset(simulator, scenario, seed, round_index)
+    spec = scenario.formation
+
+    def current_error() -> np.ndarray:
+        target_position, target_velocity, _ = simulator.target_state
+        errors = formation_errors(simulator.positions, simulator.velocities, target_position, target_velocity, spec)
+        return formation_error(errors, spec)
+
+    error = current_error()
+    total = error.copy()
+    running = np.ones(simulator.num_envs, dtype=bool)
+    for _ in range(horizon):
+        act = expert.act if learner is None else learner
+        action = np.where(running[:, None, None], np.asarray(act(observations), dtype=np.float64), 0.0)
+        observations, _, terminated, _, _ = simulator.step(action)
+        error = np.where(running, current_error(), error)
+        total += error
+        running &= ~terminated
+    return total / (horizon + 1)

@@ -32,19 +32,22 @@ with a data set alone, its last ``validation_episodes`` episodes, held out of tr
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import os
+import shutil
 import time
 from typing import Any, Callable, List, Optional, Sequence, Tuple
 
 import numpy as np
 from tqdm import tqdm
 
-from baselines.checkpoints import TRAINING_CHECKPOINT, build_network, save_mlp_checkpoint
+from baselines.checkpoints import TRAINING_CHECKPOINT, build_network, load_torch_policy, save_mlp_checkpoint
 from baselines.normaliser import ObservationNormaliser
 from formation_marl import ObservationLayout
 from formation_marl.controller import ExpertGains, expert_own_part
-from train.collect import collect, flat_rows
+from formation_marl.io import atomic_write, atomic_write_text
+from train.collect import closed_loop_errors, collect, flat_rows
 from train.datasets import load_dataset
 from train.family import (
     FORMATION_BLOCKS,
@@ -58,7 +61,7 @@ from train.imitation_config import TrainConfig
 from train.run_logger import RunLogger
 from train.shell import ConfigError, RunFolder, Trainer
 
-__all__ = ["TrainConfig", "train", "BC_TRAINER", "DAGGER_TRAINER", "STATE_FILE", "OUTPUTS"]
+__all__ = ["TrainConfig", "train", "training_scenarios", "selection_scenarios", "round_errors", "BC_TRAINER", "DAGGER_TRAINER", "STATE_FILE", "OUTPUTS"]
 
 STATE_FILE = "state.pt"
 DATA_FOLDER = "data"
@@ -68,6 +71,7 @@ FRENET_LAYOUT = ObservationLayout.for_action_frame("frenet")
 
 # ---------------------------------------------------------------------------- data
 def training_scenarios(config: TrainConfig, count: Optional[int] = None, first: int = 0) -> List[TrainingScenario]:
+    """The formations of one collection round: the task, or the family's plus the rings of ``large_agent_counts``."""
     if config.task is not None:
         return [task_scenario(config.task)]
     scenarios = family_scenarios(config.family, config.formations if count is None else count, first, config.max_agents)
@@ -393,10 +397,51 @@ def _train(config: TrainConfig, folder: RunFolder, resume: bool, show_progress: 
                     return ""
                 run.save_policy(f"round_{round_index}.pt")
     run.logger.close()
+    if config.algorithm == "dagger" and config.select_round:
+        return _write_selected_round(config, folder, obs_dim)
     return run.save_policy(TRAINING_CHECKPOINT)
 
 
-OUTPUTS = (TRAINING_CHECKPOINT, STATE_FILE, DATA_FOLDER, "round_*.pt")
+def selection_scenarios(config: TrainConfig) -> List[TrainingScenario]:
+    """The formations :attr:`TrainConfig.select_round` scores rounds on: the family's validation
+    formations (after the training ones) and one ring of each ``selection_agent_counts`` size
+    from beyond the training rings."""
+    first = FORMATION_BLOCKS["validation_offset"]
+    scenarios = family_scenarios(config.family, 8, first=config.formations + first, max_agents=config.max_agents)
+    for num_agents in config.selection_agent_counts:
+        scenarios.extend(sized_scenarios(num_agents, 1, first=first + config.rings_per_agent_count))
+    return scenarios
+
+
+def round_errors(config: TrainConfig, learners: Sequence[Callable[[np.ndarray], np.ndarray]]) -> np.ndarray:
+    """Per learner, the geometric mean over the selection formations (each weighted equally) of its
+    closed-loop formation error relative to the expert's on the same starts (1: the expert)."""
+    logs = np.zeros((len(learners), 0))
+    for scenario in selection_scenarios(config):
+        arguments = (scenario, config.horizon, config.selection_episodes, config.seed, START_ROUNDS["validation"])
+        expert = closed_loop_errors(*arguments)
+        ratios = [np.log(closed_loop_errors(*arguments, learner=learner) / expert).mean() for learner in learners]
+        logs = np.concatenate([logs, np.array(ratios)[:, None]], axis=1)
+    means = logs.mean(axis=1)
+    return np.exp(np.where(np.isfinite(means), means, np.inf))
+
+
+def _write_selected_round(config: TrainConfig, folder: RunFolder, obs_dim: int) -> str:
+    names = [f"round_{index}.pt" for index in range(config.rounds + 1)]
+    learners = [load_torch_policy(folder.file(name), obs_dim).act for name in names]
+    ratios = round_errors(config, learners)
+    best = int(np.argmin(ratios))
+    report = {"selected": names[best], "error_ratio_to_expert": dict(zip(names, ratios.tolist())),
+              "formations": [scenario.name for scenario in selection_scenarios(config)],
+              "episodes": config.selection_episodes}
+    atomic_write_text(folder.file("round_selection.json"), json.dumps(report, indent=1) + "\n")
+    path = folder.file(TRAINING_CHECKPOINT)
+    atomic_write(path, lambda temporary: shutil.copyfile(folder.file(names[best]), temporary))
+    print(f"round selection: {names[best]} (error ratio to the expert {ratios[best]:.3f}; every round in round_selection.json)")
+    return path
+
+
+OUTPUTS = (TRAINING_CHECKPOINT, STATE_FILE, DATA_FOLDER, "round_*.pt", "round_selection.json")
 _DESCRIPTION = "Imitation learning of the limit-cycle expert (one MLP shared by every agent): "
 BC_TRAINER = Trainer("bc", TrainConfig, _DESCRIPTION + "behaviour cloning.", _train, OUTPUTS, {"algorithm": "bc"})
 DAGGER_TRAINER = Trainer("dagger", TrainConfig, _DESCRIPTION + "DAgger.", _train, OUTPUTS, {"algorithm": "dagger"})

@@ -77,6 +77,15 @@ class TrainConfig:
     """DAgger: ``β`` is multiplied by this each later round."""
     round_formations: Optional[int] = None
     """DAgger: formations rolled out per round (default: ``formations``)."""
+    select_round: bool = False
+    """DAgger: write ``policy.pt`` from the round (0 … ``rounds``) whose learner, acting alone, has the lowest
+    error relative to the expert's on the selection formations (the family's validation formations and rings of
+    ``selection_agent_counts``, never trained on), with every round's figure in ``round_selection.json``;
+    otherwise ``policy.pt`` is the last round."""
+    selection_agent_counts: List[int] = field(default_factory=list)
+    """Ring sizes N >= 13 of the selection formations beside the family's validation formations (one each)."""
+    selection_episodes: int = 2
+    """Starts per selection formation."""
     validation_episodes: int = 2
     """With a data set alone: its last this many episodes are held out as validation rows (0: none)."""
     obs_std_floor: float = OBS_STD_FLOOR
@@ -118,8 +127,17 @@ class TrainConfig:
         if self.large_agent_counts and self.family is None:
             raise ConfigError(f"large_agent_counts needs a family, got task {self.task!r}")
         self.large_agent_counts = sorted({int(count) for count in self.large_agent_counts})
+        if not isinstance(self.selection_agent_counts, (list, tuple)) or not all(
+                is_integer(count) and count >= 13 for count in self.selection_agent_counts):
+            raise ConfigError(f"selection_agent_counts must be a list of integers >= 13, got {self.selection_agent_counts!r}")
+        self.selection_agent_counts = sorted({int(count) for count in self.selection_agent_counts})
+        if not isinstance(self.select_round, bool):
+            raise ConfigError(f"select_round must be true or false, got {self.select_round!r}")
+        if self.select_round and (self.algorithm != "dagger" or self.family is None):
+            raise ConfigError("select_round needs algorithm dagger on a family (its rounds, scored on the family's "
+                              "validation formations)")
         check_integers(self, ("formations", "rings_per_agent_count", "episodes", "near_ring_episodes", "horizon", "batch_size", "steps",
-                     "checkpoint_every", "log_every", "threads", "steps_per_round"), 1)
+                     "checkpoint_every", "log_every", "threads", "steps_per_round", "selection_episodes"), 1)
         check_integers(self, ("rounds", "seed", "validation_episodes"), 0)
         if self.round_formations is not None and (not is_integer(self.round_formations) or self.round_formations < 1):
             raise ConfigError(f"round_formations must be an integer >= 1 or null, got {self.round_formations!r}")
