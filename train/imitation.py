@@ -200,6 +200,14 @@ class _ImitationRun:
             rows, targets = self.validation
             return float(torch.mean((self.network(rows) - targets[:, :2]) ** 2))
 
+    def loss(self, actions: Any, labels: Any) -> Any:
+        """The mean squared error, each row divided by ``1 + |label|² / label_scale²`` when set."""
+        squared = (actions - labels) ** 2
+        if self.config.label_scale is None:
+            return self.torch.mean(squared)
+        weights = 1.0 / (1.0 + (labels ** 2).sum(dim=-1, keepdim=True) / self.config.label_scale ** 2)
+        return self.torch.mean(weights * squared)
+
     def train_until(self, last_step: int, stop_at_step: Optional[int], progress: Any) -> bool:
         """Minibatch steps up to ``last_step``; ``False`` when stopped at ``stop_at_step`` first."""
         torch = self.torch
@@ -213,10 +221,10 @@ class _ImitationRun:
                 group["lr"] = self.learning_rate(self.step)
             index = self.sample(config.batch_size)
             rows, targets = self.observations[index], self.targets[index]
-            loss = torch.mean((self.network(rows) - targets[:, :2]) ** 2)
+            loss = self.loss(self.network(rows), targets[:, :2])
             if self.splits_parts:
                 own = self.network.own(rows[:, self.network.own_columns])
-                loss = loss + config.own_weight * torch.mean((own - targets[:, 2:]) ** 2)
+                loss = loss + config.own_weight * self.loss(own, targets[:, 2:])
             self.optimizer.zero_grad()
             loss.backward()
             self.optimizer.step()

@@ -94,6 +94,11 @@ class TrainConfig:
     """Rows are drawn in proportion to ``(REFERENCE_GAP / s)^p`` (at least 1), ``s`` the agent's mean desired
     gap ``(d_i + d_{i-}) / 2`` and ``REFERENCE_GAP = 2π/12``: ``p > 0`` spends more minibatches on large
     formations, whose small gaps need more precise accelerations; 0 draws rows uniformly."""
+    label_scale: Optional[float] = None
+    """Each row's squared error is divided by ``1 + |label|² / label_scale²``: near the formation, where the
+    expert's accelerations are small, the loss is the plain squared error, and the large accelerations of
+    transients (up to the actuator bound) weigh like relative errors instead of outweighing the precision
+    that holds a formation; ``None``: the plain mean squared error. The validation loss is always plain."""
     checkpoint_every: int = 1_000
     """Steps between resumable checkpoints (``state.pt``)."""
     log_every: int = 200
@@ -143,6 +148,9 @@ class TrainConfig:
             raise ConfigError(f"round_formations must be an integer >= 1 or null, got {self.round_formations!r}")
         check_numbers(self, (("noise", 0.0, math.inf), ("obs_std_floor", 0.0, math.inf), ("gap_weight_power", 0.0, 4.0), ("own_weight", 0.0, math.inf), ("learning_rate", 0.0, math.inf),
                                 ("final_lr_fraction", 0.0, 1.0), ("beta", 0.0, 1.0), ("beta_decay", 0.0, 1.0)))
+        if self.label_scale is not None and (not isinstance(self.label_scale, (int, float)) or isinstance(
+                self.label_scale, bool) or not math.isfinite(self.label_scale) or self.label_scale <= 0):
+            raise ConfigError(f"label_scale must be a number > 0 or null, got {self.label_scale!r}")
         if self.learning_rate <= 0.0:
             raise ConfigError(f"learning_rate must be > 0, got {self.learning_rate!r}")
         check_network(self)
