@@ -22,7 +22,8 @@ from train.collect import collect
 from train.curves import load_curves
 from train.datasets import NATIVE_FILE, collect_dataset, write_native
 from train.family import task_scenario
-from train.imitation import TrainConfig, round_errors, selection_scenarios, train, training_scenarios
+from train.imitation import TrainConfig, _ImitationRun, round_errors, selection_scenarios, train, training_scenarios
+from train.shell import RunFolder
 
 TINY = dict(task="paper-1", episodes=2, horizon=10, hidden_sizes=[16], batch_size=64, steps=30,
             checkpoint_every=10, log_every=10, seed=3)
@@ -118,6 +119,18 @@ def test_rings_of_chosen_sizes_join_the_family_in_every_round(tmp_path):
         assert data["observations"].shape[0] == family_rows + (14 + 14 + 16 + 16) * 4
 
 
+def test_label_scale_weighs_each_row_by_its_label_size(tmp_path):
+    import torch
+
+    labels = torch.tensor([[0.0, 0.0], [3.0, 4.0]])
+    actions = labels + torch.tensor([[0.1, 0.0], [0.0, 1.0]])
+    plain = _ImitationRun(TrainConfig(**TINY), RunFolder(str(tmp_path), ()))
+    assert float(plain.loss(actions, labels)) == pytest.approx((0.01 + 1.0) / 4)
+    relative = _ImitationRun(TrainConfig(**TINY, label_scale=5.0), RunFolder(str(tmp_path), ()))
+    # |label|² = 25 = label_scale²: the second row weighs half.
+    assert float(relative.loss(actions, labels)) == pytest.approx((0.01 + 0.5) / 4)
+
+
 SELECTION = dict(algorithm="dagger", family="small", formations=2, selection_agent_counts=[14], selection_episodes=1,
                  episodes=1, near_ring_episodes=1, horizon=6, hidden_sizes=[8], batch_size=32, steps=3, rounds=2,
                  steps_per_round=3, log_every=1, seed=1)
@@ -186,6 +199,7 @@ def tiny_flags(out: str) -> List[str]:
      "select_round needs algorithm dagger on a family (its rounds, scored on the family's validation formations)"),
     (["train", "dagger", "--family", "small", "--selection-agent-counts", "5"],
      "selection_agent_counts must be a list of integers >= 13, got [5]"),
+    (["train", "bc", "--label-scale", "0"], "label_scale must be a number > 0 or null, got 0.0"),
     (["train", "nope"], "unknown trainer 'nope'"),
     (["train", "bc", "--config", "missing.json"], "config file not found: missing.json"),
     (["dataset", "--task", "paper-1", "--episodes", "0", "--seed", "0"], "argument --episodes: must be >= 1, got 0"),
