@@ -22,7 +22,7 @@ from train.collect import collect
 from train.curves import load_curves
 from train.datasets import NATIVE_FILE, collect_dataset, write_native
 from train.family import task_scenario
-from train.imitation import TrainConfig, _ImitationRun, round_errors, selection_scenarios, train, training_scenarios
+from train.imitation import TrainConfig, _ImitationRun, rate_jittered_rows, round_errors, selection_scenarios, train, training_scenarios
 from train.shell import RunFolder
 
 TINY = dict(task="paper-1", episodes=2, horizon=10, hidden_sizes=[16], batch_size=64, steps=30,
@@ -129,6 +129,25 @@ def test_label_scale_weighs_each_row_by_its_label_size(tmp_path):
     relative = _ImitationRun(TrainConfig(**TINY, label_scale=5.0), RunFolder(str(tmp_path), ()))
     # |label|² = 25 = label_scale²: the second row weighs half.
     assert float(relative.loss(actions, labels)) == pytest.approx((0.01 + 0.5) / 4)
+
+
+def test_rate_jittered_rows_move_only_the_rate_and_carry_the_experts_labels():
+    episodes = collect(task_scenario("paper-2"), 20, 2, seed=4)
+    rows, labels = np.concatenate([e.observations[:-1].reshape(-1, 23) for e in episodes]), np.concatenate(
+        [e.actions.reshape(-1, 2) for e in episodes])
+    layout = ObservationLayout.for_action_frame("frenet")
+    rate = layout["desired_rate"]
+    # A vanishing move reproduces the collected labels: the relabelling is the expert's own label.
+    same, same_labels = rate_jittered_rows(rows, 1e-300, np.random.default_rng(0), 20.0)
+    np.testing.assert_allclose(same_labels, labels, rtol=0, atol=1e-12)
+    moved, moved_labels = rate_jittered_rows(rows, 0.3, np.random.default_rng(0), 20.0)
+    others = np.ones(rows.shape[1], dtype=bool)
+    others[rate] = False
+    np.testing.assert_array_equal(moved[:, others], rows[:, others])
+    shift = moved[:, rate] - rows[:, rate]
+    assert np.abs(shift).max() <= 0.3 and np.abs(shift).min() > 0 and np.std(shift) > 0.1
+    np.testing.assert_allclose(moved_labels, np.clip(expert_action(moved, layout, ExpertGains()), -20, 20))
+    assert np.abs(moved_labels - labels).max() > 0.01
 
 
 SELECTION = dict(algorithm="dagger", family="small", formations=2, selection_agent_counts=[14], selection_episodes=1,

@@ -51,6 +51,7 @@ SEED_TAGS = {
     "starts": 7_302,  # the starts of every scenario (near-ring starts and reset seeds)
     "noise": 7_303,  # DART's action noise
     "family_order": 7_304,  # the order in which PPO's family slots draw their formations
+    "rate_jitter": 7_305,  # the moved formation rates of imitation's relabelled rows
 }
 # Blocks of the round index of the start and noise streams (``round_index`` below): DAgger's
 # rounds count up from 0; every other consumer has a block of its own.

@@ -45,7 +45,7 @@ from tqdm import tqdm
 from baselines.checkpoints import TRAINING_CHECKPOINT, build_network, load_torch_policy, save_mlp_checkpoint
 from baselines.normaliser import ObservationNormaliser
 from formation_marl import ObservationLayout
-from formation_marl.controller import ExpertGains, expert_own_part
+from formation_marl.controller import ExpertGains, expert_action, expert_own_part
 from formation_marl.io import atomic_write, atomic_write_text
 from train.collect import closed_loop_errors, collect, flat_rows
 from train.datasets import load_dataset
@@ -54,6 +54,7 @@ from train.family import (
     START_ROUNDS,
     TrainingScenario,
     family_scenarios,
+    seed_stream,
     sized_scenarios,
     task_scenario,
 )
@@ -61,7 +62,7 @@ from train.imitation_config import TrainConfig
 from train.run_logger import RunLogger
 from train.shell import ConfigError, RunFolder, Trainer
 
-__all__ = ["TrainConfig", "train", "training_scenarios", "selection_scenarios", "round_errors", "BC_TRAINER", "DAGGER_TRAINER", "STATE_FILE", "OUTPUTS"]
+__all__ = ["TrainConfig", "train", "training_scenarios", "rate_jittered_rows", "selection_scenarios", "round_errors", "BC_TRAINER", "DAGGER_TRAINER", "STATE_FILE", "OUTPUTS"]
 
 STATE_FILE = "state.pt"
 DATA_FOLDER = "data"
@@ -101,9 +102,24 @@ def collect_rows(
         rows, targets = flat_rows(episodes)
         observations.append(rows.astype(np.float32))
         labels.append(targets.astype(np.float32))
+        if config.rate_jitter > 0:
+            rng = seed_stream("rate_jitter", config.seed, *scenario.seed_key, round_index)
+            bound = scenario.env_config(config.horizon).max_acceleration_bound
+            moved, moved_labels = rate_jittered_rows(rows, config.rate_jitter, rng, bound)
+            observations.append(moved.astype(np.float32))
+            labels.append(moved_labels.astype(np.float32))
         if progress is not None:
             progress.update(1)
     return np.concatenate(observations), np.concatenate(labels)
+
+
+def rate_jittered_rows(observations: np.ndarray, jitter: float, rng: np.random.Generator,
+                       bound: float) -> Tuple[np.ndarray, np.ndarray]:
+    """Frenet-frame ``observations`` with Ω moved by uniform draws in ``[-jitter, jitter]``, and the
+    expert's actions there, clipped to ``[-bound, bound]`` as the environment clips its labels."""
+    moved = np.array(observations, dtype=np.float64, copy=True)
+    moved[:, FRENET_LAYOUT["desired_rate"]] += rng.uniform(-jitter, jitter, size=(moved.shape[0], 1))
+    return moved, np.clip(expert_action(moved, FRENET_LAYOUT, ExpertGains()), -bound, bound)
 
 
 def sampling_weights(observations: np.ndarray, power: float) -> np.ndarray:

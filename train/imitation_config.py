@@ -94,6 +94,10 @@ class TrainConfig:
     """Rows are drawn in proportion to ``(REFERENCE_GAP / s)^p`` (at least 1), ``s`` the agent's mean desired
     gap ``(d_i + d_{i-}) / 2`` and ``REFERENCE_GAP = 2π/12``: ``p > 0`` spends more minibatches on large
     formations, whose small gaps need more precise accelerations; 0 draws rows uniformly."""
+    rate_jitter: float = 0.0
+    """Each collected row is added a second time with its formation rate Ω (the ``desired_rate`` field) moved by
+    a uniform draw in ``[-rate_jitter, rate_jitter]`` and labelled by the expert at the moved observation, so
+    the network sees Ω between the few values a family's formations hold; 0: rows as collected."""
     label_scale: Optional[float] = None
     """Each row's squared error is divided by ``1 + |label|² / label_scale²``: near the formation, where the
     expert's accelerations are small, the loss is the plain squared error, and the large accelerations of
@@ -146,7 +150,7 @@ class TrainConfig:
         check_integers(self, ("rounds", "seed", "validation_episodes"), 0)
         if self.round_formations is not None and (not is_integer(self.round_formations) or self.round_formations < 1):
             raise ConfigError(f"round_formations must be an integer >= 1 or null, got {self.round_formations!r}")
-        check_numbers(self, (("noise", 0.0, math.inf), ("obs_std_floor", 0.0, math.inf), ("gap_weight_power", 0.0, 4.0), ("own_weight", 0.0, math.inf), ("learning_rate", 0.0, math.inf),
+        check_numbers(self, (("noise", 0.0, math.inf), ("rate_jitter", 0.0, math.inf), ("obs_std_floor", 0.0, math.inf), ("gap_weight_power", 0.0, 4.0), ("own_weight", 0.0, math.inf), ("learning_rate", 0.0, math.inf),
                                 ("final_lr_fraction", 0.0, 1.0), ("beta", 0.0, 1.0), ("beta_decay", 0.0, 1.0)))
         if self.label_scale is not None and (not isinstance(self.label_scale, (int, float)) or isinstance(
                 self.label_scale, bool) or not math.isfinite(self.label_scale) or self.label_scale <= 0):
