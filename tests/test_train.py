@@ -23,7 +23,7 @@ from train.curves import load_curves
 from train.datasets import NATIVE_FILE, collect_dataset, write_native
 from train.family import task_scenario
 from train.imitation import TrainConfig, _ImitationRun, rate_jittered_rows, round_errors, selection_scenarios, train, training_scenarios
-from train.shell import RunFolder
+from train.shell import ConfigError, RunFolder
 
 TINY = dict(task="paper-1", episodes=2, horizon=10, hidden_sizes=[16], batch_size=64, steps=30,
             checkpoint_every=10, log_every=10, seed=3)
@@ -131,6 +131,12 @@ def test_label_scale_weighs_each_row_by_its_label_size(tmp_path):
     assert float(relative.loss(actions, labels)) == pytest.approx((0.01 + 0.5) / 4)
 
 
+def test_rate_jitter_refuses_a_data_set_alone(tiny_dataset):
+    with pytest.raises(ConfigError, match=r"rate_jitter needs a task or a family \(it relabels the rows it collects\), "
+                                          r"got 0.1 with a data set alone"):
+        TrainConfig(dataset=tiny_dataset, rate_jitter=0.1).validate()
+
+
 def test_rate_jittered_rows_move_only_the_rate_and_carry_the_experts_labels():
     episodes = collect(task_scenario("paper-2"), 20, 2, seed=4)
     rows, labels = np.concatenate([e.observations[:-1].reshape(-1, 23) for e in episodes]), np.concatenate(
@@ -213,7 +219,8 @@ def tiny_flags(out: str) -> List[str]:
     (["train", "bc", "--stepz", "3"], "Unrecognized options: --stepz"),
     (["train", "bc", "--family", "small", "--large-agent-counts", "12"],
      "large_agent_counts must be a list of integers >= 13, got [12]"),
-    (["train", "bc", "--large-agent-counts", "20"], "large_agent_counts needs a family, got task 'paper-1'"),
+    (["train", "bc", "--large-agent-counts", "20"],
+     "large_agent_counts needs a family (its rings join the family's formations), got [20] without one"),
     (["train", "bc", "--family", "small", "--select-round"],
      "select_round needs algorithm dagger on a family (its rounds, scored on the family's validation formations)"),
     (["train", "dagger", "--family", "small", "--selection-agent-counts", "5"],

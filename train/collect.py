@@ -209,8 +209,8 @@ def closed_loop_errors(scenario: TrainingScenario, horizon: int, episodes: int, 
     error = current_error()
     total = error.copy()
     running = np.ones(simulator.num_envs, dtype=bool)
+    act = expert.act if learner is None else learner
     for _ in range(horizon):
-        act = expert.act if learner is None else learner
         action = np.where(running[:, None, None], np.asarray(act(observations), dtype=np.float64), 0.0)
         observations, _, terminated, _, _ = simulator.step(action)
         error = np.where(running, current_error(), error)

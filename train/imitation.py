@@ -62,7 +62,8 @@ from train.imitation_config import TrainConfig
 from train.run_logger import RunLogger
 from train.shell import ConfigError, RunFolder, Trainer
 
-__all__ = ["TrainConfig", "train", "training_scenarios", "rate_jittered_rows", "selection_scenarios", "round_errors", "BC_TRAINER", "DAGGER_TRAINER", "STATE_FILE", "OUTPUTS"]
+__all__ = ["TrainConfig", "train", "training_scenarios", "rate_jittered_rows", "selection_scenarios", "round_errors",
+           "BC_TRAINER", "DAGGER_TRAINER", "STATE_FILE", "OUTPUTS"]
 
 STATE_FILE = "state.pt"
 DATA_FOLDER = "data"

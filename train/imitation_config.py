@@ -134,7 +134,8 @@ class TrainConfig:
                 is_integer(count) and count >= 13 for count in self.large_agent_counts):
             raise ConfigError(f"large_agent_counts must be a list of integers >= 13, got {self.large_agent_counts!r}")
         if self.large_agent_counts and self.family is None:
-            raise ConfigError(f"large_agent_counts needs a family, got task {self.task!r}")
+            raise ConfigError(f"large_agent_counts needs a family (its rings join the family's formations), "
+                              f"got {self.large_agent_counts!r} without one")
         self.large_agent_counts = sorted({int(count) for count in self.large_agent_counts})
         if not isinstance(self.selection_agent_counts, (list, tuple)) or not all(
                 is_integer(count) and count >= 13 for count in self.selection_agent_counts):
@@ -152,6 +153,9 @@ class TrainConfig:
             raise ConfigError(f"round_formations must be an integer >= 1 or null, got {self.round_formations!r}")
         check_numbers(self, (("noise", 0.0, math.inf), ("rate_jitter", 0.0, math.inf), ("obs_std_floor", 0.0, math.inf), ("gap_weight_power", 0.0, 4.0), ("own_weight", 0.0, math.inf), ("learning_rate", 0.0, math.inf),
                                 ("final_lr_fraction", 0.0, 1.0), ("beta", 0.0, 1.0), ("beta_decay", 0.0, 1.0)))
+        if self.rate_jitter > 0 and self.task is None and self.family is None:
+            raise ConfigError(f"rate_jitter needs a task or a family (it relabels the rows it collects), "
+                              f"got {self.rate_jitter!r} with a data set alone")
         if self.label_scale is not None and (not isinstance(self.label_scale, (int, float)) or isinstance(
                 self.label_scale, bool) or not math.isfinite(self.label_scale) or self.label_scale <= 0):
             raise ConfigError(f"label_scale must be a number > 0 or null, got {self.label_scale!r}")
