@@ -441,13 +441,13 @@ def selection_scenarios(config: TrainConfig) -> List[TrainingScenario]:
 def round_errors(config: TrainConfig, learners: Sequence[Callable[[np.ndarray], np.ndarray]]) -> np.ndarray:
     """Per learner, the geometric mean over the selection formations (each weighted equally) of its
     closed-loop formation error relative to the expert's on the same starts (1: the expert)."""
-    logs = np.zeros((len(learners), 0))
+    per_formation = []
     for scenario in selection_scenarios(config):
         arguments = (scenario, config.horizon, config.selection_episodes, config.seed, START_ROUNDS["validation"])
         expert = closed_loop_errors(*arguments)
-        ratios = [np.log(closed_loop_errors(*arguments, learner=learner) / expert).mean() for learner in learners]
-        logs = np.concatenate([logs, np.array(ratios)[:, None]], axis=1)
-    means = logs.mean(axis=1)
+        per_formation.append([np.log(closed_loop_errors(*arguments, learner=learner) / expert).mean()
+                              for learner in learners])
+    means = np.mean(per_formation, axis=0)
     return np.exp(np.where(np.isfinite(means), means, np.inf))
 
 
