@@ -45,8 +45,8 @@ from scipy import stats
 
 from eval.rollout import Trajectory, rollout
 from eval.suite import EvalTask
-from formation_marl.io import atomic_write_text
 from formation_marl.failures import failure_steps, surviving_formation
+from formation_marl.io import atomic_write_text
 from formation_marl.metrics import episode_metrics, formation_error, formation_errors, winding_number
 
 __all__ = [

@@ -11,13 +11,12 @@ import torch
 
 pytest.importorskip("benchmarl", reason="BenchMARL is not installed (its own venv: pip install -e '.[benchmarl]')")
 
+from benchmarl.experiment import Experiment  # noqa: E402
 from torchrl.envs.utils import check_env_specs  # noqa: E402
 
 from baselines.checkpoints import TorchMLPPolicy  # noqa: E402
 from eval.suite import DEFAULT_SUITE, get_task  # noqa: E402
 from formation_marl_cli.main import main as formation_marl  # noqa: E402
-from benchmarl.experiment import Experiment  # noqa: E402
-
 from train import benchmarl_run  # noqa: E402
 from train.benchmarl_config import BenchMARLConfig  # noqa: E402
 from train.benchmarl_run import EXPORT_TOLERANCE, build_experiment, export_difference, export_policy  # noqa: E402

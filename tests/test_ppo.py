@@ -14,9 +14,9 @@ torch = pytest.importorskip("torch")
 
 import formation_marl as fm  # noqa: E402
 from baselines.checkpoints import PolicyLoadError, SB3Policy, TorchMLPPolicy, build_mlp, save_mlp_checkpoint  # noqa: E402
-from train.curves import LearningCurve, read_marl_eval, summarize, to_marl_eval  # noqa: E402
 from formation_marl_cli.curves import run_curves  # noqa: E402
 from train.cli import run_train  # noqa: E402
+from train.curves import LearningCurve, read_marl_eval, summarize, to_marl_eval  # noqa: E402
 from train.ppo import PPOConfig, train_ppo  # noqa: E402
 
 

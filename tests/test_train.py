@@ -22,7 +22,15 @@ from train.collect import collect
 from train.curves import load_curves
 from train.datasets import NATIVE_FILE, collect_dataset, write_native
 from train.family import task_scenario
-from train.imitation import TrainConfig, _ImitationRun, rate_jittered_rows, round_errors, selection_scenarios, train, training_scenarios
+from train.imitation import (
+    TrainConfig,
+    _ImitationRun,
+    rate_jittered_rows,
+    round_errors,
+    selection_scenarios,
+    train,
+    training_scenarios,
+)
 from train.shell import ConfigError, RunFolder
 
 TINY = dict(task="paper-1", episodes=2, horizon=10, hidden_sizes=[16], batch_size=64, steps=30,

@@ -227,7 +227,6 @@ class _ImitationRun:
 
     def train_until(self, last_step: int, stop_at_step: Optional[int], progress: Any) -> bool:
         """Minibatch steps up to ``last_step``; ``False`` when stopped at ``stop_at_step`` first."""
-        torch = self.torch
         config = self.config
         started = time.perf_counter() - self.seconds
         running_loss = 0.0
