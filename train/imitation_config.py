@@ -11,7 +11,7 @@ from baselines.normaliser import OBS_STD_FLOOR
 from formation_marl.validation import is_integer
 from train.datasets import DatasetError, load_dataset
 from train.family import FAMILIES, resolve_task_name
-from train.shell import ConfigError, check_integers, check_network, check_numbers
+from train.shell import ConfigError, check_integers, check_network, check_numbers, check_ring_sizes
 
 __all__ = ["TrainConfig", "ALGORITHMS"]
 
@@ -130,17 +130,11 @@ class TrainConfig:
             raise ConfigError(f"unknown training family {self.family!r}; known families: {', '.join(FAMILIES)}")
         if not is_integer(self.max_agents) or self.max_agents < 13:
             raise ConfigError(f"max_agents must be an integer >= 13, got {self.max_agents!r}")
-        if not isinstance(self.large_agent_counts, (list, tuple)) or not all(
-                is_integer(count) and count >= 13 for count in self.large_agent_counts):
-            raise ConfigError(f"large_agent_counts must be a list of integers >= 13, got {self.large_agent_counts!r}")
+        check_ring_sizes(self, "large_agent_counts")
         if self.large_agent_counts and self.family is None:
             raise ConfigError(f"large_agent_counts needs a family (its rings join the family's formations), "
                               f"got {self.large_agent_counts!r} without one")
-        self.large_agent_counts = sorted({int(count) for count in self.large_agent_counts})
-        if not isinstance(self.selection_agent_counts, (list, tuple)) or not all(
-                is_integer(count) and count >= 13 for count in self.selection_agent_counts):
-            raise ConfigError(f"selection_agent_counts must be a list of integers >= 13, got {self.selection_agent_counts!r}")
-        self.selection_agent_counts = sorted({int(count) for count in self.selection_agent_counts})
+        check_ring_sizes(self, "selection_agent_counts")
         if not isinstance(self.select_round, bool):
             raise ConfigError(f"select_round must be true or false, got {self.select_round!r}")
         if self.select_round and (self.algorithm != "dagger" or self.family is None):

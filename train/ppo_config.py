@@ -9,9 +9,17 @@ from typing import Any, Dict, List, Optional
 
 from baselines.checkpoints import PolicyLoadError, read_mlp_checkpoint
 from baselines.normaliser import OBS_STD_FLOOR
-from formation_marl.validation import is_integer, is_real_number
+from formation_marl.validation import is_real_number
 from train.family import FAMILIES, resolve_task_name
-from train.shell import ConfigError, check_env_fields, check_integers, check_network, check_numbers, parse_env_fields
+from train.shell import (
+    ConfigError,
+    check_env_fields,
+    check_integers,
+    check_network,
+    check_numbers,
+    check_ring_sizes,
+    parse_env_fields,
+)
 
 __all__ = ["PPOConfig", "env_overrides"]
 
@@ -148,10 +156,7 @@ class PPOConfig:
             raise ConfigError(f"reward must be 'local' or 'team', got {self.reward!r}")
         check_network(self)
         check_integers(self, ("large_envs_per_agent_count",), 1)
-        if not isinstance(self.large_agent_counts, (list, tuple)) or not all(
-                is_integer(count) and count >= 13 for count in self.large_agent_counts):
-            raise ConfigError(f"large_agent_counts must be a list of integers >= 13, got {self.large_agent_counts!r}")
-        self.large_agent_counts = sorted({int(count) for count in self.large_agent_counts})
+        check_ring_sizes(self, "large_agent_counts")
         if self.large_agent_counts and self.family is None:
             raise ConfigError("large_agent_counts adds ring sizes to a family: give family too")
         if not isinstance(self.residual, bool):

@@ -229,6 +229,15 @@ def check_integers(config: Any, names: Sequence[str], minimum: int) -> None:
             raise ConfigError(f"{name} must be an integer >= {minimum}, got {value!r}")
 
 
+def check_ring_sizes(config: Any, name: str, minimum: int = 13) -> None:
+    """The field ``name`` is a list of integers ``>= minimum`` (ring sizes); it is replaced by its
+    sorted distinct values. :class:`ConfigError` naming the field and the value otherwise."""
+    value = getattr(config, name)
+    if not isinstance(value, (list, tuple)) or not all(is_integer(count) and count >= minimum for count in value):
+        raise ConfigError(f"{name} must be a list of integers >= {minimum}, got {value!r}")
+    setattr(config, name, sorted({int(count) for count in value}))
+
+
 def check_numbers(config: Any, bounds: Sequence[Tuple[str, float, float]]) -> None:
     """Each ``(name, low, high)``: the field is a finite number in ``[low, high]``."""
     for name, low, high in bounds:
