@@ -16,15 +16,17 @@ from baselines import LimitCycleExpert
 from baselines.checkpoints import TorchMLPPolicy, read_mlp_checkpoint
 from formation_marl import FormationSimulator, ObservationLayout
 from formation_marl.controller import ExpertGains, expert_action
+from formation_marl.prediction import predictive_expert_action
 from formation_marl_cli.curves import run_curves
 from formation_marl_cli.main import main
-from train.collect import collect
+from train.collect import collect, teacher_actions
 from train.curves import load_curves
 from train.datasets import NATIVE_FILE, collect_dataset, write_native
 from train.family import task_scenario
 from train.imitation import (
     TrainConfig,
     _ImitationRun,
+    collect_rows,
     rate_jittered_rows,
     round_errors,
     selection_scenarios,
@@ -164,6 +166,43 @@ def test_rate_jittered_rows_move_only_the_rate_and_carry_the_experts_labels():
     assert np.abs(moved_labels - labels).max() > 0.01
 
 
+def test_the_predictive_teacher_labels_and_drives_the_collection():
+    scenario = task_scenario("paper-2")
+    dt = scenario.env_config(20).dt
+    taught = collect(scenario, 20, 2, seed=4, teacher="predictive-expert")
+    plain = collect(scenario, 20, 2, seed=4)
+    layout = ObservationLayout.for_action_frame("frenet")
+    for episode, reference in zip(taught, plain):
+        rows = episode.observations[:-1]
+        np.testing.assert_allclose(episode.actions, np.clip(predictive_expert_action(rows, layout, ExpertGains(), dt),
+                                                            -20, 20), rtol=0, atol=1e-12)
+        # The teacher also acts: the executed actions are its labels, and it visits other states.
+        np.testing.assert_array_equal(episode.executed_actions, episode.actions)
+        np.testing.assert_array_equal(episode.observations[0], reference.observations[0])
+        assert np.abs(episode.observations[-1] - reference.observations[-1]).max() > 1e-4
+        assert np.abs(episode.actions[0] - reference.actions[0]).max() > 1e-4
+
+
+def test_rate_jittered_rows_carry_the_predictive_teachers_labels():
+    config = TrainConfig(task="paper-2", episodes=2, horizon=20, seed=4, teacher="predictive-expert",
+                         rate_jitter=1e-300).validate()
+    rows, labels = collect_rows(config, [task_scenario("paper-2")], 0)
+    half = rows.shape[0] // 2
+    # The relabelled copy at a vanishing move: the teacher of the rows it copies, at the same control period.
+    np.testing.assert_array_equal(rows[half:], rows[:half])
+    np.testing.assert_allclose(labels[half:], labels[:half], rtol=0, atol=1e-5)
+    assert np.abs(labels[:half] - np.clip(teacher_actions(rows[:half].astype(np.float64), "expert", 0.05), -20, 20)
+                  ).max() > 1e-3
+
+
+def test_teacher_refuses_a_data_set(tiny_dataset):
+    with pytest.raises(ConfigError, match=r"teacher 'predictive-expert' needs a task or a family to collect from "
+                                          r"\(a data set's labels are the expert's\), got dataset "):
+        TrainConfig(dataset=tiny_dataset, teacher="predictive-expert").validate()
+    with pytest.raises(ValueError, match=r"teacher must be one of \['expert', 'predictive-expert'\], got 'oracle'"):
+        collect(task_scenario("paper-1"), 2, 1, seed=0, teacher="oracle")
+
+
 SELECTION = dict(algorithm="dagger", family="small", formations=2, selection_agent_counts=[14], selection_episodes=1,
                  episodes=1, near_ring_episodes=1, horizon=6, hidden_sizes=[8], batch_size=32, steps=3, rounds=2,
                  steps_per_round=3, log_every=1, seed=1)
@@ -234,6 +273,10 @@ def tiny_flags(out: str) -> List[str]:
     (["train", "dagger", "--family", "small", "--selection-agent-counts", "5"],
      "selection_agent_counts must be a list of integers >= 13, got [5]"),
     (["train", "bc", "--label-scale", "0"], "label_scale must be a number > 0 or null, got 0.0"),
+    (["train", "bc", "--teacher", "oracle"], "teacher must be one of ['expert', 'predictive-expert'], got 'oracle'"),
+    (["train", "bc", "--teacher", "predictive-expert", "--architecture", "gap-scaled"],
+     "teacher 'predictive-expert' needs architecture 'mlp' (the 'gap-scaled' network's own part learns the "
+     "expert's own term), got 'gap-scaled'"),
     (["train", "nope"], "unknown trainer 'nope'"),
     (["train", "bc", "--config", "missing.json"], "config file not found: missing.json"),
     (["dataset", "--task", "paper-1", "--episodes", "0", "--seed", "0"], "argument --episodes: must be >= 1, got 0"),

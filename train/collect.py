@@ -1,11 +1,16 @@
 """Expert-labelled rollouts on the batched simulator: the data of BC data sets and DAgger rounds.
 
 One call runs the ``B`` episodes of one :class:`~train.family.TrainingScenario` together.
-At every step the expert labels the observation the agents actually saw; what the
-environment executes is the expert's action (optionally plus Gaussian noise, DART), or
-for DAgger a β-mixture of the expert and the learner, or another behaviour policy (the
-quality tiers of :mod:`train.offline_tiers`). Labels are always the clean expert action, so
+At every step the teacher labels the observation the agents actually saw; what the
+environment executes is the teacher's action (optionally plus Gaussian noise, DART), or
+for DAgger a β-mixture of the teacher and the learner, or another behaviour policy (the
+quality tiers of :mod:`train.offline_tiers`). Labels are always the teacher's clean action, so
 noise, the learner and the behaviour change which states are visited, never the targets.
+
+The teacher (:data:`TEACHERS`) is the paper's law (``expert``, the default and what data
+sets hold) or the same law evaluated at the state predicted half a control period ahead
+(``predictive-expert``, :func:`formation_marl.prediction.predictive_expert_action`), the
+sampled-data version that makes up for the zero-order hold.
 """
 
 from __future__ import annotations
@@ -17,11 +22,17 @@ import numpy as np
 
 from baselines import LimitCycleExpert
 from formation_marl import FormationSimulator
+from formation_marl.controller import ExpertGains, expert_action
 from formation_marl.metrics import formation_error, formation_errors
+from formation_marl.observation import ObservationLayout
+from formation_marl.prediction import predictive_expert_action
 from train.family import TrainingScenario, reset_seed, scenario_starts, seed_stream
 
-__all__ = ["Episode", "Behaviour", "flat_rows", "collect", "zero_behaviour", "reference_returns", "episode_return",
-           "closed_loop_errors"]
+__all__ = ["Episode", "Behaviour", "TEACHERS", "teacher_actions", "flat_rows", "collect", "zero_behaviour",
+           "reference_returns", "episode_return", "closed_loop_errors"]
+
+TEACHERS = ("expert", "predictive-expert")
+FRENET_LAYOUT = ObservationLayout.for_action_frame("frenet")
 
 Learner = Callable[[np.ndarray], np.ndarray]
 # behaviour(observations (B, N, obs_dim), expert actions (B, N, 2), rng) -> executed actions (B, N, 2)
@@ -69,6 +80,20 @@ class Episode:
         return int(self.actions.shape[1])
 
 
+def _check_teacher(teacher: str) -> None:
+    if teacher not in TEACHERS:
+        raise ValueError(f"teacher must be one of {list(TEACHERS)}, got {teacher!r}")
+
+
+def teacher_actions(observations: np.ndarray, teacher: str, dt: float) -> np.ndarray:
+    """The teacher's Frenet-frame actions ``(..., 2)`` at Frenet-frame ``observations``, unclipped:
+    the law the collection's :class:`~baselines.LimitCycleExpert` computes for a control period ``dt``."""
+    _check_teacher(teacher)
+    if teacher == "predictive-expert":
+        return predictive_expert_action(observations, FRENET_LAYOUT, ExpertGains(), dt)
+    return expert_action(observations, FRENET_LAYOUT, ExpertGains())
+
+
 def flat_rows(episodes: Sequence[Episode], dtype: Any = np.float64) -> Tuple[np.ndarray, np.ndarray]:
     """The parameter-sharing view: ``(obs (M, obs_dim), label (M, 2))``, one row per agent and
     step (the observation each label was computed from)."""
@@ -103,6 +128,7 @@ def collect(
     beta: float = 1.0,
     record_state: bool = True,
     behaviour: Optional[Behaviour] = None,
+    teacher: str = "expert",
 ) -> List[Episode]:
     """Run ``episodes`` episodes of ``horizon`` steps and label every visited observation;
     an episode that terminates early is cut at its last step.
@@ -117,9 +143,11 @@ def collect(
         record_state: keep the centralised state (data sets do; DAgger rounds do not need it).
         behaviour: executes ``behaviour(observations, expert actions, rng)`` instead of the
             expert's action (before the learner mixture and the noise).
+        teacher: who labels and acts (:data:`TEACHERS`); "the expert" above is this teacher.
     """
+    _check_teacher(teacher)
     simulator = _make_simulator(scenario, horizon, episodes)
-    expert = LimitCycleExpert(simulator)
+    expert = LimitCycleExpert(simulator, predictive=teacher == "predictive-expert")
     rng = seed_stream("noise", int(seed), *scenario.seed_key, int(round_index))
     observations = _reset(simulator, scenario, seed, round_index)
     count, num_agents, obs_dim = observations.shape

@@ -1,7 +1,10 @@
 """Behaviour cloning and DAgger for one parameter-sharing MLP policy (torch, CPU).
 
 Both train ``obs (obs_dim,) -> Frenet-frame acceleration (2,)`` by mean-squared error
-against the expert's clean labels, shared by every agent of every formation:
+against the teacher's clean labels, shared by every agent of every formation. The teacher
+is the expert (the paper's law), or with ``teacher = "predictive-expert"`` the same law at the
+state predicted half a control period ahead (:mod:`train.collect`); "expert" below is the
+teacher.
 
 * **BC**: the data are expert rollouts (a data set file, or collected in memory from a task
   or a training family, optionally with DART noise), trained for ``steps`` minibatches.
@@ -45,9 +48,9 @@ from tqdm import tqdm
 from baselines.checkpoints import TRAINING_CHECKPOINT, build_network, load_torch_policy, save_mlp_checkpoint
 from baselines.normaliser import ObservationNormaliser
 from formation_marl import ObservationLayout
-from formation_marl.controller import ExpertGains, expert_action, expert_own_part
+from formation_marl.controller import ExpertGains, expert_own_part
 from formation_marl.io import atomic_write, atomic_write_text
-from train.collect import closed_loop_errors, collect, flat_rows
+from train.collect import closed_loop_errors, collect, flat_rows, teacher_actions
 from train.datasets import load_dataset
 from train.family import (
     FORMATION_BLOCKS,
@@ -99,14 +102,16 @@ def collect_rows(
     observations, labels = [], []
     for scenario in scenarios:
         episodes = collect(scenario, config.horizon, _episodes_for(config, scenario), config.seed, noise=noise,
-                           round_index=round_index, learner=learner, beta=beta, record_state=False)
+                           round_index=round_index, learner=learner, beta=beta, record_state=False,
+                           teacher=config.teacher)
         rows, targets = flat_rows(episodes)
         observations.append(rows.astype(np.float32))
         labels.append(targets.astype(np.float32))
         if config.rate_jitter > 0:
             rng = seed_stream("rate_jitter", config.seed, *scenario.seed_key, round_index)
-            bound = scenario.env_config(config.horizon).max_acceleration_bound
-            moved, moved_labels = rate_jittered_rows(rows, config.rate_jitter, rng, bound)
+            env_config = scenario.env_config(config.horizon)
+            moved, moved_labels = rate_jittered_rows(rows, config.rate_jitter, rng, env_config.max_acceleration_bound,
+                                                     config.teacher, env_config.dt)
             observations.append(moved.astype(np.float32))
             labels.append(moved_labels.astype(np.float32))
         if progress is not None:
@@ -114,13 +119,14 @@ def collect_rows(
     return np.concatenate(observations), np.concatenate(labels)
 
 
-def rate_jittered_rows(observations: np.ndarray, jitter: float, rng: np.random.Generator,
-                       bound: float) -> Tuple[np.ndarray, np.ndarray]:
+def rate_jittered_rows(observations: np.ndarray, jitter: float, rng: np.random.Generator, bound: float,
+                       teacher: str = "expert", dt: Optional[float] = None) -> Tuple[np.ndarray, np.ndarray]:
     """Frenet-frame ``observations`` with Ω moved by uniform draws in ``[-jitter, jitter]``, and the
-    expert's actions there, clipped to ``[-bound, bound]`` as the environment clips its labels."""
+    teacher's actions there (:func:`train.collect.teacher_actions`; ``dt``, the control period, for the
+    predictive expert), clipped to ``[-bound, bound]`` as the collection clips its labels."""
     moved = np.array(observations, dtype=np.float64, copy=True)
     moved[:, FRENET_LAYOUT["desired_rate"]] += rng.uniform(-jitter, jitter, size=(moved.shape[0], 1))
-    return moved, np.clip(expert_action(moved, FRENET_LAYOUT, ExpertGains()), -bound, bound)
+    return moved, np.clip(teacher_actions(moved, teacher, dt), -bound, bound)
 
 
 def sampling_weights(observations: np.ndarray, power: float) -> np.ndarray:

@@ -9,6 +9,7 @@ from typing import List, Optional
 from baselines.checkpoints import ARCHITECTURES
 from baselines.normaliser import OBS_STD_FLOOR
 from formation_marl.validation import is_integer
+from train.collect import TEACHERS
 from train.datasets import DatasetError, load_dataset
 from train.family import FAMILIES, resolve_task_name
 from train.shell import ConfigError, check_integers, check_network, check_numbers, check_ring_sizes
@@ -45,6 +46,11 @@ class TrainConfig:
     """Starts per large-N formation (near-ring starts; each holds many agents)."""
     horizon: int = 300
     """Steps per collected episode."""
+    teacher: str = "expert"
+    """Who labels every collected row and acts in the collection rollouts: ``expert`` (the paper's law) or
+    ``predictive-expert`` (the law at the state predicted half a control period ahead, for the environment's
+    control period; :func:`formation_marl.prediction.predictive_expert_action`). The network imitates it,
+    so a ``predictive-expert`` student is tied to the control period it was trained at."""
     noise: float = 0.0
     """DART: standard deviation of the Gaussian noise added to the executed expert action."""
     seed: int = 0
@@ -158,6 +164,14 @@ class TrainConfig:
         check_network(self)
         if self.architecture not in ARCHITECTURES:
             raise ConfigError(f"architecture must be one of {list(ARCHITECTURES)}, got {self.architecture!r}")
+        if self.teacher not in TEACHERS:
+            raise ConfigError(f"teacher must be one of {list(TEACHERS)}, got {self.teacher!r}")
+        if self.teacher != "expert" and self.dataset is not None:
+            raise ConfigError(f"teacher {self.teacher!r} needs a task or a family to collect from (a data set's "
+                              f"labels are the expert's), got dataset {self.dataset!r}")
+        if self.teacher != "expert" and self.architecture != "mlp":
+            raise ConfigError(f"teacher {self.teacher!r} needs architecture 'mlp' (the {self.architecture!r} "
+                              f"network's own part learns the expert's own term), got {self.architecture!r}")
         if self.dataset is not None and self.algorithm == "bc":
             try:
                 load_dataset(self.dataset)
