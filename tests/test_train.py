@@ -5,6 +5,7 @@ weights, and bad flags or files exit 2 without overwriting anything."""
 from __future__ import annotations
 
 import csv
+import glob
 import json
 import os
 from typing import Any, List, Tuple
@@ -33,7 +34,7 @@ from train.imitation import (
     train,
     training_scenarios,
 )
-from train.shell import ConfigError, RunFolder
+from train.shell import ConfigError, RunFolder, config_from_values, read_config_file
 
 TINY = dict(task="paper-1", episodes=2, horizon=10, hidden_sizes=[16], batch_size=64, steps=30,
             checkpoint_every=10, log_every=10, seed=3)
@@ -201,6 +202,18 @@ def test_teacher_refuses_a_data_set(tiny_dataset):
         TrainConfig(dataset=tiny_dataset, teacher="predictive-expert").validate()
     with pytest.raises(ValueError, match=r"teacher must be one of \['expert', 'predictive-expert'\], got 'oracle'"):
         collect(task_scenario("paper-1"), 2, 1, seed=0, teacher="oracle")
+
+
+REPOSITORY = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+IMITATION_CONFIGS = sorted(glob.glob(os.path.join(REPOSITORY, "train", "configs", "bc-*.json"))
+                           + glob.glob(os.path.join(REPOSITORY, "train", "configs", "dagger-*.json")))
+
+
+@pytest.mark.parametrize("path", IMITATION_CONFIGS, ids=os.path.basename)
+def test_the_shipped_imitation_configs_validate(path):
+    algorithm = os.path.basename(path).split("-")[0]
+    config = config_from_values(TrainConfig, {"algorithm": algorithm, **read_config_file(path, TrainConfig)})
+    assert config.algorithm == algorithm and (config.family or config.task or config.dataset)
 
 
 SELECTION = dict(algorithm="dagger", family="small", formations=2, selection_agent_counts=[14], selection_episodes=1,
