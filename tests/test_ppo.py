@@ -206,6 +206,20 @@ def test_marl_eval_layout_and_round_trip(tmp_path):
     assert np.all(summary.low < summary.mean) and np.all(summary.high > summary.mean) and summary.seeds == 3
 
 
+def test_curve_summary_keeps_the_last_point_when_seeds_end_at_different_steps():
+    curves = []
+    for seed, last in enumerate((330, 310, 320)):
+        curve = LearningCurve("dagger", "default", seed)
+        for step, score in ((0, 0.5), (100, 0.7), (last, 0.9)):
+            curve.add(step, 1.0, score=[score] * 2)
+        curves.append(curve)
+    summary = summarize(curves)
+    # The common range ends at the earliest last step, 310; every seed is interpolated there.
+    np.testing.assert_allclose(summary.x, [0, 100, 310])
+    np.testing.assert_allclose(summary.mean[:2], [0.5, 0.7])
+    assert 0.88 < summary.mean[-1] < 0.9
+
+
 def test_curves_of_labelled_runs_put_every_algorithm_in_one_marl_eval_file(trained_run, tmp_path, capsys):
     out = str(tmp_path / "both")
     assert run_curves(["--run", f"first={trained_run}", "--run", f"second={trained_run}", "--task", "paper-1-v0",

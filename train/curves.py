@@ -277,7 +277,8 @@ def summarize(curves: Sequence[LearningCurve], metric: str = "score", x: str = "
     """Mean and 95% t-interval over the seeds of ``curves`` (one algorithm and task).
 
     Seeds are evaluated at different steps or times in general, so each seed's curve is
-    linearly interpolated onto the first seed's x values inside the range all seeds cover.
+    linearly interpolated onto the first seed's x values, those outside the range all seeds
+    cover moved to its ends: seeds whose last points differ a little still give a last point.
 
     Args:
         curves: one curve per seed.
@@ -294,9 +295,7 @@ def summarize(curves: Sequence[LearningCurve], metric: str = "score", x: str = "
     xs = [curve.steps().astype(np.float64) if x == "step" else curve.wall_seconds() for curve in curves]
     ys = [curve.means(metric) for curve in curves]
     start, stop = max(values[0] for values in xs), min(values[-1] for values in xs)
-    grid = xs[0][(xs[0] >= start) & (xs[0] <= stop)]
-    if grid.size == 0:
-        grid = np.array([stop])
+    grid = np.unique(np.clip(xs[0], start, stop)) if start <= stop else np.array([stop])
     table = np.stack([np.interp(grid, values, means) for values, means in zip(xs, ys)])
     mean = table.mean(axis=0)
     if len(curves) == 1:
