@@ -85,9 +85,10 @@ def _check_teacher(teacher: str) -> None:
         raise ValueError(f"teacher must be one of {list(TEACHERS)}, got {teacher!r}")
 
 
-def teacher_actions(observations: np.ndarray, teacher: str, dt: float) -> np.ndarray:
+def teacher_actions(observations: np.ndarray, teacher: str, dt: Optional[float]) -> np.ndarray:
     """The teacher's Frenet-frame actions ``(..., 2)`` at Frenet-frame ``observations``, unclipped:
-    the law the collection's :class:`~baselines.LimitCycleExpert` computes for a control period ``dt``."""
+    the law the collection's :class:`~baselines.LimitCycleExpert` computes for a control period ``dt``
+    (needed by the predictive expert only)."""
     _check_teacher(teacher)
     if teacher == "predictive-expert":
         return predictive_expert_action(observations, FRENET_LAYOUT, ExpertGains(), dt)
