@@ -27,7 +27,7 @@ from train.family import TrainingScenario
 
 PROBE_STREAM = 77  # the first entropy word of the probes' start streams (training families use 0-2)
 BROKEN_RATIO = 3.0
-# The expert's time-mean error on a broken start is of the zero policy's order (5-10); on a held ring, about 0.1.
+# A held 200-ring has a time-mean error E of about 0.1; E above 1 is an average gap error above one mean gap.
 BROKEN_ERROR = 1.0
 
 

@@ -28,7 +28,7 @@ from formation_marl.observation import ObservationLayout
 from formation_marl.prediction import predictive_expert_action
 from train.family import TrainingScenario, reset_seed, scenario_starts, seed_stream
 
-__all__ = ["Episode", "Behaviour", "TEACHERS", "teacher_actions", "flat_rows", "collect", "zero_behaviour",
+__all__ = ["Episode", "Behaviour", "TEACHERS", "FRENET_LAYOUT", "teacher_actions", "flat_rows", "collect", "zero_behaviour",
            "reference_returns", "episode_return", "closed_loop_errors"]
 
 TEACHERS = ("expert", "predictive-expert")

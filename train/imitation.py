@@ -47,10 +47,9 @@ from tqdm import tqdm
 
 from baselines.checkpoints import TRAINING_CHECKPOINT, build_network, load_torch_policy, save_mlp_checkpoint
 from baselines.normaliser import ObservationNormaliser
-from formation_marl import ObservationLayout
 from formation_marl.controller import ExpertGains, expert_own_part
 from formation_marl.io import atomic_write, atomic_write_text
-from train.collect import closed_loop_errors, collect, flat_rows, teacher_actions
+from train.collect import FRENET_LAYOUT, closed_loop_errors, collect, flat_rows, teacher_actions
 from train.datasets import load_dataset
 from train.family import (
     FORMATION_BLOCKS,
@@ -71,7 +70,6 @@ __all__ = ["TrainConfig", "train", "training_scenarios", "rate_jittered_rows", "
 STATE_FILE = "state.pt"
 DATA_FOLDER = "data"
 REFERENCE_GAP = 2.0 * math.pi / 12.0
-FRENET_LAYOUT = ObservationLayout.for_action_frame("frenet")
 
 
 # ---------------------------------------------------------------------------- data
@@ -134,8 +132,8 @@ def sampling_weights(observations: np.ndarray, power: float) -> np.ndarray:
     :attr:`TrainConfig.gap_weight_power`)."""
     if power == 0:
         return np.ones(observations.shape[0])
-    layout = ObservationLayout.for_action_frame("frenet")
-    mean_gap = 0.5 * (observations[:, layout["desired_gap_next"]][:, 0] + observations[:, layout["desired_gap_prev"]][:, 0])
+    mean_gap = 0.5 * (observations[:, FRENET_LAYOUT["desired_gap_next"]][:, 0]
+                      + observations[:, FRENET_LAYOUT["desired_gap_prev"]][:, 0])
     return np.maximum((REFERENCE_GAP / mean_gap.astype(np.float64)) ** power, 1.0)
 
 
