@@ -7,10 +7,13 @@
   network maps a normalised observation ``(obs - obs_mean) / obs_std`` to a Frenet-frame
   acceleration and is shared by all agents. Loaded with ``torch.load(weights_only=True)``,
   so a checkpoint cannot run code.
-* ``*.pt`` with ``format = "formation-marl-residual-v1"`` — a **residual policy on the expert**
+* ``*.pt`` with ``format = "formation-marl-residual-v2"`` — a **residual policy on the expert**
   (:class:`ResidualPolicy`): the same payload, plus ``config["residual"] = {"gate_scale",
-  "expert_gains"}``. Its action is the paper's law from the observation plus the network's
-  correction scaled by :func:`correction_gate`, which vanishes at the agent's desired state.
+  "expert_gains", "law", "dt"}``. Its action is the expert's law from the observation (``law``
+  one of :data:`formation_marl.prediction.EXPERT_LAWS` with the gains ``expert_gains``; ``dt``,
+  the control period, for the predictive law, else ``None``) plus the network's correction
+  scaled by :func:`correction_gate`, which vanishes at the agent's desired state. Files of
+  ``formation-marl-residual-v1`` (no ``law`` or ``dt``: the plain law) load as before.
 * ``*.pt`` with ``format = "formation-marl-gap-scaled-v1"`` — a learned policy whose network
   is :class:`baselines.gap_scaled.GapScaledNetwork` (its feedback on the gaps scales with the
   desired gaps); the same payload, ``config["architecture"] = "gap-scaled"``, the normaliser
@@ -29,13 +32,16 @@ import numpy as np
 
 from baselines.normaliser import ObservationNormaliser
 from formation_marl import ObservationLayout
-from formation_marl.controller import ExpertGains, expert_action
+from formation_marl.controller import ExpertGains
 from formation_marl.io import atomic_write
-from formation_marl.validation import is_integer
+from formation_marl.prediction import EXPERT_LAWS, law_action
+from formation_marl.validation import is_integer, is_real_number
 
 __all__ = [
     "MLP_FORMAT",
     "RESIDUAL_FORMAT",
+    "RESIDUAL_FORMAT_V1",
+    "RESIDUAL_FORMATS",
     "GAP_SCALED_FORMAT",
     "ARCHITECTURES",
     "build_network",
@@ -57,9 +63,12 @@ __all__ = [
 ]
 
 MLP_FORMAT = "formation-marl-mlp-v1"
-RESIDUAL_FORMAT = "formation-marl-residual-v1"
+RESIDUAL_FORMAT = "formation-marl-residual-v2"
+# The first residual format: the plain law only (no ``law`` or ``dt`` in its config).
+RESIDUAL_FORMAT_V1 = "formation-marl-residual-v1"
+RESIDUAL_FORMATS = (RESIDUAL_FORMAT_V1, RESIDUAL_FORMAT)
 GAP_SCALED_FORMAT = "formation-marl-gap-scaled-v1"
-CHECKPOINT_FORMATS = (MLP_FORMAT, RESIDUAL_FORMAT, GAP_SCALED_FORMAT)
+CHECKPOINT_FORMATS = (MLP_FORMAT, RESIDUAL_FORMAT_V1, RESIDUAL_FORMAT, GAP_SCALED_FORMAT)
 # Network architectures of a .pt policy: a plain MLP, or GapScaledNetwork.
 ARCHITECTURES = ("mlp", "gap-scaled")
 # The checkpoint file inside a training output folder (``formation-marl train ... --out DIR``).
@@ -115,7 +124,8 @@ def save_mlp_checkpoint(
     architecture: str = "mlp",
 ) -> None:
     """Write a ``.pt`` checkpoint that :class:`TorchMLPPolicy` loads (normaliser statistics included);
-    with ``residual`` (``{"gate_scale": s, "expert_gains": {"lam1", "lam2", "mu", "sigma"}}``)
+    with ``residual`` (``{"gate_scale": s, "expert_gains": {"lam1", "lam2", "mu", "sigma"}}``, and
+    optionally ``"law"`` (default ``"expert"``) and ``"dt"`` (required by the predictive law))
     a residual policy's checkpoint that :class:`ResidualPolicy` loads; with ``architecture``
     ``"gap-scaled"`` a ``formation-marl-gap-scaled-v1`` checkpoint of that network.
 
@@ -133,8 +143,15 @@ def save_mlp_checkpoint(
         "obs_std": None if obs_std is None else np.asarray(obs_std, dtype=np.float64).tolist(),
     }
     if residual is not None:
+        law = residual.get("law", "expert")
+        dt = residual.get("dt")
+        if law not in EXPERT_LAWS:
+            raise ValueError(f"save_mlp_checkpoint: residual law must be one of {list(EXPERT_LAWS)}, got {law!r}")
+        if law == "predictive-expert" and not (is_real_number(dt) and 0 < dt < float("inf")):
+            raise ValueError(f"save_mlp_checkpoint: the predictive law needs the control period dt > 0, got {dt!r}")
         config["residual"] = {"gate_scale": float(residual["gate_scale"]),
-                              "expert_gains": {name: float(value) for name, value in residual["expert_gains"].items()}}
+                              "expert_gains": {name: float(value) for name, value in residual["expert_gains"].items()},
+                              "law": law, "dt": None if dt is None else float(dt)}
     checkpoint_format = MLP_FORMAT if residual is None else RESIDUAL_FORMAT
     if architecture == "gap-scaled":
         if residual is not None:
@@ -245,6 +262,7 @@ class TorchMLPPolicy:
         extra = payload.get("extra", {})
         self.extra: Dict[str, Any] = extra if isinstance(extra, dict) else {}
         self.config = config
+        self.format = payload["format"]
         self.torch = torch
 
     def act(self, observations: np.ndarray) -> np.ndarray:
@@ -268,9 +286,10 @@ def correction_gate(observations: np.ndarray, layout: ObservationLayout, scale: 
 
 
 class ResidualPolicy(TorchMLPPolicy):
-    """A residual policy on the expert (``formation-marl-residual-v1``): the paper's law from
-    each agent's observation plus the network's correction times :func:`correction_gate`.
-    Frenet-frame actions; the env clips them to its action box as it clips any policy's."""
+    """A residual policy on the expert (:data:`RESIDUAL_FORMATS`): the expert's law (its gains,
+    plain or predictive) from each agent's observation plus the network's correction times
+    :func:`correction_gate`. Frenet-frame actions; the env clips them to its action box as it
+    clips any policy's."""
 
     def __init__(self, path: str, obs_dim: int):
         super().__init__(path, obs_dim)
@@ -284,6 +303,15 @@ class ResidualPolicy(TorchMLPPolicy):
                                   f"expert_gains (lam1, lam2, mu, sigma), got {residual!r:.200}") from None
         if not self.gate_scale > 0:
             raise PolicyLoadError(f"cannot load policy from {path}: residual gate_scale must be > 0, got {self.gate_scale}")
+        # A v1 file predates the law and dt: it is the plain law.
+        self.law = residual.get("law") if self.format == RESIDUAL_FORMAT else "expert"
+        self.dt = residual.get("dt") if self.format == RESIDUAL_FORMAT else None
+        if self.law not in EXPERT_LAWS:
+            raise PolicyLoadError(f"cannot load policy from {path}: residual law must be one of {list(EXPERT_LAWS)}, "
+                                  f"got {self.law!r}")
+        if self.law == "predictive-expert" and not (is_real_number(self.dt) and 0 < self.dt < float("inf")):
+            raise PolicyLoadError(f"cannot load policy from {path}: the predictive law needs the control period "
+                                  f"dt > 0, got {self.dt!r}")
         self.layout = ObservationLayout.for_action_frame("frenet")
         if self.layout.size != obs_dim:
             raise PolicyLoadError(f"cannot load policy from {path}: a residual policy acts in the Frenet frame "
@@ -292,12 +320,13 @@ class ResidualPolicy(TorchMLPPolicy):
     def act(self, observations: np.ndarray) -> np.ndarray:
         observations = np.asarray(observations, dtype=np.float64)
         gate = correction_gate(observations, self.layout, self.gate_scale)
-        return expert_action(observations, self.layout, self.gains) + gate[..., None] * super().act(observations)
+        base = law_action(observations, self.layout, self.gains, self.law, self.dt)
+        return base + gate[..., None] * super().act(observations)
 
 
 def load_torch_policy(path: str, obs_dim: int) -> TorchMLPPolicy:
     """The policy of a ``.pt`` checkpoint: :class:`ResidualPolicy` or :class:`TorchMLPPolicy` by its format."""
-    if read_mlp_checkpoint(path)["format"] == RESIDUAL_FORMAT:
+    if read_mlp_checkpoint(path)["format"] in RESIDUAL_FORMATS:
         return ResidualPolicy(path, obs_dim)
     return TorchMLPPolicy(path, obs_dim)
 

@@ -26,7 +26,7 @@ Arrays have shape ``(..., obs_dim)`` for observations, ``(..., 2)`` for vectors 
 
 from __future__ import annotations
 
-from typing import Tuple
+from typing import Optional, Tuple
 
 import numpy as np
 
@@ -36,7 +36,11 @@ from formation_marl.geometry import wrap_gap
 from formation_marl.observation import OBSERVATION_FIELDS, ObservationLayout
 from formation_marl.validation import is_integer, is_real_number
 
-__all__ = ["rotate", "predict_observations", "predictive_expert_action"]
+__all__ = ["EXPERT_LAWS", "rotate", "predict_observations", "predictive_expert_action", "law_action"]
+
+# The two forms of the paper's law an agent can run: as written (``expert``), or evaluated at
+# the state predicted half a control period ahead (``predictive-expert``).
+EXPERT_LAWS = ("expert", "predictive-expert")
 
 
 def rotate(vectors: np.ndarray, angle: np.ndarray) -> np.ndarray:
@@ -217,3 +221,18 @@ def predictive_expert_action(
         predicted, turn = predict_observations(observations, layout, action, horizon)
         action = rotate(expert_action(predicted, layout, gains), turn)
     return action
+
+
+def law_action(observations: np.ndarray, layout: ObservationLayout, gains: ExpertGains, law: str,
+               dt: Optional[float] = None) -> np.ndarray:
+    """The Frenet-frame action ``(..., 2)`` of one of :data:`EXPERT_LAWS`, unclipped: the paper's
+    law (``expert``) or :func:`predictive_expert_action` for the control period ``dt``.
+
+    Raises:
+        ValueError: an unknown ``law``, or ``predictive-expert`` without a valid ``dt``.
+    """
+    if law not in EXPERT_LAWS:
+        raise ValueError(f"law must be one of {list(EXPERT_LAWS)}, got {law!r}")
+    if law == "predictive-expert":
+        return predictive_expert_action(observations, layout, gains, dt)
+    return expert_action(observations, layout, gains)

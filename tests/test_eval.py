@@ -166,7 +166,7 @@ def test_torch_mlp_checkpoint_round_trip(tmp_path):
     message = (
         f"cannot load policy from {other}: not a formation-marl MLP checkpoint "
         "(expected a dict with format one of ['formation-marl-mlp-v1', 'formation-marl-residual-v1', "
-        "'formation-marl-gap-scaled-v1'], 'state_dict' and 'config')"
+        "'formation-marl-residual-v2', 'formation-marl-gap-scaled-v1'], 'state_dict' and 'config')"
     )
     with pytest.raises(PolicyLoadError, match=f"^{re.escape(message)}$"):
         make_policy(other, simulator)

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import eval.plots as plots
-from baselines.checkpoints import RESIDUAL_FORMAT, read_mlp_checkpoint
+from baselines.checkpoints import RESIDUAL_FORMAT_V1, read_mlp_checkpoint
 from eval.policies import BUILTIN_REGISTRY, builtin_policy_names, make_policy
 from eval.report_files import COLUMN_LEGEND
 from eval.scores import build_report, evaluate_policy, policy_seed
@@ -280,4 +280,4 @@ def test_every_shipped_checkpoint_acts_on_a_suite_task_from_this_checkout():
         observations, _ = simulator.reset(seed=0)
         actions = make_policy(os.path.join(folder, name), simulator).act(observations)
         assert actions.shape == (2, 5, 2) and np.isfinite(actions).all(), name
-    assert read_mlp_checkpoint(os.path.join(folder, "residual-small-rings.pt"))["format"] == RESIDUAL_FORMAT
+    assert read_mlp_checkpoint(os.path.join(folder, "residual-small-rings.pt"))["format"] == RESIDUAL_FORMAT_V1

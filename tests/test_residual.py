@@ -5,6 +5,7 @@ their ring, and a residual run resumes bit for bit."""
 from __future__ import annotations
 
 import os
+import re
 
 import numpy as np
 import pytest
@@ -15,6 +16,7 @@ import formation_marl as fm  # noqa: E402
 from baselines import LimitCycleExpert  # noqa: E402
 from baselines.checkpoints import (  # noqa: E402
     RESIDUAL_FORMAT,
+    RESIDUAL_FORMAT_V1,
     PolicyLoadError,
     ResidualPolicy,
     build_mlp,
@@ -29,6 +31,7 @@ from train.family import sized_scenarios  # noqa: E402
 from train.ppo import train_ppo  # noqa: E402
 from train.ppo_config import PPOConfig  # noqa: E402
 from train.ppo_envs import ScenarioVecEnv  # noqa: E402
+from train.shell import ConfigError  # noqa: E402
 
 LAYOUT = ObservationLayout.for_action_frame("frenet")
 GAINS = {"lam1": 1.0, "lam2": 1.0, "mu": 1.0, "sigma": -1.0}
@@ -120,3 +123,81 @@ def test_a_killed_residual_run_resumes_to_the_same_weights(tmp_path):
     first = torch.load(os.path.join(whole, "policy.pt"), weights_only=True)["state_dict"]
     second = torch.load(os.path.join(killed, "policy.pt"), weights_only=True)["state_dict"]
     assert all(torch.equal(first[key], second[key]) for key in first)
+
+
+FITTED = {"lam1": 2.0, "lam2": 1.5, "mu": 0.7, "sigma": -1.0}
+
+
+def test_step_zero_of_a_residual_on_the_predictive_law_with_other_gains_is_that_law_exactly(tmp_path):
+    config = tiny_residual(timesteps=1, snapshot_every=1, checkpoint_every=10_000, residual_law="predictive-expert",
+                           expert_lam1=2.0, expert_lam2=1.5, expert_mu=0.7)
+    out = str(tmp_path / "run")
+    train_ppo(config, out, show_progress=False)
+    env = fm.batched_env(4, formation="paper-2", target="figure-eight")
+    observations, _ = env.reset(seed=3)
+    law = LimitCycleExpert(env, clip=False, predictive=True, lam1=2.0, lam2=1.5, mu=0.7).act(observations)
+    for path in (os.path.join(out, "snapshots", "step_0000000000.pt"), os.path.join(out, "policy.pt")):
+        policy = load_torch_policy(path, LAYOUT.size)
+        assert (policy.law, policy.dt, policy.gains.lam1, policy.gains.mu) == ("predictive-expert", 0.05, 2.0, 0.7)
+    np.testing.assert_array_equal(load_torch_policy(os.path.join(out, "snapshots", "step_0000000000.pt"),
+                                                    LAYOUT.size).act(observations), law)
+    # The plain law with the paper's gains differs from it by far more than rounding.
+    assert np.abs(law - LimitCycleExpert(env, clip=False).act(observations)).max() > 1e-2
+
+
+def test_a_predictive_residual_checkpoint_is_that_law_plus_the_gated_correction(tmp_path):
+    network = build_mlp(LAYOUT.size, [8])
+    path = str(tmp_path / "residual.pt")
+    save_mlp_checkpoint(path, network, LAYOUT.size, [8],
+                        residual={"gate_scale": 0.1, "expert_gains": FITTED, "law": "predictive-expert", "dt": 0.05})
+    env = fm.batched_env(3, formation="paper-3", target="constant-velocity")
+    observations, _ = env.reset(seed=5)
+    with torch.no_grad():
+        correction = network(torch.as_tensor(observations, dtype=torch.float32)).numpy().astype(np.float64)
+    law = LimitCycleExpert(env, clip=False, predictive=True, lam1=2.0, lam2=1.5, mu=0.7).act(observations)
+    expected = law + correction_gate(observations, LAYOUT, 0.1)[..., None] * correction
+    np.testing.assert_allclose(make_policy(path, env).act(observations), expected, rtol=0, atol=1e-12)
+
+
+def test_a_first_format_residual_file_is_the_plain_law(tmp_path):
+    # A file written before the law and dt existed: format v1, no law, no dt.
+    network = build_mlp(LAYOUT.size, [8])
+    path = str(tmp_path / "v1.pt")
+    save_mlp_checkpoint(path, network, LAYOUT.size, [8], residual={"gate_scale": 0.1, "expert_gains": FITTED})
+    payload = torch.load(path, weights_only=True)
+    payload["format"] = RESIDUAL_FORMAT_V1
+    del payload["config"]["residual"]["law"], payload["config"]["residual"]["dt"]
+    torch.save(payload, path)
+    env = fm.batched_env(2, formation="paper-1")
+    observations, _ = env.reset(seed=1)
+    with torch.no_grad():
+        correction = network(torch.as_tensor(observations, dtype=torch.float32)).numpy().astype(np.float64)
+    law = LimitCycleExpert(env, clip=False, lam1=2.0, lam2=1.5, mu=0.7).act(observations)
+    expected = law + correction_gate(observations, LAYOUT, 0.1)[..., None] * correction
+    np.testing.assert_allclose(make_policy(path, env).act(observations), expected, rtol=0, atol=1e-12)
+
+
+def test_a_predictive_residual_without_a_control_period_is_refused(tmp_path):
+    path = str(tmp_path / "bad.pt")
+    with pytest.raises(ValueError, match=r"^save_mlp_checkpoint: the predictive law needs the control period dt > 0, got None$"):
+        save_mlp_checkpoint(path, build_mlp(LAYOUT.size, [4]), LAYOUT.size, [4],
+                            residual={"gate_scale": 0.1, "expert_gains": GAINS, "law": "predictive-expert"})
+    assert not os.path.exists(path)
+    save_mlp_checkpoint(path, build_mlp(LAYOUT.size, [4]), LAYOUT.size, [4],
+                        residual={"gate_scale": 0.1, "expert_gains": GAINS, "law": "predictive-expert", "dt": 0.05})
+    payload = torch.load(path, weights_only=True)
+    payload["config"]["residual"]["dt"] = None
+    torch.save(payload, path)
+    with pytest.raises(PolicyLoadError, match=r"the predictive law needs the control period dt > 0, got None$"):
+        load_torch_policy(path, LAYOUT.size)
+
+
+@pytest.mark.parametrize("overrides, message", [
+    ({"residual_law": "oracle"}, "residual_law must be one of ['expert', 'predictive-expert'], got 'oracle'"),
+    ({"expert_lam1": 0.0}, "expert_lam1 must be a number > 0, got 0.0"),
+    ({"expert_sigma": float("nan")}, "expert_sigma must be a finite number, got nan"),
+    ({"residual": False, "expert_mu": 2.0}, "expert_mu sets the law under a residual policy: give residual too"),
+])
+def test_bad_residual_law_fields_are_refused_naming_them(overrides, message):
+    with pytest.raises(ConfigError, match=f"^{re.escape(message)}$"):
+        tiny_residual(**overrides)

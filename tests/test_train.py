@@ -196,6 +196,28 @@ def test_rate_jittered_rows_carry_the_predictive_teachers_labels():
                   ).max() > 1e-3
 
 
+def test_a_teacher_with_other_gains_labels_every_row_with_them():
+    gains = ExpertGains(lam1=2.0, lam2=1.5, mu=0.7)
+    config = TrainConfig(task="paper-2", episodes=2, horizon=20, seed=4, teacher="predictive-expert",
+                         teacher_lam1=2.0, teacher_lam2=1.5, teacher_mu=0.7, rate_jitter=0.2).validate()
+    assert config.teacher_gains == gains
+    rows, labels = collect_rows(config, [task_scenario("paper-2")], 0)
+    layout = ObservationLayout.for_action_frame("frenet")
+    # Collected rows and rate-jittered copies alike carry the teacher's labels with its gains.
+    expected = np.clip(predictive_expert_action(rows.astype(np.float64), layout, gains, 0.05), -20, 20)
+    np.testing.assert_allclose(labels, expected, rtol=0, atol=1e-5)
+    papers = np.clip(predictive_expert_action(rows.astype(np.float64), layout, ExpertGains(), 0.05), -20, 20)
+    assert np.abs(labels - papers).max() > 1e-2
+
+
+def test_teacher_gains_are_checked_and_refused_with_a_data_set(tiny_dataset):
+    with pytest.raises(ConfigError, match=r"^teacher_mu must be a number > 0, got -1.0$"):
+        TrainConfig(task="paper-1", teacher_mu=-1.0).validate()
+    with pytest.raises(ConfigError, match=r"^teacher 'expert' with gains other than the paper's needs a task or a "
+                                          r"family to collect from \(a data set's labels are the expert's\)"):
+        TrainConfig(dataset=tiny_dataset, teacher_lam1=2.0).validate()
+
+
 def test_teacher_refuses_a_data_set(tiny_dataset):
     with pytest.raises(ConfigError, match=r"teacher 'predictive-expert' needs a task or a family to collect from "
                                           r"\(a data set's labels are the expert's\), got dataset "):

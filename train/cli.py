@@ -41,6 +41,7 @@ TRAINER_MODULES = {
     "rllib": ("train.rllib", "RLLIB_TRAINER"),
     "benchmarl": ("train.benchmarl", "BENCHMARL_TRAINER"),
     "offline": ("train.offline", "OFFLINE_TRAINER"),
+    "gains": ("train.gains", "GAINS_TRAINER"),
 }
 TRAIN_USAGE = f"""usage: formation-marl train {{{','.join(TRAINER_MODULES)}}} [--help] [FLAGS]
        formation-marl train --resume DIR [--no-progress]

@@ -22,16 +22,16 @@ import numpy as np
 
 from baselines import LimitCycleExpert
 from formation_marl import FormationSimulator
-from formation_marl.controller import ExpertGains, expert_action
+from formation_marl.controller import ExpertGains
 from formation_marl.metrics import formation_error, formation_errors
 from formation_marl.observation import ObservationLayout
-from formation_marl.prediction import predictive_expert_action
+from formation_marl.prediction import EXPERT_LAWS, law_action
 from train.family import TrainingScenario, reset_seed, scenario_starts, seed_stream
 
 __all__ = ["Episode", "Behaviour", "TEACHERS", "FRENET_LAYOUT", "teacher_actions", "flat_rows", "collect", "zero_behaviour",
            "reference_returns", "episode_return", "closed_loop_errors"]
 
-TEACHERS = ("expert", "predictive-expert")
+TEACHERS = EXPERT_LAWS
 FRENET_LAYOUT = ObservationLayout.for_action_frame("frenet")
 
 Learner = Callable[[np.ndarray], np.ndarray]
@@ -85,14 +85,13 @@ def _check_teacher(teacher: str) -> None:
         raise ValueError(f"teacher must be one of {list(TEACHERS)}, got {teacher!r}")
 
 
-def teacher_actions(observations: np.ndarray, teacher: str, dt: Optional[float]) -> np.ndarray:
+def teacher_actions(observations: np.ndarray, teacher: str, dt: Optional[float],
+                    gains: Optional[ExpertGains] = None) -> np.ndarray:
     """The teacher's Frenet-frame actions ``(..., 2)`` at Frenet-frame ``observations``, unclipped:
     the law the collection's :class:`~baselines.LimitCycleExpert` computes for a control period ``dt``
-    (needed by the predictive expert only)."""
+    (needed by the predictive expert only) with ``gains`` (default: the paper's)."""
     _check_teacher(teacher)
-    if teacher == "predictive-expert":
-        return predictive_expert_action(observations, FRENET_LAYOUT, ExpertGains(), dt)
-    return expert_action(observations, FRENET_LAYOUT, ExpertGains())
+    return law_action(observations, FRENET_LAYOUT, ExpertGains() if gains is None else gains, teacher, dt)
 
 
 def flat_rows(episodes: Sequence[Episode], dtype: Any = np.float64) -> Tuple[np.ndarray, np.ndarray]:
@@ -130,6 +129,7 @@ def collect(
     record_state: bool = True,
     behaviour: Optional[Behaviour] = None,
     teacher: str = "expert",
+    teacher_gains: Optional[ExpertGains] = None,
 ) -> List[Episode]:
     """Run ``episodes`` episodes of ``horizon`` steps and label every visited observation;
     an episode that terminates early is cut at its last step.
@@ -145,10 +145,13 @@ def collect(
         behaviour: executes ``behaviour(observations, expert actions, rng)`` instead of the
             expert's action (before the learner mixture and the noise).
         teacher: who labels and acts (:data:`TEACHERS`); "the expert" above is this teacher.
+        teacher_gains: the teacher's gains (default: the paper's).
     """
     _check_teacher(teacher)
     simulator = _make_simulator(scenario, horizon, episodes)
-    expert = LimitCycleExpert(simulator, predictive=teacher == "predictive-expert")
+    gains = ExpertGains() if teacher_gains is None else teacher_gains
+    expert = LimitCycleExpert(simulator, lam1=gains.lam1, lam2=gains.lam2, mu=gains.mu, sigma=gains.sigma,
+                              predictive=teacher == "predictive-expert")
     rng = seed_stream("noise", int(seed), *scenario.seed_key, int(round_index))
     observations = _reset(simulator, scenario, seed, round_index)
     count, num_agents, obs_dim = observations.shape

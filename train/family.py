@@ -58,6 +58,7 @@ SEED_TAGS = {
 START_ROUNDS = {
     "dagger": 0,  # round k of DAgger (round 0: BC's data)
     "validation": 999,  # the validation rows of BC and DAgger
+    "gains": 3_000,  # the starts a gain fit scores candidates on (train.gains)
     "rllib_normaliser": 900_000,  # the expert episodes that fit RLlib's normaliser
     "rllib_training": 1_000_000,  # RLlib's env runners: this times (1 + runner slot), plus the episode
     "benchmarl_normaliser": 900_001,  # the expert episodes that fit BenchMARL's normaliser

@@ -101,7 +101,7 @@ def collect_rows(
     for scenario in scenarios:
         episodes = collect(scenario, config.horizon, _episodes_for(config, scenario), config.seed, noise=noise,
                            round_index=round_index, learner=learner, beta=beta, record_state=False,
-                           teacher=config.teacher)
+                           teacher=config.teacher, teacher_gains=config.teacher_gains)
         rows, targets = flat_rows(episodes)
         observations.append(rows.astype(np.float32))
         labels.append(targets.astype(np.float32))
@@ -109,7 +109,7 @@ def collect_rows(
             rng = seed_stream("rate_jitter", config.seed, *scenario.seed_key, round_index)
             env_config = scenario.env_config(config.horizon)
             moved, moved_labels = rate_jittered_rows(rows, config.rate_jitter, rng, env_config.max_acceleration_bound,
-                                                     config.teacher, env_config.dt)
+                                                     config.teacher, env_config.dt, config.teacher_gains)
             observations.append(moved.astype(np.float32))
             labels.append(moved_labels.astype(np.float32))
         if progress is not None:
@@ -118,13 +118,15 @@ def collect_rows(
 
 
 def rate_jittered_rows(observations: np.ndarray, jitter: float, rng: np.random.Generator, bound: float,
-                       teacher: str = "expert", dt: Optional[float] = None) -> Tuple[np.ndarray, np.ndarray]:
+                       teacher: str = "expert", dt: Optional[float] = None,
+                       gains: Optional[ExpertGains] = None) -> Tuple[np.ndarray, np.ndarray]:
     """Frenet-frame ``observations`` with Ω moved by uniform draws in ``[-jitter, jitter]``, and the
     teacher's actions there (:func:`train.collect.teacher_actions`; ``dt``, the control period, for the
-    predictive expert), clipped to ``[-bound, bound]`` as the collection clips its labels."""
+    predictive expert; ``gains``, default the paper's), clipped to ``[-bound, bound]`` as the collection
+    clips its labels."""
     moved = np.array(observations, dtype=np.float64, copy=True)
     moved[:, FRENET_LAYOUT["desired_rate"]] += rng.uniform(-jitter, jitter, size=(moved.shape[0], 1))
-    return moved, np.clip(teacher_actions(moved, teacher, dt), -bound, bound)
+    return moved, np.clip(teacher_actions(moved, teacher, dt, gains), -bound, bound)
 
 
 def sampling_weights(observations: np.ndarray, power: float) -> np.ndarray:

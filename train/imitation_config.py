@@ -8,11 +8,12 @@ from typing import List, Optional
 
 from baselines.checkpoints import ARCHITECTURES
 from baselines.normaliser import OBS_STD_FLOOR
+from formation_marl.controller import ExpertGains
 from formation_marl.validation import is_integer
 from train.collect import TEACHERS
 from train.datasets import DatasetError, load_dataset
 from train.family import FAMILIES, resolve_task_name
-from train.shell import ConfigError, check_integers, check_network, check_numbers, check_ring_sizes
+from train.shell import ConfigError, check_integers, check_network, check_numbers, check_ring_sizes, law_gains
 
 __all__ = ["TrainConfig", "ALGORITHMS"]
 
@@ -51,6 +52,14 @@ class TrainConfig:
     ``predictive-expert`` (the law at the state predicted half a control period ahead, for the environment's
     control period; :func:`formation_marl.prediction.predictive_expert_action`). The network imitates it,
     so a ``predictive-expert`` student is tied to the control period it was trained at."""
+    teacher_lam1: float = 1.0
+    """The teacher's gain λ1 (the paper's: 1; ``formation-marl train gains`` fits them)."""
+    teacher_lam2: float = 1.0
+    """The teacher's gain λ2 (the paper's: 1)."""
+    teacher_mu: float = 1.0
+    """The teacher's gain μ (the paper's: 1)."""
+    teacher_sigma: float = -1.0
+    """The teacher's exponent σ (the paper's: -1)."""
     noise: float = 0.0
     """DART: standard deviation of the Gaussian noise added to the executed expert action."""
     seed: int = 0
@@ -166,11 +175,13 @@ class TrainConfig:
             raise ConfigError(f"architecture must be one of {list(ARCHITECTURES)}, got {self.architecture!r}")
         if self.teacher not in TEACHERS:
             raise ConfigError(f"teacher must be one of {list(TEACHERS)}, got {self.teacher!r}")
-        if self.teacher != "expert" and self.dataset is not None:
-            raise ConfigError(f"teacher {self.teacher!r} needs a task or a family to collect from (a data set's "
+        gains = law_gains(self, "teacher_")
+        teacher = repr(self.teacher) if gains == ExpertGains() else f"{self.teacher!r} with gains other than the paper's"
+        if (self.teacher != "expert" or gains != ExpertGains()) and self.dataset is not None:
+            raise ConfigError(f"teacher {teacher} needs a task or a family to collect from (a data set's "
                               f"labels are the expert's), got dataset {self.dataset!r}")
-        if self.teacher != "expert" and self.architecture != "mlp":
-            raise ConfigError(f"teacher {self.teacher!r} needs architecture 'mlp' (the {self.architecture!r} "
+        if (self.teacher != "expert" or gains != ExpertGains()) and self.architecture != "mlp":
+            raise ConfigError(f"teacher {teacher} needs architecture 'mlp' (the {self.architecture!r} "
                               f"network's own part learns the expert's own term), got {self.architecture!r}")
         if self.dataset is not None and self.algorithm == "bc":
             try:
@@ -178,6 +189,11 @@ class TrainConfig:
             except DatasetError as error:
                 raise ConfigError(str(error)) from None
         return self
+
+    @property
+    def teacher_gains(self) -> ExpertGains:
+        """The teacher's gains (see ``teacher_lam1`` ...)."""
+        return law_gains(self, "teacher_")
 
     @property
     def total_steps(self) -> int:

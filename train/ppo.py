@@ -83,8 +83,7 @@ from baselines.checkpoints import (
 )
 from baselines.normaliser import ObservationNormaliser
 from formation_marl import __version__
-from formation_marl.controller import ExpertGains
-from train.ppo_config import PPOConfig
+from train.ppo_config import PPOConfig, residual_gains
 from train.ppo_envs import FamilyVecEnv, make_normalizer, raw_env, residual_wrapper, training_vec_env, wrap_rows
 from train.run_logger import RunLogger, read_log
 from train.shell import LOG_FILE, TENSORBOARD_FOLDER, ConfigError, RunFolder, Trainer
@@ -131,7 +130,10 @@ def export_policy(path: str, model: Any, normalizer: Any, config: PPOConfig, ext
     metadata = {"algorithm": algorithm, "task": config.task, "family": config.family,
                 "config": dataclasses.asdict(config), "package_version": __version__}
     metadata.update(extra or {})
-    residual = {"gate_scale": config.gate_scale, "expert_gains": dataclasses.asdict(ExpertGains())} if config.residual else None
+    residual = None
+    if config.residual:
+        residual = {"gate_scale": config.gate_scale, "expert_gains": dataclasses.asdict(residual_gains(config)),
+                    "law": config.residual_law, "dt": config.dt if config.residual_law == "predictive-expert" else None}
     save_mlp_checkpoint(path, network, statistics.mean.size, hidden_sizes, activation, obs_mean=statistics.mean,
                         obs_std=statistics.divisor, extra=metadata, residual=residual)
     return path

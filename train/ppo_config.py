@@ -9,6 +9,8 @@ from typing import Any, Dict, List, Optional
 
 from baselines.checkpoints import PolicyLoadError, read_mlp_checkpoint
 from baselines.normaliser import OBS_STD_FLOOR
+from formation_marl.controller import ExpertGains
+from formation_marl.prediction import EXPERT_LAWS
 from formation_marl.validation import is_real_number
 from train.family import FAMILIES, resolve_task_name
 from train.shell import (
@@ -18,10 +20,11 @@ from train.shell import (
     check_network,
     check_numbers,
     check_ring_sizes,
+    law_gains,
     parse_env_fields,
 )
 
-__all__ = ["PPOConfig", "env_overrides"]
+__all__ = ["PPOConfig", "env_overrides", "residual_gains", "RESIDUAL_LAW_FIELDS"]
 
 
 @dataclass
@@ -112,6 +115,17 @@ class PPOConfig:
     zero, so the policy is the expert at step 0."""
     gate_scale: float = 0.05
     """Residual: the local formation error at which the correction gate reaches tanh(1) ≈ 0.76."""
+    residual_law: str = "expert"
+    """Residual: the law under the correction, ``expert`` (the paper's) or ``predictive-expert`` (the
+    same law at the state predicted half a control period ahead)."""
+    expert_lam1: float = 1.0
+    """Residual: the law's gain λ1 (the paper's: 1; ``formation-marl train gains`` fits them)."""
+    expert_lam2: float = 1.0
+    """Residual: the law's gain λ2 (the paper's: 1)."""
+    expert_mu: float = 1.0
+    """Residual: the law's gain μ (the paper's: 1)."""
+    expert_sigma: float = -1.0
+    """Residual: the law's exponent σ (the paper's: -1)."""
     critic_warmup_steps: int = 0
     """Agent-steps at the start during which only the value network learns (the policy is frozen)."""
     checkpoint_every: int = 1_000_000
@@ -165,6 +179,13 @@ class PPOConfig:
             raise ConfigError("a residual policy starts from the expert: give residual or init, not both")
         if not is_real_number(self.gate_scale) or not 0 < self.gate_scale < math.inf:
             raise ConfigError(f"gate_scale must be a number > 0, got {self.gate_scale!r}")
+        if self.residual_law not in EXPERT_LAWS:
+            raise ConfigError(f"residual_law must be one of {list(EXPERT_LAWS)}, got {self.residual_law!r}")
+        residual_gains(self)
+        if not self.residual:
+            changed = [name for name in RESIDUAL_LAW_FIELDS if getattr(self, name) != getattr(PPOConfig, name)]
+            if changed:
+                raise ConfigError(f"{changed[0]} sets the law under a residual policy: give residual too")
         if self.init is not None:
             if not os.path.isfile(self.init):
                 raise ConfigError(f"init: BC checkpoint not found: {self.init}")
@@ -175,6 +196,15 @@ class PPOConfig:
         check_env_fields(self.env_fields, OWNED_ENV_FIELDS)
         return self
 
+
+
+# The fields that choose the law under a residual policy's correction.
+RESIDUAL_LAW_FIELDS = ("residual_law", "expert_lam1", "expert_lam2", "expert_mu", "expert_sigma")
+
+
+def residual_gains(config: PPOConfig) -> ExpertGains:
+    """The gains of the law under a residual policy; :class:`ConfigError` naming a bad field."""
+    return law_gains(config, "expert_")
 
 
 # The env fields that PPO's own fields (and each training scenario) set; env_fields sets the others.

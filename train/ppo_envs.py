@@ -15,7 +15,8 @@ from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecNormalize
 
 from baselines.checkpoints import correction_gate
 from formation_marl import ObservationLayout
-from formation_marl.controller import ExpertGains, expert_action
+from formation_marl.controller import ExpertGains
+from formation_marl.prediction import law_action
 from formation_marl.vec_env import FormationVecEnv
 from train.family import (
     FORMATION_BLOCKS,
@@ -27,7 +28,7 @@ from train.family import (
     sized_scenarios,
     task_scenario,
 )
-from train.ppo_config import PPOConfig, env_overrides
+from train.ppo_config import PPOConfig, env_overrides, residual_gains
 
 __all__ = ["ScenarioVecEnv", "ResidualActions", "TaskVecEnv", "FamilyVecEnv", "training_vec_env", "reward_transform", "make_normalizer", "raw_env", "residual_wrapper", "wrap_rows", "NO_CLIP"]
 
@@ -233,14 +234,18 @@ def reward_transform(venv: VecEnv, config: PPOConfig) -> VecEnvWrapper:
 
 class ResidualActions(VecEnvWrapper):
     """The residual policy's action: each row executes the expert's action for the row's
-    observation plus the learner's output times :func:`baselines.checkpoints.correction_gate`
-    (what :class:`baselines.checkpoints.ResidualPolicy` computes at test time)."""
+    observation (``law`` with ``gains``, :func:`formation_marl.prediction.law_action`) plus the
+    learner's output times :func:`baselines.checkpoints.correction_gate` (what
+    :class:`baselines.checkpoints.ResidualPolicy` computes at test time)."""
 
-    def __init__(self, venv: VecEnv, gate_scale: float):
+    def __init__(self, venv: VecEnv, gate_scale: float, gains: Optional[ExpertGains] = None, law: str = "expert",
+                 dt: Optional[float] = None):
         super().__init__(venv)
         self.layout = ObservationLayout.for_action_frame("frenet")
         self.gate_scale = float(gate_scale)
-        self.gains = ExpertGains()
+        self.gains = ExpertGains() if gains is None else gains
+        self.law = law
+        self.dt = dt
         self.last_observations: Optional[np.ndarray] = None
 
     def reset(self) -> np.ndarray:
@@ -251,7 +256,8 @@ class ResidualActions(VecEnvWrapper):
         observations = np.asarray(self.last_observations, dtype=np.float64)
         gate = correction_gate(observations, self.layout, self.gate_scale)
         corrections = np.asarray(actions, dtype=np.float64).reshape(observations.shape[0], 2)
-        self.venv.step_async(expert_action(observations, self.layout, self.gains) + gate[:, None] * corrections)
+        base = law_action(observations, self.layout, self.gains, self.law, self.dt)
+        self.venv.step_async(base + gate[:, None] * corrections)
 
     def step_wait(self) -> Any:
         observations, rewards, dones, infos = self.venv.step_wait()
@@ -261,7 +267,9 @@ class ResidualActions(VecEnvWrapper):
 
 def wrap_rows(venv: VecEnv, config: PPOConfig) -> VecEnvWrapper:
     """The rows as the normaliser sees them: the residual action (if any), then the reward transform."""
-    return reward_transform(ResidualActions(venv, config.gate_scale) if config.residual else venv, config)
+    if config.residual:
+        venv = ResidualActions(venv, config.gate_scale, residual_gains(config), config.residual_law, config.dt)
+    return reward_transform(venv, config)
 
 
 def make_normalizer(venv: VecEnv, config: PPOConfig) -> VecNormalize:

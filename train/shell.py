@@ -38,6 +38,7 @@ import tyro
 from typing_extensions import Annotated
 
 from formation_marl import EnvConfig, __version__
+from formation_marl.controller import ExpertGains
 from formation_marl.io import atomic_write, atomic_write_text
 from formation_marl.validation import is_integer, is_real_number
 
@@ -54,6 +55,7 @@ __all__ = [
     "check_integers",
     "check_numbers",
     "check_network",
+    "law_gains",
     "parse_env_fields",
     "check_env_fields",
     "parse_trainer_command",
@@ -244,6 +246,20 @@ def check_numbers(config: Any, bounds: Sequence[Tuple[str, float, float]]) -> No
         value = getattr(config, name)
         if not is_real_number(value) or not math.isfinite(value) or not low <= value <= high:
             raise ConfigError(f"{name} must be a number in [{low}, {high}], got {value!r}")
+
+
+def law_gains(config: Any, prefix: str) -> ExpertGains:
+    """The gains of the paper's law in the fields ``{prefix}lam1``, ``{prefix}lam2``, ``{prefix}mu``
+    (numbers > 0) and ``{prefix}sigma`` (finite); :class:`ConfigError` naming the first bad one."""
+    for name in ("lam1", "lam2", "mu"):
+        value = getattr(config, prefix + name)
+        if not is_real_number(value) or not 0 < value < math.inf:
+            raise ConfigError(f"{prefix}{name} must be a number > 0, got {value!r}")
+    sigma = getattr(config, prefix + "sigma")
+    if not is_real_number(sigma) or not math.isfinite(sigma):
+        raise ConfigError(f"{prefix}sigma must be a finite number, got {sigma!r}")
+    return ExpertGains(lam1=getattr(config, prefix + "lam1"), lam2=getattr(config, prefix + "lam2"),
+                       mu=getattr(config, prefix + "mu"), sigma=sigma)
 
 
 def check_network(config: Any) -> None:

@@ -1,0 +1,78 @@
+"""The gain fit (``formation-marl train gains``): the paper's gains score exactly 1 against
+themselves, starts the paper's law does not hold are left out, the chosen gains are the
+best candidate's, and the written policy is that law exactly."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+
+import numpy as np
+import pytest
+
+import formation_marl as fm
+from baselines import LimitCycleExpert
+from baselines.checkpoints import load_torch_policy
+from train.cli import main as cli_main
+from train.collect import FRENET_LAYOUT
+from train.gains import GAINS_FILE, GainsConfig, fit_gains, formation_scores, training_formations
+from train.shell import ConfigError
+
+
+def tiny(**overrides) -> GainsConfig:
+    values = dict(formations=2, large_agent_counts=[16], episodes=2, horizon=40, law="expert",
+                  lam1_values=[1.0, 2.0], lam2_values=[1.0], mu_values=[1.0])
+    values.update(overrides)
+    return GainsConfig(**values).validate()
+
+
+def test_the_papers_gains_score_exactly_one_against_themselves():
+    report = fit_gains(tiny(), show_progress=False)
+    paper = next(row for row in report["candidates"] if row["gains"]["lam1"] == 1.0)
+    scored = [score for score in paper["formation_scores"] if score is not None]
+    assert scored and all(score == 1.0 for score in scored)
+    assert paper["objective"] == 1.0
+    other = next(row for row in report["candidates"] if row["gains"]["lam1"] == 2.0)
+    assert other["objective"] != 1.0
+    assert report["best_objective"] == max(row["objective"] for row in report["candidates"])
+    best = max(report["candidates"], key=lambda row: row["objective"])
+    assert report["best"] == best["gains"]
+    assert [f["name"] for f in report["formations"]] == [s.name for s in training_formations(tiny())]
+
+
+def test_only_starts_the_papers_law_holds_are_scored():
+    reference = np.array([[1.0, 1.0], [1.0, 1.0]])
+    zero = np.array([[4.0, 1.5], [1.2, 1.5]])
+    errors = np.array([[0.5, 0.1], [0.1, 0.1]])
+    scores = formation_scores(errors, reference, zero, 2.0)
+    # Formation 0 keeps its first start only: log(4 / 0.5) / log(4 / 1) = 1.5.
+    assert math.isclose(scores[0], 1.5, rel_tol=1e-12)
+    assert math.isnan(scores[1])
+
+
+def test_the_written_policy_is_the_fitted_law_exactly(tmp_path):
+    out = str(tmp_path / "fit")
+    assert cli_main(["train", "gains", "--formations", "2", "--large-agent-counts", "16", "--episodes", "2",
+                     "--horizon", "40", "--lam1-values", "1.5", "--lam2-values", "0.5", "--mu-values", "0.7",
+                     "--no-progress", "--out", out]) == 0
+    report = json.load(open(os.path.join(out, GAINS_FILE)))
+    assert report["best"] == {"lam1": 1.5, "lam2": 0.5, "mu": 0.7, "sigma": -1.0}
+    env = fm.batched_env(3, formation="paper-1", target="circle")
+    observations, _ = env.reset(seed=2)
+    policy = load_torch_policy(os.path.join(out, "policy.pt"), FRENET_LAYOUT.size)
+    law = LimitCycleExpert(env, clip=False, predictive=True, lam1=1.5, lam2=0.5, mu=0.7).act(observations)
+    np.testing.assert_array_equal(policy.act(observations), law)
+
+
+@pytest.mark.parametrize("overrides, message", [
+    ({"law": "oracle"}, "law must be one of ['expert', 'predictive-expert'], got 'oracle'"),
+    ({"lam1_values": []}, "lam1_values must be a non-empty list of numbers > 0, got []"),
+    ({"mu_values": [1.0, -0.5]}, "mu_values must be a non-empty list of numbers > 0, got [1.0, -0.5]"),
+    ({"min_zero_ratio": 0.5}, "min_zero_ratio must be a number in [1.0, inf], got 0.5"),
+    ({"family": "huge"}, "unknown training family 'huge'; known families: general, small"),
+])
+def test_bad_fields_are_refused_naming_them(overrides, message):
+    with pytest.raises(ConfigError, match=f"^{re.escape(message)}$"):
+        tiny(**overrides)

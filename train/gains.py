@@ -1,0 +1,248 @@
+"""``formation-marl train gains``: the paper's law with its gains fitted on training formations.
+
+The paper proves convergence for any ``λ1, λ2, μ > 0``; its simulations use ``λ1 = λ2 = μ = 1``.
+This trainer scores every combination of a grid of gains on the training formations (a family's
+first ``formations`` plus rings of ``large_agent_counts`` agents, none of them an evaluation
+formation, from training starts) against the paper's gains, and keeps the best:
+
+* per start, the score of the evaluation (``log(Z / P) / log(Z / X)``, ``P``, ``X``, ``Z`` the
+  time-mean formation errors of the candidate, of the paper's law and of the zero policy from
+  that start), kept where the paper's law holds the formation at least ``min_zero_ratio``
+  times better than no action (``Z >= min_zero_ratio · X``; elsewhere the score's denominator
+  is near zero and its value says little);
+* per formation, the mean over its kept starts; the objective is the mean over formations,
+  so every formation weighs the same whatever its number of agents.
+
+The run folder gets ``gains.json`` (every candidate's objective and lowest formation, the
+chosen gains, the formations) and ``policy.pt``: the chosen law as a
+``formation-marl-residual-v2`` checkpoint whose correction is exactly zero, so
+``formation-marl eval --policy DIR`` scores the fitted law like any policy. The chosen gains
+go into a residual's config (``formation-marl train ppo --residual --expert-lam1 ...``).
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from multiprocessing import get_context
+from typing import Any, Dict, List, Optional, Tuple
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from baselines import LimitCycleExpert, ZeroPolicy
+from baselines.checkpoints import build_mlp, save_mlp_checkpoint
+from formation_marl import __version__
+from formation_marl.controller import ExpertGains
+from formation_marl.io import atomic_write_text
+from formation_marl.prediction import EXPERT_LAWS
+from train.collect import FRENET_LAYOUT, _make_simulator, closed_loop_errors
+from train.family import FAMILIES, START_ROUNDS, TrainingScenario, family_scenarios, sized_scenarios
+from train.offline_tiers import log_score
+from train.shell import ConfigError, RunFolder, Trainer, check_integers, check_numbers, check_ring_sizes
+
+__all__ = ["GainsConfig", "GAINS_TRAINER", "fit_gains", "training_formations", "GAINS_FILE"]
+
+GAINS_FILE = "gains.json"
+GAIN_NAMES = ("lam1", "lam2", "mu")
+PAPER_GAINS = ExpertGains()
+
+
+@dataclass
+class GainsConfig:
+    """One gain fit. Every field can be set in a ``--config`` JSON file or by its flag."""
+
+    family: str = "small"
+    """The training family whose first ``formations`` formations are scored (``small``: N 3 to 12)."""
+    formations: int = 30
+    """How many of the family's formations (its training block, never an evaluation formation)."""
+    large_agent_counts: List[int] = field(default_factory=lambda: [24, 64, 200])
+    """One ring of each size is added (``train.family.sized_scenarios``, near-ring starts)."""
+    episodes: int = 4
+    """Starts per formation."""
+    horizon: int = 300
+    """Control steps per episode."""
+    seed: int = 0
+    """Seeds the starts."""
+    law: str = "predictive-expert"
+    """The law whose gains are fitted: ``expert`` or ``predictive-expert``."""
+    lam1_values: List[float] = field(default_factory=lambda: [1.0, 1.5, 2.0, 3.0])
+    """Candidate values of λ1 (every combination with the other lists is scored)."""
+    lam2_values: List[float] = field(default_factory=lambda: [0.5, 1.0, 1.5, 2.0])
+    """Candidate values of λ2."""
+    mu_values: List[float] = field(default_factory=lambda: [0.5, 0.7, 1.0, 1.5])
+    """Candidate values of μ."""
+    sigma: float = -1.0
+    """The exponent σ, kept fixed."""
+    min_zero_ratio: float = 2.0
+    """A start counts where the zero policy's error is at least this many times the paper's law's."""
+    workers: int = 1
+    """Processes that score candidates side by side (the result does not depend on it)."""
+
+    def validate(self) -> GainsConfig:
+        """Check every field; :class:`ConfigError` naming the first bad one."""
+        if self.family not in FAMILIES:
+            raise ConfigError(f"unknown training family {self.family!r}; known families: {', '.join(FAMILIES)}")
+        check_integers(self, ("formations", "episodes", "horizon", "workers"), 1)
+        check_integers(self, ("seed",), 0)
+        check_ring_sizes(self, "large_agent_counts")
+        check_numbers(self, (("sigma", -math.inf, math.inf), ("min_zero_ratio", 1.0, math.inf)))
+        if self.law not in EXPERT_LAWS:
+            raise ConfigError(f"law must be one of {list(EXPERT_LAWS)}, got {self.law!r}")
+        for name in ("lam1_values", "lam2_values", "mu_values"):
+            values = getattr(self, name)
+            if not isinstance(values, (list, tuple)) or not values or not all(
+                isinstance(value, (int, float)) and not isinstance(value, bool) and 0 < value < math.inf for value in values
+            ):
+                raise ConfigError(f"{name} must be a non-empty list of numbers > 0, got {values!r}")
+            setattr(self, name, sorted({float(value) for value in values}))
+        return self
+
+    def candidates(self) -> List[ExpertGains]:
+        """Every combination of the candidate values, in a fixed order."""
+        return [ExpertGains(lam1=lam1, lam2=lam2, mu=mu, sigma=self.sigma)
+                for lam1, lam2, mu in itertools.product(self.lam1_values, self.lam2_values, self.mu_values)]
+
+
+def training_formations(config: GainsConfig) -> List[TrainingScenario]:
+    """The scored formations: the family's first ``formations``, then one ring of each large size."""
+    scenarios = family_scenarios(config.family, config.formations)
+    return scenarios + [sized_scenarios(count, 1)[0] for count in config.large_agent_counts]
+
+
+def _errors(task: Tuple[TrainingScenario, Optional[ExpertGains], str, GainsConfig]) -> np.ndarray:
+    """``(episodes,)`` time-mean formation errors of one law (the zero policy when ``gains`` is None)."""
+    scenario, gains, law, config = task
+    probe = _make_simulator(scenario, config.horizon, 1)
+    if gains is None:
+        policy: Any = ZeroPolicy(probe)
+    else:
+        policy = LimitCycleExpert(probe, lam1=gains.lam1, lam2=gains.lam2, mu=gains.mu, sigma=gains.sigma,
+                                  predictive=law == "predictive-expert")
+    return closed_loop_errors(scenario, config.horizon, config.episodes, config.seed, START_ROUNDS["gains"],
+                              policy.act)
+
+
+def formation_scores(errors: np.ndarray, reference: np.ndarray, zero: np.ndarray, min_zero_ratio: float) -> np.ndarray:
+    """Per-formation mean score ``(F,)`` of ``errors`` ``(F, K)`` against the reference law's,
+    over the starts where ``zero >= min_zero_ratio · reference``; NaN for a formation with none."""
+    scores = np.full(errors.shape[0], np.nan)
+    for index in range(errors.shape[0]):
+        kept = [log_score(float(p), float(x), float(z)) for p, x, z in zip(errors[index], reference[index], zero[index])
+                if z >= min_zero_ratio * x]
+        kept = [score for score in kept if math.isfinite(score)]
+        if kept:
+            scores[index] = float(np.mean(kept))
+    return scores
+
+
+def fit_gains(config: GainsConfig, show_progress: bool = True) -> Dict[str, Any]:
+    """Score every candidate; the report written to ``gains.json`` (see the module doc)."""
+    config.validate()
+    started = time.time()
+    scenarios = training_formations(config)
+    candidates = config.candidates()
+    jobs: List[Tuple[TrainingScenario, Optional[ExpertGains], str, GainsConfig]] = []
+    for scenario in scenarios:
+        jobs.append((scenario, None, "expert", config))
+        jobs.append((scenario, PAPER_GAINS, "expert", config))
+    for gains in candidates:
+        jobs.extend((scenario, gains, config.law, config) for scenario in scenarios)
+    with tqdm(total=len(jobs), desc="gains", unit="rollout", disable=not show_progress) as bar:
+        if config.workers > 1:
+            with get_context("spawn").Pool(config.workers) as pool:
+                results = []
+                for errors in pool.imap(_errors, jobs, chunksize=1):
+                    results.append(errors)
+                    bar.update(1)
+        else:
+            results = []
+            for job in jobs:
+                results.append(_errors(job))
+                bar.update(1)
+    count = len(scenarios)
+    zero = np.stack(results[0:2 * count:2])
+    reference = np.stack(results[1:2 * count:2])
+    rows = []
+    for index, gains in enumerate(candidates):
+        errors = np.stack(results[2 * count + index * count: 2 * count + (index + 1) * count])
+        per_formation = formation_scores(errors, reference, zero, config.min_zero_ratio)
+        scored = np.isfinite(per_formation)
+        lowest = int(np.nanargmin(per_formation)) if scored.any() else None
+        rows.append({
+            "gains": asdict(gains),
+            "objective": float(np.mean(per_formation[scored])) if scored.any() else None,
+            "lowest_formation": None if lowest is None else scenarios[lowest].name,
+            "lowest_formation_score": None if lowest is None else float(per_formation[lowest]),
+            "formation_scores": [None if not math.isfinite(value) else float(value) for value in per_formation],
+        })
+    valid = [row for row in rows if row["objective"] is not None]
+    if not valid:
+        raise ConfigError(f"no formation has a start where the zero policy's error is {config.min_zero_ratio} times "
+                          "the paper's law's: lower min_zero_ratio")
+    best = max(valid, key=lambda row: row["objective"])
+    kept = zero >= config.min_zero_ratio * reference
+    return {
+        "version": 1,
+        "law": config.law,
+        "dt": float(scenarios[0].env_config(config.horizon).dt),
+        "best": best["gains"],
+        "best_objective": best["objective"],
+        "paper_gains": asdict(PAPER_GAINS),
+        "candidates": rows,
+        "formations": [{"name": s.name, "num_agents": s.formation.num_agents, "target": s.target,
+                        "kept_starts": int(kept[i].sum())} for i, s in enumerate(scenarios)],
+        "config": asdict(config),
+        "seconds": time.time() - started,
+        "package_version": __version__,
+    }
+
+
+def write_fitted_policy(path: str, report: Dict[str, Any]) -> None:
+    """The fitted law as a residual checkpoint whose correction is exactly zero."""
+    import torch
+
+    network = build_mlp(FRENET_LAYOUT.size, [1])
+    with torch.no_grad():
+        for parameter in network.parameters():
+            parameter.zero_()
+    law = report["law"]
+    save_mlp_checkpoint(path, network, FRENET_LAYOUT.size, [1],
+                        extra={"algorithm": "fitted-gains", "gains_report": GAINS_FILE, "package_version": __version__},
+                        residual={"gate_scale": 1.0, "expert_gains": report["best"], "law": law,
+                                  "dt": report["dt"] if law == "predictive-expert" else None})
+
+
+def _run(config: GainsConfig, folder: RunFolder, resume: bool, show_progress: bool) -> str:
+    if resume and _finished(folder):
+        print(f"{folder.path} holds a finished gain fit")
+        return folder.file("policy.pt")
+    report = fit_gains(config, show_progress)
+    atomic_write_text(folder.file(GAINS_FILE), json.dumps(report, indent=1) + "\n")
+    write_fitted_policy(folder.file("policy.pt"), report)
+    best = report["best"]
+    paper = next(row for row in report["candidates"] if _same(row["gains"], report["paper_gains"]))["objective"] \
+        if any(_same(row["gains"], report["paper_gains"]) for row in report["candidates"]) else None
+    print(f"best {config.law} gains: lam1 {best['lam1']:g}, lam2 {best['lam2']:g}, mu {best['mu']:g} "
+          f"(objective {report['best_objective']:.3f}"
+          + (f"; the paper's gains under this law: {paper:.3f}" if paper is not None else "") + ")")
+    return folder.file("policy.pt")
+
+
+def _same(first: Dict[str, float], second: Dict[str, float]) -> bool:
+    return all(math.isclose(first[name], second[name]) for name in (*GAIN_NAMES, "sigma"))
+
+
+def _finished(folder: RunFolder) -> bool:
+    return os.path.isfile(folder.file(GAINS_FILE)) and os.path.isfile(folder.file("policy.pt"))
+
+
+GAINS_TRAINER = Trainer(
+    "gains", GainsConfig,
+    "The paper's law (plain or predictive) with λ1, λ2, μ fitted on training formations by a grid search.",
+    _run, (GAINS_FILE, "policy.pt"),
+)
