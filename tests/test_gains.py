@@ -76,3 +76,14 @@ def test_the_written_policy_is_the_fitted_law_exactly(tmp_path):
 def test_bad_fields_are_refused_naming_them(overrides, message):
     with pytest.raises(ConfigError, match=f"^{re.escape(message)}$"):
         tiny(**overrides)
+
+
+def test_a_floor_on_the_lowest_formation_chooses_among_the_candidates_that_reach_it():
+    report = fit_gains(tiny(lam1_values=[1.0, 3.0], lam2_values=[1.0, 3.0], min_formation_score=1.0), show_progress=False)
+    qualifying = [row for row in report["candidates"] if row["lowest_formation_score"] >= 1.0]
+    # The paper's gains score exactly 1 everywhere under the plain law, so one candidate always qualifies.
+    assert any(row["gains"]["lam1"] == 1.0 and row["gains"]["lam2"] == 1.0 for row in qualifying)
+    assert report["best_objective"] == max(row["objective"] for row in qualifying)
+    with pytest.raises(ConfigError, match=r"^no candidate scores at least min_formation_score 10.0 on every training "
+                                          r"formation: lower it or widen the grid$"):
+        fit_gains(tiny(min_formation_score=10.0), show_progress=False)

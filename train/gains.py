@@ -11,7 +11,8 @@ formation, from training starts) against the paper's gains, and keeps the best:
   times better than no action (``Z >= min_zero_ratio · X``; elsewhere the score's denominator
   is near zero and its value says little);
 * per formation, the mean over its kept starts; the objective is the mean over formations,
-  so every formation weighs the same whatever its number of agents.
+  so every formation weighs the same whatever its number of agents. With
+  ``min_formation_score``, only candidates whose lowest formation reaches it are chosen from.
 
 The run folder gets ``gains.json`` (every candidate's objective and lowest formation, the
 chosen gains, the formations) and ``policy.pt``: the chosen law as a
@@ -40,6 +41,7 @@ from formation_marl import __version__
 from formation_marl.controller import ExpertGains
 from formation_marl.io import atomic_write_text
 from formation_marl.prediction import EXPERT_LAWS
+from formation_marl.validation import is_real_number
 from train.collect import FRENET_LAYOUT, _make_simulator, closed_loop_errors
 from train.family import FAMILIES, START_ROUNDS, TrainingScenario, family_scenarios, sized_scenarios
 from train.offline_tiers import log_score
@@ -80,6 +82,9 @@ class GainsConfig:
     """The exponent σ, kept fixed."""
     min_zero_ratio: float = 2.0
     """A start counts where the zero policy's error is at least this many times the paper's law's."""
+    min_formation_score: Optional[float] = None
+    """Pass over candidates whose lowest training formation scores below this (1: never worse than the
+    paper's gains on any training formation); None: no floor."""
     workers: int = 1
     """Processes that score candidates side by side (the result does not depend on it)."""
 
@@ -91,6 +96,9 @@ class GainsConfig:
         check_integers(self, ("seed",), 0)
         check_ring_sizes(self, "large_agent_counts")
         check_numbers(self, (("sigma", -math.inf, math.inf), ("min_zero_ratio", 1.0, math.inf)))
+        if self.min_formation_score is not None and (not is_real_number(self.min_formation_score)
+                                                     or not math.isfinite(self.min_formation_score)):
+            raise ConfigError(f"min_formation_score must be a number or null, got {self.min_formation_score!r}")
         if self.law not in EXPERT_LAWS:
             raise ConfigError(f"law must be one of {list(EXPERT_LAWS)}, got {self.law!r}")
         for name in ("lam1_values", "lam2_values", "mu_values"):
@@ -184,6 +192,11 @@ def fit_gains(config: GainsConfig, show_progress: bool = True) -> Dict[str, Any]
     if not valid:
         raise ConfigError(f"no formation has a start where the zero policy's error is {config.min_zero_ratio} times "
                           "the paper's law's: lower min_zero_ratio")
+    if config.min_formation_score is not None:
+        valid = [row for row in valid if row["lowest_formation_score"] >= config.min_formation_score]
+        if not valid:
+            raise ConfigError(f"no candidate scores at least min_formation_score {config.min_formation_score} on every "
+                              "training formation: lower it or widen the grid")
     best = max(valid, key=lambda row: row["objective"])
     kept = zero >= config.min_zero_ratio * reference
     return {
