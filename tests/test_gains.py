@@ -87,3 +87,9 @@ def test_a_floor_on_the_lowest_formation_chooses_among_the_candidates_that_reach
     with pytest.raises(ConfigError, match=r"^no candidate scores at least min_formation_score 10.0 on every training "
                                           r"formation: lower it or widen the grid$"):
         fit_gains(tiny(min_formation_score=10.0), show_progress=False)
+
+
+def test_the_fit_does_not_depend_on_the_number_of_workers():
+    alone = fit_gains(tiny(), show_progress=False)
+    shared = fit_gains(tiny(workers=2), show_progress=False)
+    assert alone["candidates"] == shared["candidates"] and alone["best"] == shared["best"]

@@ -23,6 +23,7 @@ go into a residual's config (``formation-marl train ppo --residual --expert-lam1
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import json
 import math
@@ -160,18 +161,12 @@ def fit_gains(config: GainsConfig, show_progress: bool = True) -> Dict[str, Any]
         jobs.append((scenario, PAPER_GAINS, "expert", config))
     for gains in candidates:
         jobs.extend((scenario, gains, config.law, config) for scenario in scenarios)
-    with tqdm(total=len(jobs), desc="gains", unit="rollout", disable=not show_progress) as bar:
-        if config.workers > 1:
-            with get_context("spawn").Pool(config.workers) as pool:
-                results = []
-                for errors in pool.imap(_errors, jobs, chunksize=1):
-                    results.append(errors)
-                    bar.update(1)
-        else:
-            results = []
-            for job in jobs:
-                results.append(_errors(job))
-                bar.update(1)
+    pool = get_context("spawn").Pool(config.workers) if config.workers > 1 else contextlib.nullcontext()
+    with tqdm(total=len(jobs), desc="gains", unit="rollout", disable=not show_progress) as bar, pool as workers:
+        results = []
+        for errors in (workers.imap(_errors, jobs) if workers is not None else map(_errors, jobs)):
+            results.append(errors)
+            bar.update(1)
     count = len(scenarios)
     zero = np.stack(results[0:2 * count:2])
     reference = np.stack(results[1:2 * count:2])
@@ -238,11 +233,10 @@ def _run(config: GainsConfig, folder: RunFolder, resume: bool, show_progress: bo
     atomic_write_text(folder.file(GAINS_FILE), json.dumps(report, indent=1) + "\n")
     write_fitted_policy(folder.file("policy.pt"), report)
     best = report["best"]
-    paper = next(row for row in report["candidates"] if _same(row["gains"], report["paper_gains"]))["objective"] \
-        if any(_same(row["gains"], report["paper_gains"]) for row in report["candidates"]) else None
+    paper = [row["objective"] for row in report["candidates"] if _same(row["gains"], report["paper_gains"])]
     print(f"best {config.law} gains: lam1 {best['lam1']:g}, lam2 {best['lam2']:g}, mu {best['mu']:g} "
           f"(objective {report['best_objective']:.3f}"
-          + (f"; the paper's gains under this law: {paper:.3f}" if paper is not None else "") + ")")
+          + (f"; the paper's gains under this law: {paper[0]:.3f}" if paper else "") + ")")
     return folder.file("policy.pt")
 
 
