@@ -145,10 +145,9 @@ def save_mlp_checkpoint(
     if residual is not None:
         law = residual.get("law", "expert")
         dt = residual.get("dt")
-        if law not in EXPERT_LAWS:
-            raise ValueError(f"save_mlp_checkpoint: residual law must be one of {list(EXPERT_LAWS)}, got {law!r}")
-        if law == "predictive-expert" and not (is_real_number(dt) and 0 < dt < float("inf")):
-            raise ValueError(f"save_mlp_checkpoint: the predictive law needs the control period dt > 0, got {dt!r}")
+        problem = residual_law_problem(law, dt)
+        if problem is not None:
+            raise ValueError(f"save_mlp_checkpoint: {problem}")
         config["residual"] = {"gate_scale": float(residual["gate_scale"]),
                               "expert_gains": {name: float(value) for name, value in residual["expert_gains"].items()},
                               "law": law, "dt": None if dt is None else float(dt)}
@@ -274,6 +273,15 @@ class TorchMLPPolicy:
         return actions.numpy().astype(np.float64)
 
 
+def residual_law_problem(law: Any, dt: Any) -> Optional[str]:
+    """What is wrong with a residual's ``law`` and control period ``dt``, or ``None``."""
+    if law not in EXPERT_LAWS:
+        return f"residual law must be one of {list(EXPERT_LAWS)}, got {law!r}"
+    if law == "predictive-expert" and not (is_real_number(dt) and 0 < dt < float("inf")):
+        return f"the predictive law needs the control period dt > 0, got {dt!r}"
+    return None
+
+
 def correction_gate(observations: np.ndarray, layout: ObservationLayout, scale: float) -> np.ndarray:
     """``tanh(e / scale)`` per agent ``(...,)``, ``e`` the norm of the agent's own formation
     errors read from its observation (radial error, both gap errors, angular-rate error):
@@ -306,12 +314,9 @@ class ResidualPolicy(TorchMLPPolicy):
         # A v1 file predates the law and dt: it is the plain law.
         self.law = residual.get("law") if self.format == RESIDUAL_FORMAT else "expert"
         self.dt = residual.get("dt") if self.format == RESIDUAL_FORMAT else None
-        if self.law not in EXPERT_LAWS:
-            raise PolicyLoadError(f"cannot load policy from {path}: residual law must be one of {list(EXPERT_LAWS)}, "
-                                  f"got {self.law!r}")
-        if self.law == "predictive-expert" and not (is_real_number(self.dt) and 0 < self.dt < float("inf")):
-            raise PolicyLoadError(f"cannot load policy from {path}: the predictive law needs the control period "
-                                  f"dt > 0, got {self.dt!r}")
+        problem = residual_law_problem(self.law, self.dt)
+        if problem is not None:
+            raise PolicyLoadError(f"cannot load policy from {path}: {problem}")
         self.layout = ObservationLayout.for_action_frame("frenet")
         if self.layout.size != obs_dim:
             raise PolicyLoadError(f"cannot load policy from {path}: a residual policy acts in the Frenet frame "
