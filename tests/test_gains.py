@@ -17,7 +17,7 @@ from baselines import LimitCycleExpert
 from baselines.checkpoints import load_torch_policy
 from train.cli import main as cli_main
 from train.collect import FRENET_LAYOUT
-from train.gains import GAINS_FILE, GainsConfig, fit_gains, formation_scores, training_formations
+from train.gains import GAINS_FILE, GainsConfig, fit_gains, formation_scores, score_learners, training_formations
 from train.shell import ConfigError
 
 
@@ -72,6 +72,7 @@ def test_the_written_policy_is_the_fitted_law_exactly(tmp_path):
     ({"mu_values": [1.0, -0.5]}, "mu_values must be a non-empty list of numbers > 0, got [1.0, -0.5]"),
     ({"min_zero_ratio": 0.5}, "min_zero_ratio must be a number in [1.0, inf], got 0.5"),
     ({"family": "huge"}, "unknown training family 'huge'; known families: general, small"),
+    ({"max_wound_ratio": -1.0}, "max_wound_ratio must be a number >= 0 or null, got -1.0"),
 ])
 def test_bad_fields_are_refused_naming_them(overrides, message):
     with pytest.raises(ConfigError, match=f"^{re.escape(message)}$"):
@@ -93,3 +94,48 @@ def test_the_fit_does_not_depend_on_the_number_of_workers():
     alone = fit_gains(tiny(), show_progress=False)
     shared = fit_gains(tiny(workers=2), show_progress=False)
     assert alone["candidates"] == shared["candidates"] and alone["best"] == shared["best"]
+
+
+def winding_fit(**overrides) -> GainsConfig:
+    values = dict(formations=4, large_agent_counts=[], episodes=4, horizon=150, law="expert",
+                  lam1_values=[1.0, 3.0], lam2_values=[1.0, 3.0], mu_values=[1.0])
+    values.update(overrides)
+    return GainsConfig(**values).validate()
+
+
+def test_a_wound_limit_chooses_among_the_candidates_that_wind_less_than_the_papers_law():
+    report = fit_gains(winding_fit(), show_progress=False)
+    rows = {(row["gains"]["lam1"], row["gains"]["lam2"]): row for row in report["candidates"]}
+    # The paper's gains are a candidate: on the same starts they wind exactly as the reference does.
+    assert rows[1.0, 1.0]["wound_fraction"] == report["paper_wound_fraction"] > 0
+    # Each fraction counts whole starts of the 4 formations × 4 starts.
+    assert all((16 * row["wound_fraction"]).is_integer() for row in rows.values())
+    limited = fit_gains(winding_fit(max_wound_ratio=0.0), show_progress=False)
+    unwound = [row for row in limited["candidates"] if row["wound_fraction"] == 0.0]
+    assert unwound and limited["best_objective"] == max(row["objective"] for row in unwound)
+    assert limited["best_wound_fraction"] == 0.0
+
+
+def test_when_no_candidate_meets_the_limits_every_candidates_figures_are_kept(tmp_path, capsys):
+    out = str(tmp_path / "fit")
+    assert cli_main(["train", "gains", "--formations", "4", "--large-agent-counts", "--episodes", "4", "--horizon", "150",
+                     "--law", "expert", "--lam1-values", "1", "--lam2-values", "1", "--mu-values", "1",
+                     "--max-wound-ratio", "0.5", "--no-progress", "--out", out]) != 0
+    assert capsys.readouterr().err.strip().endswith(
+        "error: no candidate ends wound on at most 0.5 times the paper's gains' fraction of training starts (0.188) "
+        "while meeting the other limits: raise max_wound_ratio or widen the grid")
+    report = json.load(open(os.path.join(out, GAINS_FILE)))
+    assert report["best"] is None and len(report["candidates"]) == 1
+    assert not os.path.exists(os.path.join(out, "policy.pt"))
+
+
+def test_a_learner_scores_against_the_papers_law_on_the_fits_starts():
+    config = winding_fit()
+    env = fm.batched_env(1, formation="paper-1")
+    paper = LimitCycleExpert(env)
+    stronger = LimitCycleExpert(env, lam1=3.0, lam2=3.0)
+    (paper_row, stronger_row), paper_wound = score_learners([paper.act, stronger.act], config)
+    report = fit_gains(config, show_progress=False)
+    assert paper_row["objective"] == 1.0 and paper_wound == report["paper_wound_fraction"]
+    fitted = next(row for row in report["candidates"] if row["gains"]["lam1"] == 3.0 and row["gains"]["lam2"] == 3.0)
+    assert stronger_row == {key: value for key, value in fitted.items() if key != "gains"}

@@ -4,6 +4,7 @@ their ring, and a residual run resumes bit for bit."""
 
 from __future__ import annotations
 
+import json
 import os
 import re
 
@@ -199,5 +200,35 @@ def test_a_predictive_residual_without_a_control_period_is_refused(tmp_path):
     ({"residual": False, "expert_mu": 2.0}, "expert_mu sets the law under a residual policy: give residual too"),
 ])
 def test_bad_residual_law_fields_are_refused_naming_them(overrides, message):
+    with pytest.raises(ConfigError, match=f"^{re.escape(message)}$"):
+        tiny_residual(**overrides)
+
+
+def test_snapshot_selection_writes_the_best_snapshot_and_scores_step_zero_as_the_law(tmp_path):
+    config = tiny_residual(timesteps=1200, snapshot_every=400, checkpoint_every=10_000, select_snapshot=True,
+                           selection_formations=2, selection_agent_counts=[16], selection_episodes=2)
+    out = str(tmp_path / "run")
+    path = train_ppo(config, out, show_progress=False)
+    report = json.load(open(os.path.join(out, "snapshot_selection.json")))
+    names = sorted(os.listdir(os.path.join(out, "snapshots")))
+    assert list(report["snapshots"]) == names and len(names) >= 3
+    # Step 0 is the paper's law exactly, so it scores exactly 1 against it and winds as it does.
+    step0 = report["snapshots"]["step_0000000000.pt"]
+    assert step0["objective"] == 1.0 and step0["wound_fraction"] == report["paper_wound_fraction"]
+    best = max(names, key=lambda name: report["snapshots"][name]["objective"])
+    assert report["selected"] == best
+    with open(path, "rb") as written, open(os.path.join(out, "snapshots", best), "rb") as snapshot:
+        assert written.read() == snapshot.read()
+
+
+@pytest.mark.parametrize("overrides, message", [
+    ({"select_snapshot": True, "family": None, "task": "paper-1", "large_agent_counts": []},
+     "select_snapshot scores snapshots on a family's formations: give family too"),
+    ({"select_snapshot": True, "snapshot_every": 0}, "select_snapshot chooses among the snapshots: snapshot_every must be > 0"),
+    ({"select_snapshot": True, "snapshot_every": 400, "env_fields": ["observation_delay=2"]},
+     "select_snapshot scores snapshots under the suite's conditions (dt 0.05, no env_fields): leave both at their defaults"),
+    ({"selection_episodes": 0}, "selection_episodes must be an integer >= 1, got 0"),
+])
+def test_bad_snapshot_selection_fields_are_refused_naming_them(overrides, message):
     with pytest.raises(ConfigError, match=f"^{re.escape(message)}$"):
         tiny_residual(**overrides)

@@ -23,13 +23,14 @@ import numpy as np
 from baselines import LimitCycleExpert
 from formation_marl import FormationSimulator
 from formation_marl.controller import ExpertGains
-from formation_marl.metrics import formation_error, formation_errors
+from formation_marl.metrics import formation_error, formation_errors, winding_number
 from formation_marl.observation import ObservationLayout
 from formation_marl.prediction import EXPERT_LAWS, law_action
 from train.family import TrainingScenario, reset_seed, scenario_starts, seed_stream
 
 __all__ = ["Episode", "Behaviour", "TEACHERS", "FRENET_LAYOUT", "teacher_actions", "flat_rows", "collect", "zero_behaviour",
-           "reference_returns", "episode_return", "closed_loop_errors"]
+           "reference_returns", "episode_return", "closed_loop_errors", "closed_loop_outcomes", "ClosedLoopOutcome",
+           "scenario_simulator"]
 
 TEACHERS = EXPERT_LAWS
 FRENET_LAYOUT = ObservationLayout.for_action_frame("frenet")
@@ -104,7 +105,8 @@ def flat_rows(episodes: Sequence[Episode], dtype: Any = np.float64) -> Tuple[np.
     return observations.astype(dtype, copy=False), actions.astype(dtype, copy=False)
 
 
-def _make_simulator(scenario: TrainingScenario, horizon: int, episodes: int, **overrides: Any) -> FormationSimulator:
+def scenario_simulator(scenario: TrainingScenario, horizon: int, episodes: int, **overrides: Any) -> FormationSimulator:
+    """``episodes`` copies of ``scenario`` in one simulator without autoreset (``overrides``: other ``EnvConfig`` fields)."""
     return FormationSimulator(int(episodes), scenario.env_config(horizon, **overrides), autoreset=False)
 
 
@@ -148,7 +150,7 @@ def collect(
         teacher_gains: the teacher's gains (default: the paper's).
     """
     _check_teacher(teacher)
-    simulator = _make_simulator(scenario, horizon, episodes)
+    simulator = scenario_simulator(scenario, horizon, episodes)
     gains = ExpertGains() if teacher_gains is None else teacher_gains
     expert = LimitCycleExpert(simulator, lam1=gains.lam1, lam2=gains.lam2, mu=gains.mu, sigma=gains.sigma,
                               predictive=teacher == "predictive-expert")
@@ -223,29 +225,52 @@ def episode_return(episode: Episode) -> float:
     return float(episode.rewards.mean(axis=1).sum())
 
 
-def closed_loop_errors(scenario: TrainingScenario, horizon: int, episodes: int, seed: int, round_index: int,
-                       learner: Optional[Learner] = None) -> np.ndarray:
-    """The time-mean formation error ``E`` ``(episodes,)`` of ``learner`` acting alone (the expert
-    when ``None``) from the starts :func:`collect` draws for ``seed`` and ``round_index``; an episode
-    that terminates keeps its last error, as the evaluation freezes a finished episode."""
-    simulator = _make_simulator(scenario, horizon, episodes)
+@dataclass
+class ClosedLoopOutcome:
+    """What :func:`closed_loop_outcomes` measures per episode: ``errors`` ``(B,)``, the time-mean
+    formation error ``E``; ``winding`` ``(B,)``, the final winding number of the ring (1: ordered,
+    2: wound, :func:`formation_marl.metrics.winding_number`)."""
+
+    errors: np.ndarray
+    winding: np.ndarray
+
+    @property
+    def wound(self) -> np.ndarray:
+        """``(B,)`` bool: the ring did not end ordered (winding number other than 1, as the evaluation counts)."""
+        return self.winding != 1
+
+
+def closed_loop_outcomes(scenario: TrainingScenario, horizon: int, episodes: int, seed: int, round_index: int,
+                         learner: Optional[Learner] = None) -> ClosedLoopOutcome:
+    """The time-mean formation error and final winding number of ``learner`` acting alone (the
+    expert when ``None``) from the starts :func:`collect` draws for ``seed`` and ``round_index``; an
+    episode that terminates keeps its last values, as the evaluation freezes a finished episode."""
+    simulator = scenario_simulator(scenario, horizon, episodes)
     expert = LimitCycleExpert(simulator)
     observations = _reset(simulator, scenario, seed, round_index)
     spec = scenario.formation
 
-    def current_error() -> np.ndarray:
+    def current() -> Tuple[np.ndarray, np.ndarray]:
         target_position, target_velocity, _ = simulator.target_state
         errors = formation_errors(simulator.positions, simulator.velocities, target_position, target_velocity, spec)
-        return formation_error(errors, spec)
+        return formation_error(errors, spec), winding_number(errors.gap_next)
 
-    error = current_error()
+    error, winding = current()
     total = error.copy()
     running = np.ones(simulator.num_envs, dtype=bool)
     act = expert.act if learner is None else learner
     for _ in range(horizon):
         action = np.where(running[:, None, None], np.asarray(act(observations), dtype=np.float64), 0.0)
         observations, _, terminated, _, _ = simulator.step(action)
-        error = np.where(running, current_error(), error)
+        now_error, now_winding = current()
+        error = np.where(running, now_error, error)
+        winding = np.where(running, now_winding, winding)
         total += error
         running &= ~terminated
-    return total / (horizon + 1)
+    return ClosedLoopOutcome(errors=total / (horizon + 1), winding=winding)
+
+
+def closed_loop_errors(scenario: TrainingScenario, horizon: int, episodes: int, seed: int, round_index: int,
+                       learner: Optional[Learner] = None) -> np.ndarray:
+    """The time-mean formation error ``E`` ``(episodes,)`` of :func:`closed_loop_outcomes`."""
+    return closed_loop_outcomes(scenario, horizon, episodes, seed, round_index, learner).errors

@@ -12,9 +12,12 @@ formation, from training starts) against the paper's gains, and keeps the best:
   is near zero and its value says little);
 * per formation, the mean over its kept starts; the objective is the mean over formations,
   so every formation weighs the same whatever its number of agents. With
-  ``min_formation_score``, only candidates whose lowest formation reaches it are chosen from.
+  ``min_formation_score``, only candidates whose lowest formation reaches it are chosen from;
+* per candidate, the fraction of training starts whose ring ends wound (winding number other
+  than 1, the evaluation's count). With ``max_wound_ratio``, only candidates that wind at most
+  that many times as often as the paper's law are chosen from.
 
-The run folder gets ``gains.json`` (every candidate's objective and lowest formation, the
+The run folder gets ``gains.json`` (every candidate's objective, lowest formation and wound fraction, the
 chosen gains, the formations) and ``policy.pt``: the chosen law as a
 ``formation-marl-residual-v2`` checkpoint whose correction is exactly zero, so
 ``formation-marl eval --policy DIR`` scores the fitted law like any policy. The chosen gains
@@ -31,7 +34,7 @@ import os
 import time
 from dataclasses import asdict, dataclass, field
 from multiprocessing import get_context
-from typing import Any, Dict, List, Optional, Tuple
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 from tqdm.auto import tqdm
@@ -43,12 +46,12 @@ from formation_marl.controller import ExpertGains
 from formation_marl.io import atomic_write_text
 from formation_marl.prediction import EXPERT_LAWS
 from formation_marl.validation import is_real_number
-from train.collect import FRENET_LAYOUT, _make_simulator, closed_loop_errors
+from train.collect import FRENET_LAYOUT, ClosedLoopOutcome, closed_loop_outcomes, scenario_simulator
 from train.family import FAMILIES, START_ROUNDS, TrainingScenario, family_scenarios, sized_scenarios
 from train.offline_tiers import log_score
 from train.shell import ConfigError, RunFolder, Trainer, check_integers, check_numbers, check_ring_sizes
 
-__all__ = ["GainsConfig", "GAINS_TRAINER", "fit_gains", "training_formations", "GAINS_FILE"]
+__all__ = ["GainsConfig", "GAINS_TRAINER", "fit_gains", "training_formations", "score_learners", "score_row", "GAINS_FILE"]
 
 GAINS_FILE = "gains.json"
 GAIN_NAMES = ("lam1", "lam2", "mu")
@@ -86,6 +89,9 @@ class GainsConfig:
     min_formation_score: Optional[float] = None
     """Pass over candidates whose lowest training formation scores below this (1: never worse than the
     paper's gains on any training formation); None: no floor."""
+    max_wound_ratio: Optional[float] = None
+    """Pass over candidates whose training starts end wound (winding number other than 1) more often than this
+    times the paper's law's (0.5: at most half as often); None: no limit."""
     workers: int = 1
     """Processes that score candidates side by side (the result does not depend on it)."""
 
@@ -97,6 +103,9 @@ class GainsConfig:
         check_integers(self, ("seed",), 0)
         check_ring_sizes(self, "large_agent_counts")
         check_numbers(self, (("sigma", -math.inf, math.inf), ("min_zero_ratio", 1.0, math.inf)))
+        if self.max_wound_ratio is not None and (not is_real_number(self.max_wound_ratio)
+                                                 or not 0.0 <= self.max_wound_ratio < math.inf):
+            raise ConfigError(f"max_wound_ratio must be a number >= 0 or null, got {self.max_wound_ratio!r}")
         if self.min_formation_score is not None and (not is_real_number(self.min_formation_score)
                                                      or not math.isfinite(self.min_formation_score)):
             raise ConfigError(f"min_formation_score must be a number or null, got {self.min_formation_score!r}")
@@ -123,17 +132,18 @@ def training_formations(config: GainsConfig) -> List[TrainingScenario]:
     return scenarios + [sized_scenarios(count, 1)[0] for count in config.large_agent_counts]
 
 
-def _errors(task: Tuple[TrainingScenario, Optional[ExpertGains], str, GainsConfig]) -> np.ndarray:
-    """``(episodes,)`` time-mean formation errors of one law (the zero policy when ``gains`` is None)."""
+def _outcome(task: Tuple[TrainingScenario, Optional[ExpertGains], str, GainsConfig]) -> ClosedLoopOutcome:
+    """The ``(episodes,)`` time-mean formation errors and final winding numbers of one law (the
+    zero policy when ``gains`` is None)."""
     scenario, gains, law, config = task
-    probe = _make_simulator(scenario, config.horizon, 1)
+    probe = scenario_simulator(scenario, config.horizon, 1)
     if gains is None:
         policy: Any = ZeroPolicy(probe)
     else:
         policy = LimitCycleExpert(probe, lam1=gains.lam1, lam2=gains.lam2, mu=gains.mu, sigma=gains.sigma,
                                   predictive=law == "predictive-expert")
-    return closed_loop_errors(scenario, config.horizon, config.episodes, config.seed, START_ROUNDS["gains"],
-                              policy.act)
+    return closed_loop_outcomes(scenario, config.horizon, config.episodes, config.seed, START_ROUNDS["gains"],
+                                policy.act)
 
 
 def formation_scores(errors: np.ndarray, reference: np.ndarray, zero: np.ndarray, min_zero_ratio: float) -> np.ndarray:
@@ -147,6 +157,56 @@ def formation_scores(errors: np.ndarray, reference: np.ndarray, zero: np.ndarray
         if kept:
             scores[index] = float(np.mean(kept))
     return scores
+
+
+def score_row(outcomes: Sequence[ClosedLoopOutcome], reference: np.ndarray, zero: np.ndarray,
+              scenarios: Sequence[TrainingScenario], min_zero_ratio: float) -> Dict[str, Any]:
+    """One law's figures from its outcomes on ``scenarios`` (one per formation): the objective (the mean
+    of :func:`formation_scores`), its lowest formation, every formation's score and the wound fraction."""
+    errors = np.stack([outcome.errors for outcome in outcomes])
+    per_formation = formation_scores(errors, reference, zero, min_zero_ratio)
+    scored = np.isfinite(per_formation)
+    lowest = int(np.nanargmin(per_formation)) if scored.any() else None
+    return {
+        "objective": float(np.mean(per_formation[scored])) if scored.any() else None,
+        "lowest_formation": None if lowest is None else scenarios[lowest].name,
+        "lowest_formation_score": None if lowest is None else float(per_formation[lowest]),
+        "formation_scores": [None if not math.isfinite(value) else float(value) for value in per_formation],
+        "wound_fraction": float(np.mean([outcome.wound for outcome in outcomes])),
+    }
+
+
+def score_learners(learners: Sequence[Callable[[np.ndarray], np.ndarray]], config: GainsConfig,
+                   show_progress: bool = False) -> Tuple[List[Dict[str, Any]], float]:
+    """:func:`score_row` of each learner (``observations (B, N, obs_dim) -> actions``) on the fit's
+    training formations and starts, and the paper's law's wound fraction there: how a trained
+    policy is compared with the fitted laws, on the same starts."""
+    scenarios = training_formations(config)
+    with tqdm(total=len(scenarios) * (2 + len(learners)), desc="scoring", unit="rollout",
+              disable=not show_progress) as bar:
+        references = []
+        for scenario in scenarios:
+            references.append((_outcome((scenario, None, "expert", config)), _outcome((scenario, PAPER_GAINS, "expert", config))))
+            bar.update(2)
+        zero = np.stack([zero_outcome.errors for zero_outcome, _ in references])
+        reference = np.stack([paper.errors for _, paper in references])
+        rows = []
+        for learner in learners:
+            outcomes = []
+            for scenario in scenarios:
+                outcomes.append(closed_loop_outcomes(scenario, config.horizon, config.episodes, config.seed,
+                                                     START_ROUNDS["gains"], learner))
+                bar.update(1)
+            rows.append(score_row(outcomes, reference, zero, scenarios, config.min_zero_ratio))
+    return rows, float(np.mean([paper.wound for _, paper in references]))
+
+
+class NoCandidate(ConfigError):
+    """No candidate meets the configured limits; ``report`` holds every candidate's figures all the same."""
+
+    def __init__(self, message: str, report: Dict[str, Any]):
+        super().__init__(message)
+        self.report = report
 
 
 def fit_gains(config: GainsConfig, show_progress: bool = True) -> Dict[str, Any]:
@@ -164,43 +224,28 @@ def fit_gains(config: GainsConfig, show_progress: bool = True) -> Dict[str, Any]
     pool = get_context("spawn").Pool(config.workers) if config.workers > 1 else contextlib.nullcontext()
     with tqdm(total=len(jobs), desc="gains", unit="rollout", disable=not show_progress) as bar, pool as workers:
         results = []
-        for errors in (workers.imap(_errors, jobs) if workers is not None else map(_errors, jobs)):
-            results.append(errors)
+        for outcome in (workers.imap(_outcome, jobs) if workers is not None else map(_outcome, jobs)):
+            results.append(outcome)
             bar.update(1)
     count = len(scenarios)
-    zero = np.stack(results[0:2 * count:2])
-    reference = np.stack(results[1:2 * count:2])
+    zero = np.stack([outcome.errors for outcome in results[0:2 * count:2]])
+    reference = np.stack([outcome.errors for outcome in results[1:2 * count:2]])
+    paper_wound = float(np.mean([outcome.wound for outcome in results[1:2 * count:2]]))
     rows = []
     for index, gains in enumerate(candidates):
-        errors = np.stack(results[2 * count + index * count: 2 * count + (index + 1) * count])
-        per_formation = formation_scores(errors, reference, zero, config.min_zero_ratio)
-        scored = np.isfinite(per_formation)
-        lowest = int(np.nanargmin(per_formation)) if scored.any() else None
-        rows.append({
-            "gains": asdict(gains),
-            "objective": float(np.mean(per_formation[scored])) if scored.any() else None,
-            "lowest_formation": None if lowest is None else scenarios[lowest].name,
-            "lowest_formation_score": None if lowest is None else float(per_formation[lowest]),
-            "formation_scores": [None if not math.isfinite(value) else float(value) for value in per_formation],
-        })
-    valid = [row for row in rows if row["objective"] is not None]
-    if not valid:
-        raise ConfigError(f"no formation has a start where the zero policy's error is {config.min_zero_ratio} times "
-                          "the paper's law's: lower min_zero_ratio")
-    if config.min_formation_score is not None:
-        valid = [row for row in valid if row["lowest_formation_score"] >= config.min_formation_score]
-        if not valid:
-            raise ConfigError(f"no candidate scores at least min_formation_score {config.min_formation_score} on every "
-                              "training formation: lower it or widen the grid")
-    best = max(valid, key=lambda row: row["objective"])
+        row = score_row(results[2 * count + index * count: 2 * count + (index + 1) * count], reference, zero, scenarios,
+                        config.min_zero_ratio)
+        rows.append({"gains": asdict(gains), **row})
     kept = zero >= config.min_zero_ratio * reference
-    return {
+    report = {
         "version": 1,
         "law": config.law,
         "dt": float(scenarios[0].env_config(config.horizon).dt),
-        "best": best["gains"],
-        "best_objective": best["objective"],
+        "best": None,
+        "best_objective": None,
+        "best_wound_fraction": None,
         "paper_gains": asdict(PAPER_GAINS),
+        "paper_wound_fraction": paper_wound,
         "candidates": rows,
         "formations": [{"name": s.name, "num_agents": s.formation.num_agents, "target": s.target,
                         "kept_starts": int(kept[i].sum())} for i, s in enumerate(scenarios)],
@@ -208,6 +253,25 @@ def fit_gains(config: GainsConfig, show_progress: bool = True) -> Dict[str, Any]
         "seconds": time.time() - started,
         "package_version": __version__,
     }
+    valid = [row for row in rows if row["objective"] is not None]
+    if not valid:
+        raise NoCandidate(f"no formation has a start where the zero policy's error is {config.min_zero_ratio} times "
+                          "the paper's law's: lower min_zero_ratio", report)
+    if config.min_formation_score is not None:
+        valid = [row for row in valid if row["lowest_formation_score"] >= config.min_formation_score]
+        if not valid:
+            raise NoCandidate(f"no candidate scores at least min_formation_score {config.min_formation_score} on every "
+                              "training formation: lower it or widen the grid", report)
+    if config.max_wound_ratio is not None:
+        limit = config.max_wound_ratio * paper_wound
+        valid = [row for row in valid if row["wound_fraction"] <= limit]
+        if not valid:
+            raise NoCandidate(f"no candidate ends wound on at most {config.max_wound_ratio} times the paper's gains' "
+                              f"fraction of training starts ({paper_wound:.3f}) while meeting the other limits: raise "
+                              "max_wound_ratio or widen the grid", report)
+    best = max(valid, key=lambda row: row["objective"])
+    report.update(best=best["gains"], best_objective=best["objective"], best_wound_fraction=best["wound_fraction"])
+    return report
 
 
 def write_fitted_policy(path: str, report: Dict[str, Any]) -> None:
@@ -229,14 +293,21 @@ def _run(config: GainsConfig, folder: RunFolder, resume: bool, show_progress: bo
     if resume and _finished(folder):
         print(f"{folder.path} holds a finished gain fit")
         return folder.file("policy.pt")
-    report = fit_gains(config, show_progress)
+    try:
+        report = fit_gains(config, show_progress)
+    except NoCandidate as problem:
+        # The rollouts are the expensive part: keep their figures so the limits can be chosen from them.
+        atomic_write_text(folder.file(GAINS_FILE), json.dumps(problem.report, indent=1) + "\n")
+        raise
     atomic_write_text(folder.file(GAINS_FILE), json.dumps(report, indent=1) + "\n")
     write_fitted_policy(folder.file("policy.pt"), report)
     best = report["best"]
     paper = [row["objective"] for row in report["candidates"] if _same(row["gains"], report["paper_gains"])]
     print(f"best {config.law} gains: lam1 {best['lam1']:g}, lam2 {best['lam2']:g}, mu {best['mu']:g} "
           f"(objective {report['best_objective']:.3f}"
-          + (f"; the paper's gains under this law: {paper[0]:.3f}" if paper else "") + ")")
+          + (f"; the paper's gains under this law: {paper[0]:.3f}" if paper else "")
+          + f"; wound on {report['best_wound_fraction']:.3f} of the training starts, the paper's law on "
+          f"{report['paper_wound_fraction']:.3f})")
     return folder.file("policy.pt")
 
 

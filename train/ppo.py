@@ -38,6 +38,9 @@ clipped (``clip_obs`` is 10⁶), so the exported network sees what the SB3 model
 * ``snapshots/step_XXXXXXXXXX.pt`` — the exported policy every ``snapshot_every`` agent-steps,
   its step and training wall clock in ``extra`` (``formation-marl curves`` scores them on
   the suite's held-out starts, so the training clock holds training only);
+* ``snapshot_selection.json`` — with ``select_snapshot``, every snapshot's score against the
+  paper's law on held-out training formations (:func:`train.gains.score_learners`), its lowest
+  formation and wound fraction, and which snapshot ``policy.pt`` is (the highest score);
 * ``checkpoint/`` — every ``checkpoint_every`` agent-steps, the resume state: SB3's model
   (weights and optimiser) and ``VecNormalize`` statistics as SB3 saves them, and
   ``state.pt`` holding the agent-step count, the rollout index, the wall clock, the rows'
@@ -60,9 +63,11 @@ PPO's first updates do not follow a random critic's advantages); the action nois
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import os
 import random
+import shutil
 import sys
 import time
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
@@ -78,11 +83,15 @@ from baselines.checkpoints import (
     NEEDS_VECNORMALIZE_ATTRIBUTE,
     TRAINING_CHECKPOINT,
     build_mlp,
+    load_torch_policy,
     read_mlp_checkpoint,
     save_mlp_checkpoint,
 )
 from baselines.normaliser import ObservationNormaliser
 from formation_marl import __version__
+from formation_marl.io import atomic_write, atomic_write_text
+from train.collect import FRENET_LAYOUT
+from train.gains import GainsConfig, score_learners, training_formations
 from train.ppo_config import PPOConfig, residual_gains
 from train.ppo_envs import FamilyVecEnv, make_normalizer, raw_env, residual_wrapper, training_vec_env, wrap_rows
 from train.run_logger import RunLogger, read_log
@@ -96,6 +105,7 @@ VECNORMALIZE_FILE = "vecnormalize.pkl"
 SNAPSHOT_FOLDER = "snapshots"
 CHECKPOINT_FOLDER = "checkpoint"
 STATE_FILE = "state.pt"
+SELECTION_FILE = "snapshot_selection.json"
 
 
 # ---------------------------------------------------------------------------- export and warm start
@@ -428,11 +438,36 @@ def _train(config: PPOConfig, folder: RunFolder, resume: bool, show_progress: bo
     if config.snapshot_every > 0:
         export_policy(folder.file(SNAPSHOT_FOLDER, f"step_{model.num_timesteps:010d}.pt"), model, model.get_env(),
                       config, {"step": int(model.num_timesteps), "train_seconds": round(run.seconds, 1)})
+    if config.select_snapshot:
+        return _write_selected_snapshot(config, folder, show_progress)
     # No wall clock in policy.pt (it is in log.csv): a seed gives the same file byte for byte.
     return export_policy(folder.file(TRAINING_CHECKPOINT), model, model.get_env(), config, {"step": int(model.num_timesteps)})
 
 
-OUTPUTS = (TRAINING_CHECKPOINT, MODEL_FILE, VECNORMALIZE_FILE, SNAPSHOT_FOLDER, CHECKPOINT_FOLDER + "*")
+def selection_config(config: PPOConfig) -> GainsConfig:
+    """The formations and starts :attr:`PPOConfig.select_snapshot` scores snapshots on."""
+    return GainsConfig(family=config.family, formations=config.selection_formations,
+                       large_agent_counts=list(config.selection_agent_counts), episodes=config.selection_episodes,
+                       horizon=config.horizon, seed=config.seed).validate()
+
+
+def _write_selected_snapshot(config: PPOConfig, folder: RunFolder, show_progress: bool) -> str:
+    names = sorted(name for name in os.listdir(folder.file(SNAPSHOT_FOLDER)) if name.endswith(".pt"))
+    learners = [load_torch_policy(folder.file(SNAPSHOT_FOLDER, name), FRENET_LAYOUT.size).act for name in names]
+    rows, paper_wound = score_learners(learners, selection_config(config), show_progress)
+    best = max(range(len(names)), key=lambda index: rows[index]["objective"])
+    report = {"selected": names[best], "snapshots": dict(zip(names, rows)), "paper_wound_fraction": paper_wound,
+              "formations": [scenario.name for scenario in training_formations(selection_config(config))],
+              "episodes": config.selection_episodes}
+    atomic_write_text(folder.file(SELECTION_FILE), json.dumps(report, indent=1) + "\n")
+    path = folder.file(TRAINING_CHECKPOINT)
+    atomic_write(path, lambda temporary: shutil.copyfile(folder.file(SNAPSHOT_FOLDER, names[best]), temporary))
+    print(f"snapshot selection: {names[best]} (score {rows[best]['objective']:.3f} against the paper's law; "
+          f"the last snapshot {rows[-1]['objective']:.3f}; every snapshot in {SELECTION_FILE})")
+    return path
+
+
+OUTPUTS = (TRAINING_CHECKPOINT, MODEL_FILE, VECNORMALIZE_FILE, SNAPSHOT_FOLDER, CHECKPOINT_FOLDER + "*", SELECTION_FILE)
 PPO_TRAINER = Trainer(
     "ppo", PPOConfig,
     "PPO (Stable-Baselines3) with one policy shared by every agent, on a paper task or a training family.",

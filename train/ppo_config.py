@@ -134,6 +134,17 @@ class PPOConfig:
     """Agent-steps between policy snapshots for learning curves (0: none)."""
     threads: int = 1
     """torch CPU threads."""
+    select_snapshot: bool = False
+    """Family: write ``policy.pt`` from the snapshot (step 0 included) with the highest score against the paper's
+    law on held-out training formations (:func:`train.gains.score_learners`: the family's first
+    ``selection_formations`` formations and rings of ``selection_agent_counts``, none of which PPO's pool draws,
+    nor an evaluation formation), every snapshot's figures in ``snapshot_selection.json``; otherwise the last step."""
+    selection_formations: int = 30
+    """Snapshot selection: how many of the family's first formations."""
+    selection_agent_counts: List[int] = field(default_factory=lambda: [24, 64, 200])
+    """Snapshot selection: one ring of each size beside them."""
+    selection_episodes: int = 4
+    """Snapshot selection: starts per formation."""
 
     def validate(self) -> PPOConfig:
         """Check every field; :class:`ConfigError` naming the first bad one."""
@@ -194,6 +205,18 @@ class PPOConfig:
             except PolicyLoadError as error:
                 raise ConfigError(f"init: {error}") from None
         check_env_fields(self.env_fields, OWNED_ENV_FIELDS)
+        if not isinstance(self.select_snapshot, bool):
+            raise ConfigError(f"select_snapshot must be true or false, got {self.select_snapshot!r}")
+        check_integers(self, ("selection_formations", "selection_episodes"), 1)
+        check_ring_sizes(self, "selection_agent_counts")
+        if self.select_snapshot:
+            if self.family is None:
+                raise ConfigError("select_snapshot scores snapshots on a family's formations: give family too")
+            if self.snapshot_every == 0:
+                raise ConfigError("select_snapshot chooses among the snapshots: snapshot_every must be > 0")
+            if self.env_fields or self.dt != PPOConfig.dt:
+                raise ConfigError(f"select_snapshot scores snapshots under the suite's conditions (dt {PPOConfig.dt}, "
+                                  "no env_fields): leave both at their defaults")
         return self
 
 
