@@ -17,6 +17,7 @@ from baselines import LimitCycleExpert
 from baselines.checkpoints import load_torch_policy
 from train.cli import main as cli_main
 from train.collect import FRENET_LAYOUT
+from train.family import START_ROUNDS
 from train.gains import GAINS_FILE, GainsConfig, fit_gains, formation_scores, score_learners, training_formations
 from train.shell import ConfigError
 
@@ -134,7 +135,9 @@ def test_a_learner_scores_against_the_papers_law_on_the_fits_starts():
     env = fm.batched_env(1, formation="paper-1")
     paper = LimitCycleExpert(env)
     stronger = LimitCycleExpert(env, lam1=3.0, lam2=3.0)
-    (paper_row, stronger_row), paper_wound = score_learners([paper.act, stronger.act], config)
+    (paper_row, stronger_row), paper_wound = score_learners([paper.act, stronger.act], training_formations(config),
+                                                            config.horizon, config.episodes, config.seed,
+                                                            START_ROUNDS["gains"])
     report = fit_gains(config, show_progress=False)
     assert paper_row["objective"] == 1.0 and paper_wound == report["paper_wound_fraction"]
     fitted = next(row for row in report["candidates"] if row["gains"]["lam1"] == 3.0 and row["gains"]["lam2"] == 3.0)

@@ -205,7 +205,7 @@ def test_bad_residual_law_fields_are_refused_naming_them(overrides, message):
 
 
 def test_snapshot_selection_writes_the_best_snapshot_and_scores_step_zero_as_the_law(tmp_path):
-    config = tiny_residual(timesteps=1200, snapshot_every=400, checkpoint_every=10_000, select_snapshot=True,
+    config = tiny_residual(timesteps=1200, snapshot_every=400, checkpoint_every=10_000, horizon=150, select_snapshot=True,
                            selection_formations=2, selection_agent_counts=[16], selection_episodes=2)
     out = str(tmp_path / "run")
     path = train_ppo(config, out, show_progress=False)
@@ -215,6 +215,7 @@ def test_snapshot_selection_writes_the_best_snapshot_and_scores_step_zero_as_the
     # Step 0 is the paper's law exactly, so it scores exactly 1 against it and winds as it does.
     step0 = report["snapshots"]["step_0000000000.pt"]
     assert step0["objective"] == 1.0 and step0["wound_fraction"] == report["paper_wound_fraction"]
+    assert any(row["objective"] != 1.0 for row in report["snapshots"].values())
     best = max(names, key=lambda name: report["snapshots"][name]["objective"])
     assert report["selected"] == best
     with open(path, "rb") as written, open(os.path.join(out, "snapshots", best), "rb") as snapshot:

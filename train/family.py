@@ -62,10 +62,12 @@ START_ROUNDS = {
     "rllib_normaliser": 900_000,  # the expert episodes that fit RLlib's normaliser
     "rllib_training": 1_000_000,  # RLlib's env runners: this times (1 + runner slot), plus the episode
     "benchmarl_normaliser": 900_001,  # the expert episodes that fit BenchMARL's normaliser
+    "snapshot_selection": 3_001,  # the starts PPO's snapshot selection scores on (train.ppo)
 }
 # Blocks of formation indices of a family: training formations count up from 0; PPO's pool
-# and the imitation validation formations (after ``formations``) start higher up.
-FORMATION_BLOCKS = {"training": 0, "ppo_pool": 10_000, "validation_offset": 10_000}
+# and the imitation validation formations (after ``formations``) start higher up, and the
+# formations PPO's snapshot selection scores on higher still (beyond the pool's 2,000).
+FORMATION_BLOCKS = {"training": 0, "ppo_pool": 10_000, "validation_offset": 10_000, "snapshot_selection": 20_000}
 TRAINING_TARGETS = ("static", "constant-velocity", "circle", "figure-eight")
 FAMILIES = ("general", "small")
 LARGE_N_FRACTION = 0.25

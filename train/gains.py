@@ -176,29 +176,30 @@ def score_row(outcomes: Sequence[ClosedLoopOutcome], reference: np.ndarray, zero
     }
 
 
-def score_learners(learners: Sequence[Callable[[np.ndarray], np.ndarray]], config: GainsConfig,
+def score_learners(learners: Sequence[Callable[[np.ndarray], np.ndarray]], scenarios: Sequence[TrainingScenario],
+                   horizon: int, episodes: int, seed: int, round_index: int, min_zero_ratio: float = 2.0,
                    show_progress: bool = False) -> Tuple[List[Dict[str, Any]], float]:
-    """:func:`score_row` of each learner (``observations (B, N, obs_dim) -> actions``) on the fit's
-    training formations and starts, and the paper's law's wound fraction there: how a trained
-    policy is compared with the fitted laws, on the same starts."""
-    scenarios = training_formations(config)
+    """:func:`score_row` of each learner (``observations (B, N, obs_dim) -> actions``) against the
+    paper's law on ``scenarios`` from the starts of ``seed`` and ``round_index``, and the paper's
+    law's wound fraction there: the fit's figures for any policy."""
+    arguments = (horizon, episodes, seed, round_index)
     with tqdm(total=len(scenarios) * (2 + len(learners)), desc="scoring", unit="rollout",
               disable=not show_progress) as bar:
-        references = []
+        zero, reference, paper_wound = [], [], []
         for scenario in scenarios:
-            references.append((_outcome((scenario, None, "expert", config)), _outcome((scenario, PAPER_GAINS, "expert", config))))
+            zero.append(closed_loop_outcomes(scenario, *arguments, ZeroPolicy(scenario_simulator(scenario, horizon, 1)).act).errors)
+            paper = closed_loop_outcomes(scenario, *arguments)
+            reference.append(paper.errors)
+            paper_wound.append(paper.wound)
             bar.update(2)
-        zero = np.stack([zero_outcome.errors for zero_outcome, _ in references])
-        reference = np.stack([paper.errors for _, paper in references])
         rows = []
         for learner in learners:
             outcomes = []
             for scenario in scenarios:
-                outcomes.append(closed_loop_outcomes(scenario, config.horizon, config.episodes, config.seed,
-                                                     START_ROUNDS["gains"], learner))
+                outcomes.append(closed_loop_outcomes(scenario, *arguments, learner))
                 bar.update(1)
-            rows.append(score_row(outcomes, reference, zero, scenarios, config.min_zero_ratio))
-    return rows, float(np.mean([paper.wound for _, paper in references]))
+            rows.append(score_row(outcomes, np.stack(reference), np.stack(zero), scenarios, min_zero_ratio))
+    return rows, float(np.mean(paper_wound))
 
 
 class NoCandidate(ConfigError):

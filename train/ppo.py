@@ -91,7 +91,8 @@ from baselines.normaliser import ObservationNormaliser
 from formation_marl import __version__
 from formation_marl.io import atomic_write, atomic_write_text
 from train.collect import FRENET_LAYOUT
-from train.gains import GainsConfig, score_learners, training_formations
+from train.family import FORMATION_BLOCKS, START_ROUNDS, TrainingScenario, family_scenarios, sized_scenarios
+from train.gains import score_learners
 from train.ppo_config import PPOConfig, residual_gains
 from train.ppo_envs import FamilyVecEnv, make_normalizer, raw_env, residual_wrapper, training_vec_env, wrap_rows
 from train.run_logger import RunLogger, read_log
@@ -444,26 +445,36 @@ def _train(config: PPOConfig, folder: RunFolder, resume: bool, show_progress: bo
     return export_policy(folder.file(TRAINING_CHECKPOINT), model, model.get_env(), config, {"step": int(model.num_timesteps)})
 
 
-def selection_config(config: PPOConfig) -> GainsConfig:
-    """The formations and starts :attr:`PPOConfig.select_snapshot` scores snapshots on."""
-    return GainsConfig(family=config.family, formations=config.selection_formations,
-                       large_agent_counts=list(config.selection_agent_counts), episodes=config.selection_episodes,
-                       horizon=config.horizon, seed=config.seed).validate()
+def selection_scenarios(config: PPOConfig) -> List[TrainingScenario]:
+    """The formations :attr:`PPOConfig.select_snapshot` scores snapshots on: ``selection_formations``
+    of the family and one ring of each ``selection_agent_counts`` size, from a block of formation
+    indices that neither PPO's pool nor a gain fit draws from."""
+    first = FORMATION_BLOCKS["snapshot_selection"]
+    scenarios = family_scenarios(config.family, config.selection_formations, first=first)
+    return scenarios + [sized_scenarios(count, 1, first=first)[0] for count in config.selection_agent_counts]
 
 
 def _write_selected_snapshot(config: PPOConfig, folder: RunFolder, show_progress: bool) -> str:
     names = sorted(name for name in os.listdir(folder.file(SNAPSHOT_FOLDER)) if name.endswith(".pt"))
     learners = [load_torch_policy(folder.file(SNAPSHOT_FOLDER, name), FRENET_LAYOUT.size).act for name in names]
-    rows, paper_wound = score_learners(learners, selection_config(config), show_progress)
-    best = max(range(len(names)), key=lambda index: rows[index]["objective"])
+    scenarios = selection_scenarios(config)
+    rows, paper_wound = score_learners(learners, scenarios, config.horizon, config.selection_episodes, config.seed,
+                                       START_ROUNDS["snapshot_selection"], show_progress=show_progress)
+    # Which starts count depends on the paper's law and the zero policy only: every snapshot is scored or none is.
+    scored = rows[0]["objective"] is not None
+    best = max(range(len(names)), key=lambda index: rows[index]["objective"]) if scored else len(names) - 1
     report = {"selected": names[best], "snapshots": dict(zip(names, rows)), "paper_wound_fraction": paper_wound,
-              "formations": [scenario.name for scenario in training_formations(selection_config(config))],
+              "formations": [scenario.name for scenario in scenarios],
               "episodes": config.selection_episodes}
     atomic_write_text(folder.file(SELECTION_FILE), json.dumps(report, indent=1) + "\n")
     path = folder.file(TRAINING_CHECKPOINT)
     atomic_write(path, lambda temporary: shutil.copyfile(folder.file(SNAPSHOT_FOLDER, names[best]), temporary))
-    print(f"snapshot selection: {names[best]} (score {rows[best]['objective']:.3f} against the paper's law; "
-          f"the last snapshot {rows[-1]['objective']:.3f}; every snapshot in {SELECTION_FILE})")
+    if scored:
+        print(f"snapshot selection: {names[best]} (score {rows[best]['objective']:.3f} against the paper's law; "
+              f"the last snapshot {rows[-1]['objective']:.3f}; every snapshot in {SELECTION_FILE})")
+    else:
+        print(f"snapshot selection: on no selection start does the paper's law hold the formation twice as well as no "
+              f"action within horizon {config.horizon}, so policy.pt is the last snapshot, {names[best]}")
     return path
 
 

@@ -136,11 +136,12 @@ class PPOConfig:
     """torch CPU threads."""
     select_snapshot: bool = False
     """Family: write ``policy.pt`` from the snapshot (step 0 included) with the highest score against the paper's
-    law on held-out training formations (:func:`train.gains.score_learners`: the family's first
-    ``selection_formations`` formations and rings of ``selection_agent_counts``, none of which PPO's pool draws,
-    nor an evaluation formation), every snapshot's figures in ``snapshot_selection.json``; otherwise the last step."""
+    law on held-out formations of the family (:func:`train.gains.score_learners` on
+    :func:`train.ppo.selection_scenarios`: ``selection_formations`` formations and rings of
+    ``selection_agent_counts`` that neither PPO's pool nor a gain fit draws, nor the evaluation), every snapshot's
+    figures in ``snapshot_selection.json``; otherwise the last step."""
     selection_formations: int = 30
-    """Snapshot selection: how many of the family's first formations."""
+    """Snapshot selection: how many of the family's formations."""
     selection_agent_counts: List[int] = field(default_factory=lambda: [24, 64, 200])
     """Snapshot selection: one ring of each size beside them."""
     selection_episodes: int = 4
