@@ -41,7 +41,7 @@ def test_env_runners_killed_at_three_random_iterations_and_a_resume_after_a_loss
     pids_file = os.path.join(out, "env_runner_pids.json")
     killed = []
     for iteration in _kill_iterations(0):
-        _wait_for(lambda: _iterations_done(out) >= iteration, process, timeout=600)
+        _wait_for(lambda iteration=iteration: _iterations_done(out) >= iteration, process, timeout=600)
         pids = json.load(open(pids_file))
         victim = pids.get(str(1 + len(killed) % 2))
         if victim is not None:
@@ -69,7 +69,7 @@ def test_the_whole_run_killed_at_three_random_iterations_and_resumed_each_time_f
     rng = np.random.default_rng([24, 1])
     for kill_at in sorted(int(k) for k in rng.choice(np.arange(2, iterations - 2), size=KILLS, replace=False)):
         process = _start(arguments, out)
-        _wait_for(lambda: _iterations_done(out) >= kill_at, process, timeout=600)
+        _wait_for(lambda kill_at=kill_at: _iterations_done(out) >= kill_at, process, timeout=600)
         os.killpg(process.pid, signal.SIGKILL)
         process.wait()
         arguments = ["train", "--resume", out, "--no-progress"]
