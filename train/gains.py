@@ -132,18 +132,22 @@ def training_formations(config: GainsConfig) -> List[TrainingScenario]:
     return scenarios + [sized_scenarios(count, 1)[0] for count in config.large_agent_counts]
 
 
-def _outcome(task: Tuple[TrainingScenario, Optional[ExpertGains], str, GainsConfig]) -> ClosedLoopOutcome:
+# One rollout job: the scenario, the law's gains (None: the zero policy), the law, then the
+# horizon, episodes, seed and start round of train.collect.closed_loop_outcomes.
+RolloutJob = Tuple[TrainingScenario, Optional[ExpertGains], str, int, int, int, int]
+
+
+def _outcome(job: RolloutJob) -> ClosedLoopOutcome:
     """The ``(episodes,)`` time-mean formation errors and final winding numbers of one law (the
     zero policy when ``gains`` is None)."""
-    scenario, gains, law, config = task
-    probe = scenario_simulator(scenario, config.horizon, 1)
+    scenario, gains, law, horizon, episodes, seed, round_index = job
+    probe = scenario_simulator(scenario, horizon, 1)
     if gains is None:
         policy: Any = ZeroPolicy(probe)
     else:
         policy = LimitCycleExpert(probe, lam1=gains.lam1, lam2=gains.lam2, mu=gains.mu, sigma=gains.sigma,
                                   predictive=law == "predictive-expert")
-    return closed_loop_outcomes(scenario, config.horizon, config.episodes, config.seed, START_ROUNDS["gains"],
-                                policy.act)
+    return closed_loop_outcomes(scenario, horizon, episodes, seed, round_index, policy.act)
 
 
 def formation_scores(errors: np.ndarray, reference: np.ndarray, zero: np.ndarray, min_zero_ratio: float) -> np.ndarray:
@@ -187,8 +191,8 @@ def score_learners(learners: Sequence[Callable[[np.ndarray], np.ndarray]], scena
               disable=not show_progress) as bar:
         zero, reference, paper_wound = [], [], []
         for scenario in scenarios:
-            zero.append(closed_loop_outcomes(scenario, *arguments, ZeroPolicy(scenario_simulator(scenario, horizon, 1)).act).errors)
-            paper = closed_loop_outcomes(scenario, *arguments)
+            zero.append(_outcome((scenario, None, "expert", *arguments)).errors)
+            paper = _outcome((scenario, PAPER_GAINS, "expert", *arguments))
             reference.append(paper.errors)
             paper_wound.append(paper.wound)
             bar.update(2)
@@ -216,12 +220,13 @@ def fit_gains(config: GainsConfig, show_progress: bool = True) -> Dict[str, Any]
     started = time.time()
     scenarios = training_formations(config)
     candidates = config.candidates()
-    jobs: List[Tuple[TrainingScenario, Optional[ExpertGains], str, GainsConfig]] = []
+    arguments = (config.horizon, config.episodes, config.seed, START_ROUNDS["gains"])
+    jobs: List[RolloutJob] = []
     for scenario in scenarios:
-        jobs.append((scenario, None, "expert", config))
-        jobs.append((scenario, PAPER_GAINS, "expert", config))
+        jobs.append((scenario, None, "expert", *arguments))
+        jobs.append((scenario, PAPER_GAINS, "expert", *arguments))
     for gains in candidates:
-        jobs.extend((scenario, gains, config.law, config) for scenario in scenarios)
+        jobs.extend((scenario, gains, config.law, *arguments) for scenario in scenarios)
     pool = get_context("spawn").Pool(config.workers) if config.workers > 1 else contextlib.nullcontext()
     with tqdm(total=len(jobs), desc="gains", unit="rollout", disable=not show_progress) as bar, pool as workers:
         results = []
