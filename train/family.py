@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Dict, List, Optional, Tuple
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -38,6 +38,7 @@ __all__ = [
     "TrainingScenario",
     "family_scenarios",
     "sized_scenarios",
+    "formations_and_rings",
     "task_scenario",
     "resolve_task_name",
     "scenario_starts",
@@ -200,6 +201,14 @@ def sized_scenarios(num_agents: int, count: int, first: int = 0) -> List[Trainin
         scenarios.append(TrainingScenario(name, formation, target, spread, NEAR_RING_SPEED,
                                           (SIZED_STREAM, int(num_agents), index)))
     return scenarios
+
+
+def formations_and_rings(family: str, count: int, ring_sizes: Sequence[int], first: int = 0) -> List[TrainingScenario]:
+    """The family's ``count`` formations from index ``first``, then one ring of each of ``ring_sizes``
+    agents from the same index (:func:`sized_scenarios`): the scored formations of a gain fit and
+    of PPO's snapshot selection."""
+    scenarios = family_scenarios(family, count, first=first)
+    return scenarios + [sized_scenarios(size, 1, first=first)[0] for size in ring_sizes]
 
 
 def _near_ring_relative_start(

@@ -47,7 +47,7 @@ from formation_marl.io import atomic_write_text
 from formation_marl.prediction import EXPERT_LAWS
 from formation_marl.validation import is_real_number
 from train.collect import FRENET_LAYOUT, ClosedLoopOutcome, closed_loop_outcomes, scenario_simulator
-from train.family import FAMILIES, START_ROUNDS, TrainingScenario, family_scenarios, sized_scenarios
+from train.family import FAMILIES, START_ROUNDS, TrainingScenario, formations_and_rings
 from train.offline_tiers import log_score
 from train.shell import ConfigError, RunFolder, Trainer, check_integers, check_numbers, check_ring_sizes
 
@@ -128,8 +128,7 @@ class GainsConfig:
 
 def training_formations(config: GainsConfig) -> List[TrainingScenario]:
     """The scored formations: the family's first ``formations``, then one ring of each large size."""
-    scenarios = family_scenarios(config.family, config.formations)
-    return scenarios + [sized_scenarios(count, 1)[0] for count in config.large_agent_counts]
+    return formations_and_rings(config.family, config.formations, config.large_agent_counts)
 
 
 # One rollout job: the scenario, the law's gains (None: the zero policy), the law, then the

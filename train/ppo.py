@@ -91,7 +91,7 @@ from baselines.normaliser import ObservationNormaliser
 from formation_marl import __version__
 from formation_marl.io import atomic_write, atomic_write_text
 from train.collect import FRENET_LAYOUT
-from train.family import FORMATION_BLOCKS, START_ROUNDS, TrainingScenario, family_scenarios, sized_scenarios
+from train.family import FORMATION_BLOCKS, START_ROUNDS, TrainingScenario, formations_and_rings
 from train.gains import score_learners
 from train.ppo_config import PPOConfig, residual_gains
 from train.ppo_envs import FamilyVecEnv, make_normalizer, raw_env, residual_wrapper, training_vec_env, wrap_rows
@@ -449,9 +449,8 @@ def selection_scenarios(config: PPOConfig) -> List[TrainingScenario]:
     """The formations :attr:`PPOConfig.select_snapshot` scores snapshots on: ``selection_formations``
     of the family and one ring of each ``selection_agent_counts`` size, from a block of formation
     indices that neither PPO's pool nor a gain fit draws from."""
-    first = FORMATION_BLOCKS["snapshot_selection"]
-    scenarios = family_scenarios(config.family, config.selection_formations, first=first)
-    return scenarios + [sized_scenarios(count, 1, first=first)[0] for count in config.selection_agent_counts]
+    return formations_and_rings(config.family, config.selection_formations, config.selection_agent_counts,
+                                first=FORMATION_BLOCKS["snapshot_selection"])
 
 
 def _write_selected_snapshot(config: PPOConfig, folder: RunFolder, show_progress: bool) -> str:
