@@ -26,6 +26,7 @@ from train.datasets import (
 )
 from train.family import (
     SEED_TAGS,
+    alternating_radii_scenarios,
     family_scenarios,
     scenario_starts,
     task_scenario,
@@ -182,7 +183,7 @@ def test_training_seeds_are_disjoint_from_the_evaluation_suite():
     assert len(set(SEED_TAGS.values())) == len(SEED_TAGS)
     suite_formations = [task.spec for task in TASKS.values()] + [random_formation(n) for n in range(3, 13)]
     scenarios = family_scenarios("general", 400)
-    for scenario in scenarios:
+    for scenario in scenarios + alternating_radii_scenarios(200):
         for spec in suite_formations:
             same = spec.num_agents == scenario.formation.num_agents and np.allclose(spec.R, scenario.formation.R) \
                 and np.allclose(spec.d, scenario.formation.d) and spec.omega == scenario.formation.omega

@@ -74,10 +74,17 @@ def test_the_written_policy_is_the_fitted_law_exactly(tmp_path):
     ({"min_zero_ratio": 0.5}, "min_zero_ratio must be a number in [1.0, inf], got 0.5"),
     ({"family": "huge"}, "unknown training family 'huge'; known families: general, small"),
     ({"max_wound_ratio": -1.0}, "max_wound_ratio must be a number >= 0 or null, got -1.0"),
+    ({"alternating_formations": -1}, "alternating_formations must be an integer >= 0, got -1"),
 ])
 def test_bad_fields_are_refused_naming_them(overrides, message):
     with pytest.raises(ConfigError, match=f"^{re.escape(message)}$"):
         tiny(**overrides)
+
+
+def test_alternating_radii_formations_join_the_scored_ones_last():
+    plain = training_formations(tiny())
+    scenarios = training_formations(tiny(alternating_formations=2))
+    assert [s.name for s in scenarios] == [s.name for s in plain] + ["alternating/0", "alternating/1"]
 
 
 def test_a_floor_on_the_lowest_formation_chooses_among_the_candidates_that_reach_it():

@@ -23,6 +23,9 @@ import pytest
 pytestmark = pytest.mark.rllib
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# How long a Ray run may take before a test calls it hung: generous, because Ray starts slowly on
+# 2 loaded cores; it guards against hangs and measures nothing.
+HANG_GUARD_S = 600
 # Small enough for a loaded two-core machine: 960 agent-steps an iteration, a 16-16 network.
 TINY_RUN = {"train_batch_size": 960, "minibatch_size": 480, "num_epochs": 1, "horizon": 40, "batch_formations": 4,
             "hidden_sizes": [16, 16], "normalizer_episodes": 2}
@@ -63,7 +66,7 @@ def _train(tmp_path, out: str, iterations: int, *extra: str, **fields) -> subpro
         start_new_session=True)
 
 
-def _finish(process: subprocess.Popen, timeout: float = 240) -> str:
+def _finish(process: subprocess.Popen, timeout: float = HANG_GUARD_S) -> str:
     try:
         output, _ = process.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
@@ -81,7 +84,7 @@ def _iterations_done(out: str) -> int:
         return max(0, len(handle.read().strip().splitlines()) - 1)
 
 
-def _wait_for(condition, process: subprocess.Popen, timeout: float = 180) -> None:
+def _wait_for(condition, process: subprocess.Popen, timeout: float = HANG_GUARD_S) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if condition():
@@ -125,7 +128,7 @@ def test_two_iterations_two_runners_write_checkpoints_that_eval_scores(tmp_path)
         result = subprocess.run(
             _command("eval", "--policy", policy_path, "--task", "paper-1-v0", "--episodes", "2", "--no-plots",
                      "--no-progress", "--resamples", "50", "--out", str(scores)),
-            cwd=ROOT, env=_environment(), capture_output=True, text=True, timeout=180)
+            cwd=ROOT, env=_environment(), capture_output=True, text=True, timeout=HANG_GUARD_S)
         assert result.returncode == 0, result.stderr[-4000:]
         report = json.load(open(scores / "scores.json"))
         assert "paper-1-v0" in json.dumps(report)
@@ -167,7 +170,7 @@ def test_a_run_killed_whole_resumes_from_its_last_checkpoint(tmp_path):
     assert 1 <= state["iteration"] < iterations
 
     resumed = subprocess.run(_command("train", "--resume", out), cwd=ROOT, env=_environment(),
-                             capture_output=True, text=True, timeout=240)
+                             capture_output=True, text=True, timeout=HANG_GUARD_S)
     assert resumed.returncode == 0, resumed.stdout[-3000:] + resumed.stderr[-3000:]
     assert f"resuming {out} from iteration {state['iteration']}" in resumed.stdout
     with open(os.path.join(out, "log.csv"), encoding="utf-8") as handle:

@@ -23,7 +23,7 @@ from formation_marl_cli.main import main
 from train.collect import collect, teacher_actions
 from train.curves import load_curves
 from train.datasets import NATIVE_FILE, collect_dataset, write_native
-from train.family import task_scenario
+from train.family import alternating_radii_scenarios, task_scenario
 from train.imitation import (
     TrainConfig,
     _ImitationRun,
@@ -128,6 +128,39 @@ def test_rings_of_chosen_sizes_join_the_family_in_every_round(tmp_path):
     train(config, str(tmp_path), show_progress=False)
     with np.load(tmp_path / "data" / "round_1.npz") as data:
         assert data["observations"].shape[0] == family_rows + (14 + 14 + 16 + 16) * 4
+
+
+def test_alternating_radii_formations_join_the_family_in_every_round(tmp_path):
+    config = TrainConfig(algorithm="dagger", family="small", formations=1, alternating_formations=2, episodes=1,
+                         horizon=4, hidden_sizes=[8], batch_size=32, steps=2, rounds=1, steps_per_round=2,
+                         log_every=1).validate()
+    scenarios = training_scenarios(config)
+    assert [s.name for s in scenarios] == ["small/0", "alternating/0", "alternating/1"]
+    for scenario in scenarios[1:]:
+        radii = scenario.formation.R
+        # Two levels, alternating around the ring: even slots low, odd slots high.
+        assert 4 <= radii.size <= 12 and scenario.start_spread is None
+        assert np.all(radii[0::2] == radii[0]) and np.all(radii[1::2] == radii[1])
+        assert 0.5 <= radii[0] <= 0.9 and 1.3 <= radii[1] <= 2.2
+    train(config, str(tmp_path), show_progress=False)
+    with np.load(tmp_path / "data" / "round_1.npz") as data:
+        assert data["observations"].shape[0] == sum(s.formation.num_agents for s in scenarios) * 4
+
+
+def test_alternating_radii_formations_are_the_same_whatever_their_count():
+    many = alternating_radii_scenarios(6)
+    later = alternating_radii_scenarios(3, first=3)
+    for first, second in zip(many[3:], later):
+        assert first.name == second.name and first.target == second.target
+        np.testing.assert_array_equal(first.formation.R, second.formation.R)
+        np.testing.assert_array_equal(first.formation.d, second.formation.d)
+        assert first.formation.omega == second.formation.omega
+
+
+def test_alternating_radii_formations_need_a_family():
+    with pytest.raises(ConfigError, match=r"^alternating_formations needs a family \(its formations join the "
+                                          r"family's\), got 3 without one$"):
+        TrainConfig(task="paper-1", alternating_formations=3).validate()
 
 
 def test_label_scale_weighs_each_row_by_its_label_size(tmp_path):

@@ -13,6 +13,13 @@ Families (``--family``):
 |---|---|---|---|
 | ``general`` | 75%: N uniform in 3–12; 25%: N log-uniform in 13–320 (``max_agents``). Radii uniform in [0.5, 2.2] (for large N, half of the formations share one radius); gaps proportional to uniform draws in [0.5, 1.5] (half of the large-N ones regular); Ω uniform in [−1.1, 1.1] rounded to 0.05, a tenth of them 0 | static, constant velocity, circle, figure eight, in turn | N ≤ 12: the paper's random starts; N > 12: near the ring (slot angle and radius moved by a spread uniform in [0.2, 0.6], velocities ±0.05 plus the formation's motion) |
 | ``small`` | as ``general`` with N ≤ 12 only | as ``general`` | random starts |
+
+Beside a family, :func:`alternating_radii_scenarios` draws formations whose radii alternate
+between a low level (uniform in [0.5, 0.9]) and a high one (uniform in [1.3, 2.2]) around the
+ring: N uniform in 4–12, gaps and Ω by the family's rule, random starts. Neighbours at such
+different radii are where the paper's law most often settles wound from random starts, and a
+family with independent radii rarely draws them; a gain fit and imitation add them with
+``alternating_formations``.
 """
 
 from __future__ import annotations
@@ -38,6 +45,7 @@ __all__ = [
     "TrainingScenario",
     "family_scenarios",
     "sized_scenarios",
+    "alternating_radii_scenarios",
     "formations_and_rings",
     "task_scenario",
     "resolve_task_name",
@@ -78,8 +86,13 @@ RADIUS_RANGE = (0.5, 2.2)
 OMEGA_LIMIT = 1.1
 NEAR_RING_SPREAD = (0.2, 0.6)
 NEAR_RING_SPEED = 0.05
-# The first entropy word after the formations tag of sized_scenarios (families use 0, 1).
+# The first entropy word after the formations tag of sized_scenarios and of
+# alternating_radii_scenarios (families use 0, 1).
 SIZED_STREAM = 2
+ALTERNATING_STREAM = 3
+ALTERNATING_N_RANGE = (4, 12)
+ALTERNATING_LOW_RADIUS = (0.5, 0.9)
+ALTERNATING_HIGH_RADIUS = (1.3, 2.2)
 
 
 def seed_stream(name: str, *words: int) -> np.random.Generator:
@@ -155,9 +168,12 @@ def _random_formation(rng: np.random.Generator, num_agents: int, large: bool, na
         weights = np.ones(num_agents)
     else:
         weights = rng.uniform(0.5, 1.5, size=num_agents)
-    gaps = gaps_from_weights(weights)
-    omega = 0.0 if rng.random() < 0.1 else round(float(np.round(rng.uniform(-OMEGA_LIMIT, OMEGA_LIMIT) / 0.05) * 0.05), 2)
-    return FormationSpec(R=radii, d=gaps, omega=omega, name=name)
+    return FormationSpec(R=radii, d=gaps_from_weights(weights), omega=_random_omega(rng), name=name)
+
+
+def _random_omega(rng: np.random.Generator) -> float:
+    """A family's Ω: 0 a tenth of the time, else uniform in ``±OMEGA_LIMIT`` rounded to 0.05."""
+    return 0.0 if rng.random() < 0.1 else round(float(np.round(rng.uniform(-OMEGA_LIMIT, OMEGA_LIMIT) / 0.05) * 0.05), 2)
 
 
 def family_scenarios(family: str, count: int, first: int = 0, max_agents: int = LARGE_N_RANGE[1]) -> List[TrainingScenario]:
@@ -200,6 +216,27 @@ def sized_scenarios(num_agents: int, count: int, first: int = 0) -> List[Trainin
         target = TRAINING_TARGETS[index % len(TRAINING_TARGETS)]
         scenarios.append(TrainingScenario(name, formation, target, spread, NEAR_RING_SPEED,
                                           (SIZED_STREAM, int(num_agents), index)))
+    return scenarios
+
+
+def alternating_radii_scenarios(count: int, first: int = 0) -> List[TrainingScenario]:
+    """Scenarios ``first .. first + count - 1`` whose radii alternate between two levels (agent ``i``
+    at the low one for even ``i``), from a stream of their own (``seed_stream("formations", 3,
+    index)``); see the module doc for the draws. Random starts, targets in turn."""
+    if not is_integer(count) or count < 0:
+        raise ValueError(f"count must be an integer >= 0, got {count!r}")
+    scenarios = []
+    for index in range(first, first + count):
+        rng = seed_stream("formations", ALTERNATING_STREAM, index)
+        num_agents = int(rng.integers(ALTERNATING_N_RANGE[0], ALTERNATING_N_RANGE[1] + 1))
+        low = round(float(rng.uniform(*ALTERNATING_LOW_RADIUS)), 3)
+        high = round(float(rng.uniform(*ALTERNATING_HIGH_RADIUS)), 3)
+        radii = np.where(np.arange(num_agents) % 2 == 0, low, high)
+        gaps = gaps_from_weights(rng.uniform(0.5, 1.5, size=num_agents))
+        name = f"alternating/{index}"
+        formation = FormationSpec(R=radii, d=gaps, omega=_random_omega(rng), name=name)
+        target = TRAINING_TARGETS[index % len(TRAINING_TARGETS)]
+        scenarios.append(TrainingScenario(name, formation, target, None, 0.5, (ALTERNATING_STREAM, index)))
     return scenarios
 
 

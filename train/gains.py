@@ -2,8 +2,8 @@
 
 The paper proves convergence for any ``λ1, λ2, μ > 0``; its simulations use ``λ1 = λ2 = μ = 1``.
 This trainer scores every combination of a grid of gains on the training formations (a family's
-first ``formations`` plus rings of ``large_agent_counts`` agents, none of them an evaluation
-formation, from training starts) against the paper's gains, and keeps the best:
+first ``formations``, rings of ``large_agent_counts`` agents and ``alternating_formations``
+formations with alternating radii, none of them an evaluation formation, from training starts) against the paper's gains, and keeps the best:
 
 * per start, the score of the evaluation (``log(Z / P) / log(Z / X)``, ``P``, ``X``, ``Z`` the
   time-mean formation errors of the candidate, of the paper's law and of the zero policy from
@@ -47,7 +47,7 @@ from formation_marl.io import atomic_write_text
 from formation_marl.prediction import EXPERT_LAWS
 from formation_marl.validation import is_real_number
 from train.collect import FRENET_LAYOUT, ClosedLoopOutcome, closed_loop_outcomes, scenario_simulator
-from train.family import FAMILIES, START_ROUNDS, TrainingScenario, formations_and_rings
+from train.family import FAMILIES, START_ROUNDS, TrainingScenario, alternating_radii_scenarios, formations_and_rings
 from train.offline_tiers import log_score
 from train.shell import ConfigError, RunFolder, Trainer, check_integers, check_numbers, check_ring_sizes
 
@@ -68,6 +68,9 @@ class GainsConfig:
     """How many of the family's formations (its training block, never an evaluation formation)."""
     large_agent_counts: List[int] = field(default_factory=lambda: [24, 64, 200])
     """One ring of each size is added (``train.family.sized_scenarios``, near-ring starts)."""
+    alternating_formations: int = 0
+    """Formations whose radii alternate between a low and a high level
+    (``train.family.alternating_radii_scenarios``, random starts) added to the scored ones."""
     episodes: int = 4
     """Starts per formation."""
     horizon: int = 300
@@ -100,7 +103,7 @@ class GainsConfig:
         if self.family not in FAMILIES:
             raise ConfigError(f"unknown training family {self.family!r}; known families: {', '.join(FAMILIES)}")
         check_integers(self, ("formations", "episodes", "horizon", "workers"), 1)
-        check_integers(self, ("seed",), 0)
+        check_integers(self, ("seed", "alternating_formations"), 0)
         check_ring_sizes(self, "large_agent_counts")
         check_numbers(self, (("sigma", -math.inf, math.inf), ("min_zero_ratio", 1.0, math.inf)))
         if self.max_wound_ratio is not None and (not is_real_number(self.max_wound_ratio)
@@ -127,8 +130,10 @@ class GainsConfig:
 
 
 def training_formations(config: GainsConfig) -> List[TrainingScenario]:
-    """The scored formations: the family's first ``formations``, then one ring of each large size."""
-    return formations_and_rings(config.family, config.formations, config.large_agent_counts)
+    """The scored formations: the family's first ``formations``, one ring of each large size, then the
+    alternating-radii formations."""
+    return (formations_and_rings(config.family, config.formations, config.large_agent_counts)
+            + alternating_radii_scenarios(config.alternating_formations))
 
 
 # One rollout job: the scenario, the law's gains (None: the zero policy), the law, then the

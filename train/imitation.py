@@ -55,6 +55,7 @@ from train.family import (
     FORMATION_BLOCKS,
     START_ROUNDS,
     TrainingScenario,
+    alternating_radii_scenarios,
     family_scenarios,
     seed_stream,
     sized_scenarios,
@@ -74,13 +75,14 @@ REFERENCE_GAP = 2.0 * math.pi / 12.0
 
 # ---------------------------------------------------------------------------- data
 def training_scenarios(config: TrainConfig, count: Optional[int] = None, first: int = 0) -> List[TrainingScenario]:
-    """The formations of one collection round: the task, or the family's plus the rings of ``large_agent_counts``."""
+    """The formations of one collection round: the task, or the family's plus the rings of ``large_agent_counts``
+    and the ``alternating_formations``."""
     if config.task is not None:
         return [task_scenario(config.task)]
     scenarios = family_scenarios(config.family, config.formations if count is None else count, first, config.max_agents)
     for num_agents in config.large_agent_counts:
         scenarios.extend(sized_scenarios(num_agents, config.rings_per_agent_count, first))
-    return scenarios
+    return scenarios + alternating_radii_scenarios(config.alternating_formations, first)
 
 
 def _episodes_for(config: TrainConfig, scenario: TrainingScenario) -> int:

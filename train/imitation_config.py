@@ -41,6 +41,10 @@ class TrainConfig:
     of each (:func:`train.family.sized_scenarios`: irregular or regular, near-ring starts), in every round."""
     rings_per_agent_count: int = 1
     """Formations of each size in ``large_agent_counts``."""
+    alternating_formations: int = 0
+    """Family: formations whose radii alternate between a low and a high level
+    (:func:`train.family.alternating_radii_scenarios`, random starts), collected beside the family's formations
+    in every round, ``episodes`` starts each."""
     episodes: int = 16
     """Starts per formation with the paper's random starts (per round for DAgger)."""
     near_ring_episodes: int = 2
@@ -149,6 +153,10 @@ class TrainConfig:
         if self.large_agent_counts and self.family is None:
             raise ConfigError(f"large_agent_counts needs a family (its rings join the family's formations), "
                               f"got {self.large_agent_counts!r} without one")
+        check_integers(self, ("alternating_formations",), 0)
+        if self.alternating_formations and self.family is None:
+            raise ConfigError(f"alternating_formations needs a family (its formations join the family's), "
+                              f"got {self.alternating_formations!r} without one")
         check_ring_sizes(self, "selection_agent_counts")
         if not isinstance(self.select_round, bool):
             raise ConfigError(f"select_round must be true or false, got {self.select_round!r}")
