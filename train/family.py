@@ -83,6 +83,8 @@ LARGE_N_FRACTION = 0.25
 LARGE_N_RANGE = (13, 320)
 SMALL_N_RANGE = (3, 12)
 RADIUS_RANGE = (0.5, 2.2)
+# Gaps are proportional to weights drawn uniformly from this range.
+GAP_WEIGHT_RANGE = (0.5, 1.5)
 OMEGA_LIMIT = 1.1
 NEAR_RING_SPREAD = (0.2, 0.6)
 NEAR_RING_SPEED = 0.05
@@ -167,7 +169,7 @@ def _random_formation(rng: np.random.Generator, num_agents: int, large: bool, na
     if large and rng.random() < 0.5:
         weights = np.ones(num_agents)
     else:
-        weights = rng.uniform(0.5, 1.5, size=num_agents)
+        weights = rng.uniform(*GAP_WEIGHT_RANGE, size=num_agents)
     return FormationSpec(R=radii, d=gaps_from_weights(weights), omega=_random_omega(rng), name=name)
 
 
@@ -232,7 +234,7 @@ def alternating_radii_scenarios(count: int, first: int = 0) -> List[TrainingScen
         low = round(float(rng.uniform(*ALTERNATING_LOW_RADIUS)), 3)
         high = round(float(rng.uniform(*ALTERNATING_HIGH_RADIUS)), 3)
         radii = np.where(np.arange(num_agents) % 2 == 0, low, high)
-        gaps = gaps_from_weights(rng.uniform(0.5, 1.5, size=num_agents))
+        gaps = gaps_from_weights(rng.uniform(*GAP_WEIGHT_RANGE, size=num_agents))
         name = f"alternating/{index}"
         formation = FormationSpec(R=radii, d=gaps, omega=_random_omega(rng), name=name)
         target = TRAINING_TARGETS[index % len(TRAINING_TARGETS)]

@@ -3,7 +3,8 @@
 The paper proves convergence for any ``λ1, λ2, μ > 0``; its simulations use ``λ1 = λ2 = μ = 1``.
 This trainer scores every combination of a grid of gains on the training formations (a family's
 first ``formations``, rings of ``large_agent_counts`` agents and ``alternating_formations``
-formations with alternating radii, none of them an evaluation formation, from training starts) against the paper's gains, and keeps the best:
+formations with alternating radii, none of them an evaluation formation, from training starts)
+against the paper's gains, and keeps the best:
 
 * per start, the score of the evaluation (``log(Z / P) / log(Z / X)``, ``P``, ``X``, ``Z`` the
   time-mean formation errors of the candidate, of the paper's law and of the zero policy from
