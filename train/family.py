@@ -16,8 +16,8 @@ Families (``--family``):
 
 Beside a family, :func:`alternating_radii_scenarios` draws formations whose radii alternate
 between a low level (uniform in [0.5, 0.9]) and a high one (uniform in [1.3, 2.2]) around the
-ring: N uniform in 4–12, gaps and Ω by the family's rule, random starts. Neighbours at such
-different radii are where the paper's law most often settles wound from random starts, and a
+ring: N uniform in 4–12, gaps and Ω by the family's rule, random starts. Gains that stop the
+paper's law from settling wound on a family's formations can still let it wind these, and a
 family with independent radii rarely draws them; a gain fit and imitation add them with
 ``alternating_formations``.
 """
