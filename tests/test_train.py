@@ -20,7 +20,8 @@ from formation_marl.controller import ExpertGains, expert_action
 from formation_marl.prediction import predictive_expert_action
 from formation_marl_cli.curves import run_curves
 from formation_marl_cli.main import main
-from train.collect import collect, teacher_actions
+from baselines.normaliser import ObservationNormaliser
+from train.collect import FRENET_LAYOUT, collect, teacher_actions
 from train.curves import load_curves
 from train.datasets import NATIVE_FILE, collect_dataset, write_native
 from train.family import alternating_radii_scenarios, task_scenario
@@ -30,6 +31,7 @@ from train.imitation import (
     collect_rows,
     rate_jittered_rows,
     round_errors,
+    sampling_weights,
     selection_scenarios,
     train,
     training_scenarios,
@@ -161,6 +163,51 @@ def test_alternating_radii_formations_need_a_family():
     with pytest.raises(ConfigError, match=r"^alternating_formations needs a family \(its formations join the "
                                           r"family's\), got 3 without one$"):
         TrainConfig(task="paper-1", alternating_formations=3).validate()
+
+
+def regular_ring_rows(num_agents: int) -> np.ndarray:
+    """Frenet rows of a regular ring's agents: every desired gap 2π/N, the other fields 0."""
+    rows = np.zeros((num_agents, FRENET_LAYOUT.size))
+    rows[:, FRENET_LAYOUT["desired_gap_next"]] = rows[:, FRENET_LAYOUT["desired_gap_prev"]] = 2 * np.pi / num_agents
+    return rows
+
+
+@pytest.mark.parametrize("num_agents", [3, 7, 12, 50, 200])
+def test_gap_weights_grow_with_a_rings_agent_count_beyond_twelve(num_agents):
+    for power in (0.5, 1.0, 2.0):
+        np.testing.assert_allclose(sampling_weights(regular_ring_rows(num_agents), power),
+                                   max(num_agents / 12, 1.0) ** power)
+
+
+@pytest.mark.parametrize("num_agents", [3, 7, 12, 50, 200])
+def test_formation_balance_offsets_a_rings_agent_count(num_agents):
+    # q = 1 alone: each step of a regular ring weighs 12 in all, whatever its N.
+    balanced = sampling_weights(regular_ring_rows(num_agents), 0.0, 1.0)
+    assert balanced.sum() == pytest.approx(12.0)
+    # With p = q = 1 the large rings keep one unit per agent row and the small ones weigh 12 per step.
+    both = sampling_weights(regular_ring_rows(num_agents), 1.0, 1.0)
+    assert both.sum() == pytest.approx(max(num_agents, 12))
+
+
+def test_minibatches_draw_rows_in_proportion_to_their_weights(tmp_path):
+    small, large = regular_ring_rows(3), regular_ring_rows(48)
+    rows = np.concatenate([small, large])
+    run = _ImitationRun(TrainConfig(**TINY, gap_weight_power=1.0, formation_balance_power=1.0),
+                        RunFolder(str(tmp_path), ()))
+    run.normaliser = ObservationNormaliser.fit(rows)
+    run.add_data(rows, np.zeros((rows.shape[0], 2)))
+    drawn = run.sample(200_000).numpy()
+    # The 3-agent ring's rows weigh 12 in all and the 48-agent ring's 48: a fifth of the draws.
+    assert np.mean(drawn < 3) == pytest.approx(12 / 60, abs=0.005)
+    uniform = _ImitationRun(TrainConfig(**TINY), RunFolder(str(tmp_path), ()))
+    uniform.normaliser = run.normaliser
+    uniform.add_data(rows, np.zeros((rows.shape[0], 2)))
+    assert np.mean(uniform.sample(200_000).numpy() < 3) == pytest.approx(3 / 51, abs=0.005)
+
+
+def test_formation_balance_power_must_be_a_number_in_range():
+    with pytest.raises(ConfigError, match=r"^formation_balance_power must be a number in \[0.0, 4.0\], got -1$"):
+        TrainConfig(**TINY, formation_balance_power=-1).validate()
 
 
 def test_label_scale_weighs_each_row_by_its_label_size(tmp_path):

@@ -65,7 +65,7 @@ from train.imitation_config import TrainConfig
 from train.run_logger import RunLogger
 from train.shell import ConfigError, RunFolder, Trainer
 
-__all__ = ["TrainConfig", "train", "training_scenarios", "rate_jittered_rows", "selection_scenarios", "round_errors",
+__all__ = ["TrainConfig", "train", "training_scenarios", "rate_jittered_rows", "sampling_weights", "selection_scenarios", "round_errors",
            "BC_TRAINER", "DAGGER_TRAINER", "STATE_FILE", "OUTPUTS"]
 
 STATE_FILE = "state.pt"
@@ -131,14 +131,14 @@ def rate_jittered_rows(observations: np.ndarray, jitter: float, rng: np.random.G
     return moved, np.clip(teacher_actions(moved, teacher, dt, gains), -bound, bound)
 
 
-def sampling_weights(observations: np.ndarray, power: float) -> np.ndarray:
-    """``max((REFERENCE_GAP / s)^power, 1)`` per row, ``s`` the mean of its two desired gaps (see
-    :attr:`TrainConfig.gap_weight_power`)."""
-    if power == 0:
+def sampling_weights(observations: np.ndarray, power: float, balance_power: float = 0.0) -> np.ndarray:
+    """``max((REFERENCE_GAP / s)^power, 1) · (s / REFERENCE_GAP)^balance_power`` per row, ``s`` the mean of its
+    two desired gaps (see :attr:`TrainConfig.gap_weight_power` and :attr:`TrainConfig.formation_balance_power`)."""
+    if power == 0 and balance_power == 0:
         return np.ones(observations.shape[0])
-    mean_gap = 0.5 * (observations[:, FRENET_LAYOUT["desired_gap_next"]][:, 0]
-                      + observations[:, FRENET_LAYOUT["desired_gap_prev"]][:, 0])
-    return np.maximum((REFERENCE_GAP / mean_gap.astype(np.float64)) ** power, 1.0)
+    relative_gap = 0.5 * (observations[:, FRENET_LAYOUT["desired_gap_next"]][:, 0]
+                          + observations[:, FRENET_LAYOUT["desired_gap_prev"]][:, 0]).astype(np.float64) / REFERENCE_GAP
+    return np.maximum(relative_gap ** -power, 1.0) * relative_gap ** balance_power
 
 
 # ---------------------------------------------------------------------------- training
@@ -185,9 +185,12 @@ class _ImitationRun:
         first = self.observations is None
         self.observations = new if first else torch.cat([self.observations, new])
         self.targets = targets if first else torch.cat([self.targets, targets])
-        self.weights = np.concatenate([self.weights, sampling_weights(observations, self.config.gap_weight_power)])
+        config = self.config
+        self.weights = np.concatenate([self.weights, sampling_weights(observations, config.gap_weight_power,
+                                                                      config.formation_balance_power)])
         cumulative = np.cumsum(self.weights)
-        self.cumulative_weights = None if self.config.gap_weight_power == 0 else torch.as_tensor(cumulative / cumulative[-1])
+        uniform = config.gap_weight_power == 0 and config.formation_balance_power == 0
+        self.cumulative_weights = None if uniform else torch.as_tensor(cumulative / cumulative[-1])
 
     def sample(self, batch_size: int) -> Any:
         """Row indices of one minibatch: uniform, or in proportion to the rows' sampling weights."""

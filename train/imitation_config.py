@@ -113,6 +113,12 @@ class TrainConfig:
     """Rows are drawn in proportion to ``(REFERENCE_GAP / s)^p`` (at least 1), ``s`` the agent's mean desired
     gap ``(d_i + d_{i-}) / 2`` and ``REFERENCE_GAP = 2π/12``: ``p > 0`` spends more minibatches on large
     formations, whose small gaps need more precise accelerations; 0 draws rows uniformly."""
+    formation_balance_power: float = 0.0
+    """Rows are drawn in proportion to ``(s / REFERENCE_GAP)^q`` too, ``s`` as for ``gap_weight_power``: since
+    ``s ≈ 2π/N``, this is about ``(12/N)^q`` and offsets a formation's row count, which grows with its ``N``, so
+    that the few agents of a small formation are not drowned by a large ring's hundreds. ``q = 1`` gives every
+    formation about the same share of the minibatches before the gap weight; 0: rows weighed by the gap weight
+    alone."""
     rate_jitter: float = 0.0
     """Each collected row is added a second time with its formation rate Ω (the ``desired_rate`` field) moved by
     a uniform draw in ``[-rate_jitter, rate_jitter]`` and labelled by the expert at the moved observation, so
@@ -168,7 +174,8 @@ class TrainConfig:
         check_integers(self, ("rounds", "seed", "validation_episodes"), 0)
         if self.round_formations is not None and (not is_integer(self.round_formations) or self.round_formations < 1):
             raise ConfigError(f"round_formations must be an integer >= 1 or null, got {self.round_formations!r}")
-        check_numbers(self, (("noise", 0.0, math.inf), ("rate_jitter", 0.0, math.inf), ("obs_std_floor", 0.0, math.inf), ("gap_weight_power", 0.0, 4.0), ("own_weight", 0.0, math.inf), ("learning_rate", 0.0, math.inf),
+        check_numbers(self, (("noise", 0.0, math.inf), ("rate_jitter", 0.0, math.inf), ("obs_std_floor", 0.0, math.inf), ("gap_weight_power", 0.0, 4.0),
+                                ("formation_balance_power", 0.0, 4.0), ("own_weight", 0.0, math.inf), ("learning_rate", 0.0, math.inf),
                                 ("final_lr_fraction", 0.0, 1.0), ("beta", 0.0, 1.0), ("beta_decay", 0.0, 1.0)))
         if self.rate_jitter > 0 and self.task is None and self.family is None:
             raise ConfigError(f"rate_jitter needs a task or a family (it relabels the rows it collects), "
