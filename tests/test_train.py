@@ -15,12 +15,12 @@ import pytest
 
 from baselines import LimitCycleExpert
 from baselines.checkpoints import TorchMLPPolicy, read_mlp_checkpoint
+from baselines.normaliser import ObservationNormaliser
 from formation_marl import FormationSimulator, ObservationLayout
 from formation_marl.controller import ExpertGains, expert_action
 from formation_marl.prediction import predictive_expert_action
 from formation_marl_cli.curves import run_curves
 from formation_marl_cli.main import main
-from baselines.normaliser import ObservationNormaliser
 from train.collect import FRENET_LAYOUT, collect, teacher_actions
 from train.curves import load_curves
 from train.datasets import NATIVE_FILE, collect_dataset, write_native
