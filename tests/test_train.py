@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import csv
 import glob
+import importlib.util
 import json
 import os
 from typing import Any, List, Tuple
@@ -203,6 +204,30 @@ def test_minibatches_draw_rows_in_proportion_to_their_weights(tmp_path):
     uniform.normaliser = run.normaliser
     uniform.add_data(rows, np.zeros((rows.shape[0], 2)))
     assert np.mean(uniform.sample(200_000).numpy() < 3) == pytest.approx(3 / 51, abs=0.005)
+
+
+def load_example(name: str) -> Any:
+    """``examples/{name}.py`` as a module (examples/ is not a package)."""
+    path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "examples", name + ".py")
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_minibatch_shares_example_moves_draws_to_small_formations_as_the_balance_grows(tmp_path, capsys):
+    example = load_example("minibatch_shares")
+    config = TrainConfig(family="general", formations=12, alternating_formations=2, gap_weight_power=1.0).validate()
+    shares = [example.agent_count_shares(config, power) for power in (0.0, 0.5, 1.0)]
+    small = [sum(share[name] for name in ("3", "4-6", "7-12")) for share in shares]
+    for share in shares:
+        assert sum(share.values()) == pytest.approx(1.0)
+    assert small[0] < small[1] < small[2]
+    path = tmp_path / "config.json"
+    path.write_text(json.dumps(dict(family="general", formations=12, formation_balance_power=0.5)))
+    example.main([str(path), "--powers", "0", "1"])
+    table = capsys.readouterr().out.splitlines()
+    assert [row.split(" | ")[0] for row in table[2:]] == ["| 0", "| 0.5", "| 1"]
 
 
 def test_formation_balance_power_must_be_a_number_in_range():

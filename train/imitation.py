@@ -65,8 +65,9 @@ from train.imitation_config import TrainConfig
 from train.run_logger import RunLogger
 from train.shell import ConfigError, RunFolder, Trainer
 
-__all__ = ["TrainConfig", "train", "training_scenarios", "rate_jittered_rows", "sampling_weights", "selection_scenarios", "round_errors",
-           "BC_TRAINER", "DAGGER_TRAINER", "STATE_FILE", "OUTPUTS"]
+__all__ = ["TrainConfig", "train", "training_scenarios", "rate_jittered_rows", "sampling_weights",
+           "episodes_per_formation", "selection_scenarios", "round_errors", "BC_TRAINER", "DAGGER_TRAINER",
+           "STATE_FILE", "OUTPUTS"]
 
 STATE_FILE = "state.pt"
 DATA_FOLDER = "data"
@@ -85,7 +86,8 @@ def training_scenarios(config: TrainConfig, count: Optional[int] = None, first: 
     return scenarios + alternating_radii_scenarios(config.alternating_formations, first)
 
 
-def _episodes_for(config: TrainConfig, scenario: TrainingScenario) -> int:
+def episodes_per_formation(config: TrainConfig, scenario: TrainingScenario) -> int:
+    """Starts collected of ``scenario`` per round: ``near_ring_episodes`` for near-ring starts, else ``episodes``."""
     return config.near_ring_episodes if scenario.start_spread is not None else config.episodes
 
 
@@ -101,7 +103,7 @@ def collect_rows(
     """Expert-labelled rows ``(obs (M, obs_dim), label (M, 2))`` of one collection round."""
     observations, labels = [], []
     for scenario in scenarios:
-        episodes = collect(scenario, config.horizon, _episodes_for(config, scenario), config.seed, noise=noise,
+        episodes = collect(scenario, config.horizon, episodes_per_formation(config, scenario), config.seed, noise=noise,
                            round_index=round_index, learner=learner, beta=beta, record_state=False,
                            teacher=config.teacher, teacher_gains=config.teacher_gains)
         rows, targets = flat_rows(episodes)
