@@ -138,9 +138,10 @@ def sampling_weights(observations: np.ndarray, power: float, balance_power: floa
     two desired gaps (see :attr:`TrainConfig.gap_weight_power` and :attr:`TrainConfig.formation_balance_power`)."""
     if power == 0 and balance_power == 0:
         return np.ones(observations.shape[0])
-    relative_gap = 0.5 * (observations[:, FRENET_LAYOUT["desired_gap_next"]][:, 0]
-                          + observations[:, FRENET_LAYOUT["desired_gap_prev"]][:, 0]).astype(np.float64) / REFERENCE_GAP
-    return np.maximum(relative_gap ** -power, 1.0) * relative_gap ** balance_power
+    mean_gap = 0.5 * (observations[:, FRENET_LAYOUT["desired_gap_next"]][:, 0]
+                      + observations[:, FRENET_LAYOUT["desired_gap_prev"]][:, 0]).astype(np.float64)
+    # The gap weight as (REFERENCE_GAP / s)^p, rounded as ever, so that runs without a balance draw the same rows.
+    return np.maximum((REFERENCE_GAP / mean_gap) ** power, 1.0) * (mean_gap / REFERENCE_GAP) ** balance_power
 
 
 # ---------------------------------------------------------------------------- training
