@@ -8,8 +8,9 @@ others given:
 
     python examples/minibatch_shares.py train/configs/dagger-general-balanced.json --powers 0 0.5 0.75 1
 
-Rate jitter doubles every row alike and DAgger rounds collect the same formations, so the
-shares hold for every round.
+These are round 0's formations. Rate jitter doubles every row alike, and DAgger's later rounds
+collect the first ``round_formations`` of the same formations, so with ``round_formations``
+equal to ``formations`` (as in the shipped DAgger configs) the shares hold for every round.
 """
 
 from __future__ import annotations
