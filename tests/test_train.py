@@ -5,6 +5,7 @@ weights, and bad flags or files exit 2 without overwriting anything."""
 from __future__ import annotations
 
 import csv
+import dataclasses
 import glob
 import importlib.util
 import json
@@ -15,7 +16,7 @@ import numpy as np
 import pytest
 
 from baselines import LimitCycleExpert
-from baselines.checkpoints import TorchMLPPolicy, read_mlp_checkpoint
+from baselines.checkpoints import ResidualPolicy, TorchMLPPolicy, load_torch_policy, read_mlp_checkpoint
 from baselines.normaliser import ObservationNormaliser
 from formation_marl import FormationSimulator, ObservationLayout
 from formation_marl.controller import ExpertGains, expert_action
@@ -117,6 +118,62 @@ def test_dagger_run_adds_expert_labelled_rounds(tmp_path):
         np.testing.assert_allclose(data["labels"], expert.act(data["observations"].astype(np.float64)), atol=1e-5)
     labels = [int(row["agent_steps"]) for row in log_rows(str(tmp_path))]
     assert labels[0] == 2 * 10 * 6 and labels[-1] == 3 * labels[0]
+
+
+RESIDUAL_STUDENT = dict(TINY, algorithm="dagger", rounds=1, steps_per_round=40, steps=120, learning_rate=1e-2,
+                        teacher="predictive-expert", teacher_lam1=6.0, teacher_lam2=10.0, residual_gate_scale=0.02)
+
+
+def test_a_residual_student_is_the_expert_before_training(tmp_path):
+    config = TrainConfig(**RESIDUAL_STUDENT).validate()
+    run = _ImitationRun(config, RunFolder(str(tmp_path), ()))
+    observations = np.concatenate([episode.observations for episode in collect(task_scenario("paper-1"), 20, 2, seed=4)])
+    observations = observations.reshape(-1, FRENET_LAYOUT.size)
+    run.normaliser = ObservationNormaliser.fit(observations)
+    run.build(FRENET_LAYOUT.size)
+    run.add_data(observations.astype(np.float32), np.zeros((observations.shape[0], 2), np.float32))
+    expert = expert_action(observations, FRENET_LAYOUT, ExpertGains())
+    np.testing.assert_allclose(run.policy(observations), expert, rtol=1e-6, atol=1e-6)
+    # The file written before any step acts as the expert exactly.
+    policy = load_torch_policy(run.save_policy("before.pt"), FRENET_LAYOUT.size)
+    assert isinstance(policy, ResidualPolicy)
+    np.testing.assert_array_equal(policy.act(observations), expert)
+
+
+def test_a_residual_student_learns_the_teachers_correction_and_ships_the_learner_it_rolled_out(tmp_path):
+    import torch
+
+    config = TrainConfig(**RESIDUAL_STUDENT).validate()
+    train(config, str(tmp_path), show_progress=False)
+    payload = read_mlp_checkpoint(str(tmp_path / "policy.pt"))
+    assert payload["format"] == "formation-marl-residual-v2"
+    assert payload["config"]["residual"] == {"gate_scale": 0.02, "expert_gains": dataclasses.asdict(ExpertGains()),
+                                             "law": "expert", "dt": None}
+    policy = load_torch_policy(str(tmp_path / "policy.pt"), FRENET_LAYOUT.size)
+    with np.load(tmp_path / "data" / "round_1.npz") as data:
+        observations, teacher = data["observations"].astype(np.float64), data["labels"].astype(np.float64)
+    expert = expert_action(observations, FRENET_LAYOUT, ExpertGains())
+    # On the states its own rollouts reached, the correction brings the paper's law most of the way to the teacher.
+    assert np.mean((policy.act(observations) - teacher) ** 2) < 0.25 * np.mean((expert - teacher) ** 2)
+    # policy.pt computes what the learner computed in training: the law plus the gated network.
+    state = torch.load(str(tmp_path / "state.pt"), weights_only=True)
+    run = _ImitationRun(config, RunFolder(str(tmp_path / "scratch"), ()))
+    run.normaliser = ObservationNormaliser(state["obs_mean"].numpy(), state["obs_std"].numpy())
+    run.build(FRENET_LAYOUT.size)
+    run.network.load_state_dict(state["network"])
+    np.testing.assert_allclose(policy.act(observations), run.policy(observations), rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("values, message", [
+    ({"residual_gate_scale": 0}, "residual_gate_scale must be a number > 0 or null, got 0"),
+    ({"residual_gate_scale": "wide"}, "residual_gate_scale must be a number > 0 or null, got 'wide'"),
+    ({"residual_gate_scale": 0.02, "architecture": "gap-scaled"},
+     "residual_gate_scale needs architecture 'mlp' (a residual policy's network is an MLP), got 'gap-scaled'"),
+])
+def test_a_residual_student_refuses_a_bad_gate_or_network(values, message):
+    with pytest.raises(ConfigError) as error:
+        TrainConfig(**TINY, **values).validate()
+    assert str(error.value) == message
 
 
 def test_rings_of_chosen_sizes_join_the_family_in_every_round(tmp_path):
@@ -374,11 +431,11 @@ def test_round_selection_ships_the_round_with_the_lowest_error(tmp_path):
     assert (tmp_path / "policy.pt").read_bytes() == (tmp_path / report["selected"]).read_bytes()
 
 
-@pytest.mark.parametrize("algorithm, stop", [("bc", 25), ("dagger", 45)])
-def test_killed_and_resumed_run_ends_with_the_same_weights(tmp_path, algorithm, stop):
+@pytest.mark.parametrize("algorithm, stop, residual_gate_scale", [("bc", 25, None), ("dagger", 45, None), ("dagger", 45, 0.02)])
+def test_killed_and_resumed_run_ends_with_the_same_weights(tmp_path, algorithm, stop, residual_gate_scale):
     import torch
 
-    config = dict(TINY, algorithm=algorithm, rounds=2, steps_per_round=10)
+    config = dict(TINY, algorithm=algorithm, rounds=2, steps_per_round=10, residual_gate_scale=residual_gate_scale)
     train(TrainConfig(**config), str(tmp_path / "whole"), show_progress=False)
     assert train(TrainConfig(**config), str(tmp_path / "killed"), stop_at_step=stop, show_progress=False) == ""
     assert not (tmp_path / "killed" / "policy.pt").exists()

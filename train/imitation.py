@@ -45,10 +45,17 @@ from typing import Any, Callable, List, Optional, Sequence, Tuple
 import numpy as np
 from tqdm import tqdm
 
-from baselines.checkpoints import TRAINING_CHECKPOINT, build_network, load_torch_policy, save_mlp_checkpoint
+from baselines.checkpoints import (
+    TRAINING_CHECKPOINT,
+    build_network,
+    correction_gate,
+    load_torch_policy,
+    save_mlp_checkpoint,
+)
 from baselines.normaliser import ObservationNormaliser
 from formation_marl.controller import ExpertGains, expert_own_part
 from formation_marl.io import atomic_write, atomic_write_text
+from formation_marl.prediction import law_action
 from train.collect import FRENET_LAYOUT, closed_loop_errors, collect, flat_rows, teacher_actions
 from train.datasets import load_dataset
 from train.family import (
@@ -170,7 +177,10 @@ class _ImitationRun:
         self.normaliser: Optional[ObservationNormaliser] = None
         self.observations: Optional[Any] = None
         self.targets: Optional[Any] = None
-        self.validation: Optional[Tuple[Any, Any]] = None
+        # A residual student's law actions and correction gates, per row (None otherwise).
+        self.law_actions: Optional[Any] = None
+        self.gates: Optional[Any] = None
+        self.validation: Optional[Tuple[Any, Any, Any, Any]] = None
         self.weights = np.ones(0)
         self.cumulative_weights: Optional[Any] = None
         self.logger: Optional[RunLogger] = None
@@ -179,8 +189,30 @@ class _ImitationRun:
     def _rows(self, observations: np.ndarray) -> Any:
         return self.torch.as_tensor(self.normaliser.apply(observations).astype(np.float32))
 
+    def residual_parts(self, observations: np.ndarray) -> Tuple[Any, Any]:
+        """A residual student's law actions ``(M, 2)`` and correction gates ``(M, 1)`` of ``observations``
+        (``None, None`` for a plain student)."""
+        scale = self.config.residual_gate_scale
+        if scale is None:
+            return None, None
+        observations = np.asarray(observations, dtype=np.float64)
+        actions = law_action(observations, FRENET_LAYOUT, ExpertGains(), "expert")
+        gates = correction_gate(observations, FRENET_LAYOUT, scale)[:, None]
+        return (self.torch.as_tensor(actions.astype(np.float32)), self.torch.as_tensor(gates.astype(np.float32)))
+
+    def actions(self, rows: Any, law_actions: Any, gates: Any) -> Any:
+        """The student's actions on normalised ``rows``: the network's, or for a residual student the law's
+        plus the gated correction."""
+        output = self.network(rows)
+        return output if law_actions is None else law_actions + gates * output
+
     def add_data(self, observations: np.ndarray, labels: np.ndarray) -> None:
         torch = self.torch
+        law_actions, gates = self.residual_parts(observations)
+        if law_actions is not None:
+            first = self.law_actions is None
+            self.law_actions = law_actions if first else torch.cat([self.law_actions, law_actions])
+            self.gates = gates if first else torch.cat([self.gates, gates])
         if self.splits_parts:
             # Columns 2-3: the own part's target (see baselines.gap_scaled).
             labels = np.concatenate([labels, expert_own_part(observations, FRENET_LAYOUT, ExpertGains())], axis=-1)
@@ -209,6 +241,11 @@ class _ImitationRun:
         config = self.config
         self.network = build_network(obs_dim, config.hidden_sizes, config.activation, config.architecture,
                                      self.normaliser.mean, self.normaliser.divisor)
+        if config.residual_gate_scale is not None:
+            # The correction starts at exactly zero: before training the student is the expert.
+            with torch.no_grad():
+                self.network[-1].weight.zero_()
+                self.network[-1].bias.zero_()
         self.optimizer = torch.optim.Adam(self.network.parameters(), lr=self.config.learning_rate)
 
     def learning_rate(self, step: int) -> float:
@@ -220,16 +257,22 @@ class _ImitationRun:
     def policy(self, observations: np.ndarray) -> np.ndarray:
         """The learner as a policy ``(..., obs_dim) -> (..., 2)`` (what ``policy.pt`` will compute)."""
         torch = self.torch
+        if self.config.residual_gate_scale is None:
+            with torch.no_grad():
+                return self.network(self._rows(observations)).numpy().astype(np.float64)
+        observations = np.asarray(observations)
+        rows = observations.reshape(-1, observations.shape[-1])
         with torch.no_grad():
-            return self.network(self._rows(observations)).numpy().astype(np.float64)
+            actions = self.actions(self._rows(rows), *self.residual_parts(rows)).numpy().astype(np.float64)
+        return actions.reshape(observations.shape[:-1] + (2,))
 
     def validation_loss(self) -> Optional[float]:
         if self.validation is None:
             return None
         torch = self.torch
         with torch.no_grad():
-            rows, targets = self.validation
-            return float(torch.mean((self.network(rows) - targets[:, :2]) ** 2))
+            rows, targets, law_actions, gates = self.validation
+            return float(torch.mean((self.actions(rows, law_actions, gates) - targets[:, :2]) ** 2))
 
     def loss(self, actions: Any, labels: Any) -> Any:
         """The mean squared error, each row divided by ``1 + |label|² / label_scale²`` when set."""
@@ -251,7 +294,11 @@ class _ImitationRun:
                 group["lr"] = self.learning_rate(self.step)
             index = self.sample(config.batch_size)
             rows, targets = self.observations[index], self.targets[index]
-            loss = self.loss(self.network(rows), targets[:, :2])
+            if self.law_actions is None:
+                actions = self.network(rows)
+            else:
+                actions = self.actions(rows, self.law_actions[index], self.gates[index])
+            loss = self.loss(actions, targets[:, :2])
             if self.splits_parts:
                 own = self.network.own(rows[:, self.network.own_columns])
                 loss = loss + config.own_weight * self.loss(own, targets[:, 2:])
@@ -326,9 +373,13 @@ class _ImitationRun:
             "package_version": __version__,
         }
         path = self.folder.file(name)
+        residual = None
+        if config.residual_gate_scale is not None:
+            residual = {"gate_scale": config.residual_gate_scale, "expert_gains": dataclasses.asdict(ExpertGains()),
+                        "law": "expert", "dt": None}
         save_mlp_checkpoint(path, self.network, self.observations.shape[1], config.hidden_sizes, config.activation,
                             obs_mean=self.normaliser.mean, obs_std=self.normaliser.divisor, extra=extra,
-                            architecture=config.architecture)
+                            residual=residual, architecture=config.architecture)
         return path
 
 
@@ -405,7 +456,7 @@ def _train(config: TrainConfig, folder: RunFolder, resume: bool, show_progress: 
         run.labels = int(observations.shape[0])
     run.add_data(observations, labels)
     if validation is not None:
-        run.validation = (run._rows(validation[0]), run.torch.as_tensor(validation[1]))
+        run.validation = (run._rows(validation[0]), run.torch.as_tensor(validation[1]), *run.residual_parts(validation[0]))
     columns = LOG_COLUMNS if validation is not None else tuple(c for c in LOG_COLUMNS if c != "losses/validation_loss")
     run.logger = RunLogger(folder, columns, resume_step=run.step if resume else None)
     if config.algorithm == "dagger":

@@ -75,6 +75,13 @@ class TrainConfig:
     architecture: str = "mlp"
     """``mlp``, or ``gap-scaled``: an MLP of the agent's own state plus an MLP of the whole observation and the
     relative gap errors scaled by the desired gaps (:mod:`baselines.gap_scaled`), for rings of any size."""
+    residual_gate_scale: Optional[float] = None
+    """A number > 0: the student is a **residual policy on the expert**. Its action is the paper's law (the paper's
+    gains) from the observation plus the network's output times
+    :func:`baselines.checkpoints.correction_gate` with this scale, which vanishes at the agent's desired state; the
+    network's last layer starts at zero, so before training the student is the expert, and it learns the
+    correction that brings the law to the teacher's actions. ``policy.pt`` is then a ``formation-marl-residual-v2``
+    checkpoint. ``None``: the network is the whole policy."""
     own_weight: float = 1.0
     """Gap-scaled only: weight of the own part's loss against the expert's action with its layout term off
     (:func:`formation_marl.controller.expert_own_part`), which makes the split into parts identifiable; 0: none."""
@@ -188,6 +195,13 @@ class TrainConfig:
         check_network(self)
         if self.architecture not in ARCHITECTURES:
             raise ConfigError(f"architecture must be one of {list(ARCHITECTURES)}, got {self.architecture!r}")
+        if self.residual_gate_scale is not None:
+            if (not isinstance(self.residual_gate_scale, (int, float)) or isinstance(self.residual_gate_scale, bool)
+                    or not math.isfinite(self.residual_gate_scale) or self.residual_gate_scale <= 0):
+                raise ConfigError(f"residual_gate_scale must be a number > 0 or null, got {self.residual_gate_scale!r}")
+            if self.architecture != "mlp":
+                raise ConfigError(f"residual_gate_scale needs architecture 'mlp' (a residual policy's network is an "
+                                  f"MLP), got {self.architecture!r}")
         if self.teacher not in TEACHERS:
             raise ConfigError(f"teacher must be one of {list(TEACHERS)}, got {self.teacher!r}")
         gains = law_gains(self, "teacher_")
