@@ -13,6 +13,10 @@ teacher.
   per step and episode and the current learner's otherwise, labels every visited state with
   the expert, adds those rows to the data and trains ``steps_per_round`` more minibatches.
 
+With ``residual_gate_scale`` the student of either is a residual on the paper's law: its action
+is the law's plus the network's output times :func:`baselines.checkpoints.correction_gate`, the
+network's last layer starts at zero, and ``policy.pt`` is a residual checkpoint.
+
 A run is a :mod:`train.shell` run folder. Besides the shell's ``config.json``, ``run.json``,
 ``log.csv`` and ``tensorboard/`` (:mod:`train.run_logger`: ``step`` is the minibatch step,
 ``agent_steps`` the expert-labelled agent-steps so far, ``losses/imitation_loss`` the mean
