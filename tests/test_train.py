@@ -32,12 +32,11 @@ from train.imitation import (
     _ImitationRun,
     collect_rows,
     rate_jittered_rows,
-    round_errors,
     sampling_weights,
-    selection_scenarios,
     train,
     training_scenarios,
 )
+from train.round_selection import round_errors, selection_scenarios
 from train.shell import ConfigError, RunFolder, config_from_values, read_config_file
 
 TINY = dict(task="paper-1", episodes=2, horizon=10, hidden_sizes=[16], batch_size=64, steps=30,

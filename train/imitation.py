@@ -39,10 +39,8 @@ with a data set alone, its last ``validation_episodes`` episodes, held out of tr
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
-import shutil
 import time
 from typing import Any, Callable, List, Optional, Sequence, Tuple
 
@@ -53,14 +51,12 @@ from baselines.checkpoints import (
     TRAINING_CHECKPOINT,
     build_network,
     correction_gate,
-    load_torch_policy,
     save_mlp_checkpoint,
 )
 from baselines.normaliser import ObservationNormaliser
 from formation_marl.controller import ExpertGains, expert_own_part
-from formation_marl.io import atomic_write, atomic_write_text
 from formation_marl.prediction import law_action
-from train.collect import FRENET_LAYOUT, closed_loop_errors, collect, flat_rows, teacher_actions
+from train.collect import FRENET_LAYOUT, collect, flat_rows, teacher_actions
 from train.datasets import load_dataset
 from train.family import (
     FORMATION_BLOCKS,
@@ -73,11 +69,12 @@ from train.family import (
     task_scenario,
 )
 from train.imitation_config import TrainConfig
+from train.round_selection import write_selected_round
 from train.run_logger import RunLogger
 from train.shell import ConfigError, RunFolder, Trainer
 
 __all__ = ["TrainConfig", "train", "training_scenarios", "rate_jittered_rows", "sampling_weights",
-           "episodes_per_formation", "selection_scenarios", "round_errors", "BC_TRAINER", "DAGGER_TRAINER",
+           "episodes_per_formation", "BC_TRAINER", "DAGGER_TRAINER",
            "STATE_FILE", "OUTPUTS"]
 
 STATE_FILE = "state.pt"
@@ -491,47 +488,8 @@ def _train(config: TrainConfig, folder: RunFolder, resume: bool, show_progress: 
                 run.save_policy(f"round_{round_index}.pt")
     run.logger.close()
     if config.algorithm == "dagger" and config.select_round:
-        return _write_selected_round(config, folder, obs_dim)
+        return write_selected_round(config, folder, obs_dim)
     return run.save_policy(TRAINING_CHECKPOINT)
-
-
-def selection_scenarios(config: TrainConfig) -> List[TrainingScenario]:
-    """The formations :attr:`TrainConfig.select_round` scores rounds on: the family's validation
-    formations (after the training ones) and one ring of each ``selection_agent_counts`` size
-    from beyond the training rings."""
-    first = FORMATION_BLOCKS["validation_offset"]
-    scenarios = family_scenarios(config.family, 8, first=config.formations + first, max_agents=config.max_agents)
-    for num_agents in config.selection_agent_counts:
-        scenarios.extend(sized_scenarios(num_agents, 1, first=first + config.rings_per_agent_count))
-    return scenarios
-
-
-def round_errors(config: TrainConfig, learners: Sequence[Callable[[np.ndarray], np.ndarray]]) -> np.ndarray:
-    """Per learner, the geometric mean over the selection formations (each weighted equally) of its
-    closed-loop formation error relative to the expert's on the same starts (1: the expert)."""
-    per_formation = []
-    for scenario in selection_scenarios(config):
-        arguments = (scenario, config.horizon, config.selection_episodes, config.seed, START_ROUNDS["validation"])
-        expert = closed_loop_errors(*arguments)
-        per_formation.append([np.log(closed_loop_errors(*arguments, learner=learner) / expert).mean()
-                              for learner in learners])
-    means = np.mean(per_formation, axis=0)
-    return np.exp(np.where(np.isfinite(means), means, np.inf))
-
-
-def _write_selected_round(config: TrainConfig, folder: RunFolder, obs_dim: int) -> str:
-    names = [f"round_{index}.pt" for index in range(config.rounds + 1)]
-    learners = [load_torch_policy(folder.file(name), obs_dim).act for name in names]
-    ratios = round_errors(config, learners)
-    best = int(np.argmin(ratios))
-    report = {"selected": names[best], "error_ratio_to_expert": dict(zip(names, ratios.tolist())),
-              "formations": [scenario.name for scenario in selection_scenarios(config)],
-              "episodes": config.selection_episodes}
-    atomic_write_text(folder.file("round_selection.json"), json.dumps(report, indent=1) + "\n")
-    path = folder.file(TRAINING_CHECKPOINT)
-    atomic_write(path, lambda temporary: shutil.copyfile(folder.file(names[best]), temporary))
-    print(f"round selection: {names[best]} (error ratio to the expert {ratios[best]:.3f}; every round in round_selection.json)")
-    return path
 
 
 OUTPUTS = (TRAINING_CHECKPOINT, STATE_FILE, DATA_FOLDER, "round_*.pt", "round_selection.json")
