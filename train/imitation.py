@@ -191,14 +191,14 @@ class _ImitationRun:
         return self.torch.as_tensor(self.normaliser.apply(observations).astype(np.float32))
 
     def residual_parts(self, observations: np.ndarray) -> Tuple[Any, Any]:
-        """A residual student's law actions ``(M, 2)`` and correction gates ``(M, 1)`` of ``observations``
-        (``None, None`` for a plain student)."""
+        """A residual student's law actions ``(..., 2)`` and correction gates ``(..., 1)`` of ``observations``
+        ``(..., obs_dim)`` (``None, None`` for a plain student)."""
         scale = self.config.residual_gate_scale
         if scale is None:
             return None, None
         observations = np.asarray(observations, dtype=np.float64)
         actions = law_action(observations, FRENET_LAYOUT, ExpertGains(), "expert")
-        gates = correction_gate(observations, FRENET_LAYOUT, scale)[:, None]
+        gates = correction_gate(observations, FRENET_LAYOUT, scale)[..., None]
         return (self.torch.as_tensor(actions.astype(np.float32)), self.torch.as_tensor(gates.astype(np.float32)))
 
     def actions(self, rows: Any, law_actions: Any, gates: Any) -> Any:
@@ -257,15 +257,8 @@ class _ImitationRun:
 
     def policy(self, observations: np.ndarray) -> np.ndarray:
         """The learner as a policy ``(..., obs_dim) -> (..., 2)`` (what ``policy.pt`` will compute)."""
-        torch = self.torch
-        if self.config.residual_gate_scale is None:
-            with torch.no_grad():
-                return self.network(self._rows(observations)).numpy().astype(np.float64)
-        observations = np.asarray(observations)
-        rows = observations.reshape(-1, observations.shape[-1])
-        with torch.no_grad():
-            actions = self.actions(self._rows(rows), *self.residual_parts(rows)).numpy().astype(np.float64)
-        return actions.reshape(observations.shape[:-1] + (2,))
+        with self.torch.no_grad():
+            return self.actions(self._rows(observations), *self.residual_parts(observations)).numpy().astype(np.float64)
 
     def validation_loss(self) -> Optional[float]:
         if self.validation is None:
@@ -296,10 +289,9 @@ class _ImitationRun:
             index = self.sample(config.batch_size)
             rows, targets = self.observations[index], self.targets[index]
             if self.law_actions is None:
-                actions = self.network(rows)
+                loss = self.loss(self.network(rows), targets[:, :2])
             else:
-                actions = self.actions(rows, self.law_actions[index], self.gates[index])
-            loss = self.loss(actions, targets[:, :2])
+                loss = self.loss(self.actions(rows, self.law_actions[index], self.gates[index]), targets[:, :2])
             if self.splits_parts:
                 own = self.network.own(rows[:, self.network.own_columns])
                 loss = loss + config.own_weight * self.loss(own, targets[:, 2:])
