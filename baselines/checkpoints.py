@@ -339,7 +339,7 @@ def load_torch_policy(path: str, obs_dim: int) -> TorchMLPPolicy:
 # Where a model's VecNormalize statistics are looked for, beside the .zip ({stem} is its name
 # without .zip): the names SB3 users and the RL Zoo save them under.
 VECNORMALIZE_NAMES = ("{stem}_vecnormalize.pkl", "{stem}.vecnormalize.pkl", "vecnormalize.pkl", "vec_normalize.pkl")
-# Set on a saved SB3 model by train.ppo: the model was trained on normalised observations.
+# Set on a saved SB3 model by train.ppo.trainer: the model was trained on normalised observations.
 NEEDS_VECNORMALIZE_ATTRIBUTE = "formation_marl_vecnormalize"
 
 

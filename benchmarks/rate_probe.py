@@ -22,8 +22,8 @@ import numpy as np
 
 from baselines.checkpoints import load_torch_policy
 from formation_marl import FormationSpec, ObservationLayout
-from train.collect import closed_loop_errors
-from train.family import TrainingScenario
+from train.data.collect import closed_loop_errors
+from train.data.family import TrainingScenario
 
 PROBE_STREAM = 77  # the first entropy word of the probes' start streams (training families use 0-2)
 BROKEN_RATIO = 3.0

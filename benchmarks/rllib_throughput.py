@@ -75,7 +75,7 @@ def _sb3_run(task: str, agent_steps: int, batch: int, minibatch: int, epochs: in
     from stable_baselines3 import PPO
 
     import formation_marl
-    from train.family import task_scenario
+    from train.data.family import task_scenario
 
     torch.set_num_threads(1)
     scenario = task_scenario(task)

@@ -47,7 +47,7 @@ from eval.rollout import Trajectory, rollout
 from eval.suite import EvalTask
 from formation_marl.failures import failure_steps, surviving_formation
 from formation_marl.io import atomic_write_text
-from formation_marl.metrics import episode_metrics, formation_error, formation_errors, winding_number
+from formation_marl.metrics import episode_metrics, formation_error, formation_errors, log_scores, winding_number
 
 __all__ = [
     "PolicyResult",
@@ -188,31 +188,6 @@ def _errors_with_failures(
 
 def _as_errors(*errors: Any) -> List[np.ndarray]:
     return [np.asarray(error, dtype=np.float64) for error in errors]
-
-
-def log_scores(policy_error: Any, expert_error: Any, zero_error: Any) -> np.ndarray:
-    """Per-start score ``log(Z / P) / log(Z / X)``, shape ``(K,)``.
-
-    Args:
-        policy_error, expert_error, zero_error: ``(K,)`` episode formation errors ``P``, ``X``
-            and ``Z`` of the policy, the expert and the zero policy from the same starts.
-
-    Returns:
-        1 where ``P = X``, 0 where ``P = Z``, above 1 for a policy better than the expert; NaN
-        where ``log(Z / X) <= 1e-9`` (the expert not better than the zero policy) or any of
-        the three errors is not a positive finite number.
-    """
-    policy_error, expert_error, zero_error = _as_errors(policy_error, expert_error, zero_error)
-    scores = np.full(np.broadcast(policy_error, expert_error, zero_error).shape, np.nan)
-    policy_error, expert_error, zero_error = np.broadcast_arrays(policy_error, expert_error, zero_error)
-    positive = np.ones(scores.shape, dtype=bool)
-    for error in (policy_error, expert_error, zero_error):
-        positive &= np.isfinite(error) & (error > 0)
-    log_range = np.full(scores.shape, np.nan)
-    log_range[positive] = np.log(zero_error[positive] / expert_error[positive])
-    valid = positive & (log_range > DENOMINATOR_FLOOR)
-    scores[valid] = np.log(zero_error[valid] / policy_error[valid]) / log_range[valid]
-    return scores
 
 
 def linear_scores(policy_error: Any, expert_error: Any, zero_error: Any) -> np.ndarray:

@@ -7,7 +7,7 @@ torchrl 0.15 (the ``torchrl`` extra's newest release); give it its own:
     pip install torch==2.13.0 && pip install -e ".[dev,benchmarl]" torch==2.13.0   # torchrl 0.11.1
     python examples/benchmarl_formation.py --task paper-1 --frames 12000 --out runs/benchmarl
 
-Each task is :class:`train.benchmarl_task.FormationTask` (``PAPER_1`` .. ``PAPER_3``): BenchMARL
+Each task is :class:`train.benchmarl.task.FormationTask` (``PAPER_1`` .. ``PAPER_3``): BenchMARL
 gets ``num_envs`` formations in one ``formation_marl.torchrl_env`` (one group ``"agent"``,
 continuous actions, the centralised ``state`` for critics), not a ``SerialEnv`` of
 ``PettingZooWrapper`` envs. ``formation-marl train benchmarl`` runs the same experiments with
@@ -24,7 +24,7 @@ from benchmarl.algorithms import MappoConfig
 from benchmarl.experiment import Experiment, ExperimentConfig
 from benchmarl.models.mlp import MlpConfig
 
-from train.benchmarl_task import DEFAULT_MAX_STEPS, FormationTask
+from train.benchmarl.task import DEFAULT_MAX_STEPS, FormationTask
 
 
 def main(argv: Optional[List[str]] = None) -> None:

@@ -1,7 +1,7 @@
 """The share of an imitation run's minibatch rows that each range of agent counts gets.
 
 Every collected row is drawn in proportion to its sampling weight
-(:func:`train.imitation.sampling_weights`: the gap weight ``gap_weight_power`` times the
+(:func:`train.imitation.trainer.sampling_weights`: the gap weight ``gap_weight_power`` times the
 formation balance ``formation_balance_power``). This sums the weights of one collection
 round's rows by the formation's agent count, for the config's own balance power and any
 others given:
@@ -20,9 +20,9 @@ from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 
-from train.collect import FRENET_LAYOUT
-from train.imitation import TrainConfig, episodes_per_formation, sampling_weights, training_scenarios
-from train.shell import config_from_values, read_config_file
+from train.data.collect import FRENET_LAYOUT
+from train.imitation.trainer import TrainConfig, episodes_per_formation, sampling_weights, training_scenarios
+from train.common.shell import config_from_values, read_config_file
 
 AGENT_COUNT_RANGES = {"3": (3, 3), "4-6": (4, 6), "7-12": (7, 12), "13-60": (13, 60), "61+": (61, 10 ** 9)}
 

@@ -36,7 +36,7 @@ effort ``mean_t mean_i |u_i|²`` and the final winding number ``Σ α̂_i / 2π`
 from __future__ import annotations
 
 import math
-from typing import Dict, NamedTuple, Optional
+from typing import Any, Dict, NamedTuple, Optional
 
 import numpy as np
 
@@ -57,6 +57,8 @@ __all__ = [
     "control_effort",
     "winding_number",
     "episode_metrics",
+    "log_scores",
+    "SCORE_LOG_RANGE_FLOOR",
 ]
 
 
@@ -269,3 +271,32 @@ def episode_metrics(
         "rate_error": np.abs(errors.rate[1:]).mean(axis=(0, -1)),
         "speed_error": np.abs(errors.speed[1:]).mean(axis=(0, -1)),
     }
+
+
+# Below this log(Z / X) the expert is no better than the zero policy and a start has no score.
+SCORE_LOG_RANGE_FLOOR = 1e-9
+
+
+def log_scores(policy_error: Any, expert_error: Any, zero_error: Any) -> np.ndarray:
+    """Per-start score ``log(Z / P) / log(Z / X)``, shape ``(K,)``.
+
+    Args:
+        policy_error, expert_error, zero_error: ``(K,)`` episode formation errors ``P``, ``X``
+            and ``Z`` of the policy, the expert and the zero policy from the same starts.
+
+    Returns:
+        1 where ``P = X``, 0 where ``P = Z``, above 1 for a policy better than the expert; NaN
+        where ``log(Z / X) <= 1e-9`` (the expert not better than the zero policy) or any of
+        the three errors is not a positive finite number.
+    """
+    policy_error, expert_error, zero_error = (np.asarray(error, dtype=np.float64) for error in (policy_error, expert_error, zero_error))
+    scores = np.full(np.broadcast(policy_error, expert_error, zero_error).shape, np.nan)
+    policy_error, expert_error, zero_error = np.broadcast_arrays(policy_error, expert_error, zero_error)
+    positive = np.ones(scores.shape, dtype=bool)
+    for error in (policy_error, expert_error, zero_error):
+        positive &= np.isfinite(error) & (error > 0)
+    log_range = np.full(scores.shape, np.nan)
+    log_range[positive] = np.log(zero_error[positive] / expert_error[positive])
+    valid = positive & (log_range > SCORE_LOG_RANGE_FLOOR)
+    scores[valid] = np.log(zero_error[valid] / policy_error[valid]) / log_range[valid]
+    return scores

@@ -12,7 +12,7 @@ Training (``formation-marl train ppo``) saves policy snapshots in ``RUN/snapshot
 their agent-step count and training wall clock (``train dagger`` its ``round_K.pt``, with
 their count of expert-labelled agent-steps); this command scores every snapshot of
 every run on the fixed starts of the evaluation tasks (the same starts, expert and zero
-policy as ``formation-marl eval``) and writes, with :mod:`train.curves`:
+policy as ``formation-marl eval``) and writes, with :mod:`train.common.curves`:
 
 * ``OUT.curves.json`` — the curves (per seed, per snapshot, per start: ``score``,
   ``converged``, ``wound``, ``collided``, ``error_ratio``);
@@ -109,7 +109,7 @@ def run_curves(argv: Sequence[str]) -> int:
     from eval.policies import PolicyLoadError, make_policy
     from eval.scores import evaluate_policy, expert_ratios, log_scores
     from eval.suite import UnknownTaskError, resolve_tasks
-    from train.curves import LearningCurve, plot_curves, save_curves, to_marl_eval, write_marl_eval
+    from train.common.curves import LearningCurve, plot_curves, save_curves, to_marl_eval, write_marl_eval
 
     parser = _parser()
     args = parser.parse_args(list(argv))

@@ -18,10 +18,10 @@ from baselines.checkpoints import TorchMLPPolicy  # noqa: E402
 from eval.suite import DEFAULT_SUITE, get_task  # noqa: E402
 from formation_marl_cli.main import main as formation_marl  # noqa: E402
 from train import benchmarl_run  # noqa: E402
-from train.benchmarl_config import BenchMARLConfig  # noqa: E402
-from train.benchmarl_run import EXPORT_TOLERANCE, build_experiment, export_difference, export_policy  # noqa: E402
-from train.benchmarl_task import FormationTask, make_task  # noqa: E402
-from train.shell import ConfigError, RunFolder  # noqa: E402
+from train.benchmarl.config import BenchMARLConfig  # noqa: E402
+from train.benchmarl.run import EXPORT_TOLERANCE, build_experiment, export_difference, export_policy  # noqa: E402
+from train.benchmarl.task import FormationTask, make_task  # noqa: E402
+from train.common.shell import ConfigError, RunFolder  # noqa: E402
 
 pytestmark = [pytest.mark.benchmarl, pytest.mark.filterwarnings("ignore::DeprecationWarning")]
 

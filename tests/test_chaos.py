@@ -106,7 +106,7 @@ def test_a_run_killed_three_times_and_resumed_ends_with_the_uninterrupted_weight
 
 PARTIAL_WRITE = r"""
 import os, sys, time
-from train.shell import RunFolder
+from train.common.shell import RunFolder
 folder = RunFolder(sys.argv[1])
 
 def write(temporary):

@@ -13,8 +13,8 @@ import pytest
 
 from baselines import LimitCycleExpert
 from formation_marl import FormationSimulator
-from train.collect import collect
-from train.datasets import (
+from train.data.collect import collect
+from train.data.datasets import (
     DATASET_FORMAT_VERSION,
     NATIVE_FILE,
     DatasetError,
@@ -24,14 +24,14 @@ from train.datasets import (
     write_minari,
     write_native,
 )
-from train.family import (
+from train.data.family import (
     SEED_TAGS,
     alternating_radii_scenarios,
     family_scenarios,
     scenario_starts,
     task_scenario,
 )
-from train.offline_tiers import QUALITIES, REPLAY_ROUNDS, log_score
+from train.data.tiers import QUALITIES, REPLAY_ROUNDS, log_score
 
 HORIZON = 12
 

@@ -16,10 +16,17 @@ import formation_marl as fm
 from baselines import LimitCycleExpert
 from baselines.checkpoints import load_torch_policy
 from train.cli import main as cli_main
-from train.collect import FRENET_LAYOUT
-from train.family import START_ROUNDS
-from train.gains import GAINS_FILE, GainsConfig, fit_gains, formation_scores, score_learners, training_formations
-from train.shell import ConfigError
+from train.common.shell import ConfigError
+from train.data.collect import FRENET_LAYOUT
+from train.data.family import START_ROUNDS
+from train.gains.trainer import (
+    GAINS_FILE,
+    GainsConfig,
+    fit_gains,
+    formation_scores,
+    score_learners,
+    training_formations,
+)
 
 
 def tiny(**overrides) -> GainsConfig:

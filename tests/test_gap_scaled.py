@@ -23,7 +23,7 @@ from baselines.normaliser import ObservationNormaliser  # noqa: E402
 from eval.policies import make_policy  # noqa: E402
 from formation_marl import ObservationLayout  # noqa: E402
 from formation_marl.controller import ExpertGains, expert_action, expert_own_part  # noqa: E402
-from train.imitation import TrainConfig, train  # noqa: E402
+from train.imitation.trainer import TrainConfig, train  # noqa: E402
 
 LAYOUT = ObservationLayout.for_action_frame("frenet")
 

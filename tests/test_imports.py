@@ -239,3 +239,37 @@ def reachable_modules(graph: Mapping[str, Set[str]], start: str) -> Set[str]:
 def test_closed_form_theory_never_imports_the_simulator(module):
     reachable = reachable_modules(import_graph(ROOT, ("formation_marl",)), f"formation_marl.theory.{module}")
     assert "formation_marl.simulator" not in reachable, sorted(reachable)
+
+
+# The layers inside ``train``: the shared floor, the data floor above it, and one wing per
+# method above both. ``train.cli`` (the ``train`` and ``dataset`` commands) and ``train.registry``
+# sit on top and may reach every wing.
+TRAIN_FLOORS = ("train.common", "train.data")
+TRAIN_WINGS = ("train.imitation", "train.offline", "train.gains", "train.ppo", "train.rllib", "train.benchmarl")
+TRAIN_TOP = ("train", "train.cli", "train.registry")
+
+
+def train_part(module: str) -> str:
+    """The floor or wing of a ``train`` module (``train.ppo.envs`` -> ``train.ppo``)."""
+    if module in TRAIN_TOP:
+        return module
+    return ".".join(module.split(".")[:2])
+
+
+def test_every_train_module_sits_in_a_floor_or_a_wing():
+    strays = sorted(module for module in module_files(ROOT, ("train",))
+                    if train_part(module) not in TRAIN_FLOORS + TRAIN_WINGS + TRAIN_TOP)
+    assert not strays, f"train modules outside the floors {TRAIN_FLOORS} and wings {TRAIN_WINGS}: {strays}"
+
+
+def test_no_wing_imports_another_and_floors_import_no_wing():
+    allowed = {"train.common": {"train.common"}, "train.data": {"train.common", "train.data"}}
+    allowed.update({wing: {"train.common", "train.data", wing} for wing in TRAIN_WINGS})
+    offending = sorted(
+        f"{module} imports {target}"
+        for module, targets in import_graph().items()
+        if module.startswith("train.") and train_part(module) in allowed
+        for target in targets
+        if target.split(".")[0] == "train" and train_part(target) not in allowed[train_part(module)]
+    )
+    assert not offending, "a wing imports another wing, or a floor imports above itself:\n" + "\n".join(offending)

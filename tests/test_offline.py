@@ -12,9 +12,9 @@ import pytest
 
 from baselines.checkpoints import TorchMLPPolicy, read_mlp_checkpoint
 from tests.test_train import log_rows, run_cli
-from train.datasets import NATIVE_FILE, collect_dataset, load_native, write_native
-from train.family import task_scenario
-from train.offline import OfflineConfig, train
+from train.data.datasets import NATIVE_FILE, collect_dataset, load_native, write_native
+from train.data.family import task_scenario
+from train.offline.trainer import OfflineConfig, train
 
 TINY = dict(steps=40, hidden_sizes=[16, 16], batch_size=64, checkpoint_every=10, log_every=10, seed=2)
 

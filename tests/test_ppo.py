@@ -1,4 +1,4 @@
-"""PPO with parameter sharing (train/ppo.py), SB3 models in eval, and learning curves (train/curves.py)."""
+"""PPO with parameter sharing (train/ppo/trainer.py), SB3 models in eval, and learning curves (train/common/curves.py)."""
 
 from __future__ import annotations
 
@@ -16,8 +16,8 @@ import formation_marl as fm  # noqa: E402
 from baselines.checkpoints import PolicyLoadError, SB3Policy, TorchMLPPolicy, build_mlp, save_mlp_checkpoint  # noqa: E402
 from formation_marl_cli.curves import run_curves  # noqa: E402
 from train.cli import run_train  # noqa: E402
-from train.curves import LearningCurve, read_marl_eval, summarize, to_marl_eval  # noqa: E402
-from train.ppo import PPOConfig, train_ppo  # noqa: E402
+from train.common.curves import LearningCurve, read_marl_eval, summarize, to_marl_eval  # noqa: E402
+from train.ppo.trainer import PPOConfig, train_ppo  # noqa: E402
 
 
 def run_ppo(argv):

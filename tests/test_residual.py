@@ -28,11 +28,11 @@ from baselines.checkpoints import (  # noqa: E402
 )
 from eval.policies import make_policy  # noqa: E402
 from formation_marl import ObservationLayout  # noqa: E402
-from train.family import sized_scenarios  # noqa: E402
-from train.ppo import train_ppo  # noqa: E402
-from train.ppo_config import PPOConfig  # noqa: E402
-from train.ppo_envs import ScenarioVecEnv  # noqa: E402
-from train.shell import ConfigError  # noqa: E402
+from train.common.shell import ConfigError  # noqa: E402
+from train.data.family import sized_scenarios  # noqa: E402
+from train.ppo.config import PPOConfig  # noqa: E402
+from train.ppo.envs import ScenarioVecEnv  # noqa: E402
+from train.ppo.trainer import train_ppo  # noqa: E402
 
 LAYOUT = ObservationLayout.for_action_frame("frenet")
 GAINS = {"lam1": 1.0, "lam2": 1.0, "mu": 1.0, "sigma": -1.0}

@@ -28,7 +28,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 HANG_GUARD_S = 600
 # Small enough for a loaded two-core machine: 960 agent-steps an iteration, a 16-16 network.
 TINY_RUN = {"train_batch_size": 960, "minibatch_size": 480, "num_epochs": 1, "horizon": 40, "batch_formations": 4,
-            "hidden_sizes": [16, 16], "normalizer_episodes": 2}
+            "hidden_sizes": [16, 16], "normaliser_episodes": 2}
 
 
 def _ray_available() -> bool:
@@ -113,7 +113,7 @@ def test_two_iterations_two_runners_write_checkpoints_that_eval_scores(tmp_path)
     import torch
 
     from baselines.checkpoints import TorchMLPPolicy
-    from train.rllib import load_rllib_module
+    from train.rllib.trainer import load_rllib_module
 
     obs_dim = len(json.load(open(os.path.join(out, "normaliser.json")))["obs_mean"])
     policy = TorchMLPPolicy(os.path.join(out, "policy.pt"), obs_dim)
@@ -214,7 +214,7 @@ def test_stock_wrapper_render_fails_and_ours_renders():
     from ray.rllib.env.wrappers.pettingzoo_env import ParallelPettingZooEnv
 
     import formation_marl as fm
-    from train.rllib_envs import FormationPettingZooEnv
+    from train.rllib.envs import FormationPettingZooEnv
 
     stock = ParallelPettingZooEnv(fm.parallel_env(formation="paper-1", render_mode="rgb_array"))
     with pytest.raises(TypeError):
@@ -230,7 +230,7 @@ def test_stock_wrapper_starts_unseeded_and_ours_is_reproducible():
     from ray.rllib.env.wrappers.pettingzoo_env import ParallelPettingZooEnv
 
     import formation_marl as fm
-    from train.rllib_envs import FormationPettingZooEnv
+    from train.rllib.envs import FormationPettingZooEnv
 
     stock = [ParallelPettingZooEnv(fm.parallel_env(formation="paper-1")) for _ in range(2)]
     # Built from fresh OS entropy: two wrappers start from different states.
@@ -245,10 +245,10 @@ def test_stock_wrapper_starts_unseeded_and_ours_is_reproducible():
 
 @needs_ray
 def test_batched_env_reports_each_formation_until_it_ends():
-    from train.rllib import RLlibConfig, measure_normalizer
-    from train.rllib_envs import make_env
+    from train.rllib.envs import make_env
+    from train.rllib.trainer import RLlibConfig, measure_normalizer
 
-    config = RLlibConfig(task="paper-1-v0", horizon=5, batch_formations=3, normalizer_episodes=1)
+    config = RLlibConfig(task="paper-1-v0", horizon=5, batch_formations=3, normaliser_episodes=1)
     env = make_env({"run": dataclasses.asdict(config), **measure_normalizer(config).checkpoint_fields()})
     observations, _ = env.reset()
     assert len(observations) == 18 and all(value.dtype == np.float32 for value in observations.values())
@@ -262,11 +262,11 @@ def test_batched_env_reports_each_formation_until_it_ends():
 
 @needs_ray
 def test_batched_env_terminates_a_failed_agent_alone_and_drops_it():
-    from train.rllib import RLlibConfig, measure_normalizer
-    from train.rllib_envs import make_env
+    from train.rllib.envs import make_env
+    from train.rllib.trainer import RLlibConfig, measure_normalizer
 
     # paper-1 at dt = 0.05: agent 2 fails at t = 0.1, the end of step 2.
-    config = RLlibConfig(task="paper-1-v0", horizon=6, batch_formations=2, normalizer_episodes=1,
+    config = RLlibConfig(task="paper-1-v0", horizon=6, batch_formations=2, normaliser_episodes=1,
                          env_fields=["agent_failures=[[0.1, 2]]", 'failed_agents="vanish"'])
     env = make_env({"run": dataclasses.asdict(config), **measure_normalizer(config).checkpoint_fields()})
     observations, _ = env.reset()
@@ -286,8 +286,8 @@ def test_batched_env_terminates_a_failed_agent_alone_and_drops_it():
 
 @needs_ray
 def test_env_fields_reach_the_training_envs_and_bad_ones_name_the_entry():
-    from train.rllib import RLlibConfig
-    from train.shell import ConfigError
+    from train.common.shell import ConfigError
+    from train.rllib.trainer import RLlibConfig
 
     config = RLlibConfig(task="paper-1-v0", env_fields=["observation_delay=3"]).validate()
     assert config.env_config(config.scenarios()[0]).observation_delay == 3
@@ -299,10 +299,10 @@ def test_env_fields_reach_the_training_envs_and_bad_ones_name_the_entry():
 
 @needs_ray
 def test_batched_env_cycles_the_family_formations():
-    from train.rllib import RLlibConfig, measure_normalizer
-    from train.rllib_envs import make_env
+    from train.rllib.envs import make_env
+    from train.rllib.trainer import RLlibConfig, measure_normalizer
 
-    config = RLlibConfig(family="small", family_formations=3, horizon=2, batch_formations=2, normalizer_episodes=1)
+    config = RLlibConfig(family="small", family_formations=3, horizon=2, batch_formations=2, normaliser_episodes=1)
     env = make_env({"run": dataclasses.asdict(config), **measure_normalizer(config).checkpoint_fields()})
     sizes = [scenario.formation.num_agents for scenario in config.scenarios()]
     seen = []
@@ -328,7 +328,7 @@ def test_unknown_task_is_a_usage_error(tmp_path):
 
 
 def test_task_takes_the_suite_paper_and_moving_ids_but_not_its_held_out_formations():
-    from train.rllib import training_task_scenario
+    from train.data.family import training_task_scenario
 
     assert training_task_scenario("paper-2-v0").target == "figure-eight"
     moving = training_task_scenario("paper-1-figure-eight-v0")
@@ -361,8 +361,8 @@ def test_malformed_address_is_a_usage_error(tmp_path):
 
 
 def test_check_address_times_out_on_an_unroutable_host():
-    from train.rllib import check_address
-    from train.shell import ConfigError
+    from train.common.shell import ConfigError
+    from train.rllib.trainer import check_address
 
     started = time.monotonic()
     with pytest.raises(ConfigError, match="no Ray cluster answers"):
@@ -387,7 +387,7 @@ def test_agents_absent_from_a_sample_count_zero_steps_not_nan():
     from ray.rllib.utils.metrics import NUM_AGENT_STEPS_SAMPLED
     from ray.rllib.utils.metrics.metrics_logger import MetricsLogger
 
-    from train.rllib import count_absent_agents_as_zero
+    from train.rllib.trainer import count_absent_agents_as_zero
 
     def runner_metrics() -> MetricsLogger:
         logger = MetricsLogger()

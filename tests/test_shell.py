@@ -16,9 +16,9 @@ import pytest
 
 from formation_marl_cli.main import main
 from train.cli import TRAINER_MODULES, trainers
-from train.family import FORMATION_BLOCKS, SEED_TAGS, START_ROUNDS
-from train.run_logger import COMMON_COLUMNS
-from train.shell import ConfigError, RunFolder, parse_trainer_command
+from train.common.run_logger import COMMON_COLUMNS
+from train.common.shell import ConfigError, RunFolder, parse_trainer_command
+from train.data.family import FORMATION_BLOCKS, SEED_TAGS, START_ROUNDS
 
 TINY_BC = ["--task", "paper-1", "--episodes", "2", "--horizon", "5", "--hidden-sizes", "8", "--batch-size", "16",
            "--steps", "20", "--log-every", "5", "--checkpoint-every", "5", "--seed", "1", "--no-progress"]
@@ -65,7 +65,7 @@ def test_bool_fields_are_switches_and_flags_override_the_config_file(tmp_path):
                 raise ConfigError(f"steps must be >= 1, got {self.steps}")
             return self
 
-    from train.shell import Trainer
+    from train.common.shell import Trainer
 
     trainer = Trainer("toy", Toy, "A toy.", lambda *args: "", ())
     path = tmp_path / "toy.json"
@@ -130,8 +130,8 @@ def test_resume_of_a_folder_without_a_run_names_the_missing_file(tmp_path, capsy
 
 
 def test_ppo_resume_continues_bit_exactly_through_the_one_resume_command(tmp_path, capsys):
-    from train.ppo import train_ppo
-    from train.ppo_config import PPOConfig
+    from train.ppo.config import PPOConfig
+    from train.ppo.trainer import train_ppo
 
     config, *_ = parse_trainer_command(trainers(["ppo"])["ppo"], TINY_PPO + ["--out", "x"])
     whole, killed = str(tmp_path / "whole"), str(tmp_path / "killed")
@@ -153,7 +153,7 @@ def test_sb3_still_has_the_private_attributes_the_resume_state_reads():
     from stable_baselines3.common.vec_env import VecNormalize
 
     from formation_marl import sb3_vec_env
-    from train.ppo import sb3_rollout_state
+    from train.ppo.trainer import sb3_rollout_state
 
     rows = VecNormalize(sb3_vec_env(1, formation="paper-1", max_steps=10))
     model = PPO("MlpPolicy", rows, n_steps=8, batch_size=8, n_epochs=1, device="cpu")

@@ -23,11 +23,13 @@ from formation_marl.controller import ExpertGains, expert_action
 from formation_marl.prediction import predictive_expert_action
 from formation_marl_cli.curves import run_curves
 from formation_marl_cli.main import main
-from train.collect import FRENET_LAYOUT, collect, teacher_actions
-from train.curves import load_curves
-from train.datasets import NATIVE_FILE, collect_dataset, write_native
-from train.family import alternating_radii_scenarios, task_scenario
-from train.imitation import (
+from train.common.curves import load_curves
+from train.common.shell import ConfigError, RunFolder, config_from_values, read_config_file
+from train.data.collect import FRENET_LAYOUT, collect, teacher_actions
+from train.data.datasets import NATIVE_FILE, collect_dataset, write_native
+from train.data.family import alternating_radii_scenarios, task_scenario
+from train.imitation.round_selection import round_errors, selection_scenarios
+from train.imitation.trainer import (
     TrainConfig,
     _ImitationRun,
     collect_rows,
@@ -36,8 +38,6 @@ from train.imitation import (
     train,
     training_scenarios,
 )
-from train.round_selection import round_errors, selection_scenarios
-from train.shell import ConfigError, RunFolder, config_from_values, read_config_file
 
 TINY = dict(task="paper-1", episodes=2, horizon=10, hidden_sizes=[16], batch_size=64, steps=30,
             checkpoint_every=10, log_every=10, seed=3)

@@ -12,7 +12,7 @@
     formation-marl train offline --algorithm iql --dataset data/paper-1-medium --steps 10000 --seed 0 --out runs/iql
     formation-marl train --resume runs/bc-general
 
-Every trainer runs in the shell of :mod:`train.shell`: every config field is a flag
+Every trainer runs in the shell of :mod:`train.common.shell`: every config field is a flag
 (``formation-marl train TRAINER --help`` lists them with their docs and defaults), flags
 override the ``--config`` file, an existing run is never overwritten without ``--force``,
 and ``--resume DIR`` continues any trainer's killed run. Exit codes: 0 on success, 2 for a
@@ -28,20 +28,20 @@ import os
 import sys
 from typing import Dict, Optional, Sequence
 
-from train.shell import Trainer, resume_command, run_trainer_command, usage_error
+from train.common.shell import Trainer, resume_command, run_trainer_command, usage_error
 
 __all__ = ["TRAINER_MODULES", "trainers", "run_train", "run_dataset", "main"]
 
 # Where each trainer is defined. They are imported when a train command runs, not when
 # ``formation-marl`` starts: SB3, TensorBoard and Ray would add seconds to every command.
 TRAINER_MODULES = {
-    "bc": ("train.imitation", "BC_TRAINER"),
-    "dagger": ("train.imitation", "DAGGER_TRAINER"),
-    "ppo": ("train.ppo", "PPO_TRAINER"),
-    "rllib": ("train.rllib", "RLLIB_TRAINER"),
-    "benchmarl": ("train.benchmarl", "BENCHMARL_TRAINER"),
-    "offline": ("train.offline", "OFFLINE_TRAINER"),
-    "gains": ("train.gains", "GAINS_TRAINER"),
+    "bc": ("train.imitation.trainer", "BC_TRAINER"),
+    "dagger": ("train.imitation.trainer", "DAGGER_TRAINER"),
+    "ppo": ("train.ppo.trainer", "PPO_TRAINER"),
+    "rllib": ("train.rllib.trainer", "RLLIB_TRAINER"),
+    "benchmarl": ("train.benchmarl.trainer", "BENCHMARL_TRAINER"),
+    "offline": ("train.offline.trainer", "OFFLINE_TRAINER"),
+    "gains": ("train.gains.trainer", "GAINS_TRAINER"),
 }
 TRAIN_USAGE = f"""usage: formation-marl train {{{','.join(TRAINER_MODULES)}}} [--help] [FLAGS]
        formation-marl train --resume DIR [--no-progress]
@@ -89,7 +89,7 @@ def run_train(argv: Sequence[str]) -> int:
 
 # ---------------------------------------------------------------------------- dataset
 def _dataset_parser() -> argparse.ArgumentParser:
-    from train.offline_tiers import QUALITIES
+    from train.data.tiers import QUALITIES
 
     parser = argparse.ArgumentParser(
         prog="formation-marl dataset",
@@ -133,8 +133,8 @@ def run_dataset(argv: Sequence[str]) -> int:
         parser.error(f"argument --noise: DART noise is for --quality expert; the {args.quality} tier sets its own behaviour")
     if os.path.exists(args.out) and not os.path.isdir(args.out):
         parser.error(f"argument --out: {args.out!r} exists and is not a folder")
-    from train.datasets import NATIVE_FILE, DatasetError, collect_dataset, dataset_id, write_minari, write_native
-    from train.family import family_scenarios, resolve_task_name, task_scenario
+    from train.data.datasets import NATIVE_FILE, DatasetError, collect_dataset, dataset_id, write_minari, write_native
+    from train.data.family import family_scenarios, resolve_task_name, task_scenario
 
     try:
         if args.task is not None:
@@ -152,14 +152,14 @@ def run_dataset(argv: Sequence[str]) -> int:
         try:
             import minari  # noqa: F401
         except ImportError:
-            from train.datasets import MINARI_EXTRA_MESSAGE
+            from train.data.datasets import MINARI_EXTRA_MESSAGE
 
             return usage_error("dataset", MINARI_EXTRA_MESSAGE)
     if os.path.exists(destination) and not args.force:
         return usage_error("dataset", f"{destination} already exists; pass --force to overwrite it")
     from tqdm import tqdm
 
-    from train.offline_tiers import REPLAY_ROUNDS
+    from train.data.tiers import REPLAY_ROUNDS
 
     total = len(scenarios) * (REPLAY_ROUNDS if args.quality == "replay" else 1)
     with tqdm(total=total, desc=f"collect {args.quality}", unit="formation", disable=args.no_progress) as bar:

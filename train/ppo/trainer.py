@@ -7,8 +7,8 @@
 
 Training runs SB3's ``PPO`` on the rows of :func:`formation_marl.sb3_vec_env` (a task), or
 on :class:`FamilyVecEnv`, one ``sb3_vec_env`` per agent count of a training family of
-:mod:`train.family` whose formations are redrawn during training (a family). Starts come
-from the training seed streams of :mod:`train.family`, never from the evaluation suite.
+:mod:`train.data.family` whose formations are redrawn during training (a family). Starts come
+from the training seed streams of :mod:`train.data.family`, never from the evaluation suite.
 
 ## Observation normalisation
 
@@ -22,7 +22,7 @@ is divided by at least ``obs_std_floor`` (default 1), never amplified, so a form
 or target unlike the training one does not blow its inputs up. Observations are not
 clipped (``clip_obs`` is 10⁶), so the exported network sees what the SB3 model sees.
 
-## Outputs (``--out DIR``, a :mod:`train.shell` run folder)
+## Outputs (``--out DIR``, a :mod:`train.common.shell` run folder)
 
 * ``policy.pt`` — the deterministic action (the Gaussian's mean) as the MLP checkpoint of
   :mod:`baselines.checkpoints` with the normaliser's mean and divisor, so
@@ -30,7 +30,7 @@ clipped (``clip_obs`` is 10⁶), so the exported network sees what the SB3 model
 * ``model.zip`` and ``vecnormalize.pkl`` — the SB3 model and its ``VecNormalize``
   statistics, as SB3 users save them (``formation-marl eval --policy DIR/model.zip`` loads
   the statistics beside the model);
-* ``log.csv`` and ``tensorboard/`` (:mod:`train.run_logger`) — one row per rollout:
+* ``log.csv`` and ``tensorboard/`` (:mod:`train.common.run_logger`) — one row per rollout:
   ``charts/mean_reward`` (the environment's reward after the transform),
   ``charts/episodes`` and ``charts/abs_radial_error_at_episode_ends``, ``charts/action_std``,
   ``losses/policy_loss``, ``losses/value_loss``, ``charts/approx_kl``,
@@ -39,12 +39,12 @@ clipped (``clip_obs`` is 10⁶), so the exported network sees what the SB3 model
   its step and training wall clock in ``extra`` (``formation-marl curves`` scores them on
   the suite's held-out starts, so the training clock holds training only);
 * ``snapshot_selection.json`` — with ``select_snapshot``, every snapshot's score against the
-  paper's law on held-out training formations (:func:`train.gains.score_learners`), its lowest
+  paper's law on held-out training formations (:func:`train.data.scoring.score_learners`), its lowest
   formation and wound fraction, and which snapshot ``policy.pt`` is (the highest score);
 * ``checkpoint/`` — every ``checkpoint_every`` agent-steps, the resume state: SB3's model
   (weights and optimiser) and ``VecNormalize`` statistics as SB3 saves them, and
   ``state.pt`` holding the agent-step count, the rollout index, the wall clock, the rows'
-  state (:meth:`train.ppo_envs.TaskVecEnv.get_state`: simulator arrays and counters), the
+  state (:meth:`train.ppo.envs.TaskVecEnv.get_state`: simulator arrays and counters), the
   normaliser's running returns and last raw observations, SB3's last observations and
   episode starts (read by :func:`sb3_rollout_state`, the one place that touches SB3's
   private attributes), and the python, numpy and torch generators. ``formation-marl train
@@ -90,13 +90,13 @@ from baselines.checkpoints import (
 from baselines.normaliser import ObservationNormaliser
 from formation_marl import __version__
 from formation_marl.io import atomic_write, atomic_write_text
-from train.collect import FRENET_LAYOUT
-from train.family import FORMATION_BLOCKS, START_ROUNDS, TrainingScenario, formations_and_rings
-from train.gains import score_learners
-from train.ppo_config import PPOConfig, residual_gains
-from train.ppo_envs import FamilyVecEnv, make_normalizer, raw_env, residual_wrapper, training_vec_env, wrap_rows
-from train.run_logger import RunLogger, read_log
-from train.shell import LOG_FILE, TENSORBOARD_FOLDER, ConfigError, RunFolder, Trainer
+from train.common.run_logger import RunLogger, read_log
+from train.common.shell import LOG_FILE, TENSORBOARD_FOLDER, ConfigError, RunFolder, Trainer
+from train.data.collect import FRENET_LAYOUT
+from train.data.family import FORMATION_BLOCKS, START_ROUNDS, TrainingScenario, formations_and_rings
+from train.data.scoring import score_learners
+from train.ppo.config import PPOConfig, residual_gains
+from train.ppo.envs import FamilyVecEnv, make_normalizer, raw_env, residual_wrapper, training_vec_env, wrap_rows
 
 __all__ = ["PPOConfig", "PPO_TRAINER", "train_ppo", "export_policy", "export_network", "normalizer_statistics",
            "sb3_rollout_state", "MODEL_FILE", "VECNORMALIZE_FILE", "OUTPUTS"]

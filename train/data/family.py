@@ -48,6 +48,7 @@ __all__ = [
     "alternating_radii_scenarios",
     "formations_and_rings",
     "task_scenario",
+    "training_task_scenario",
     "resolve_task_name",
     "scenario_starts",
     "reset_seed",
@@ -67,11 +68,11 @@ SEED_TAGS = {
 START_ROUNDS = {
     "dagger": 0,  # round k of DAgger (round 0: BC's data)
     "validation": 999,  # the validation rows of BC and DAgger
-    "gains": 3_000,  # the starts a gain fit scores candidates on (train.gains)
+    "gains": 3_000,  # the starts a gain fit scores candidates on (train.gains.trainer)
     "rllib_normaliser": 900_000,  # the expert episodes that fit RLlib's normaliser
     "rllib_training": 1_000_000,  # RLlib's env runners: this times (1 + runner slot), plus the episode
     "benchmarl_normaliser": 900_001,  # the expert episodes that fit BenchMARL's normaliser
-    "snapshot_selection": 3_001,  # the starts PPO's snapshot selection scores on (train.ppo)
+    "snapshot_selection": 3_001,  # the starts PPO's snapshot selection scores on (train.ppo.trainer)
 }
 # Blocks of formation indices of a family: training formations count up from 0; PPO's pool
 # and the imitation validation formations (after ``formations``) start higher up, and the
@@ -285,3 +286,27 @@ def reset_seed(scenario: TrainingScenario, seed: int, round_index: int = 0) -> i
     """The simulator's reset seed for the random starts of ``scenario`` (from the start tag's stream)."""
     sequence = np.random.SeedSequence([SEED_TAGS["starts"], int(seed), *scenario.seed_key, 1_000 + int(round_index)])
     return int(sequence.generate_state(1, dtype=np.uint32)[0])
+
+
+def training_task_scenario(task: str) -> TrainingScenario:
+    """The formation, target and control period of a suite task id, with the trainer's own starts.
+
+    ``paper-K-v0`` (or ``paper-K``) is paper example K; ``paper-K-TARGET-v0`` (the suite's
+    moving-target tasks, e.g. ``paper-1-figure-eight-v0``) is paper formation K with that
+    target. The suite's random and scale tasks are refused: their formations belong to the
+    evaluation, so a family is the training counterpart.
+    """
+    try:
+        return task_scenario(task)
+    except ValueError as error:
+        base = task[:-3] if task.endswith("-v0") else task
+        for target in TRAINING_TARGETS:
+            formation_name = base[: -len(target) - 1]
+            if base.endswith("-" + target) and formation_name:
+                try:
+                    paper = task_scenario(formation_name)
+                except ValueError:
+                    break
+                return TrainingScenario(base, paper.formation, target, seed_key=(1, TRAINING_TARGETS.index(target)))
+        raise ValueError(f"{error}; also paper-K-TARGET-v0 with TARGET one of {', '.join(TRAINING_TARGETS)} "
+                         "(the suite's random-* and scale-* formations are held out: train on --family)") from None

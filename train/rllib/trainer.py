@@ -22,8 +22,8 @@ from expert rollouts on the training formations before training (seeded by the r
 never from the evaluation suite's starts); the statistics are saved with every checkpoint.
 The policy acts deterministically (the Gaussian's mean) when exported or evaluated.
 
-The output folder ``--out DIR`` is a :mod:`train.shell` run folder (``config.json``,
-``run.json``, and ``log.csv`` with ``tensorboard/`` of :mod:`train.run_logger`: one row per
+The output folder ``--out DIR`` is a :mod:`train.common.shell` run folder (``config.json``,
+``run.json``, and ``log.csv`` with ``tensorboard/`` of :mod:`train.common.run_logger`: one row per
 iteration, ``step`` and ``agent_steps`` the agent-steps sampled so far, each also trained
 on, ``charts/episode_return_mean`` (summed over an episode's agents), the seconds of the
 iteration, its sampling and its learner update, the healthy and restarted env runners). It
@@ -43,7 +43,7 @@ DIR``. Exit codes: 0
 on success, 2 for a usage error (bad flag or value, unknown task or family, unreachable
 cluster address, an existing output, Ray not installed).
 
-Ray is imported when a run starts (:mod:`train.rllib_envs` and the RLlib calls below), so the
+Ray is imported when a run starts (:mod:`train.rllib.envs` and the RLlib calls below), so the
 rest of the project, and this module's config and flags, work without it.
 """
 
@@ -63,9 +63,10 @@ import torch
 from baselines.checkpoints import RLLIB_POLICY_METADATA, TRAINING_CHECKPOINT, build_mlp, save_mlp_checkpoint
 from baselines.normaliser import ObservationNormaliser
 from formation_marl import __version__
-from train.rllib_config import ENV_KINDS, RLlibConfig, measure_normalizer, training_task_scenario
-from train.run_logger import RunLogger, read_log
-from train.shell import LOG_FILE, TENSORBOARD_FOLDER, ConfigError, RunFolder, Trainer
+from train.common.run_logger import RunLogger, read_log
+from train.common.shell import LOG_FILE, TENSORBOARD_FOLDER, ConfigError, RunFolder, Trainer
+from train.data.family import training_task_scenario
+from train.rllib.config import ENV_KINDS, RLlibConfig, measure_normalizer
 
 __all__ = [
     "RLlibConfig",
@@ -111,7 +112,7 @@ def build_algorithm_config(config: RLlibConfig, normaliser: ObservationNormalise
     from ray.rllib.core.rl_module.multi_rl_module import MultiRLModuleSpec
     from ray.rllib.core.rl_module.rl_module import RLModuleSpec
 
-    from train.rllib_envs import ENV_NAME
+    from train.rllib.envs import ENV_NAME
 
     env_config = {"run": dataclasses.asdict(config), **normaliser.checkpoint_fields()}
     model_config = {"fcnet_hiddens": list(config.hidden_sizes), "fcnet_activation": config.activation,
@@ -353,7 +354,7 @@ def train_rllib(config: RLlibConfig, out: str, resume: bool = False) -> str:
 def _train(config: RLlibConfig, folder: RunFolder, resume: bool) -> str:
     import ray
 
-    from train.rllib_envs import register
+    from train.rllib.envs import register
 
     _init_ray(config.address, config.num_env_runners)
     try:

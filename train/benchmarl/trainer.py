@@ -5,7 +5,7 @@
     formation-marl train benchmarl --algorithm ippo --overrides experiment.lr=3e-4 algorithm.entropy_coef=0.001 --out runs/bm-ippo
     formation-marl eval --policy runs/bm-mappo --task paper-1-v0
 
-One BenchMARL ``Experiment`` on the task of :mod:`train.benchmarl_task`: ``num_envs``
+One BenchMARL ``Experiment`` on the task of :mod:`train.benchmarl.task`: ``num_envs``
 formations in one :class:`formation_marl.torchrl.FormationTorchRLEnv`, one group
 ``"agent"`` whose policy parameters are shared (the checkpoint format is one network for
 every agent), the centralised ``state`` for the critics. Starts come from the simulator's
@@ -19,7 +19,7 @@ defaults (or the YAML files ``experiment_file``, ``algorithm_file``, ``model_fil
 ``overrides`` entry ``SECTION.FIELD=VALUE`` (SECTION one of ``experiment``, ``algorithm``,
 ``model``, ``critic_model``; VALUE read as YAML) sets any BenchMARL field, last.
 
-## Outputs (``--out DIR``, a :mod:`train.shell` run folder)
+## Outputs (``--out DIR``, a :mod:`train.common.shell` run folder)
 
 * ``policy.pt`` — the actor's deterministic action (the ``TanhNormal``'s or the tanh
   mapping's, ``max_acceleration · tanh(loc)``) as the MLP checkpoint of
@@ -41,8 +41,8 @@ scratch, so ``--force`` starts it again.
 from __future__ import annotations
 
 from baselines.checkpoints import TRAINING_CHECKPOINT
-from train.benchmarl_config import ALGORITHMS, BENCHMARL_EXTRA_MESSAGE, OVERRIDE_SECTIONS, BenchMARLConfig
-from train.shell import ConfigError, RunFolder, Trainer
+from train.benchmarl.config import ALGORITHMS, BENCHMARL_EXTRA_MESSAGE, OVERRIDE_SECTIONS, BenchMARLConfig
+from train.common.shell import ConfigError, RunFolder, Trainer
 
 __all__ = ["BenchMARLConfig", "BENCHMARL_TRAINER", "ALGORITHMS", "OVERRIDE_SECTIONS", "OUTPUTS",
            "BENCHMARL_EXTRA_MESSAGE"]
@@ -59,7 +59,7 @@ def _run(config: BenchMARLConfig, folder: RunFolder, resume: bool, show_progress
     if resume:
         raise ConfigError(f"cannot resume {folder.path}: a BenchMARL run starts again (formation-marl train benchmarl "
                           f"--config {folder.file('config.json')} --out {folder.path} --force)")
-    from train.benchmarl_run import train_benchmarl
+    from train.benchmarl.run import train_benchmarl
 
     return train_benchmarl(config, folder, show_progress)
 

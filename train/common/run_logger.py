@@ -28,7 +28,7 @@ from typing import Any, Mapping, Optional, Sequence
 from torch.utils.tensorboard import SummaryWriter
 
 from formation_marl.io import atomic_write_text
-from train.shell import LOG_FILE, TENSORBOARD_FOLDER, RunFolder
+from train.common.shell import LOG_FILE, TENSORBOARD_FOLDER, RunFolder
 
 __all__ = ["COMMON_COLUMNS", "RunLogger", "read_log"]
 

@@ -1,6 +1,6 @@
-"""One BenchMARL experiment of :mod:`train.benchmarl`: configs, logging, snapshots and the ``.pt`` export.
+"""One BenchMARL experiment of :mod:`train.benchmarl.trainer`: configs, logging, snapshots and the ``.pt`` export.
 
-This module imports BenchMARL; :mod:`train.benchmarl` imports it only when a run starts.
+This module imports BenchMARL; :mod:`train.benchmarl.trainer` imports it only when a run starts.
 """
 
 from __future__ import annotations
@@ -21,16 +21,16 @@ from benchmarl.experiment.callback import Callback
 from benchmarl.models.mlp import Mlp, MlpConfig
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from baselines import LimitCycleExpert
 from baselines.checkpoints import TRAINING_CHECKPOINT, TorchMLPPolicy, build_mlp, save_mlp_checkpoint
 from baselines.normaliser import ObservationNormaliser
-from formation_marl import FormationSimulator, __version__
+from formation_marl import __version__
 from formation_marl.torchrl import GROUP
-from train.benchmarl_config import ALGORITHMS, BenchMARLConfig
-from train.benchmarl_task import FormationTaskClass, make_family_task, make_task
-from train.family import START_ROUNDS, reset_seed
-from train.run_logger import RunLogger
-from train.shell import ConfigError, RunFolder
+from train.benchmarl.config import ALGORITHMS, BenchMARLConfig
+from train.benchmarl.task import FormationTaskClass, make_family_task, make_task
+from train.common.run_logger import RunLogger
+from train.common.shell import ConfigError, RunFolder
+from train.data.family import START_ROUNDS
+from train.data.normaliser_fit import fit_expert_normaliser
 
 __all__ = ["train_benchmarl", "build_experiment", "export_policy", "fit_normaliser", "EXPORT_TOLERANCE"]
 
@@ -77,18 +77,10 @@ def fit_normaliser(config: BenchMARLConfig, env_config: Dict[str, Any]) -> Optio
     no episodes."""
     if config.normaliser_episodes == 0:
         return None
-    seen = []
-    for scenario in config.scenarios():
-        simulator = FormationSimulator(config.normaliser_episodes, scenario.env_config(config.horizon, **env_config),
-                                       autoreset=False)
-        observations, _ = simulator.reset(seed=reset_seed(scenario, config.seed, START_ROUNDS["benchmarl_normaliser"]))
-        expert = LimitCycleExpert(simulator)
-        for _ in range(config.horizon):
-            seen.append(observations.copy())
-            observations, _, terminated, truncated, _ = simulator.step(expert.act(observations))
-            if np.all(terminated | truncated):
-                break
-    return ObservationNormaliser.fit(np.concatenate(seen), config.obs_std_floor)
+    scenarios = config.scenarios()
+    return fit_expert_normaliser(scenarios, [scenario.env_config(config.horizon, **env_config) for scenario in scenarios],
+                                 config.normaliser_episodes, config.seed, START_ROUNDS["benchmarl_normaliser"],
+                                 config.obs_std_floor)
 
 
 def build_experiment(config: BenchMARLConfig, save_folder: str, callbacks: List[Callback]) -> Experiment:

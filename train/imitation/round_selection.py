@@ -1,4 +1,4 @@
-"""DAgger's round selection (:attr:`train.imitation_config.TrainConfig.select_round`): every round's
+"""DAgger's round selection (:attr:`train.imitation.config.TrainConfig.select_round`): every round's
 learner scored, acting alone, on formations of the family it never trained on, and the best one
 shipped as ``policy.pt``."""
 
@@ -12,10 +12,10 @@ import numpy as np
 
 from baselines.checkpoints import TRAINING_CHECKPOINT, load_torch_policy
 from formation_marl.io import atomic_write, atomic_write_text
-from train.collect import closed_loop_errors
-from train.family import FORMATION_BLOCKS, START_ROUNDS, TrainingScenario, family_scenarios, sized_scenarios
-from train.imitation_config import TrainConfig
-from train.shell import RunFolder
+from train.common.shell import RunFolder
+from train.data.collect import closed_loop_errors
+from train.data.family import FORMATION_BLOCKS, START_ROUNDS, TrainingScenario, family_scenarios, sized_scenarios
+from train.imitation.config import TrainConfig
 
 __all__ = ["selection_scenarios", "round_errors", "write_selected_round"]
 

@@ -1,4 +1,4 @@
-"""The configuration of ``formation-marl train bc`` and ``train dagger`` (:mod:`train.imitation`)."""
+"""The configuration of ``formation-marl train bc`` and ``train dagger`` (:mod:`train.imitation.trainer`)."""
 
 from __future__ import annotations
 
@@ -10,10 +10,10 @@ from baselines.checkpoints import ARCHITECTURES
 from baselines.normaliser import OBS_STD_FLOOR
 from formation_marl.controller import ExpertGains
 from formation_marl.validation import is_integer
-from train.collect import TEACHERS
-from train.datasets import DatasetError, load_dataset
-from train.family import FAMILIES, resolve_task_name
-from train.shell import ConfigError, check_integers, check_network, check_numbers, check_ring_sizes, law_gains
+from train.common.shell import ConfigError, check_integers, check_network, check_numbers, check_ring_sizes, law_gains
+from train.data.collect import TEACHERS
+from train.data.datasets import DatasetError, load_dataset
+from train.data.family import FAMILIES, resolve_task_name
 
 __all__ = ["TrainConfig", "ALGORITHMS"]
 
@@ -29,7 +29,7 @@ class TrainConfig:
     task: Optional[str] = None
     """A paper task (``paper-1``, ``paper-2``, ``paper-3``, or the ``-v0`` id) to train on; or use ``family``."""
     family: Optional[str] = None
-    """A training family (``general``, ``small``; see :mod:`train.family`) to train on."""
+    """A training family (``general``, ``small``; see :mod:`train.data.family`) to train on."""
     dataset: Optional[str] = None
     """A native data set (file or folder) for BC instead of collecting; round 0 of DAgger too."""
     formations: int = 240
@@ -38,12 +38,12 @@ class TrainConfig:
     """The largest N of the family's large formations (log-uniform from 13)."""
     large_agent_counts: List[int] = field(default_factory=list)
     """Family: ring sizes N >= 13 collected beside the family's formations, ``rings_per_agent_count`` formations
-    of each (:func:`train.family.sized_scenarios`: irregular or regular, near-ring starts), in every round."""
+    of each (:func:`train.data.family.sized_scenarios`: irregular or regular, near-ring starts), in every round."""
     rings_per_agent_count: int = 1
     """Formations of each size in ``large_agent_counts``."""
     alternating_formations: int = 0
     """Family: formations whose radii alternate between a low and a high level
-    (:func:`train.family.alternating_radii_scenarios`, random starts), collected beside the family's formations
+    (:func:`train.data.family.alternating_radii_scenarios`, random starts), collected beside the family's formations
     in every round, ``episodes`` starts each."""
     episodes: int = 16
     """Starts per formation with the paper's random starts (per round for DAgger)."""

@@ -67,7 +67,7 @@ class OfflineAlgorithm:
     """The networks, optimisers and update rule of one algorithm.
 
     Args:
-        config: the :class:`~train.offline_config.OfflineConfig`.
+        config: the :class:`~train.offline.config.OfflineConfig`.
         obs_dim: the observation size.
         generator: the torch generator of the run (TD3+BC's smoothing noise draws from it).
     """

@@ -18,7 +18,7 @@ from formation_marl import ObservationLayout
 from formation_marl.controller import ExpertGains
 from formation_marl.prediction import law_action
 from formation_marl.vec_env import FormationVecEnv
-from train.family import (
+from train.data.family import (
     FORMATION_BLOCKS,
     TrainingScenario,
     family_scenarios,
@@ -28,7 +28,7 @@ from train.family import (
     sized_scenarios,
     task_scenario,
 )
-from train.ppo_config import PPOConfig, env_overrides, residual_gains
+from train.ppo.config import PPOConfig, env_overrides, residual_gains
 
 __all__ = ["ScenarioVecEnv", "ResidualActions", "TaskVecEnv", "FamilyVecEnv", "training_vec_env", "reward_transform", "make_normalizer", "raw_env", "residual_wrapper", "wrap_rows", "NO_CLIP"]
 
@@ -40,7 +40,7 @@ class ScenarioVecEnv(FormationVecEnv):
     """The formations of one training scenario as SB3 rows
     (:class:`formation_marl.vec_env.FormationVecEnv`), seeded from the training start stream.
     A near-ring scenario (large rings) starts every episode near its ring, from the start
-    stream of :func:`train.family.scenario_starts` (episode ``k`` of the slot is its round ``k``);
+    stream of :func:`train.data.family.scenario_starts` (episode ``k`` of the slot is its round ``k``);
     the others take the simulator's random starts."""
 
     def __init__(self, num_envs: int, scenario: TrainingScenario, config: PPOConfig, round_index: int = 0):
@@ -97,7 +97,7 @@ class FamilyVecEnv(VecEnv):
     One slot per agent count ``N`` of the family (3..12 for ``small``), each a
     :class:`ScenarioVecEnv` of ``envs_per_agent_count`` formations of ``N`` agents, and one per
     ring size of ``large_agent_counts`` (``large_envs_per_agent_count`` formations of
-    :func:`train.family.sized_scenarios`, near-ring starts). Every
+    :func:`train.data.family.sized_scenarios`, near-ring starts). Every
     ``resample_every`` rollouts (:meth:`request_resample`) each slot's formation is replaced by
     the next formation of that ``N`` in the family, drawn in a seeded order; the episodes
     cut by a redraw end as time-limit truncations (their value is bootstrapped), so the

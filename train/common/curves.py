@@ -33,7 +33,7 @@ SB3's ``num_timesteps``). Every file is written atomically.
 
 Held-out starts are the evaluation suite's; a trainer never computes these points from
 its own training data. The scoring itself lives in ``eval/`` and this module only stores
-numbers, so ``train`` never imports ``eval``. The SB3 trainer (:mod:`train.ppo`) saves
+numbers, so ``train`` never imports ``eval``. The SB3 trainer (:mod:`train.ppo.trainer`) saves
 policy snapshots during training, each with its step count and wall clock, and the command
 layer scores them in a separate step (``formation-marl curves``, in
 :mod:`formation_marl_cli.curves`), so the training clock holds training only.

@@ -1,4 +1,4 @@
-"""The configuration of ``formation-marl train rllib`` (:mod:`train.rllib`) and its observation normaliser."""
+"""The configuration of ``formation-marl train rllib`` (:mod:`train.rllib.trainer`) and its observation normaliser."""
 
 from __future__ import annotations
 
@@ -6,25 +6,20 @@ import math
 from dataclasses import dataclass, field
 from typing import List, Optional
 
-import numpy as np
-
-from baselines import LimitCycleExpert
 from baselines.normaliser import OBS_STD_FLOOR, ObservationNormaliser
-from formation_marl import EnvConfig, FormationSimulator
+from formation_marl import EnvConfig
 from formation_marl.validation import is_real_number
-from train.family import (
+from train.common.shell import ConfigError, check_env_fields, check_integers, check_network, parse_env_fields
+from train.data.family import (
     FAMILIES,
     START_ROUNDS,
-    TRAINING_TARGETS,
     TrainingScenario,
     family_scenarios,
-    reset_seed,
-    scenario_starts,
-    task_scenario,
+    training_task_scenario,
 )
-from train.shell import ConfigError, check_env_fields, check_integers, check_network, parse_env_fields
+from train.data.normaliser_fit import fit_expert_normaliser
 
-__all__ = ["RLlibConfig", "ENV_KINDS", "training_task_scenario", "measure_normalizer"]
+__all__ = ["RLlibConfig", "ENV_KINDS", "measure_normalizer"]
 
 ENV_KINDS = ("batched", "pettingzoo")
 # The env fields that each training scenario and the horizon set; env_fields sets the others.
@@ -38,7 +33,7 @@ class RLlibConfig:
     task: Optional[str] = None
     """A paper task of the suite (``paper-1-v0`` or ``paper-1``): its formation, target and control period."""
     family: Optional[str] = None
-    """A training family of train/family.py (``general``, ``small``) instead of a task."""
+    """A training family of train/data/family.py (``general``, ``small``) instead of a task."""
     family_formations: int = 32
     """How many formations of the family the env runners cycle through."""
     iterations: int = 10
@@ -82,7 +77,7 @@ class RLlibConfig:
     """Value-loss clip (rewards are sums of squared errors, so the returns are large)."""
     checkpoint_every: int = 1
     """Save RLlib's checkpoint, policy.pt and a snapshot every this many iterations (and after the last)."""
-    normalizer_episodes: int = 8
+    normaliser_episodes: int = 8
     """Expert episodes per training formation (at most 8 formations) that measure the observation normaliser."""
     obs_std_floor: float = OBS_STD_FLOOR
     """The normaliser's floor: it divides each observation component by ``sqrt(var + floor²)``."""
@@ -107,7 +102,7 @@ class RLlibConfig:
             raise ConfigError("a family changes the number of agents between episodes: use env 'batched' with family")
         check_integers(self, ("family_formations", "iterations", "num_env_runners", "num_envs_per_env_runner", "batch_formations",
                      "horizon", "train_batch_size", "minibatch_size", "num_epochs", "checkpoint_every",
-                     "normalizer_episodes"), 1)
+                     "normaliser_episodes"), 1)
         check_integers(self, ("seed",), 0)
         if self.minibatch_size > self.train_batch_size:
             raise ConfigError(
@@ -136,51 +131,10 @@ class RLlibConfig:
         return self.task if self.task is not None else f"family-{self.family}"
 
 
-def training_task_scenario(task: str) -> TrainingScenario:
-    """The formation, target and control period of a suite task id, with the trainer's own starts.
-
-    ``paper-K-v0`` (or ``paper-K``) is paper example K; ``paper-K-TARGET-v0`` (the suite's
-    moving-target tasks, e.g. ``paper-1-figure-eight-v0``) is paper formation K with that
-    target. The suite's random and scale tasks are refused: their formations belong to the
-    evaluation, so a family is the training counterpart.
-    """
-    try:
-        return task_scenario(task)
-    except ValueError as error:
-        base = task[:-3] if task.endswith("-v0") else task
-        for target in TRAINING_TARGETS:
-            formation_name = base[: -len(target) - 1]
-            if base.endswith("-" + target) and formation_name:
-                try:
-                    paper = task_scenario(formation_name)
-                except ValueError:
-                    break
-                return TrainingScenario(base, paper.formation, target, seed_key=(1, TRAINING_TARGETS.index(target)))
-        raise ValueError(f"{error}; also paper-K-TARGET-v0 with TARGET one of {', '.join(TRAINING_TARGETS)} "
-                         "(the suite's random-* and scale-* formations are held out: train on --family)") from None
-
-
 def measure_normalizer(config: RLlibConfig) -> ObservationNormaliser:
     """The normaliser of the observations along expert episodes of the training formations
     (at most 8 of them), from the trainer's own start stream."""
-    total = None
-    total_square = None
-    count = 0
-    for scenario in config.scenarios()[:8]:
-        env_config = config.env_config(scenario)
-        simulator = FormationSimulator(config.normalizer_episodes, env_config, autoreset=False)
-        starts = scenario_starts(scenario, env_config, config.seed, config.normalizer_episodes, START_ROUNDS["rllib_normaliser"])
-        options = None if starts is None else {"positions": starts[0], "velocities": starts[1]}
-        observations, _ = simulator.reset(seed=reset_seed(scenario, config.seed, START_ROUNDS["rllib_normaliser"]), options=options)
-        expert = LimitCycleExpert(simulator)
-        for _ in range(config.horizon):
-            rows = observations.reshape(-1, observations.shape[-1])
-            total = rows.sum(axis=0) if total is None else total + rows.sum(axis=0)
-            square = (rows * rows).sum(axis=0)
-            total_square = square if total_square is None else total_square + square
-            count += rows.shape[0]
-            observations, _, terminated, truncated, _ = simulator.step(expert.act(observations))
-            if np.all(terminated | truncated):
-                break
-    mean = total / count
-    return ObservationNormaliser.from_moments(mean, total_square / count - mean * mean, config.obs_std_floor)
+    scenarios = config.scenarios()[:8]
+    return fit_expert_normaliser(scenarios, [config.env_config(scenario) for scenario in scenarios],
+                                 config.normaliser_episodes, config.seed, START_ROUNDS["rllib_normaliser"],
+                                 config.obs_std_floor)

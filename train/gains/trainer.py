@@ -35,28 +35,32 @@ import os
 import time
 from dataclasses import asdict, dataclass, field
 from multiprocessing import get_context
-from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
+from typing import Any, Dict, List, Optional
 
 import numpy as np
 from tqdm.auto import tqdm
 
-from baselines import LimitCycleExpert, ZeroPolicy
 from baselines.checkpoints import build_mlp, save_mlp_checkpoint
 from formation_marl import __version__
 from formation_marl.controller import ExpertGains
 from formation_marl.io import atomic_write_text
 from formation_marl.prediction import EXPERT_LAWS
 from formation_marl.validation import is_real_number
-from train.collect import FRENET_LAYOUT, ClosedLoopOutcome, closed_loop_outcomes, scenario_simulator
-from train.family import FAMILIES, START_ROUNDS, TrainingScenario, alternating_radii_scenarios, formations_and_rings
-from train.offline_tiers import log_score
-from train.shell import ConfigError, RunFolder, Trainer, check_integers, check_numbers, check_ring_sizes
+from train.common.shell import ConfigError, RunFolder, Trainer, check_integers, check_numbers, check_ring_sizes
+from train.data.collect import FRENET_LAYOUT
+from train.data.family import (
+    FAMILIES,
+    START_ROUNDS,
+    TrainingScenario,
+    alternating_radii_scenarios,
+    formations_and_rings,
+)
+from train.data.scoring import PAPER_GAINS, RolloutJob, law_outcome, score_row
 
-__all__ = ["GainsConfig", "GAINS_TRAINER", "fit_gains", "training_formations", "score_learners", "score_row", "GAINS_FILE"]
+__all__ = ["GainsConfig", "GAINS_TRAINER", "fit_gains", "training_formations", "GAINS_FILE"]
 
 GAINS_FILE = "gains.json"
 GAIN_NAMES = ("lam1", "lam2", "mu")
-PAPER_GAINS = ExpertGains()
 
 
 @dataclass
@@ -68,10 +72,10 @@ class GainsConfig:
     formations: int = 30
     """How many of the family's formations (its training block, never an evaluation formation)."""
     large_agent_counts: List[int] = field(default_factory=lambda: [24, 64, 200])
-    """One ring of each size is added (``train.family.sized_scenarios``, near-ring starts)."""
+    """One ring of each size is added (``train.data.family.sized_scenarios``, near-ring starts)."""
     alternating_formations: int = 0
     """Formations whose radii alternate between a low and a high level
-    (``train.family.alternating_radii_scenarios``, random starts) added to the scored ones."""
+    (``train.data.family.alternating_radii_scenarios``, random starts) added to the scored ones."""
     episodes: int = 4
     """Starts per formation."""
     horizon: int = 300
@@ -137,80 +141,6 @@ def training_formations(config: GainsConfig) -> List[TrainingScenario]:
             + alternating_radii_scenarios(config.alternating_formations))
 
 
-# One rollout job: the scenario, the law's gains (None: the zero policy), the law, then the
-# horizon, episodes, seed and start round of train.collect.closed_loop_outcomes.
-RolloutJob = Tuple[TrainingScenario, Optional[ExpertGains], str, int, int, int, int]
-
-
-def _outcome(job: RolloutJob) -> ClosedLoopOutcome:
-    """The ``(episodes,)`` time-mean formation errors and final winding numbers of one law (the
-    zero policy when ``gains`` is None)."""
-    scenario, gains, law, horizon, episodes, seed, round_index = job
-    probe = scenario_simulator(scenario, horizon, 1)
-    if gains is None:
-        policy: Any = ZeroPolicy(probe)
-    else:
-        policy = LimitCycleExpert(probe, lam1=gains.lam1, lam2=gains.lam2, mu=gains.mu, sigma=gains.sigma,
-                                  predictive=law == "predictive-expert")
-    return closed_loop_outcomes(scenario, horizon, episodes, seed, round_index, policy.act)
-
-
-def formation_scores(errors: np.ndarray, reference: np.ndarray, zero: np.ndarray, min_zero_ratio: float) -> np.ndarray:
-    """Per-formation mean score ``(F,)`` of ``errors`` ``(F, K)`` against the reference law's,
-    over the starts where ``zero >= min_zero_ratio · reference``; NaN for a formation with none."""
-    scores = np.full(errors.shape[0], np.nan)
-    for index in range(errors.shape[0]):
-        kept = [log_score(float(p), float(x), float(z)) for p, x, z in zip(errors[index], reference[index], zero[index])
-                if z >= min_zero_ratio * x]
-        kept = [score for score in kept if math.isfinite(score)]
-        if kept:
-            scores[index] = float(np.mean(kept))
-    return scores
-
-
-def score_row(outcomes: Sequence[ClosedLoopOutcome], reference: np.ndarray, zero: np.ndarray,
-              scenarios: Sequence[TrainingScenario], min_zero_ratio: float) -> Dict[str, Any]:
-    """One law's figures from its outcomes on ``scenarios`` (one per formation): the objective (the mean
-    of :func:`formation_scores`), its lowest formation, every formation's score and the wound fraction."""
-    errors = np.stack([outcome.errors for outcome in outcomes])
-    per_formation = formation_scores(errors, reference, zero, min_zero_ratio)
-    scored = np.isfinite(per_formation)
-    lowest = int(np.nanargmin(per_formation)) if scored.any() else None
-    return {
-        "objective": float(np.mean(per_formation[scored])) if scored.any() else None,
-        "lowest_formation": None if lowest is None else scenarios[lowest].name,
-        "lowest_formation_score": None if lowest is None else float(per_formation[lowest]),
-        "formation_scores": [None if not math.isfinite(value) else float(value) for value in per_formation],
-        "wound_fraction": float(np.mean([outcome.wound for outcome in outcomes])),
-    }
-
-
-def score_learners(learners: Sequence[Callable[[np.ndarray], np.ndarray]], scenarios: Sequence[TrainingScenario],
-                   horizon: int, episodes: int, seed: int, round_index: int, min_zero_ratio: float = 2.0,
-                   show_progress: bool = False) -> Tuple[List[Dict[str, Any]], float]:
-    """:func:`score_row` of each learner (``observations (B, N, obs_dim) -> actions``) against the
-    paper's law on ``scenarios`` from the starts of ``seed`` and ``round_index``, and the paper's
-    law's wound fraction there: the fit's figures for any policy."""
-    arguments = (horizon, episodes, seed, round_index)
-    with tqdm(total=len(scenarios) * (2 + len(learners)), desc="scoring", unit="rollout",
-              disable=not show_progress) as bar:
-        zero, reference, paper_wound = [], [], []
-        for scenario in scenarios:
-            zero.append(_outcome((scenario, None, "expert", *arguments)).errors)
-            paper = _outcome((scenario, PAPER_GAINS, "expert", *arguments))
-            reference.append(paper.errors)
-            paper_wound.append(paper.wound)
-            bar.update(2)
-        rows = []
-        for learner in learners:
-            outcomes = []
-            for scenario in scenarios:
-                outcomes.append(closed_loop_outcomes(scenario, *arguments, learner))
-                bar.update(1)
-            rows.append(score_row(outcomes, np.stack(reference), np.stack(zero), scenarios, min_zero_ratio))
-    return rows, float(np.mean(paper_wound))
-
-
 class NoCandidate(ConfigError):
     """No candidate meets the configured limits; ``report`` holds every candidate's figures all the same."""
 
@@ -235,7 +165,7 @@ def fit_gains(config: GainsConfig, show_progress: bool = True) -> Dict[str, Any]
     pool = get_context("spawn").Pool(config.workers) if config.workers > 1 else contextlib.nullcontext()
     with tqdm(total=len(jobs), desc="gains", unit="rollout", disable=not show_progress) as bar, pool as workers:
         results = []
-        for outcome in (workers.imap(_outcome, jobs) if workers is not None else map(_outcome, jobs)):
+        for outcome in (workers.imap(law_outcome, jobs) if workers is not None else map(law_outcome, jobs)):
             results.append(outcome)
             bar.update(1)
     count = len(scenarios)

@@ -3,7 +3,7 @@
 Both train ``obs (obs_dim,) -> Frenet-frame acceleration (2,)`` by mean-squared error
 against the teacher's clean labels, shared by every agent of every formation. The teacher
 is the expert (the paper's law), or with ``teacher = "predictive-expert"`` the same law at the
-state predicted half a control period ahead (:mod:`train.collect`); "expert" below is the
+state predicted half a control period ahead (:mod:`train.data.collect`); "expert" below is the
 teacher.
 
 * **BC**: the data are expert rollouts (a data set file, or collected in memory from a task
@@ -17,8 +17,8 @@ With ``residual_gate_scale`` the student of either is a residual on the paper's 
 is the law's plus the network's output times :func:`baselines.checkpoints.correction_gate`, the
 network's last layer starts at zero, and ``policy.pt`` is a residual checkpoint.
 
-A run is a :mod:`train.shell` run folder. Besides the shell's ``config.json``, ``run.json``,
-``log.csv`` and ``tensorboard/`` (:mod:`train.run_logger`: ``step`` is the minibatch step,
+A run is a :mod:`train.common.shell` run folder. Besides the shell's ``config.json``, ``run.json``,
+``log.csv`` and ``tensorboard/`` (:mod:`train.common.run_logger`: ``step`` is the minibatch step,
 ``agent_steps`` the expert-labelled agent-steps so far, ``losses/imitation_loss`` the mean
 training loss since the last row, ``losses/validation_loss`` the loss on rows never trained
 on, ``charts/learning_rate``), it holds ``policy.pt`` (the final policy,
@@ -56,9 +56,11 @@ from baselines.checkpoints import (
 from baselines.normaliser import ObservationNormaliser
 from formation_marl.controller import ExpertGains, expert_own_part
 from formation_marl.prediction import law_action
-from train.collect import FRENET_LAYOUT, collect, flat_rows, teacher_actions
-from train.datasets import load_dataset
-from train.family import (
+from train.common.run_logger import RunLogger
+from train.common.shell import ConfigError, RunFolder, Trainer
+from train.data.collect import FRENET_LAYOUT, collect, flat_rows, teacher_actions
+from train.data.datasets import load_dataset
+from train.data.family import (
     FORMATION_BLOCKS,
     START_ROUNDS,
     TrainingScenario,
@@ -68,10 +70,8 @@ from train.family import (
     sized_scenarios,
     task_scenario,
 )
-from train.imitation_config import TrainConfig
-from train.round_selection import write_selected_round
-from train.run_logger import RunLogger
-from train.shell import ConfigError, RunFolder, Trainer
+from train.imitation.config import TrainConfig
+from train.imitation.round_selection import write_selected_round
 
 __all__ = ["TrainConfig", "train", "training_scenarios", "rate_jittered_rows", "sampling_weights",
            "episodes_per_formation", "BC_TRAINER", "DAGGER_TRAINER",
@@ -133,7 +133,7 @@ def rate_jittered_rows(observations: np.ndarray, jitter: float, rng: np.random.G
                        teacher: str = "expert", dt: Optional[float] = None,
                        gains: Optional[ExpertGains] = None) -> Tuple[np.ndarray, np.ndarray]:
     """Frenet-frame ``observations`` with Ω moved by uniform draws in ``[-jitter, jitter]``, and the
-    teacher's actions there (:func:`train.collect.teacher_actions`; ``dt``, the control period, for the
+    teacher's actions there (:func:`train.data.collect.teacher_actions`; ``dt``, the control period, for the
     predictive expert; ``gains``, default the paper's), clipped to ``[-bound, bound]`` as the collection
     clips its labels."""
     moved = np.array(observations, dtype=np.float64, copy=True)

@@ -1,7 +1,7 @@
 """Data sets in quality tiers: collection, the native HDF5 format, a Minari export, and loaders.
 
 ``formation-marl dataset --quality expert|medium|mixed|random|replay`` records the episodes
-of that tier's behaviour policy (:mod:`train.offline_tiers`); every tier stores both what the
+of that tier's behaviour policy (:mod:`train.data.tiers`); every tier stores both what the
 behaviour executed and the expert's label at every observation.
 
 Native format (``--format native``, the default): one HDF5 file, ``DIR/dataset.hdf5``,
@@ -55,9 +55,9 @@ import numpy as np
 from baselines import LimitCycleExpert
 from formation_marl import FormationSimulator, __version__
 from formation_marl.io import atomic_write
-from train.collect import Episode, flat_rows
-from train.family import TrainingScenario
-from train.offline_tiers import QUALITIES, collect_tier
+from train.data.collect import Episode, flat_rows
+from train.data.family import TrainingScenario
+from train.data.tiers import QUALITIES, collect_tier
 
 __all__ = [
     "DATASET_FORMAT",
@@ -107,7 +107,7 @@ class ExpertDataset:
         return str(self.metadata.get("quality", "expert"))
 
     def flat(self, dtype: Any = np.float64) -> Tuple[np.ndarray, np.ndarray]:
-        """The parameter-sharing view of every episode (:func:`train.collect.flat_rows`):
+        """The parameter-sharing view of every episode (:func:`train.data.collect.flat_rows`):
         observations and the expert's labels."""
         return flat_rows(self.episodes, dtype)
 
@@ -159,7 +159,7 @@ def collect_dataset(
     quality: str = "expert",
 ) -> ExpertDataset:
     """Run tier ``quality``'s behaviour on ``episodes`` starts of each scenario and return the
-    data set with its metadata (:mod:`train.offline_tiers`).
+    data set with its metadata (:mod:`train.data.tiers`).
 
     Args:
         name: the data set's task or family name (``paper-1``, ``family-general``).

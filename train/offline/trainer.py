@@ -1,7 +1,7 @@
 """``formation-marl train offline``: BC, TD3+BC and IQL from a data set, one policy shared by every agent.
 
 The data are the parameter-sharing transitions of a native data set
-(:meth:`train.datasets.ExpertDataset.transitions`): each agent at each step is one row of
+(:meth:`train.data.datasets.ExpertDataset.transitions`): each agent at each step is one row of
 observation, **executed** action (clipped to the action box, as the environment applied it),
 reward, next observation and terminal flag. A truncated episode's last step is not terminal,
 so its value is bootstrapped. The expert's labels are not used: every tier is learned from
@@ -10,10 +10,10 @@ what its behaviour did (``formation-marl train bc --dataset`` regresses the labe
 Scaling, fixed from the data at the start and saved with the run: observations by the
 shell's normaliser (:mod:`baselines.normaliser`), actions by their largest magnitude per
 component (so the data's actions lie in ``[-1, 1]``), rewards by ``reward_scale`` (default
-``1 / std``). The algorithms are in :mod:`train.offline_algorithms`.
+``1 / std``). The algorithms are in :mod:`train.offline.algorithms`.
 
-A run is a :mod:`train.shell` run folder: the shell's ``config.json``, ``run.json``,
-``log.csv`` and ``tensorboard/`` (:mod:`train.run_logger`: ``step`` is the gradient step,
+A run is a :mod:`train.common.shell` run folder: the shell's ``config.json``, ``run.json``,
+``log.csv`` and ``tensorboard/`` (:mod:`train.common.run_logger`: ``step`` is the gradient step,
 ``agent_steps`` the data set's transitions, then the means since the last row of
 ``losses/actor_loss``, ``losses/critic_loss``, ``losses/value_loss`` and ``charts/q_mean``
 where the algorithm has them), ``policy.pt`` (the actor with the action scale folded into
@@ -36,10 +36,10 @@ from tqdm import tqdm
 
 from baselines.checkpoints import TRAINING_CHECKPOINT, save_mlp_checkpoint
 from baselines.normaliser import ObservationNormaliser
-from train.datasets import DatasetError, ExpertDataset, load_dataset
-from train.offline_config import ALGORITHMS, OfflineConfig
-from train.run_logger import RunLogger
-from train.shell import ConfigError, RunFolder, Trainer
+from train.common.run_logger import RunLogger
+from train.common.shell import ConfigError, RunFolder, Trainer
+from train.data.datasets import DatasetError, ExpertDataset, load_dataset
+from train.offline.config import ALGORITHMS, OfflineConfig
 
 __all__ = ["OfflineConfig", "ALGORITHMS", "train", "OFFLINE_TRAINER", "STATE_FILE", "OUTPUTS"]
 
@@ -79,7 +79,7 @@ class _OfflineRun:
     def __init__(self, config: OfflineConfig, folder: RunFolder):
         import torch
 
-        from train.offline_algorithms import make_algorithm
+        from train.offline.algorithms import make_algorithm
 
         self.torch = torch
         self.config = config
@@ -97,7 +97,7 @@ class _OfflineRun:
         self.seconds = 0.0
 
     def batch(self) -> Any:
-        from train.offline_algorithms import Batch
+        from train.offline.algorithms import Batch
 
         data = self.data
         index = self.torch.randint(0, data.size, (self.config.batch_size,), generator=self.generator)

@@ -1,10 +1,10 @@
 """Expert-labelled rollouts on the batched simulator: the data of BC data sets and DAgger rounds.
 
-One call runs the ``B`` episodes of one :class:`~train.family.TrainingScenario` together.
+One call runs the ``B`` episodes of one :class:`~train.data.family.TrainingScenario` together.
 At every step the teacher labels the observation the agents actually saw; what the
 environment executes is the teacher's action (optionally plus Gaussian noise, DART), or
 for DAgger a β-mixture of the teacher and the learner, or another behaviour policy (the
-quality tiers of :mod:`train.offline_tiers`). Labels are always the teacher's clean action, so
+quality tiers of :mod:`train.data.tiers`). Labels are always the teacher's clean action, so
 noise, the learner and the behaviour change which states are visited, never the targets.
 
 The teacher (:data:`TEACHERS`) is the paper's law (``expert``, the default and what data
@@ -26,7 +26,7 @@ from formation_marl.controller import ExpertGains
 from formation_marl.metrics import formation_error, formation_errors, winding_number
 from formation_marl.observation import ObservationLayout
 from formation_marl.prediction import EXPERT_LAWS, law_action
-from train.family import TrainingScenario, reset_seed, scenario_starts, seed_stream
+from train.data.family import TrainingScenario, reset_seed, scenario_starts, seed_stream
 
 __all__ = ["Episode", "Behaviour", "TEACHERS", "FRENET_LAYOUT", "teacher_actions", "flat_rows", "collect", "zero_behaviour",
            "reference_returns", "episode_return", "closed_loop_errors", "closed_loop_outcomes", "ClosedLoopOutcome",
@@ -59,7 +59,7 @@ class Episode:
             or ``(T + 1, 0)`` when not recorded.
         scenario: the scenario's plain description (:meth:`TrainingScenario.describe`).
         behaviour: which behaviour policy executed the actions, as plain values (``{}`` for
-            the expert; see :mod:`train.offline_tiers`).
+            the expert; see :mod:`train.data.tiers`).
     """
 
     observations: np.ndarray

@@ -1,4 +1,4 @@
-"""The configuration of ``formation-marl train benchmarl`` (:mod:`train.benchmarl`): one dataclass, every field a flag."""
+"""The configuration of ``formation-marl train benchmarl`` (:mod:`train.benchmarl.trainer`): one dataclass, every field a flag."""
 
 from __future__ import annotations
 
@@ -9,9 +9,15 @@ from typing import List, Optional
 
 from baselines.normaliser import OBS_STD_FLOOR
 from formation_marl.validation import is_integer
-from train.family import FAMILIES, FORMATION_BLOCKS, SMALL_N_RANGE, TrainingScenario, family_scenarios
-from train.rllib_config import training_task_scenario
-from train.shell import ConfigError, check_integers, check_network, check_numbers
+from train.common.shell import ConfigError, check_integers, check_network, check_numbers
+from train.data.family import (
+    FAMILIES,
+    FORMATION_BLOCKS,
+    SMALL_N_RANGE,
+    TrainingScenario,
+    family_scenarios,
+    training_task_scenario,
+)
 
 __all__ = ["BenchMARLConfig", "ALGORITHMS", "OVERRIDE_SECTIONS", "BENCHMARL_EXTRA_MESSAGE"]
 

@@ -2,7 +2,7 @@
 (or of the PettingZoo env) as RLlib ``MultiAgentEnv`` classes, created in every env runner
 from the run config and the normaliser in RLlib's ``env_config``.
 
-This module imports Ray; :mod:`train.rllib` imports it only when a run starts, so the rest
+This module imports Ray; :mod:`train.rllib.trainer` imports it only when a run starts, so the rest
 of the project runs without the ``[rllib]`` extra.
 """
 
@@ -19,9 +19,9 @@ from ray.tune.registry import register_env
 
 from baselines.normaliser import ObservationNormaliser
 from formation_marl import FormationSimulator, parallel_env
-from train.family import START_ROUNDS, reset_seed, scenario_starts
-from train.rllib_config import OWNED_ENV_FIELDS, RLlibConfig
-from train.shell import parse_env_fields
+from train.common.shell import parse_env_fields
+from train.data.family import START_ROUNDS, reset_seed, scenario_starts
+from train.rllib.config import OWNED_ENV_FIELDS, RLlibConfig
 
 __all__ = ["ENV_NAME", "BatchedFormationEnv", "FormationPettingZooEnv", "make_pettingzoo_env", "make_env", "register"]
 

@@ -2,7 +2,7 @@
 
 ``formation-marl dataset --quality Q`` records the episodes of one behaviour policy (or of
 two, or of a training run) on the scenarios' starts; every stored observation still carries
-the clean expert label (:func:`train.collect.collect`):
+the clean expert label (:func:`train.data.collect.collect`):
 
 | quality | executed action | episodes per scenario (``--episodes K``) |
 |---|---|---|
@@ -28,9 +28,9 @@ import numpy as np
 
 from baselines.checkpoints import build_mlp
 from baselines.normaliser import ObservationNormaliser
-from formation_marl.metrics import formation_error, formation_errors
-from train.collect import Behaviour, Episode, collect, episode_return, flat_rows, zero_behaviour
-from train.family import TrainingScenario
+from formation_marl.metrics import formation_error, formation_errors, log_scores
+from train.data.collect import Behaviour, Episode, collect, episode_return, flat_rows, zero_behaviour
+from train.data.family import TrainingScenario
 
 __all__ = [
     "QUALITIES",
@@ -43,7 +43,6 @@ __all__ = [
     "replay_rollouts",
     "collect_tier",
     "episode_error",
-    "log_score",
     "TierCollection",
 ]
 
@@ -99,16 +98,6 @@ def episode_error(episode: Episode, scenario: TrainingScenario) -> float:
     return float(formation_error(errors, scenario.formation)[1:].mean())
 
 
-def log_score(policy_error: float, expert_error: float, zero_error: float) -> float:
-    """``log(Z / P) / log(Z / X)``, NaN where it is undefined: the formula of
-    ``eval.scores.log_scores`` for one start (``train`` never imports ``eval``; a test checks
-    that the two agree)."""
-    errors = (policy_error, expert_error, zero_error)
-    if not all(math.isfinite(error) and error > 0 for error in errors) or math.log(zero_error / expert_error) <= 1e-9:
-        return math.nan
-    return math.log(zero_error / policy_error) / math.log(zero_error / expert_error)
-
-
 class TierCollection:
     """The episodes of one tier in the order collected, with what the metadata reports of them.
 
@@ -133,8 +122,8 @@ class TierCollection:
         if expert is None:
             expert = collect(scenario, horizon, count, seed, round_index=round_index)
         for episode, zero_episode, expert_episode in zip(episodes, zero, expert):
-            score = log_score(episode_error(episode, scenario), episode_error(expert_episode, scenario),
-                              episode_error(zero_episode, scenario))
+            score = float(log_scores(episode_error(episode, scenario), episode_error(expert_episode, scenario),
+                                     episode_error(zero_episode, scenario)))
             episode.behaviour = {**behaviour, "score": score}
             self.episodes.append(episode)
             self.zero_returns.append(episode_return(zero_episode))

@@ -10,7 +10,7 @@ applied to ``("agent", "observation")`` as a fixed ``ObservationNorm``. BenchMAR
 ``SerialEnv`` of wrappers), one group ``"agent"``, continuous actions, and the centralised
 ``"state"`` for the critics of MAPPO, MASAC and MADDPG.
 
-    from train.benchmarl_task import FormationTask, make_task
+    from train.benchmarl.task import FormationTask, make_task
     task = FormationTask.PAPER_1.get_task()                 # paper-1-v0, episodes of 200 steps
     task = make_task("random-n6-v0", {"formation": spec, "target": "static", "max_steps": 200})
     task = make_family_task("small-family-n6", [config_a, config_b, ...])   # same N in each

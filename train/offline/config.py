@@ -1,4 +1,4 @@
-"""The configuration of ``formation-marl train offline`` (:mod:`train.offline`)."""
+"""The configuration of ``formation-marl train offline`` (:mod:`train.offline.trainer`)."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ from dataclasses import dataclass, field
 from typing import List, Optional
 
 from baselines.normaliser import OBS_STD_FLOOR
-from train.datasets import DatasetError, load_dataset
-from train.shell import ConfigError, check_integers, check_network, check_numbers
+from train.common.shell import ConfigError, check_integers, check_network, check_numbers
+from train.data.datasets import DatasetError, load_dataset
 
 __all__ = ["OfflineConfig", "ALGORITHMS"]
 

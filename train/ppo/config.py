@@ -1,4 +1,4 @@
-"""The configuration of ``formation-marl train ppo`` (:mod:`train.ppo`): one dataclass, every field a flag."""
+"""The configuration of ``formation-marl train ppo`` (:mod:`train.ppo.trainer`): one dataclass, every field a flag."""
 
 from __future__ import annotations
 
@@ -12,8 +12,7 @@ from baselines.normaliser import OBS_STD_FLOOR
 from formation_marl.controller import ExpertGains
 from formation_marl.prediction import EXPERT_LAWS
 from formation_marl.validation import is_real_number
-from train.family import FAMILIES, resolve_task_name
-from train.shell import (
+from train.common.shell import (
     ConfigError,
     check_env_fields,
     check_integers,
@@ -23,6 +22,7 @@ from train.shell import (
     law_gains,
     parse_env_fields,
 )
+from train.data.family import FAMILIES, resolve_task_name
 
 __all__ = ["PPOConfig", "env_overrides", "residual_gains", "RESIDUAL_LAW_FIELDS"]
 
@@ -34,7 +34,7 @@ class PPOConfig:
     task: Optional[str] = None
     """A paper task to train on (``paper-1``, ``paper-2``, ``paper-3`` or the ``-v0`` id); or use ``family``."""
     family: Optional[str] = None
-    """A training family of :mod:`train.family` (``small``: N from 3 to 12) to train on."""
+    """A training family of :mod:`train.data.family` (``small``: N from 3 to 12) to train on."""
     timesteps: int = 4_000_000
     """Agent-steps of training (SB3's ``num_timesteps``: one per agent row per control step)."""
     seed: int = 0
@@ -136,8 +136,8 @@ class PPOConfig:
     """torch CPU threads."""
     select_snapshot: bool = False
     """Family: write ``policy.pt`` from the snapshot (step 0 included) with the highest score against the paper's
-    law on held-out formations of the family (:func:`train.gains.score_learners` on
-    :func:`train.ppo.selection_scenarios`: ``selection_formations`` formations and rings of
+    law on held-out formations of the family (:func:`train.gains.trainer.score_learners` on
+    :func:`train.ppo.trainer.selection_scenarios`: ``selection_formations`` formations and rings of
     ``selection_agent_counts`` that neither PPO's pool nor a gain fit draws, nor the evaluation), every snapshot's
     figures in ``snapshot_selection.json``; otherwise the last step."""
     selection_formations: int = 30

@@ -1,0 +1,2 @@
+"""The shared floor of every trainer: the run shell (flags, run folders, resume), the config
+base, the logger, the ``.pt`` export and learning curves."""

@@ -1,0 +1,1 @@
+"""Gains of the paper's law fitted on training formations: ``formation-marl train gains``."""

@@ -1,0 +1,1 @@
+"""Behaviour cloning and DAgger: ``formation-marl train bc`` and ``train dagger``."""
