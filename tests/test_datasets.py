@@ -31,7 +31,7 @@ from train.data.family import (
     scenario_starts,
     task_scenario,
 )
-from train.data.tiers import QUALITIES, REPLAY_ROUNDS, log_score
+from train.data.tiers import QUALITIES, REPLAY_ROUNDS
 
 HORIZON = 12
 
@@ -267,12 +267,15 @@ def test_the_replay_tier_is_reproducible_from_its_seed():
     assert not np.array_equal(first.episodes[-1].executed_actions, other.episodes[-1].executed_actions)
 
 
-def test_the_behaviour_score_is_the_evaluation_score():
-    from eval.scores import log_scores
+def test_the_behaviour_score_is_the_evaluation_score_one_start_at_a_time():
+    import eval.scores
+    from formation_marl.metrics import log_scores
 
+    assert eval.scores.log_scores is log_scores
     errors = [(0.5, 0.1, 2.0), (0.1, 0.1, 2.0), (2.0, 0.1, 2.0), (3.0, 0.1, 2.0), (0.5, 2.0, 2.0), (0.0, 0.1, 2.0)]
-    for policy, expert, zero in errors:
-        np.testing.assert_equal(log_score(policy, expert, zero), log_scores([policy], [expert], [zero])[0])
+    per_start = log_scores(*np.array(errors).T)
+    for (policy, expert, zero), score in zip(errors, per_start):
+        np.testing.assert_equal(float(log_scores(policy, expert, zero)), score)
 
 
 def test_dart_noise_is_refused_outside_the_expert_tier(tmp_path, capsys):

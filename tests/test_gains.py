@@ -19,14 +19,8 @@ from train.cli import main as cli_main
 from train.common.shell import ConfigError
 from train.data.collect import FRENET_LAYOUT
 from train.data.family import START_ROUNDS
-from train.gains.trainer import (
-    GAINS_FILE,
-    GainsConfig,
-    fit_gains,
-    formation_scores,
-    score_learners,
-    training_formations,
-)
+from train.data.scoring import formation_scores, score_learners
+from train.gains.trainer import GAINS_FILE, GainsConfig, fit_gains, training_formations
 
 
 def tiny(**overrides) -> GainsConfig:
