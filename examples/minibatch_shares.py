@@ -20,14 +20,14 @@ from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 
+from train.common.config import config_from_values, read_config_file
 from train.data.collect import FRENET_LAYOUT
-from train.imitation.trainer import TrainConfig, episodes_per_formation, sampling_weights, training_scenarios
-from train.common.shell import config_from_values, read_config_file
+from train.imitation.trainer import ImitationConfig, episodes_per_formation, sampling_weights, training_scenarios
 
 AGENT_COUNT_RANGES = {"3": (3, 3), "4-6": (4, 6), "7-12": (7, 12), "13-60": (13, 60), "61+": (61, 10 ** 9)}
 
 
-def agent_count_shares(config: TrainConfig, balance_power: float) -> Dict[str, float]:
+def agent_count_shares(config: ImitationConfig, balance_power: float) -> Dict[str, float]:
     """Fraction of the minibatch draws per range of :data:`AGENT_COUNT_RANGES` (they sum to 1)."""
     weights = dict.fromkeys(AGENT_COUNT_RANGES, 0.0)
     for scenario in training_scenarios(config):
@@ -48,7 +48,7 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
     parser.add_argument("--powers", type=float, nargs="*", default=[],
                         help="formation_balance_power values to show beside the config's own")
     args = parser.parse_args(argv)
-    config = config_from_values(TrainConfig, read_config_file(args.config, TrainConfig))
+    config = config_from_values(ImitationConfig, read_config_file(args.config, ImitationConfig))
     powers: List[float] = sorted({config.formation_balance_power, *args.powers})
     print("| formation_balance_power | " + " | ".join(f"N {name}" for name in AGENT_COUNT_RANGES) + " |")
     print("|---" * (len(AGENT_COUNT_RANGES) + 1) + "|")

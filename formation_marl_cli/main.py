@@ -29,17 +29,18 @@ from eval.paper_examples import main as run_paper  # noqa: E402
 from formation_marl_cli.analyze import run_analyze  # noqa: E402
 from formation_marl_cli.curves import run_curves  # noqa: E402
 from train.cli import run_dataset, run_train  # noqa: E402
+from train.registry import trainer_names  # noqa: E402
 
 __all__ = ["USAGE", "main"]
 
-USAGE = """usage: formation-marl {eval,tasks,paper,analyze,dataset,train,curves} [options]
+USAGE = f"""usage: formation-marl {{eval,tasks,paper,analyze,dataset,train,curves}} [options]
 
   eval      score policies against the expert on the task suite (scores.json, scores.md, plots)
   tasks     list the evaluation tasks and suites
   paper     simulate the paper's three examples with the expert (figures + final-error table)
   analyze   the paper's theory for a formation: eigenvalues, convergence rates, stability
   dataset   collect expert episodes into a data set (native HDF5 or Minari)
-  train     train a policy: train bc|dagger|ppo|rllib, or train --resume DIR (any trainer)
+  train     train a policy: train {{{'|'.join(trainer_names())}}}, or train --resume DIR (any trainer)
   curves    learning curves of training runs' snapshots on held-out starts (JSON, marl-eval JSON, PNG)
 
 Run `formation-marl COMMAND --help` for a command's options."""

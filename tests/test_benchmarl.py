@@ -54,7 +54,7 @@ def test_paper_task_enum_is_the_paper_config():
 
 
 def _config(**fields):
-    values = dict(algorithm="mappo", frames=120, num_envs=4, frames_per_batch=120, evaluation_every=120,
+    values = dict(algorithm="mappo", frames=120, num_envs=4, frames_per_batch=120, evaluation_every_frames=120,
                   evaluation_episodes=2, horizon=30, hidden_sizes=[16, 16], normaliser_episodes=2,
                   overrides=["experiment.off_policy_n_optimizer_steps=2", "experiment.off_policy_train_batch_size=32",
                              "experiment.on_policy_n_minibatch_iters=1", "experiment.on_policy_minibatch_size=60"])
@@ -123,7 +123,7 @@ def test_train_benchmarl_on_a_family_trains_on_its_formations_of_one_agent_count
     assert "small-family-n5" in json.loads((out / "benchmarl.marl-eval.json").read_text())["formation_marl"]
     policy = TorchMLPPolicy(str(out / "policy.pt"), 23)
     assert policy.extra["task"] == "small-family-n5"
-    with pytest.raises(ConfigError, match="family_agents must be an integer in 3..12, got 40"):
+    with pytest.raises(ConfigError, match=r"family_agents must be an integer in \[3, 12\], got 40"):
         _config(family="small", family_agents=40)
 
 

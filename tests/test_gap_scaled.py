@@ -23,7 +23,7 @@ from baselines.normaliser import ObservationNormaliser  # noqa: E402
 from eval.policies import make_policy  # noqa: E402
 from formation_marl import ObservationLayout  # noqa: E402
 from formation_marl.controller import ExpertGains, expert_action, expert_own_part  # noqa: E402
-from train.imitation.trainer import TrainConfig, train  # noqa: E402
+from train.imitation.trainer import ImitationConfig, train  # noqa: E402
 
 LAYOUT = ObservationLayout.for_action_frame("frenet")
 
@@ -81,8 +81,8 @@ def test_a_gap_scaled_network_without_a_normaliser_is_refused():
 
 
 def test_bc_trains_a_gap_scaled_policy_that_eval_loads(tmp_path):
-    config = TrainConfig(task="paper-1", episodes=2, horizon=10, hidden_sizes=[16], batch_size=64, steps=30,
-                         checkpoint_every=10, log_every=10, architecture="gap-scaled").validate()
+    config = ImitationConfig(task="paper-1", episodes=2, horizon=10, hidden_sizes=[16], batch_size=64, steps=30,
+                         checkpoint_every_minibatches=10, log_every_minibatches=10, architecture="gap-scaled").validate()
     path = train(config, str(tmp_path), show_progress=False)
     assert read_mlp_checkpoint(path)["format"] == GAP_SCALED_FORMAT
     policy = load_torch_policy(path, LAYOUT.size)

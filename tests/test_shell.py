@@ -15,10 +15,11 @@ import numpy as np
 import pytest
 
 from formation_marl_cli.main import main
-from train.cli import TRAINER_MODULES, trainers
+from train.common.config import NetworkConfig, TrainerConfig
 from train.common.run_logger import COMMON_COLUMNS
 from train.common.shell import ConfigError, RunFolder, parse_trainer_command
 from train.data.family import FORMATION_BLOCKS, SEED_TAGS, START_ROUNDS
+from train.registry import TRAINERS, load_trainer, trainer_names
 
 TINY_BC = ["--task", "paper-1", "--episodes", "2", "--horizon", "5", "--hidden-sizes", "8", "--batch-size", "16",
            "--steps", "20", "--log-every", "5", "--checkpoint-every", "5", "--seed", "1", "--no-progress"]
@@ -36,18 +37,47 @@ def run(argv: List[str], capsys) -> tuple:
     return code, captured.out, captured.err
 
 
-@pytest.mark.parametrize("name", sorted(TRAINER_MODULES))
+@pytest.mark.parametrize("name", trainer_names())
 def test_help_lists_every_config_field_with_its_doc(name, capsys):
     code, out, _ = run(["train", name, "--help"], capsys)
     assert code == 0
     text = " ".join(out.split())
-    for field in dataclasses.fields(trainers([name])[name].config_class):
-        if field.name in trainers([name])[name].fixed:
+    for field in dataclasses.fields(load_trainer(name).config_class):
+        if field.name in load_trainer(name).fixed:
             continue
         flag = "--" + field.name.replace("_", "-")
         assert flag in text, (name, flag)
     for option in ("--out", "--config", "--force"):
         assert option in text
+
+
+@pytest.mark.parametrize("arguments", [["--help"], ["train", "--help"]])
+def test_the_help_texts_list_every_registered_trainer(arguments, capsys):
+    code, out, _ = run(arguments, capsys)
+    assert code == 0
+    for entry in TRAINERS:
+        assert entry.name in out, (arguments, entry.name)
+    if arguments[0] == "train":
+        for entry in TRAINERS:
+            assert f"  {entry.name} " in out and entry.summary.split()[0] in out
+
+
+@pytest.mark.parametrize("name", trainer_names())
+def test_every_trainer_config_derives_from_the_one_base(name):
+    config_class = load_trainer(name).config_class
+    assert issubclass(config_class, TrainerConfig), config_class
+    names = {field.name for field in dataclasses.fields(config_class)}
+    assert "seed" in names
+    if issubclass(config_class, NetworkConfig):
+        assert {"hidden_sizes", "activation", "obs_std_floor", "threads"} <= names
+
+
+def test_a_renamed_key_in_a_config_file_is_refused_with_its_new_name(tmp_path, capsys):
+    config = tmp_path / "old.json"
+    config.write_text('{"task": "paper-1", "checkpoint_every": 5}')
+    code, _, error = run(["train", "bc", "--config", str(config), "--out", str(tmp_path / "run")], capsys)
+    assert code == 2
+    assert "unknown key(s) ['checkpoint_every']; checkpoint_every is now checkpoint_every_minibatches; known keys:" in error
 
 
 def test_bool_fields_are_switches_and_flags_override_the_config_file(tmp_path):
@@ -133,7 +163,7 @@ def test_ppo_resume_continues_bit_exactly_through_the_one_resume_command(tmp_pat
     from train.ppo.config import PPOConfig
     from train.ppo.trainer import train_ppo
 
-    config, *_ = parse_trainer_command(trainers(["ppo"])["ppo"], TINY_PPO + ["--out", "x"])
+    config, *_ = parse_trainer_command(load_trainer("ppo"), TINY_PPO + ["--out", "x"])
     whole, killed = str(tmp_path / "whole"), str(tmp_path / "killed")
     train_ppo(config, whole, show_progress=False)
     train_ppo(PPOConfig(**dataclasses.asdict(config)), killed, stop_at_step=500, show_progress=False)

@@ -30,7 +30,7 @@ from train.data.datasets import NATIVE_FILE, collect_dataset, write_native
 from train.data.family import alternating_radii_scenarios, task_scenario
 from train.imitation.round_selection import round_errors, selection_scenarios
 from train.imitation.trainer import (
-    TrainConfig,
+    ImitationConfig,
     _ImitationRun,
     collect_rows,
     rate_jittered_rows,
@@ -40,7 +40,7 @@ from train.imitation.trainer import (
 )
 
 TINY = dict(task="paper-1", episodes=2, horizon=10, hidden_sizes=[16], batch_size=64, steps=30,
-            checkpoint_every=10, log_every=10, seed=3)
+            checkpoint_every_minibatches=10, log_every_minibatches=10, seed=3)
 
 
 def log_rows(folder: str) -> List[dict]:
@@ -67,7 +67,7 @@ def tiny_dataset(tmp_path_factory) -> str:
 def test_bc_lowers_its_loss_and_its_checkpoint_acts_like_the_trained_network(tmp_path, tiny_dataset):
     import torch
 
-    config = TrainConfig(**{**TINY, "task": None, "dataset": tiny_dataset, "steps": 100, "learning_rate": 1e-2})
+    config = ImitationConfig(**{**TINY, "task": None, "dataset": tiny_dataset, "steps": 100, "learning_rate": 1e-2})
     path = train(config, str(tmp_path), show_progress=False)
     assert path == str(tmp_path / "policy.pt")
     rows = log_rows(str(tmp_path))
@@ -108,7 +108,7 @@ def test_a_dagger_round_relabels_learner_visited_states_with_the_expert():
 
 
 def test_dagger_run_adds_expert_labelled_rounds(tmp_path):
-    config = TrainConfig(**{**TINY, "algorithm": "dagger", "rounds": 2, "steps_per_round": 10, "beta": 0.5})
+    config = ImitationConfig(**{**TINY, "algorithm": "dagger", "rounds": 2, "steps_per_round": 10, "beta": 0.5})
     train(config, str(tmp_path), show_progress=False)
     assert sorted(name for name in os.listdir(tmp_path) if name.endswith(".pt")) == [
         "policy.pt", "round_0.pt", "round_1.pt", "round_2.pt", "state.pt"]
@@ -120,11 +120,11 @@ def test_dagger_run_adds_expert_labelled_rounds(tmp_path):
 
 
 RESIDUAL_STUDENT = dict(TINY, algorithm="dagger", rounds=1, steps_per_round=40, steps=120, learning_rate=1e-2,
-                        teacher="predictive-expert", teacher_lam1=6.0, teacher_lam2=10.0, residual_gate_scale=0.02)
+                        law="predictive-expert", law_lam1=6.0, law_lam2=10.0, residual_gate_scale=0.02)
 
 
 def test_a_residual_student_is_the_expert_before_training(tmp_path):
-    config = TrainConfig(**RESIDUAL_STUDENT).validate()
+    config = ImitationConfig(**RESIDUAL_STUDENT).validate()
     run = _ImitationRun(config, RunFolder(str(tmp_path), ()))
     observations = np.concatenate([episode.observations for episode in collect(task_scenario("paper-1"), 20, 2, seed=4)])
     observations = observations.reshape(-1, FRENET_LAYOUT.size)
@@ -142,7 +142,7 @@ def test_a_residual_student_is_the_expert_before_training(tmp_path):
 def test_a_residual_student_learns_the_teachers_correction_and_ships_the_learner_it_rolled_out(tmp_path):
     import torch
 
-    config = TrainConfig(**RESIDUAL_STUDENT).validate()
+    config = ImitationConfig(**RESIDUAL_STUDENT).validate()
     train(config, str(tmp_path), show_progress=False)
     payload = read_mlp_checkpoint(str(tmp_path / "policy.pt"))
     assert payload["format"] == "formation-marl-residual-v2"
@@ -171,14 +171,14 @@ def test_a_residual_student_learns_the_teachers_correction_and_ships_the_learner
 ])
 def test_a_residual_student_refuses_a_bad_gate_or_network(values, message):
     with pytest.raises(ConfigError) as error:
-        TrainConfig(**TINY, **values).validate()
+        ImitationConfig(**TINY, **values).validate()
     assert str(error.value) == message
 
 
 def test_rings_of_chosen_sizes_join_the_family_in_every_round(tmp_path):
-    config = TrainConfig(algorithm="dagger", family="small", formations=2, large_agent_counts=[16, 14],
+    config = ImitationConfig(algorithm="dagger", family="small", formations=2, large_agent_counts=[16, 14],
                          rings_per_agent_count=2, episodes=1, near_ring_episodes=1, horizon=4, hidden_sizes=[8],
-                         batch_size=32, steps=2, rounds=1, steps_per_round=2, log_every=1).validate()
+                         batch_size=32, steps=2, rounds=1, steps_per_round=2, log_every_minibatches=1).validate()
     assert config.large_agent_counts == [14, 16]
     scenarios = training_scenarios(config)
     assert [s.formation.num_agents for s in scenarios[2:]] == [14, 14, 16, 16]
@@ -190,9 +190,9 @@ def test_rings_of_chosen_sizes_join_the_family_in_every_round(tmp_path):
 
 
 def test_alternating_radii_formations_join_the_family_in_every_round(tmp_path):
-    config = TrainConfig(algorithm="dagger", family="small", formations=1, alternating_formations=2, episodes=1,
+    config = ImitationConfig(algorithm="dagger", family="small", formations=1, alternating_formations=2, episodes=1,
                          horizon=4, hidden_sizes=[8], batch_size=32, steps=2, rounds=1, steps_per_round=2,
-                         log_every=1).validate()
+                         log_every_minibatches=1).validate()
     scenarios = training_scenarios(config)
     assert [s.name for s in scenarios] == ["small/0", "alternating/0", "alternating/1"]
     for scenario in scenarios[1:]:
@@ -219,7 +219,7 @@ def test_alternating_radii_formations_are_the_same_whatever_their_count():
 def test_alternating_radii_formations_need_a_family():
     with pytest.raises(ConfigError, match=r"^alternating_formations needs a family \(its formations join the "
                                           r"family's\), got 3 without one$"):
-        TrainConfig(task="paper-1", alternating_formations=3).validate()
+        ImitationConfig(task="paper-1", alternating_formations=3).validate()
 
 
 def regular_ring_rows(num_agents: int) -> np.ndarray:
@@ -249,14 +249,14 @@ def test_formation_balance_offsets_a_rings_agent_count(num_agents):
 def test_minibatches_draw_rows_in_proportion_to_their_weights(tmp_path):
     small, large = regular_ring_rows(3), regular_ring_rows(48)
     rows = np.concatenate([small, large])
-    run = _ImitationRun(TrainConfig(**TINY, gap_weight_power=1.0, formation_balance_power=1.0),
+    run = _ImitationRun(ImitationConfig(**TINY, gap_weight_power=1.0, formation_balance_power=1.0),
                         RunFolder(str(tmp_path), ()))
     run.normaliser = ObservationNormaliser.fit(rows)
     run.add_data(rows, np.zeros((rows.shape[0], 2)))
     drawn = run.sample(200_000).numpy()
     # The 3-agent ring's rows weigh 12 in all and the 48-agent ring's 48: a fifth of the draws.
     assert np.mean(drawn < 3) == pytest.approx(12 / 60, abs=0.005)
-    uniform = _ImitationRun(TrainConfig(**TINY), RunFolder(str(tmp_path), ()))
+    uniform = _ImitationRun(ImitationConfig(**TINY), RunFolder(str(tmp_path), ()))
     uniform.normaliser = run.normaliser
     uniform.add_data(rows, np.zeros((rows.shape[0], 2)))
     assert np.mean(uniform.sample(200_000).numpy() < 3) == pytest.approx(3 / 51, abs=0.005)
@@ -273,7 +273,7 @@ def load_example(name: str) -> Any:
 
 def test_the_minibatch_shares_example_moves_draws_to_small_formations_as_the_balance_grows(tmp_path, capsys):
     example = load_example("minibatch_shares")
-    config = TrainConfig(family="general", formations=12, alternating_formations=2, gap_weight_power=1.0).validate()
+    config = ImitationConfig(family="general", formations=12, alternating_formations=2, gap_weight_power=1.0).validate()
     shares = [example.agent_count_shares(config, power) for power in (0.0, 0.5, 1.0)]
     small = [sum(share[name] for name in ("3", "4-6", "7-12")) for share in shares]
     for share in shares:
@@ -288,7 +288,7 @@ def test_the_minibatch_shares_example_moves_draws_to_small_formations_as_the_bal
 
 def test_formation_balance_power_must_be_a_number_in_range():
     with pytest.raises(ConfigError, match=r"^formation_balance_power must be a number in \[0.0, 4.0\], got -1$"):
-        TrainConfig(**TINY, formation_balance_power=-1).validate()
+        ImitationConfig(**TINY, formation_balance_power=-1).validate()
 
 
 def test_label_scale_weighs_each_row_by_its_label_size(tmp_path):
@@ -296,9 +296,9 @@ def test_label_scale_weighs_each_row_by_its_label_size(tmp_path):
 
     labels = torch.tensor([[0.0, 0.0], [3.0, 4.0]])
     actions = labels + torch.tensor([[0.1, 0.0], [0.0, 1.0]])
-    plain = _ImitationRun(TrainConfig(**TINY), RunFolder(str(tmp_path), ()))
+    plain = _ImitationRun(ImitationConfig(**TINY), RunFolder(str(tmp_path), ()))
     assert float(plain.loss(actions, labels)) == pytest.approx((0.01 + 1.0) / 4)
-    relative = _ImitationRun(TrainConfig(**TINY, label_scale=5.0), RunFolder(str(tmp_path), ()))
+    relative = _ImitationRun(ImitationConfig(**TINY, label_scale=5.0), RunFolder(str(tmp_path), ()))
     # |label|² = 25 = label_scale²: the second row weighs half.
     assert float(relative.loss(actions, labels)) == pytest.approx((0.01 + 0.5) / 4)
 
@@ -306,7 +306,7 @@ def test_label_scale_weighs_each_row_by_its_label_size(tmp_path):
 def test_rate_jitter_refuses_a_data_set_alone(tiny_dataset):
     with pytest.raises(ConfigError, match=r"rate_jitter needs a task or a family \(it relabels the rows it collects\), "
                                           r"got 0.1 with a data set alone"):
-        TrainConfig(dataset=tiny_dataset, rate_jitter=0.1).validate()
+        ImitationConfig(dataset=tiny_dataset, rate_jitter=0.1).validate()
 
 
 def test_rate_jittered_rows_move_only_the_rate_and_carry_the_experts_labels():
@@ -346,7 +346,7 @@ def test_the_predictive_teacher_labels_and_drives_the_collection():
 
 
 def test_rate_jittered_rows_carry_the_predictive_teachers_labels():
-    config = TrainConfig(task="paper-2", episodes=2, horizon=20, seed=4, teacher="predictive-expert",
+    config = ImitationConfig(task="paper-2", episodes=2, horizon=20, seed=4, law="predictive-expert",
                          rate_jitter=1e-300).validate()
     rows, labels = collect_rows(config, [task_scenario("paper-2")], 0)
     half = rows.shape[0] // 2
@@ -359,9 +359,9 @@ def test_rate_jittered_rows_carry_the_predictive_teachers_labels():
 
 def test_a_teacher_with_other_gains_labels_every_row_with_them():
     gains = ExpertGains(lam1=2.0, lam2=1.5, mu=0.7)
-    config = TrainConfig(task="paper-2", episodes=2, horizon=20, seed=4, teacher="predictive-expert",
-                         teacher_lam1=2.0, teacher_lam2=1.5, teacher_mu=0.7, rate_jitter=0.2).validate()
-    assert config.teacher_gains == gains
+    config = ImitationConfig(task="paper-2", episodes=2, horizon=20, seed=4, law="predictive-expert",
+                         law_lam1=2.0, law_lam2=1.5, law_mu=0.7, rate_jitter=0.2).validate()
+    assert config.gains == gains
     rows, labels = collect_rows(config, [task_scenario("paper-2")], 0)
     layout = ObservationLayout.for_action_frame("frenet")
     # Collected rows and rate-jittered copies alike carry the teacher's labels with its gains.
@@ -372,17 +372,17 @@ def test_a_teacher_with_other_gains_labels_every_row_with_them():
 
 
 def test_teacher_gains_are_checked_and_refused_with_a_data_set(tiny_dataset):
-    with pytest.raises(ConfigError, match=r"^teacher_mu must be a number > 0, got -1.0$"):
-        TrainConfig(task="paper-1", teacher_mu=-1.0).validate()
-    with pytest.raises(ConfigError, match=r"^teacher 'expert' with gains other than the paper's needs a task or a "
+    with pytest.raises(ConfigError, match=r"^law_mu must be a number > 0, got -1.0$"):
+        ImitationConfig(task="paper-1", law_mu=-1.0).validate()
+    with pytest.raises(ConfigError, match=r"^law 'expert' with gains other than the paper's needs a task or a "
                                           r"family to collect from \(a data set's labels are the expert's\)"):
-        TrainConfig(dataset=tiny_dataset, teacher_lam1=2.0).validate()
+        ImitationConfig(dataset=tiny_dataset, law_lam1=2.0).validate()
 
 
 def test_teacher_refuses_a_data_set(tiny_dataset):
-    with pytest.raises(ConfigError, match=r"teacher 'predictive-expert' needs a task or a family to collect from "
+    with pytest.raises(ConfigError, match=r"law 'predictive-expert' needs a task or a family to collect from "
                                           r"\(a data set's labels are the expert's\), got dataset "):
-        TrainConfig(dataset=tiny_dataset, teacher="predictive-expert").validate()
+        ImitationConfig(dataset=tiny_dataset, law="predictive-expert").validate()
     with pytest.raises(ValueError, match=r"teacher must be one of \['expert', 'predictive-expert'\], got 'oracle'"):
         collect(task_scenario("paper-1"), 2, 1, seed=0, teacher="oracle")
 
@@ -395,17 +395,17 @@ IMITATION_CONFIGS = sorted(glob.glob(os.path.join(REPOSITORY, "train", "configs"
 @pytest.mark.parametrize("path", IMITATION_CONFIGS, ids=os.path.basename)
 def test_the_shipped_imitation_configs_validate(path):
     algorithm = os.path.basename(path).split("-")[0]
-    config = config_from_values(TrainConfig, {"algorithm": algorithm, **read_config_file(path, TrainConfig)})
+    config = config_from_values(ImitationConfig, {"algorithm": algorithm, **read_config_file(path, ImitationConfig)})
     assert config.algorithm == algorithm and (config.family or config.task or config.dataset)
 
 
 SELECTION = dict(algorithm="dagger", family="small", formations=2, selection_agent_counts=[14], selection_episodes=1,
                  episodes=1, near_ring_episodes=1, horizon=6, hidden_sizes=[8], batch_size=32, steps=3, rounds=2,
-                 steps_per_round=3, log_every=1, seed=1)
+                 steps_per_round=3, log_every_minibatches=1, seed=1)
 
 
 def test_round_errors_are_one_for_the_expert_and_above_one_for_the_zero_policy():
-    config = TrainConfig(**{**SELECTION, "horizon": 100}).validate()
+    config = ImitationConfig(**{**SELECTION, "horizon": 100}).validate()
     layout = ObservationLayout.for_action_frame("frenet")
 
     def expert(observations: np.ndarray) -> np.ndarray:
@@ -420,7 +420,7 @@ def test_round_errors_are_one_for_the_expert_and_above_one_for_the_zero_policy()
 
 
 def test_round_selection_ships_the_round_with_the_lowest_error(tmp_path):
-    train(TrainConfig(**SELECTION, select_round=True), str(tmp_path), show_progress=False)
+    train(ImitationConfig(**SELECTION, select_round=True), str(tmp_path), show_progress=False)
     with open(tmp_path / "round_selection.json") as stream:
         report = json.load(stream)
     ratios = report["error_ratio_to_expert"]
@@ -435,10 +435,10 @@ def test_killed_and_resumed_run_ends_with_the_same_weights(tmp_path, algorithm, 
     import torch
 
     config = dict(TINY, algorithm=algorithm, rounds=2, steps_per_round=10, residual_gate_scale=residual_gate_scale)
-    train(TrainConfig(**config), str(tmp_path / "whole"), show_progress=False)
-    assert train(TrainConfig(**config), str(tmp_path / "killed"), stop_at_step=stop, show_progress=False) == ""
+    train(ImitationConfig(**config), str(tmp_path / "whole"), show_progress=False)
+    assert train(ImitationConfig(**config), str(tmp_path / "killed"), stop_at_step=stop, show_progress=False) == ""
     assert not (tmp_path / "killed" / "policy.pt").exists()
-    train(TrainConfig(**config), str(tmp_path / "killed"), resume=True, show_progress=False)
+    train(ImitationConfig(**config), str(tmp_path / "killed"), resume=True, show_progress=False)
     whole = read_mlp_checkpoint(str(tmp_path / "whole" / "policy.pt"))["state_dict"]
     resumed = read_mlp_checkpoint(str(tmp_path / "killed" / "policy.pt"))["state_dict"]
     for key in whole:
@@ -469,9 +469,9 @@ def tiny_flags(out: str) -> List[str]:
     (["train", "dagger", "--family", "small", "--selection-agent-counts", "5"],
      "selection_agent_counts must be a list of integers >= 13, got [5]"),
     (["train", "bc", "--label-scale", "0"], "label_scale must be a number > 0 or null, got 0.0"),
-    (["train", "bc", "--teacher", "oracle"], "teacher must be one of ['expert', 'predictive-expert'], got 'oracle'"),
-    (["train", "bc", "--teacher", "predictive-expert", "--architecture", "gap-scaled"],
-     "teacher 'predictive-expert' needs architecture 'mlp' (the 'gap-scaled' network's own part learns the "
+    (["train", "bc", "--law", "oracle"], "law must be one of ['expert', 'predictive-expert'], got 'oracle'"),
+    (["train", "bc", "--law", "predictive-expert", "--architecture", "gap-scaled"],
+     "law 'predictive-expert' needs architecture 'mlp' (the 'gap-scaled' network's own part learns the "
      "expert's own term), got 'gap-scaled'"),
     (["train", "nope"], "unknown trainer 'nope'"),
     (["train", "bc", "--config", "missing.json"], "config file not found: missing.json"),
@@ -536,7 +536,7 @@ def test_eval_scores_a_training_output_folder(capsys, tmp_path):
 
 
 def test_curves_of_a_dagger_run_have_one_point_per_round_against_expert_labels(tmp_path):
-    config = TrainConfig(**{**TINY, "algorithm": "dagger", "rounds": 2, "steps_per_round": 10, "beta": 0.5})
+    config = ImitationConfig(**{**TINY, "algorithm": "dagger", "rounds": 2, "steps_per_round": 10, "beta": 0.5})
     train(config, str(tmp_path / "run"), show_progress=False)
     out = str(tmp_path / "dagger")
     assert run_curves(["--run", f"dagger={tmp_path / 'run'}", "--task", "paper-1-v0", "--episodes", "1",

@@ -23,48 +23,23 @@ existing output).
 from __future__ import annotations
 
 import argparse
-import importlib
 import os
 import sys
-from typing import Dict, Optional, Sequence
+from typing import Optional, Sequence
 
-from train.common.shell import Trainer, resume_command, run_trainer_command, usage_error
+from train.common.shell import resume_command, run_trainer_command, usage_error
+from train.registry import load_trainer, trainer_lines, trainer_names
 
-__all__ = ["TRAINER_MODULES", "trainers", "run_train", "run_dataset", "main"]
+__all__ = ["TRAIN_USAGE", "run_train", "run_dataset", "main"]
 
-# Where each trainer is defined. They are imported when a train command runs, not when
-# ``formation-marl`` starts: SB3, TensorBoard and Ray would add seconds to every command.
-TRAINER_MODULES = {
-    "bc": ("train.imitation.trainer", "BC_TRAINER"),
-    "dagger": ("train.imitation.trainer", "DAGGER_TRAINER"),
-    "ppo": ("train.ppo.trainer", "PPO_TRAINER"),
-    "rllib": ("train.rllib.trainer", "RLLIB_TRAINER"),
-    "benchmarl": ("train.benchmarl.trainer", "BENCHMARL_TRAINER"),
-    "offline": ("train.offline.trainer", "OFFLINE_TRAINER"),
-    "gains": ("train.gains.trainer", "GAINS_TRAINER"),
-}
-TRAIN_USAGE = f"""usage: formation-marl train {{{','.join(TRAINER_MODULES)}}} [--help] [FLAGS]
+TRAIN_USAGE = f"""usage: formation-marl train {{{','.join(trainer_names())}}} [--help] [FLAGS]
        formation-marl train --resume DIR [--no-progress]
 
-  bc        behaviour cloning of the expert (a task, a family or a data set)
-  dagger    DAgger: the expert relabels the states the learner visits
-  ppo       PPO (Stable-Baselines3) with one policy shared by every agent
-  rllib     PPO on Ray RLlib, on one machine or a cluster (the [rllib] extra)
-  benchmarl BenchMARL's MAPPO, IPPO, MASAC, ISAC, MADDPG, IDDPG on the native TorchRL env (the [benchmarl] extra)
-  offline   offline RL or BC from a data set's executed actions (bc, td3+bc, iql)
+{trainer_lines()}
 
   --resume DIR   continue the killed run in DIR (any trainer) from its last checkpoint
 
 Run `formation-marl train TRAINER --help` for every flag of a trainer, with its doc and default."""
-
-
-def trainers(names: Optional[Sequence[str]] = None) -> Dict[str, Trainer]:
-    """The trainers named (default: all), imported on demand."""
-    chosen = {}
-    for name in names or TRAINER_MODULES:
-        module, attribute = TRAINER_MODULES[name]
-        chosen[name] = getattr(importlib.import_module(module), attribute)
-    return chosen
 
 
 def run_train(argv: Sequence[str]) -> int:
@@ -79,12 +54,12 @@ def run_train(argv: Sequence[str]) -> int:
             print("formation-marl train: error: --resume DIR continues a run with its saved config; "
                   "give no other option but --no-progress", file=sys.stderr)
             return 2
-        return resume_command(lambda name: trainers([name])[name], tuple(TRAINER_MODULES), arguments[1],
+        return resume_command(load_trainer, trainer_names(), arguments[1],
                               show_progress="--no-progress" not in rest)
-    if arguments[0] not in TRAINER_MODULES:
+    if arguments[0] not in trainer_names():
         print(f"formation-marl train: error: unknown trainer {arguments[0]!r}\n\n{TRAIN_USAGE}", file=sys.stderr)
         return 2
-    return run_trainer_command(trainers([arguments[0]])[arguments[0]], arguments[1:])
+    return run_trainer_command(load_trainer(arguments[0]), arguments[1:])
 
 
 # ---------------------------------------------------------------------------- dataset

@@ -2,14 +2,11 @@
 
 from __future__ import annotations
 
-import math
 import os
 from dataclasses import dataclass, field
-from typing import List, Optional
+from typing import ClassVar, List, Mapping, Optional
 
-from baselines.normaliser import OBS_STD_FLOOR
-from formation_marl.validation import is_integer
-from train.common.shell import ConfigError, check_integers, check_network, check_numbers
+from train.common.config import ConfigError, NetworkConfig, choice, integer, integers, number
 from train.data.family import (
     FAMILIES,
     FORMATION_BLOCKS,
@@ -32,48 +29,40 @@ BENCHMARL_EXTRA_MESSAGE = ("the benchmarl trainer needs BenchMARL, which pins to
 
 
 @dataclass
-class BenchMARLConfig:
+class BenchMARLConfig(NetworkConfig):
     """One BenchMARL run. Every field can be set in a ``--config`` JSON file or by its flag."""
 
-    algorithm: str = "mappo"
+    algorithm: str = choice("mappo", ALGORITHMS)
     """A continuous-action BenchMARL algorithm: mappo, ippo, masac, isac, maddpg, iddpg."""
     task: str = "paper-1-v0"
     """A training task: ``paper-K-v0`` or a suite moving-target task ``paper-K-TARGET-v0``."""
-    family: Optional[str] = None
+    family: Optional[str] = choice(None, tuple(FAMILIES), optional=True)
     """A training family (``small``, ``general``) to train on instead of ``task``: its first
     ``family_formations`` formations of ``family_agents`` agents, their targets and random starts."""
-    family_agents: int = 6
+    family_agents: int = integer(6, minimum=SMALL_N_RANGE[0], maximum=SMALL_N_RANGE[1])
     """The agent count of the family's formations (BenchMARL's group has one size)."""
-    family_formations: int = 12
+    family_formations: int = integer(12, minimum=1)
     """Formations of the family; the env's rows are split over them as evenly as they divide."""
-    frames: int = 1_200_000
+    frames: int = integer(1_200_000, minimum=1)
     """Environment frames in total (BenchMARL's ``max_n_frames``: one frame is one step of a formation)."""
-    seed: int = 0
-    """Seeds BenchMARL (torch, the networks) and the simulator's starts."""
-    horizon: int = 200
+    horizon: int = integer(200, minimum=1)
     """Steps per training episode (truncated, bootstrapped); BenchMARL also evaluates this long."""
-    num_envs: int = 60
+    num_envs: int = integer(60, minimum=1)
     """Formations simulated in one env (BenchMARL's ``n_envs_per_worker``)."""
-    frames_per_batch: int = 6_000
+    frames_per_batch: int = integer(6_000, minimum=1)
     """Frames collected per iteration (a multiple of ``num_envs``)."""
-    hidden_sizes: List[int] = field(default_factory=lambda: [256, 256])
+    hidden_sizes: List[int] = integers(lambda: [256, 256], minimum=1, non_empty=True)
     """Hidden widths of the actor and the critic (BenchMARL's ``MlpConfig.num_cells``)."""
-    activation: str = "tanh"
-    """``tanh`` or ``relu``: the hidden activation of the actor and the critic."""
-    learning_rate: Optional[float] = None
+    learning_rate: Optional[float] = number(None, above=0, optional=True)
     """Adam's learning rate; None: BenchMARL's experiment default (5e-5)."""
-    evaluation_every: int = 120_000
+    evaluation_every_frames: int = integer(120_000, minimum=1)
     """Frames between BenchMARL's evaluations, each also a policy snapshot (a multiple of ``frames_per_batch``)."""
-    evaluation_episodes: int = 8
+    evaluation_episodes: int = integer(8, minimum=1)
     """Episodes of each BenchMARL evaluation (formations stepped together)."""
-    obs_std_floor: float = OBS_STD_FLOOR
-    """The normaliser never divides an observation by less than this."""
-    normaliser_episodes: int = 16
+    normaliser_episodes: int = integer(16, minimum=0)
     """Expert episodes of ``horizon`` steps whose observations fit the normaliser (0: no normaliser)."""
-    backend: str = "numpy"
+    backend: str = choice("numpy", ("numpy", "numba", "auto"))
     """The simulator's backend: ``numpy`` (its threads do not contend with torch's), ``numba`` or ``auto``."""
-    threads: int = 1
-    """torch CPU threads."""
     experiment_file: Optional[str] = None
     """A BenchMARL experiment YAML file to start from instead of BenchMARL's default."""
     algorithm_file: Optional[str] = None
@@ -85,35 +74,19 @@ class BenchMARLConfig:
     overrides: List[str] = field(default_factory=list)
     """``SECTION.FIELD=VALUE`` entries applied last (SECTION: experiment, algorithm, model, critic_model; VALUE: YAML)."""
 
-    def validate(self) -> BenchMARLConfig:
-        """Check every field; :class:`ConfigError` naming the first bad one."""
-        if self.algorithm not in ALGORITHMS:
-            raise ConfigError(f"algorithm must be one of {', '.join(ALGORITHMS)}, got {self.algorithm!r}")
+    RENAMED: ClassVar[Mapping[str, str]] = {"evaluation_every": "evaluation_every_frames"}
+
+    def check(self) -> None:
+        """The checks across fields."""
         try:
             training_task_scenario(self.task)
         except ValueError as error:
             raise ConfigError(f"task: {error}") from None
-        if self.family is not None:
-            if self.family not in FAMILIES:
-                raise ConfigError(f"family must be one of {', '.join(FAMILIES)} or None, got {self.family!r}")
-            if not is_integer(self.family_agents) or not SMALL_N_RANGE[0] <= self.family_agents <= SMALL_N_RANGE[1]:
-                raise ConfigError(f"family_agents must be an integer in {SMALL_N_RANGE[0]}..{SMALL_N_RANGE[1]}, "
-                                  f"got {self.family_agents!r}")
-            check_integers(self, ("family_formations",), 1)
-        check_integers(self, ("frames", "horizon", "num_envs", "frames_per_batch", "evaluation_every",
-                              "evaluation_episodes", "threads"), 1)
-        check_integers(self, ("seed", "normaliser_episodes"), 0)
-        check_numbers(self, (("obs_std_floor", 0.0, math.inf),))
-        if self.learning_rate is not None:
-            check_numbers(self, (("learning_rate", 1e-12, math.inf),))
         if self.frames_per_batch % self.num_envs:
             raise ConfigError(f"frames_per_batch ({self.frames_per_batch}) must be a multiple of num_envs ({self.num_envs})")
-        if self.evaluation_every % self.frames_per_batch:
-            raise ConfigError(f"evaluation_every ({self.evaluation_every}) must be a multiple of frames_per_batch "
+        if self.evaluation_every_frames % self.frames_per_batch:
+            raise ConfigError(f"evaluation_every_frames ({self.evaluation_every_frames}) must be a multiple of frames_per_batch "
                               f"({self.frames_per_batch})")
-        if self.backend not in ("numpy", "numba", "auto"):
-            raise ConfigError(f"backend must be 'numpy', 'numba' or 'auto', got {self.backend!r}")
-        check_network(self)
         for name in ("experiment_file", "algorithm_file", "model_file", "critic_model_file"):
             path = getattr(self, name)
             if path is not None and not os.path.isfile(path):
@@ -123,7 +96,6 @@ class BenchMARLConfig:
             if section not in OVERRIDE_SECTIONS or "=" not in rest or not rest.partition("=")[0]:
                 raise ConfigError(f"overrides: {entry!r} is not SECTION.FIELD=VALUE with SECTION one of "
                                   f"{', '.join(OVERRIDE_SECTIONS)}")
-        return self
 
     def scenarios(self) -> List[TrainingScenario]:
         """The training formations: the task's one, or the family's first ``family_formations``

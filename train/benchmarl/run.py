@@ -98,7 +98,7 @@ def build_experiment(config: BenchMARLConfig, save_folder: str, callbacks: List[
         setattr(experiment, f"{prefix}_collected_frames_per_batch", config.frames_per_batch)
         setattr(experiment, f"{prefix}_n_envs_per_worker", config.num_envs)
     experiment.max_n_frames = config.frames
-    experiment.evaluation_interval = config.evaluation_every
+    experiment.evaluation_interval = config.evaluation_every_frames
     experiment.evaluation_episodes = config.evaluation_episodes
     if config.learning_rate is not None:
         experiment.lr = config.learning_rate

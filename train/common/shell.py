@@ -27,20 +27,18 @@ from __future__ import annotations
 import dataclasses
 import fnmatch
 import json
-import math
 import os
 import shutil
 import sys
 from dataclasses import dataclass
-from typing import Any, Callable, Dict, Generic, Mapping, Optional, Sequence, Tuple, Type, TypeVar
+from typing import Any, Callable, Dict, Generic, Mapping, Optional, Sequence, Tuple, TypeVar
 
 import tyro
 from typing_extensions import Annotated
 
-from formation_marl import EnvConfig, __version__
-from formation_marl.controller import ExpertGains
+from formation_marl import __version__
 from formation_marl.io import atomic_write, atomic_write_text
-from formation_marl.validation import is_integer, is_real_number
+from train.common.config import ConfigError, config_from_values, read_config_file
 
 __all__ = [
     "ConfigError",
@@ -50,14 +48,6 @@ __all__ = [
     "TENSORBOARD_FOLDER",
     "Trainer",
     "RunFolder",
-    "read_config_file",
-    "config_from_values",
-    "check_integers",
-    "check_numbers",
-    "check_network",
-    "law_gains",
-    "parse_env_fields",
-    "check_env_fields",
     "parse_trainer_command",
     "run_trainer_command",
     "resume_command",
@@ -74,10 +64,6 @@ PREVIOUS_SUFFIX = ".previous"
 SHELL_OUTPUTS = (RUN_FILE, CONFIG_FILE, LOG_FILE, TENSORBOARD_FOLDER)
 
 ConfigT = TypeVar("ConfigT")
-
-
-class ConfigError(ValueError):
-    """A configuration value or file that cannot start a run; the message names the field or file."""
 
 
 @dataclass(frozen=True)
@@ -201,116 +187,6 @@ class RunFolder:
         import torch  # torch is heavy; the shell parses flags without it
 
         return self.save(relative_path, lambda temporary: torch.save(payload, temporary))
-
-
-def read_config_file(path: str, config_class: type) -> Dict[str, Any]:
-    """The fields in the JSON config file ``path`` for ``config_class``; :class:`ConfigError`
-    naming the file when it is missing, unreadable, not a JSON object, or has a key that is
-    not a field."""
-    try:
-        with open(path, encoding="utf-8") as stream:
-            values = json.load(stream)
-    except FileNotFoundError:
-        raise ConfigError(f"config file not found: {path}") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as reason:
-        raise ConfigError(f"cannot read config file {path}: {reason}") from None
-    if not isinstance(values, dict):
-        raise ConfigError(f"config file {path} must hold a JSON object, got {type(values).__name__}")
-    known = sorted(field.name for field in dataclasses.fields(config_class))
-    unknown = sorted(set(values) - set(known))
-    if unknown:
-        raise ConfigError(f"config file {path}: unknown key(s) {unknown}; known keys: {known}")
-    return values
-
-
-def check_integers(config: Any, names: Sequence[str], minimum: int) -> None:
-    """Each field in ``names`` is an integer ``>= minimum``; :class:`ConfigError` naming the first that is not."""
-    for name in names:
-        value = getattr(config, name)
-        if not is_integer(value) or value < minimum:
-            raise ConfigError(f"{name} must be an integer >= {minimum}, got {value!r}")
-
-
-def check_ring_sizes(config: Any, name: str, minimum: int = 13) -> None:
-    """The field ``name`` is a list of integers ``>= minimum`` (ring sizes); it is replaced by its
-    sorted distinct values. :class:`ConfigError` naming the field and the value otherwise."""
-    value = getattr(config, name)
-    if not isinstance(value, (list, tuple)) or not all(is_integer(count) and count >= minimum for count in value):
-        raise ConfigError(f"{name} must be a list of integers >= {minimum}, got {value!r}")
-    setattr(config, name, sorted({int(count) for count in value}))
-
-
-def check_numbers(config: Any, bounds: Sequence[Tuple[str, float, float]]) -> None:
-    """Each ``(name, low, high)``: the field is a finite number in ``[low, high]``."""
-    for name, low, high in bounds:
-        value = getattr(config, name)
-        if not is_real_number(value) or not math.isfinite(value) or not low <= value <= high:
-            raise ConfigError(f"{name} must be a number in [{low}, {high}], got {value!r}")
-
-
-def law_gains(config: Any, prefix: str) -> ExpertGains:
-    """The gains of the paper's law in the fields ``{prefix}lam1``, ``{prefix}lam2``, ``{prefix}mu``
-    (numbers > 0) and ``{prefix}sigma`` (finite); :class:`ConfigError` naming the first bad one."""
-    for name in ("lam1", "lam2", "mu"):
-        value = getattr(config, prefix + name)
-        if not is_real_number(value) or not 0 < value < math.inf:
-            raise ConfigError(f"{prefix}{name} must be a number > 0, got {value!r}")
-    sigma = getattr(config, prefix + "sigma")
-    if not is_real_number(sigma) or not math.isfinite(sigma):
-        raise ConfigError(f"{prefix}sigma must be a finite number, got {sigma!r}")
-    return ExpertGains(lam1=getattr(config, prefix + "lam1"), lam2=getattr(config, prefix + "lam2"),
-                       mu=getattr(config, prefix + "mu"), sigma=sigma)
-
-
-def check_network(config: Any) -> None:
-    """``hidden_sizes`` is a non-empty list of integers >= 1 (made a list of ints) and
-    ``activation`` is ``tanh`` or ``relu``."""
-    sizes = config.hidden_sizes
-    if not isinstance(sizes, (list, tuple)) or not sizes or not all(is_integer(size) and size >= 1 for size in sizes):
-        raise ConfigError(f"hidden_sizes must be a non-empty list of integers >= 1, got {sizes!r}")
-    config.hidden_sizes = [int(size) for size in sizes]
-    if config.activation not in ("tanh", "relu"):
-        raise ConfigError(f"activation must be 'tanh' or 'relu', got {config.activation!r}")
-
-
-def parse_env_fields(entries: Sequence[str], owned: Sequence[str]) -> Dict[str, Any]:
-    """The :class:`~formation_marl.EnvConfig` fields of ``FIELD=VALUE`` entries (VALUE read as
-    JSON, else kept as a string), e.g. ``observation_delay=5`` or
-    ``disturbance={"kind": "constant", "acceleration": [0.2, 0]}``; :class:`ConfigError` naming the
-    entry for a bad form or a field in ``owned`` (the trainer sets it from its own fields).
-    A config's ``validate`` checks the values once with :func:`check_env_fields`."""
-    values: Dict[str, Any] = {}
-    for entry in entries:
-        name, separator, text = str(entry).partition("=")
-        if not separator or not name:
-            raise ConfigError(f"env_fields: {entry!r} is not FIELD=VALUE")
-        if name in owned:
-            raise ConfigError(f"env_fields: {name} is set by the trainer's own fields ({', '.join(owned)}), "
-                              "not by env_fields")
-        try:
-            values[name] = json.loads(text)
-        except json.JSONDecodeError:
-            values[name] = text
-    return values
-
-
-def check_env_fields(entries: Sequence[str], owned: Sequence[str]) -> None:
-    """:func:`parse_env_fields`, and the values built into an env (on paper-1, so per-agent lists
-    need its 6 agents here); :class:`ConfigError` naming the field and value the env refuses."""
-    values = parse_env_fields(entries, owned)
-    try:
-        EnvConfig.from_kwargs({"formation": "paper-1", **values})
-    except (TypeError, ValueError) as error:
-        raise ConfigError(f"env_fields: {error}") from None
-
-
-def config_from_values(config_class: Type[ConfigT], values: Mapping[str, Any]) -> ConfigT:
-    """``config_class(**values).validate()``: the one place a config is checked."""
-    try:
-        config = config_class(**values)
-    except TypeError as error:
-        raise ConfigError(str(error)) from None
-    return config.validate()  # type: ignore[attr-defined]
 
 
 @dataclass

@@ -28,110 +28,35 @@ go into a residual's config (``formation-marl train ppo --residual --expert-lam1
 from __future__ import annotations
 
 import contextlib
-import itertools
 import json
 import math
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from multiprocessing import get_context
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, List
 
 import numpy as np
 from tqdm.auto import tqdm
 
 from baselines.checkpoints import build_mlp, save_mlp_checkpoint
 from formation_marl import __version__
-from formation_marl.controller import ExpertGains
 from formation_marl.io import atomic_write_text
-from formation_marl.prediction import EXPERT_LAWS
-from formation_marl.validation import is_real_number
-from train.common.shell import ConfigError, RunFolder, Trainer, check_integers, check_numbers, check_ring_sizes
+from train.common.shell import ConfigError, RunFolder, Trainer
 from train.data.collect import FRENET_LAYOUT
 from train.data.family import (
-    FAMILIES,
     START_ROUNDS,
     TrainingScenario,
     alternating_radii_scenarios,
     formations_and_rings,
 )
 from train.data.scoring import PAPER_GAINS, RolloutJob, law_outcome, score_row
+from train.gains.config import GainsConfig
 
 __all__ = ["GainsConfig", "GAINS_TRAINER", "fit_gains", "training_formations", "GAINS_FILE"]
 
 GAINS_FILE = "gains.json"
 GAIN_NAMES = ("lam1", "lam2", "mu")
-
-
-@dataclass
-class GainsConfig:
-    """One gain fit. Every field can be set in a ``--config`` JSON file or by its flag."""
-
-    family: str = "small"
-    """The training family whose first ``formations`` formations are scored (``small``: N 3 to 12)."""
-    formations: int = 30
-    """How many of the family's formations (its training block, never an evaluation formation)."""
-    large_agent_counts: List[int] = field(default_factory=lambda: [24, 64, 200])
-    """One ring of each size is added (``train.data.family.sized_scenarios``, near-ring starts)."""
-    alternating_formations: int = 0
-    """Formations whose radii alternate between a low and a high level
-    (``train.data.family.alternating_radii_scenarios``, random starts) added to the scored ones."""
-    episodes: int = 4
-    """Starts per formation."""
-    horizon: int = 300
-    """Control steps per episode."""
-    seed: int = 0
-    """Seeds the starts."""
-    law: str = "predictive-expert"
-    """The law whose gains are fitted: ``expert`` or ``predictive-expert``."""
-    lam1_values: List[float] = field(default_factory=lambda: [1.0, 1.5, 2.0, 3.0])
-    """Candidate values of λ1 (every combination with the other lists is scored)."""
-    lam2_values: List[float] = field(default_factory=lambda: [0.5, 1.0, 1.5, 2.0])
-    """Candidate values of λ2."""
-    mu_values: List[float] = field(default_factory=lambda: [0.5, 0.7, 1.0, 1.5])
-    """Candidate values of μ."""
-    sigma: float = -1.0
-    """The exponent σ, kept fixed."""
-    min_zero_ratio: float = 2.0
-    """A start counts where the zero policy's error is at least this many times the paper's law's."""
-    min_formation_score: Optional[float] = None
-    """Pass over candidates whose lowest training formation scores below this (1: never worse than the
-    paper's gains on any training formation); None: no floor."""
-    max_wound_ratio: Optional[float] = None
-    """Pass over candidates whose training starts end wound (winding number other than 1) more often than this
-    times the paper's law's (0.5: at most half as often); None: no limit."""
-    workers: int = 1
-    """Processes that score candidates side by side (the result does not depend on it)."""
-
-    def validate(self) -> GainsConfig:
-        """Check every field; :class:`ConfigError` naming the first bad one."""
-        if self.family not in FAMILIES:
-            raise ConfigError(f"unknown training family {self.family!r}; known families: {', '.join(FAMILIES)}")
-        check_integers(self, ("formations", "episodes", "horizon", "workers"), 1)
-        check_integers(self, ("seed", "alternating_formations"), 0)
-        check_ring_sizes(self, "large_agent_counts")
-        check_numbers(self, (("sigma", -math.inf, math.inf), ("min_zero_ratio", 1.0, math.inf)))
-        if self.max_wound_ratio is not None and (not is_real_number(self.max_wound_ratio)
-                                                 or not 0.0 <= self.max_wound_ratio < math.inf):
-            raise ConfigError(f"max_wound_ratio must be a number >= 0 or null, got {self.max_wound_ratio!r}")
-        if self.min_formation_score is not None and (not is_real_number(self.min_formation_score)
-                                                     or not math.isfinite(self.min_formation_score)):
-            raise ConfigError(f"min_formation_score must be a number or null, got {self.min_formation_score!r}")
-        if self.law not in EXPERT_LAWS:
-            raise ConfigError(f"law must be one of {list(EXPERT_LAWS)}, got {self.law!r}")
-        for name in ("lam1_values", "lam2_values", "mu_values"):
-            values = getattr(self, name)
-            if not isinstance(values, (list, tuple)) or not values or not all(
-                isinstance(value, (int, float)) and not isinstance(value, bool) and 0 < value < math.inf for value in values
-            ):
-                raise ConfigError(f"{name} must be a non-empty list of numbers > 0, got {values!r}")
-            setattr(self, name, sorted({float(value) for value in values}))
-        return self
-
-    def candidates(self) -> List[ExpertGains]:
-        """Every combination of the candidate values, in a fixed order."""
-        return [ExpertGains(lam1=lam1, lam2=lam2, mu=mu, sigma=self.sigma)
-                for lam1, lam2, mu in itertools.product(self.lam1_values, self.lam2_values, self.mu_values)]
 
 
 def training_formations(config: GainsConfig) -> List[TrainingScenario]:

@@ -1,4 +1,4 @@
-"""DAgger's round selection (:attr:`train.imitation.config.TrainConfig.select_round`): every round's
+"""DAgger's round selection (:attr:`train.imitation.config.ImitationConfig.select_round`): every round's
 learner scored, acting alone, on formations of the family it never trained on, and the best one
 shipped as ``policy.pt``."""
 
@@ -15,13 +15,13 @@ from formation_marl.io import atomic_write, atomic_write_text
 from train.common.shell import RunFolder
 from train.data.collect import closed_loop_errors
 from train.data.family import FORMATION_BLOCKS, START_ROUNDS, TrainingScenario, family_scenarios, sized_scenarios
-from train.imitation.config import TrainConfig
+from train.imitation.config import ImitationConfig
 
 __all__ = ["selection_scenarios", "round_errors", "write_selected_round"]
 
 
-def selection_scenarios(config: TrainConfig) -> List[TrainingScenario]:
-    """The formations :attr:`TrainConfig.select_round` scores rounds on: the family's validation
+def selection_scenarios(config: ImitationConfig) -> List[TrainingScenario]:
+    """The formations :attr:`ImitationConfig.select_round` scores rounds on: the family's validation
     formations (after the training ones) and one ring of each ``selection_agent_counts`` size
     from beyond the training rings."""
     first = FORMATION_BLOCKS["validation_offset"]
@@ -31,7 +31,7 @@ def selection_scenarios(config: TrainConfig) -> List[TrainingScenario]:
     return scenarios
 
 
-def round_errors(config: TrainConfig, learners: Sequence[Callable[[np.ndarray], np.ndarray]]) -> np.ndarray:
+def round_errors(config: ImitationConfig, learners: Sequence[Callable[[np.ndarray], np.ndarray]]) -> np.ndarray:
     """Per learner, the geometric mean over the selection formations (each weighted equally) of its
     closed-loop formation error relative to the expert's on the same starts (1: the expert)."""
     per_formation = []
@@ -44,7 +44,7 @@ def round_errors(config: TrainConfig, learners: Sequence[Callable[[np.ndarray], 
     return np.exp(np.where(np.isfinite(means), means, np.inf))
 
 
-def write_selected_round(config: TrainConfig, folder: RunFolder, obs_dim: int) -> str:
+def write_selected_round(config: ImitationConfig, folder: RunFolder, obs_dim: int) -> str:
     """Score the run's ``round_0.pt`` … ``round_K.pt`` with :func:`round_errors`, write every figure to
     ``round_selection.json`` and copy the best round to ``policy.pt``; returns that path."""
     names = [f"round_{index}.pt" for index in range(config.rounds + 1)]

@@ -26,7 +26,7 @@ on, ``charts/learning_rate``), it holds ``policy.pt`` (the final policy,
 ``extra``), ``round_K.pt`` after each DAgger round, ``data/round_K.npz`` (DAgger's
 learner-dependent rows) and ``state.pt``.
 
-Resume state (``state.pt``, every ``checkpoint_every`` steps): the network's and the
+Resume state (``state.pt``, every ``checkpoint_every_minibatches`` steps): the network's and the
 optimiser's state, the minibatch generator's state, the step, the DAgger round, the number of
 labels, the wall clock and the normaliser. Round 0's rows are collected again from their
 seeds and later rounds' rows are read from ``data/``, so ``formation-marl train --resume``
@@ -70,10 +70,10 @@ from train.data.family import (
     sized_scenarios,
     task_scenario,
 )
-from train.imitation.config import TrainConfig
+from train.imitation.config import ImitationConfig
 from train.imitation.round_selection import write_selected_round
 
-__all__ = ["TrainConfig", "train", "training_scenarios", "rate_jittered_rows", "sampling_weights",
+__all__ = ["ImitationConfig", "train", "training_scenarios", "rate_jittered_rows", "sampling_weights",
            "episodes_per_formation", "BC_TRAINER", "DAGGER_TRAINER",
            "STATE_FILE", "OUTPUTS"]
 
@@ -83,7 +83,7 @@ REFERENCE_GAP = 2.0 * math.pi / 12.0
 
 
 # ---------------------------------------------------------------------------- data
-def training_scenarios(config: TrainConfig, count: Optional[int] = None, first: int = 0) -> List[TrainingScenario]:
+def training_scenarios(config: ImitationConfig, count: Optional[int] = None, first: int = 0) -> List[TrainingScenario]:
     """The formations of one collection round: the task, or the family's plus the rings of ``large_agent_counts``
     and the ``alternating_formations``."""
     if config.task is not None:
@@ -94,13 +94,13 @@ def training_scenarios(config: TrainConfig, count: Optional[int] = None, first: 
     return scenarios + alternating_radii_scenarios(config.alternating_formations, first)
 
 
-def episodes_per_formation(config: TrainConfig, scenario: TrainingScenario) -> int:
+def episodes_per_formation(config: ImitationConfig, scenario: TrainingScenario) -> int:
     """Starts collected of ``scenario`` per round: ``near_ring_episodes`` for near-ring starts, else ``episodes``."""
     return config.near_ring_episodes if scenario.start_spread is not None else config.episodes
 
 
 def collect_rows(
-    config: TrainConfig,
+    config: ImitationConfig,
     scenarios: Sequence[TrainingScenario],
     round_index: int,
     learner: Optional[Callable[[np.ndarray], np.ndarray]] = None,
@@ -113,7 +113,7 @@ def collect_rows(
     for scenario in scenarios:
         episodes = collect(scenario, config.horizon, episodes_per_formation(config, scenario), config.seed, noise=noise,
                            round_index=round_index, learner=learner, beta=beta, record_state=False,
-                           teacher=config.teacher, teacher_gains=config.teacher_gains)
+                           teacher=config.law, teacher_gains=config.gains)
         rows, targets = flat_rows(episodes)
         observations.append(rows.astype(np.float32))
         labels.append(targets.astype(np.float32))
@@ -121,7 +121,7 @@ def collect_rows(
             rng = seed_stream("rate_jitter", config.seed, *scenario.seed_key, round_index)
             env_config = scenario.env_config(config.horizon)
             moved, moved_labels = rate_jittered_rows(rows, config.rate_jitter, rng, env_config.max_acceleration_bound,
-                                                     config.teacher, env_config.dt, config.teacher_gains)
+                                                     config.law, env_config.dt, config.gains)
             observations.append(moved.astype(np.float32))
             labels.append(moved_labels.astype(np.float32))
         if progress is not None:
@@ -143,7 +143,7 @@ def rate_jittered_rows(observations: np.ndarray, jitter: float, rng: np.random.G
 
 def sampling_weights(observations: np.ndarray, power: float, balance_power: float = 0.0) -> np.ndarray:
     """``max((REFERENCE_GAP / s)^power, 1) · (s / REFERENCE_GAP)^balance_power`` per row, ``s`` the mean of its
-    two desired gaps (see :attr:`TrainConfig.gap_weight_power` and :attr:`TrainConfig.formation_balance_power`)."""
+    two desired gaps (see :attr:`ImitationConfig.gap_weight_power` and :attr:`ImitationConfig.formation_balance_power`)."""
     if power == 0 and balance_power == 0:
         return np.ones(observations.shape[0])
     mean_gap = 0.5 * (observations[:, FRENET_LAYOUT["desired_gap_next"]][:, 0]
@@ -159,7 +159,7 @@ LOG_COLUMNS = ("round", "losses/imitation_loss", "losses/validation_loss", "char
 class _ImitationRun:
     """The mutable state of one run: network, optimiser, data, generators, progress."""
 
-    def __init__(self, config: TrainConfig, folder: RunFolder):
+    def __init__(self, config: ImitationConfig, folder: RunFolder):
         import torch
 
         self.torch = torch
@@ -303,8 +303,8 @@ class _ImitationRun:
             if progress is not None:
                 progress.update(1)
             self.seconds = time.perf_counter() - started
-            if self.step % config.log_every == 0 or self.step == last_step:
-                rows = self.step % config.log_every or config.log_every
+            if self.step % config.log_every_minibatches == 0 or self.step == last_step:
+                rows = self.step % config.log_every_minibatches or config.log_every_minibatches
                 self.logger.log(step=self.step, agent_steps=self.labels, wall_seconds=self.seconds, round=self.round,
                                 **{"losses/imitation_loss": running_loss / rows,
                                    "losses/validation_loss": self.validation_loss(),
@@ -312,7 +312,7 @@ class _ImitationRun:
                 running_loss = 0.0
                 if progress is not None:
                     progress.set_postfix(loss=f"{float(loss.detach()):.3g}")
-            if self.step % config.checkpoint_every == 0 or self.step == last_step:
+            if self.step % config.checkpoint_every_minibatches == 0 or self.step == last_step:
                 self.save_state()
         return True
 
@@ -392,7 +392,7 @@ def _load_round_data(folder: RunFolder, round_index: int) -> Optional[Tuple[np.n
         return data["observations"], data["labels"]
 
 
-def _initial_rows(config: TrainConfig, show_progress: bool) -> Tuple[Tuple[np.ndarray, np.ndarray], Optional[Tuple[np.ndarray, np.ndarray]]]:
+def _initial_rows(config: ImitationConfig, show_progress: bool) -> Tuple[Tuple[np.ndarray, np.ndarray], Optional[Tuple[np.ndarray, np.ndarray]]]:
     """Round 0's training rows, and the validation rows (``None`` when there are none)."""
     if config.dataset is not None:
         episodes = load_dataset(config.dataset).episodes
@@ -417,7 +417,7 @@ def _initial_rows(config: TrainConfig, show_progress: bool) -> Tuple[Tuple[np.nd
     return training, collect_rows(small, validation_scenarios, START_ROUNDS["validation"])
 
 
-def train(config: TrainConfig, out: str, resume: bool = False, stop_at_step: Optional[int] = None,
+def train(config: ImitationConfig, out: str, resume: bool = False, stop_at_step: Optional[int] = None,
           show_progress: bool = True) -> str:
     """Run the validated ``config`` into the folder ``out``; returns the path of ``policy.pt``.
 
@@ -433,7 +433,7 @@ def train(config: TrainConfig, out: str, resume: bool = False, stop_at_step: Opt
     return _train(config, folder, resume, show_progress, stop_at_step)
 
 
-def _train(config: TrainConfig, folder: RunFolder, resume: bool, show_progress: bool,
+def _train(config: ImitationConfig, folder: RunFolder, resume: bool, show_progress: bool,
            stop_at_step: Optional[int] = None) -> str:
     run = _ImitationRun(config, folder)
     # Round 0 is collected again on resume (seeded, so the same rows); only the learner-dependent
@@ -486,5 +486,5 @@ def _train(config: TrainConfig, folder: RunFolder, resume: bool, show_progress: 
 
 OUTPUTS = (TRAINING_CHECKPOINT, STATE_FILE, DATA_FOLDER, "round_*.pt", "round_selection.json")
 _DESCRIPTION = "Imitation learning of the limit-cycle expert (one MLP shared by every agent): "
-BC_TRAINER = Trainer("bc", TrainConfig, _DESCRIPTION + "behaviour cloning.", _train, OUTPUTS, {"algorithm": "bc"})
-DAGGER_TRAINER = Trainer("dagger", TrainConfig, _DESCRIPTION + "DAgger.", _train, OUTPUTS, {"algorithm": "dagger"})
+BC_TRAINER = Trainer("bc", ImitationConfig, _DESCRIPTION + "behaviour cloning.", _train, OUTPUTS, {"algorithm": "bc"})
+DAGGER_TRAINER = Trainer("dagger", ImitationConfig, _DESCRIPTION + "DAgger.", _train, OUTPUTS, {"algorithm": "dagger"})

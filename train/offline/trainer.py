@@ -19,7 +19,7 @@ A run is a :mod:`train.common.shell` run folder: the shell's ``config.json``, ``
 where the algorithm has them), ``policy.pt`` (the actor with the action scale folded into
 its last layer, :mod:`baselines.checkpoints` format, the config and the data set's
 ``dataset_id``, ``quality`` and ``behaviour_score`` in ``extra``; ``formation-marl eval
---policy DIR`` scores it) and ``state.pt`` every ``checkpoint_every`` steps (every network,
+--policy DIR`` scores it) and ``state.pt`` every ``checkpoint_every_minibatches`` steps (every network,
 optimiser, the generator, the step and the scales), from which ``formation-marl train
 --resume DIR`` continues to the same final weights as an uninterrupted run (tested).
 """
@@ -118,11 +118,11 @@ class _OfflineRun:
             self.seconds = time.perf_counter() - started
             if progress is not None:
                 progress.update(1)
-            if self.step % config.log_every == 0 or self.step == config.steps:
+            if self.step % config.log_every_minibatches == 0 or self.step == config.steps:
                 logger.log(step=self.step, agent_steps=self.data.size, wall_seconds=self.seconds,
                            **{name: float(np.mean(values)) for name, values in sums.items()})
                 sums = {}
-            if self.step % config.checkpoint_every == 0 or self.step == config.steps:
+            if self.step % config.checkpoint_every_minibatches == 0 or self.step == config.steps:
                 self.save_state()
         return True
 

@@ -268,7 +268,7 @@ class ResidualActions(VecEnvWrapper):
 def wrap_rows(venv: VecEnv, config: PPOConfig) -> VecEnvWrapper:
     """The rows as the normaliser sees them: the residual action (if any), then the reward transform."""
     if config.residual:
-        venv = ResidualActions(venv, config.gate_scale, residual_gains(config), config.residual_law, config.dt)
+        venv = ResidualActions(venv, config.residual_gate_scale, residual_gains(config), config.law, config.dt)
     return reward_transform(venv, config)
 
 

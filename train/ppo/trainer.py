@@ -35,13 +35,13 @@ clipped (``clip_obs`` is 10⁶), so the exported network sees what the SB3 model
   ``charts/episodes`` and ``charts/abs_radial_error_at_episode_ends``, ``charts/action_std``,
   ``losses/policy_loss``, ``losses/value_loss``, ``charts/approx_kl``,
   ``charts/clip_fraction``, ``charts/learning_rate``;
-* ``snapshots/step_XXXXXXXXXX.pt`` — the exported policy every ``snapshot_every`` agent-steps,
+* ``snapshots/step_XXXXXXXXXX.pt`` — the exported policy every ``snapshot_every_agent_steps`` agent-steps,
   its step and training wall clock in ``extra`` (``formation-marl curves`` scores them on
   the suite's held-out starts, so the training clock holds training only);
 * ``snapshot_selection.json`` — with ``select_snapshot``, every snapshot's score against the
   paper's law on held-out training formations (:func:`train.data.scoring.score_learners`), its lowest
   formation and wound fraction, and which snapshot ``policy.pt`` is (the highest score);
-* ``checkpoint/`` — every ``checkpoint_every`` agent-steps, the resume state: SB3's model
+* ``checkpoint/`` — every ``checkpoint_every_agent_steps`` agent-steps, the resume state: SB3's model
   (weights and optimiser) and ``VecNormalize`` statistics as SB3 saves them, and
   ``state.pt`` holding the agent-step count, the rollout index, the wall clock, the rows'
   state (:meth:`train.ppo.envs.TaskVecEnv.get_state`: simulator arrays and counters), the
@@ -55,7 +55,7 @@ clipped (``clip_obs`` is 10⁶), so the exported network sees what the SB3 model
 The policy's mean network is the BC network (same layers, same weights, and the BC
 normaliser kept fixed for the whole run), so the PPO policy's deterministic action equals
 the BC action at step 0. The value network starts from SB3's orthogonal initialisation and
-learns alone for the first ``critic_warmup_steps`` agent-steps (the policy is frozen, so
+learns alone for the first ``critic_warmup_agent_steps`` agent-steps (the policy is frozen, so
 PPO's first updates do not follow a random critic's advantages); the action noise starts at
 ``exp(init_log_std)`` in every component and is learned afterwards.
 """
@@ -143,8 +143,8 @@ def export_policy(path: str, model: Any, normalizer: Any, config: PPOConfig, ext
     metadata.update(extra or {})
     residual = None
     if config.residual:
-        residual = {"gate_scale": config.gate_scale, "expert_gains": dataclasses.asdict(residual_gains(config)),
-                    "law": config.residual_law, "dt": config.dt if config.residual_law == "predictive-expert" else None}
+        residual = {"gate_scale": config.residual_gate_scale, "expert_gains": dataclasses.asdict(residual_gains(config)),
+                    "law": config.law, "dt": config.dt if config.law == "predictive-expert" else None}
     save_mlp_checkpoint(path, network, statistics.mean.size, hidden_sizes, activation, obs_mean=statistics.mean,
                         obs_std=statistics.divisor, extra=metadata, residual=residual)
     return path
@@ -310,10 +310,10 @@ class _PPOCallback(BaseCallback):
 
     def _on_training_start(self) -> None:
         run, step = self.run, self.model.num_timesteps
-        self.next_checkpoint = _next_multiple(step, run.config.checkpoint_every)
-        self.next_snapshot = _next_multiple(step, run.config.snapshot_every)
+        self.next_checkpoint = _next_multiple(step, run.config.checkpoint_every_agent_steps)
+        self.next_snapshot = _next_multiple(step, run.config.snapshot_every_agent_steps)
         self.last_logged = step
-        if step == 0 and run.config.snapshot_every > 0:
+        if step == 0 and run.config.snapshot_every_agent_steps > 0:
             run.snapshot(self.model)
 
     def _on_rollout_start(self) -> None:
@@ -322,16 +322,16 @@ class _PPOCallback(BaseCallback):
         if step > self.last_logged:
             run.log(model)
             self.last_logged = step
-        _set_policy_trainable(model.policy, step >= run.config.critic_warmup_steps)
+        _set_policy_trainable(model.policy, step >= run.config.critic_warmup_agent_steps)
         rows = raw_env(model.get_env())
         if isinstance(rows, FamilyVecEnv) and run.iteration % run.config.resample_every == 0 and run.iteration > 0:
             rows.request_resample()
         if step >= self.next_snapshot:
             run.snapshot(model)
-            self.next_snapshot = _next_multiple(step, run.config.snapshot_every)
+            self.next_snapshot = _next_multiple(step, run.config.snapshot_every_agent_steps)
         if step >= self.next_checkpoint:
             run.save_checkpoint(model)
-            self.next_checkpoint = _next_multiple(step, run.config.checkpoint_every)
+            self.next_checkpoint = _next_multiple(step, run.config.checkpoint_every_agent_steps)
         run.iteration += 1
 
     def _on_step(self) -> bool:
@@ -436,7 +436,7 @@ def _train(config: PPOConfig, folder: RunFolder, resume: bool, show_progress: bo
     logger.close()
     _save_model(folder, MODEL_FILE, model)
     folder.save(VECNORMALIZE_FILE, lambda temporary: model.get_env().save(temporary))
-    if config.snapshot_every > 0:
+    if config.snapshot_every_agent_steps > 0:
         export_policy(folder.file(SNAPSHOT_FOLDER, f"step_{model.num_timesteps:010d}.pt"), model, model.get_env(),
                       config, {"step": int(model.num_timesteps), "train_seconds": round(run.seconds, 1)})
     if config.select_snapshot:

@@ -130,7 +130,7 @@ def build_algorithm_config(config: RLlibConfig, normaliser: ObservationNormalise
         # Batches and minibatches in agent-steps, as the SB3 trainer counts them.
         .multi_agent(policies={POLICY_ID}, policy_mapping_fn=_map_to_shared_policy, count_steps_by="agent_steps")
         .rl_module(rl_module_spec=MultiRLModuleSpec(rl_module_specs={POLICY_ID: RLModuleSpec(model_config=model_config)}))
-        .training(lr=config.lr, gamma=config.gamma, lambda_=config.gae_lambda,
+        .training(lr=config.learning_rate, gamma=config.gamma, lambda_=config.gae_lambda,
                   train_batch_size_per_learner=config.train_batch_size, minibatch_size=config.minibatch_size,
                   num_epochs=config.num_epochs, clip_param=config.clip_param, entropy_coeff=config.entropy_coeff,
                   vf_clip_param=config.vf_clip_param)
@@ -381,7 +381,7 @@ def _train(config: RLlibConfig, folder: RunFolder, resume: bool) -> str:
             })
             folder.save_json(PIDS_FILE, _env_runner_pids(algorithm))
             print(f"iteration {iteration}/{config.iterations}: {steps} agent-steps, {time.perf_counter() - before:.3g} s")
-            if iteration % config.checkpoint_every == 0 or iteration >= config.iterations:
+            if iteration % config.checkpoint_every_iterations == 0 or iteration >= config.iterations:
                 module = algorithm.get_module(POLICY_ID)
                 # ``step`` and ``train_seconds`` are what ``formation-marl curves`` reads from a snapshot.
                 extra = {"iteration": iteration, "step": steps, "train_seconds": round(total, 3)}
@@ -432,6 +432,7 @@ def _load_snapshot_index(folder: RunFolder) -> List[Dict[str, Any]]:
 
 
 def _run(config: RLlibConfig, folder: RunFolder, resume: bool, show_progress: bool) -> str:
+    torch.set_num_threads(config.threads)  # the driver's learner; env runners keep one thread each
     return _train(config, folder, resume)
 
 
