@@ -122,7 +122,7 @@ def test_train_benchmarl_on_a_family_trains_on_its_formations_of_one_agent_count
                            "--family-formations", "3", *TINY, "--out", str(out), "--no-progress"]) == 0
     assert "small-family-n5" in json.loads((out / "benchmarl.marl-eval.json").read_text())["formation_marl"]
     policy = TorchMLPPolicy(str(out / "policy.pt"), 23)
-    assert policy.extra["task"] == "small-family-n5"
+    assert policy.extra["source"] == "small-family-n5" and policy.extra["trainer"] == "benchmarl"
     with pytest.raises(ConfigError, match=r"family_agents must be an integer in \[3, 12\], got 40"):
         _config(family="small", family_agents=40)
 

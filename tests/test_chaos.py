@@ -27,13 +27,13 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 KILLS = 3
 TRAINERS = {
     "bc": ["--task", "paper-1", "--episodes", "2", "--horizon", "20", "--hidden-sizes", "16", "--batch-size", "64",
-           "--steps", "3000", "--log-every", "50", "--checkpoint-every", "100", "--seed", "5"],
+           "--steps", "3000", "--log-every-minibatches", "50", "--checkpoint-every-minibatches", "100", "--seed", "5"],
     "dagger": ["--task", "paper-1", "--episodes", "2", "--horizon", "20", "--hidden-sizes", "16", "--batch-size", "64",
-               "--steps", "1200", "--rounds", "3", "--steps-per-round", "600", "--log-every", "50",
-               "--checkpoint-every", "100", "--seed", "5"],
+               "--steps", "1200", "--rounds", "3", "--steps-per-round", "600", "--log-every-minibatches", "50",
+               "--checkpoint-every-minibatches", "100", "--seed", "5"],
     "ppo": ["--task", "paper-1", "--timesteps", "40000", "--num-envs", "4", "--n-steps", "64", "--batch-size", "512",
-            "--n-epochs", "2", "--hidden-sizes", "16", "--horizon", "60", "--checkpoint-every", "3000",
-            "--snapshot-every", "0", "--seed", "5"],
+            "--n-epochs", "2", "--hidden-sizes", "16", "--horizon", "60", "--checkpoint-every-agent-steps", "3000",
+            "--snapshot-every-agent-steps", "0", "--seed", "5"],
 }
 # The log row a kill waits for, as a fraction of the run's last step (drawn from a seeded generator).
 LAST_STEP = {"bc": 3000, "dagger": 3000, "ppo": 40000}

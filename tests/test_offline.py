@@ -16,7 +16,7 @@ from train.data.datasets import NATIVE_FILE, collect_dataset, load_native, write
 from train.data.family import task_scenario
 from train.offline.trainer import OfflineConfig, train
 
-TINY = dict(steps=40, hidden_sizes=[16, 16], batch_size=64, checkpoint_every=10, log_every=10, seed=2)
+TINY = dict(steps=40, hidden_sizes=[16, 16], batch_size=64, checkpoint_every_minibatches=10, log_every_minibatches=10, seed=2)
 
 
 @pytest.fixture(scope="module")

@@ -28,7 +28,7 @@ OBS_DIM = 23
 
 def small_config(**overrides):
     values = dict(task="paper-1", timesteps=1536, num_envs=2, n_steps=32, batch_size=128, n_epochs=2,
-                  hidden_sizes=[16, 16], horizon=50, checkpoint_every=768, snapshot_every=768, seed=3)
+                  hidden_sizes=[16, 16], horizon=50, checkpoint_every_agent_steps=768, snapshot_every_agent_steps=768, seed=3)
     values.update(overrides)
     return PPOConfig(**values)
 
@@ -134,7 +134,7 @@ def test_warm_start_reproduces_the_bc_actions(tmp_path):
     bc = bc_checkpoint(str(tmp_path / "bc.pt"))
     out = str(tmp_path / "warm")
     # The critic warms up for the whole run: the policy must still be the BC network at the end.
-    config = small_config(init=str(tmp_path / "bc.pt"), hidden_sizes=[8], critic_warmup_steps=10_000, init_log_std=-2.0)
+    config = small_config(init=str(tmp_path / "bc.pt"), hidden_sizes=[8], critic_warmup_agent_steps=10_000, init_log_std=-2.0)
     train_ppo(config, out, show_progress=False)
     rows = observations(count=4).reshape(-1, OBS_DIM)
     for path in (os.path.join(out, "snapshots", "step_0000000000.pt"), os.path.join(out, "policy.pt")):
@@ -160,7 +160,7 @@ def test_killed_run_resumes_to_the_uninterrupted_weights(trained_run, tmp_path):
 def test_family_rows_stay_fixed_across_formation_redraws(tmp_path):
     out = str(tmp_path / "family")
     config = small_config(task=None, family="small", envs_per_agent_count=1, resample_every=1, timesteps=600, n_steps=8,
-                          batch_size=75, snapshot_every=0)
+                          batch_size=75, snapshot_every_agent_steps=0)
     train_ppo(config, out, show_progress=False)
     assert os.path.isfile(os.path.join(out, "policy.pt"))
 

@@ -39,8 +39,8 @@ GAINS = {"lam1": 1.0, "lam2": 1.0, "mu": 1.0, "sigma": -1.0}
 
 
 def tiny_residual(**overrides) -> PPOConfig:
-    values = dict(family="small", large_agent_counts=[16], residual=True, timesteps=1200, n_steps=4, batch_size=256,
-                  n_epochs=1, envs_per_agent_count=1, hidden_sizes=[8], snapshot_every=0, checkpoint_every=600,
+    values = dict(family="small", large_agent_counts=[16], residual_gate_scale=0.05, timesteps=1200, n_steps=4, batch_size=256,
+                  n_epochs=1, envs_per_agent_count=1, hidden_sizes=[8], snapshot_every_agent_steps=0, checkpoint_every_agent_steps=600,
                   horizon=20, seed=2)
     values.update(overrides)
     return PPOConfig(**values).validate()
@@ -94,7 +94,7 @@ def test_bad_residual_fields_are_refused_naming_them(tmp_path):
 
 def test_step_zero_of_a_residual_run_is_the_expert_exactly(tmp_path):
     # The step-0 snapshot is written before the first rollout is trained on.
-    config = tiny_residual(timesteps=1, snapshot_every=1, checkpoint_every=10_000)
+    config = tiny_residual(timesteps=1, snapshot_every_agent_steps=1, checkpoint_every_agent_steps=10_000)
     out0 = str(tmp_path / "run0")
     train_ppo(config, out0, show_progress=False)
     snapshot = os.path.join(out0, "snapshots", "step_0000000000.pt")
@@ -130,8 +130,8 @@ FITTED = {"lam1": 2.0, "lam2": 1.5, "mu": 0.7, "sigma": -1.0}
 
 
 def test_step_zero_of_a_residual_on_the_predictive_law_with_other_gains_is_that_law_exactly(tmp_path):
-    config = tiny_residual(timesteps=1, snapshot_every=1, checkpoint_every=10_000, residual_law="predictive-expert",
-                           expert_lam1=2.0, expert_lam2=1.5, expert_mu=0.7)
+    config = tiny_residual(timesteps=1, snapshot_every_agent_steps=1, checkpoint_every_agent_steps=10_000, law="predictive-expert",
+                           law_lam1=2.0, law_lam2=1.5, law_mu=0.7)
     out = str(tmp_path / "run")
     train_ppo(config, out, show_progress=False)
     env = fm.batched_env(4, formation="paper-2", target="figure-eight")
@@ -194,10 +194,10 @@ def test_a_predictive_residual_without_a_control_period_is_refused(tmp_path):
 
 
 @pytest.mark.parametrize("overrides, message", [
-    ({"residual_law": "oracle"}, "residual_law must be one of ['expert', 'predictive-expert'], got 'oracle'"),
-    ({"expert_lam1": 0.0}, "expert_lam1 must be a number > 0, got 0.0"),
-    ({"expert_sigma": float("nan")}, "expert_sigma must be a finite number, got nan"),
-    ({"residual": False, "expert_mu": 2.0}, "expert_mu sets the law under a residual policy: give residual too"),
+    ({"law": "oracle"}, "law must be one of ['expert', 'predictive-expert'], got 'oracle'"),
+    ({"law_lam1": 0.0}, "law_lam1 must be a number > 0, got 0.0"),
+    ({"law_sigma": float("nan")}, "law_sigma must be a finite number, got nan"),
+    ({"residual_gate_scale": None, "law_mu": 2.0}, "law_mu sets the law under a residual policy: give residual_gate_scale too"),
 ])
 def test_bad_residual_law_fields_are_refused_naming_them(overrides, message):
     with pytest.raises(ConfigError, match=f"^{re.escape(message)}$"):
@@ -205,7 +205,7 @@ def test_bad_residual_law_fields_are_refused_naming_them(overrides, message):
 
 
 def test_snapshot_selection_writes_the_best_snapshot_and_scores_step_zero_as_the_law(tmp_path):
-    config = tiny_residual(timesteps=1200, snapshot_every=400, checkpoint_every=10_000, horizon=150, select_snapshot=True,
+    config = tiny_residual(timesteps=1200, snapshot_every_agent_steps=400, checkpoint_every_agent_steps=10_000, horizon=150, select_snapshot=True,
                            selection_formations=2, selection_agent_counts=[16], selection_episodes=2)
     out = str(tmp_path / "run")
     path = train_ppo(config, out, show_progress=False)
@@ -225,8 +225,8 @@ def test_snapshot_selection_writes_the_best_snapshot_and_scores_step_zero_as_the
 @pytest.mark.parametrize("overrides, message", [
     ({"select_snapshot": True, "family": None, "task": "paper-1", "large_agent_counts": []},
      "select_snapshot scores snapshots on a family's formations: give family too"),
-    ({"select_snapshot": True, "snapshot_every": 0}, "select_snapshot chooses among the snapshots: snapshot_every must be > 0"),
-    ({"select_snapshot": True, "snapshot_every": 400, "env_fields": ["observation_delay=2"]},
+    ({"select_snapshot": True, "snapshot_every_agent_steps": 0}, "select_snapshot chooses among the snapshots: snapshot_every_agent_steps must be > 0"),
+    ({"select_snapshot": True, "snapshot_every_agent_steps": 400, "env_fields": ["observation_delay=2"]},
      "select_snapshot scores snapshots under the suite's conditions (dt 0.05, no env_fields): leave both at their defaults"),
     ({"selection_episodes": 0}, "selection_episodes must be an integer >= 1, got 0"),
 ])

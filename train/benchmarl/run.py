@@ -21,12 +21,12 @@ from benchmarl.experiment.callback import Callback
 from benchmarl.models.mlp import Mlp, MlpConfig
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from baselines.checkpoints import TRAINING_CHECKPOINT, TorchMLPPolicy, build_mlp, save_mlp_checkpoint
+from baselines.checkpoints import TRAINING_CHECKPOINT, TorchMLPPolicy, build_mlp
 from baselines.normaliser import ObservationNormaliser
-from formation_marl import __version__
 from formation_marl.torchrl import GROUP
 from train.benchmarl.config import ALGORITHMS, BenchMARLConfig
 from train.benchmarl.task import FormationTaskClass, make_family_task, make_task
+from train.common.export import policy_metadata, write_policy
 from train.common.run_logger import RunLogger
 from train.common.shell import ConfigError, RunFolder
 from train.data.family import START_ROUNDS
@@ -161,12 +161,8 @@ def export_policy(path: str, experiment: Experiment, config: BenchMARLConfig, ex
     """Write the actor's deterministic action to ``path`` as a ``.pt`` checkpoint (with the task's normaliser)."""
     network, sizes, activation = export_network(experiment)
     normaliser = experiment.task.normaliser() if isinstance(experiment.task, FormationTaskClass) else None
-    metadata = {"algorithm": f"benchmarl-{config.algorithm}", "task": config.name,
-                "config": dataclasses.asdict(config), "package_version": __version__, **extra}
-    save_mlp_checkpoint(path, network, network[0].in_features, sizes, activation,
-                        obs_mean=None if normaliser is None else normaliser.mean,
-                        obs_std=None if normaliser is None else normaliser.divisor, extra=metadata)
-    return path
+    metadata = policy_metadata("benchmarl", f"benchmarl-{config.algorithm}", config.name, config, **extra)
+    return write_policy(path, network, network[0].in_features, sizes, activation, metadata, normaliser)
 
 
 def export_difference(path: str, experiment: Experiment) -> float:

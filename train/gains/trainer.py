@@ -39,9 +39,10 @@ from typing import Any, Dict, List
 import numpy as np
 from tqdm.auto import tqdm
 
-from baselines.checkpoints import build_mlp, save_mlp_checkpoint
+from baselines.checkpoints import build_mlp
 from formation_marl import __version__
 from formation_marl.io import atomic_write_text
+from train.common.export import policy_metadata, write_policy
 from train.common.shell import ConfigError, RunFolder, Trainer
 from train.data.collect import FRENET_LAYOUT
 from train.data.family import (
@@ -140,7 +141,7 @@ def fit_gains(config: GainsConfig, show_progress: bool = True) -> Dict[str, Any]
     return report
 
 
-def write_fitted_policy(path: str, report: Dict[str, Any]) -> None:
+def write_fitted_policy(path: str, report: Dict[str, Any], config: GainsConfig) -> None:
     """The fitted law as a residual checkpoint whose correction is exactly zero."""
     import torch
 
@@ -149,10 +150,10 @@ def write_fitted_policy(path: str, report: Dict[str, Any]) -> None:
         for parameter in network.parameters():
             parameter.zero_()
     law = report["law"]
-    save_mlp_checkpoint(path, network, FRENET_LAYOUT.size, [1],
-                        extra={"algorithm": "fitted-gains", "gains_report": GAINS_FILE, "package_version": __version__},
-                        residual={"gate_scale": 1.0, "expert_gains": report["best"], "law": law,
-                                  "dt": report["dt"] if law == "predictive-expert" else None})
+    metadata = policy_metadata("gains", "fitted-gains", f"family-{config.family}", config, gains_report=GAINS_FILE)
+    write_policy(path, network, FRENET_LAYOUT.size, [1], "tanh", metadata,
+                  residual={"gate_scale": 1.0, "expert_gains": report["best"], "law": law,
+                            "dt": report["dt"] if law == "predictive-expert" else None})
 
 
 def _run(config: GainsConfig, folder: RunFolder, resume: bool, show_progress: bool) -> str:
@@ -166,7 +167,7 @@ def _run(config: GainsConfig, folder: RunFolder, resume: bool, show_progress: bo
         atomic_write_text(folder.file(GAINS_FILE), json.dumps(problem.report, indent=1) + "\n")
         raise
     atomic_write_text(folder.file(GAINS_FILE), json.dumps(report, indent=1) + "\n")
-    write_fitted_policy(folder.file("policy.pt"), report)
+    write_fitted_policy(folder.file("policy.pt"), report, config)
     best = report["best"]
     paper = [row["objective"] for row in report["candidates"] if _same(row["gains"], report["paper_gains"])]
     print(f"best {config.law} gains: lam1 {best['lam1']:g}, lam2 {best['lam2']:g}, mu {best['mu']:g} "

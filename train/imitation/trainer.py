@@ -51,11 +51,11 @@ from baselines.checkpoints import (
     TRAINING_CHECKPOINT,
     build_network,
     correction_gate,
-    save_mlp_checkpoint,
 )
 from baselines.normaliser import ObservationNormaliser
 from formation_marl.controller import ExpertGains, expert_own_part
 from formation_marl.prediction import law_action
+from train.common.export import policy_metadata, write_policy
 from train.common.run_logger import RunLogger
 from train.common.shell import ConfigError, RunFolder, Trainer
 from train.data.collect import FRENET_LAYOUT, collect, flat_rows, teacher_actions
@@ -350,30 +350,17 @@ class _ImitationRun:
         self.seconds = float(payload["seconds"])
 
     def save_policy(self, name: str) -> str:
-        from formation_marl import __version__
-
         config = self.config
-        extra = {
-            "algorithm": config.algorithm,
-            "task": config.task,
-            "family": config.family,
-            "dataset": config.dataset,
-            "config": dataclasses.asdict(config),
-            "step": self.step,
-            "round": self.round,
-            "expert_labels": self.labels,
-            "train_seconds": round(self.seconds, 1),
-            "package_version": __version__,
-        }
+        source = config.dataset if config.task is None and config.family is None else config.source_name
+        metadata = policy_metadata(config.algorithm, config.algorithm, source, config, step=self.step,
+                                   round=self.round, expert_labels=self.labels, train_seconds=round(self.seconds, 1))
         path = self.folder.file(name)
         residual = None
         if config.residual_gate_scale is not None:
             residual = {"gate_scale": config.residual_gate_scale, "expert_gains": dataclasses.asdict(ExpertGains()),
                         "law": "expert", "dt": None}
-        save_mlp_checkpoint(path, self.network, self.observations.shape[1], config.hidden_sizes, config.activation,
-                            obs_mean=self.normaliser.mean, obs_std=self.normaliser.divisor, extra=extra,
-                            residual=residual, architecture=config.architecture)
-        return path
+        return write_policy(path, self.network, self.observations.shape[1], config.hidden_sizes, config.activation,
+                             metadata, self.normaliser, residual=residual, architecture=config.architecture)
 
 
 def _round_data_path(round_index: int) -> str:

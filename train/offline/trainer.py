@@ -27,15 +27,15 @@ optimiser, the generator, the step and the scales), from which ``formation-marl 
 from __future__ import annotations
 
 import copy
-import dataclasses
 import time
 from typing import Any, Dict, List, Optional
 
 import numpy as np
 from tqdm import tqdm
 
-from baselines.checkpoints import TRAINING_CHECKPOINT, save_mlp_checkpoint
+from baselines.checkpoints import TRAINING_CHECKPOINT
 from baselines.normaliser import ObservationNormaliser
+from train.common.export import policy_metadata, write_policy
 from train.common.run_logger import RunLogger
 from train.common.shell import ConfigError, RunFolder, Trainer
 from train.data.datasets import DatasetError, ExpertDataset, load_dataset
@@ -153,7 +153,6 @@ class _OfflineRun:
             raise ConfigError(f"cannot resume from {path}: {type(error).__name__}: {error}") from None
 
     def save_policy(self) -> str:
-        from formation_marl import __version__
 
         torch = self.torch
         # The actor predicts actions / action_scale: fold the scale into its last layer so the
@@ -165,25 +164,20 @@ class _OfflineRun:
             last.weight.mul_(scale[:, None])
             last.bias.mul_(scale)
         metadata = self.dataset.metadata
-        extra = {
-            "algorithm": self.config.algorithm,
-            "dataset": self.config.dataset,
-            "dataset_id": metadata.get("dataset_id"),
-            "quality": self.dataset.quality,
-            "behaviour_score": metadata.get("behaviour_score"),
-            "config": dataclasses.asdict(self.config),
-            "step": self.step,
-            "transitions": self.data.size,
-            "action_scale": self.data.action_scale.tolist(),
-            "reward_scale": float(self.data.reward_scale),
-            "train_seconds": round(self.seconds, 1),
-            "package_version": __version__,
-        }
+        extra = policy_metadata(
+            "offline", self.config.algorithm, str(self.config.dataset), self.config,
+            dataset_id=metadata.get("dataset_id"),
+            quality=self.dataset.quality,
+            behaviour_score=metadata.get("behaviour_score"),
+            step=self.step,
+            transitions=self.data.size,
+            action_scale=self.data.action_scale.tolist(),
+            reward_scale=float(self.data.reward_scale),
+            train_seconds=round(self.seconds, 1),
+        )
         path = self.folder.file(TRAINING_CHECKPOINT)
-        save_mlp_checkpoint(path, actor, int(self.data.observations.shape[1]), self.config.hidden_sizes,
-                            self.config.activation, obs_mean=self.data.normaliser.mean,
-                            obs_std=self.data.normaliser.divisor, extra=extra)
-        return path
+        return write_policy(path, actor, int(self.data.observations.shape[1]), self.config.hidden_sizes,
+                             self.config.activation, extra, self.data.normaliser)
 
 
 def train(config: OfflineConfig, out: str, resume: bool = False, stop_at_step: Optional[int] = None,

@@ -85,11 +85,10 @@ from baselines.checkpoints import (
     build_mlp,
     load_torch_policy,
     read_mlp_checkpoint,
-    save_mlp_checkpoint,
 )
 from baselines.normaliser import ObservationNormaliser
-from formation_marl import __version__
 from formation_marl.io import atomic_write, atomic_write_text
+from train.common.export import policy_metadata, write_policy
 from train.common.run_logger import RunLogger, read_log
 from train.common.shell import LOG_FILE, TENSORBOARD_FOLDER, ConfigError, RunFolder, Trainer
 from train.data.collect import FRENET_LAYOUT
@@ -138,16 +137,13 @@ def export_policy(path: str, model: Any, normalizer: Any, config: PPOConfig, ext
     statistics = normalizer_statistics(normalizer)
     network = export_network(model.policy, hidden_sizes, activation)
     algorithm = "residual-ppo" if config.residual else "ppo" if config.init is None else "bc+ppo"
-    metadata = {"algorithm": algorithm, "task": config.task, "family": config.family,
-                "config": dataclasses.asdict(config), "package_version": __version__}
-    metadata.update(extra or {})
+    metadata = policy_metadata("ppo", algorithm, config.source_name, config, **(extra or {}))
     residual = None
     if config.residual:
         residual = {"gate_scale": config.residual_gate_scale, "expert_gains": dataclasses.asdict(residual_gains(config)),
                     "law": config.law, "dt": config.dt if config.law == "predictive-expert" else None}
-    save_mlp_checkpoint(path, network, statistics.mean.size, hidden_sizes, activation, obs_mean=statistics.mean,
-                        obs_std=statistics.divisor, extra=metadata, residual=residual)
-    return path
+    return write_policy(path, network, statistics.mean.size, hidden_sizes, activation, metadata, statistics,
+                         residual=residual)
 
 
 def _network_shape(config: PPOConfig) -> Tuple[List[int], str]:

@@ -60,9 +60,9 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 import numpy as np
 import torch
 
-from baselines.checkpoints import RLLIB_POLICY_METADATA, TRAINING_CHECKPOINT, build_mlp, save_mlp_checkpoint
+from baselines.checkpoints import RLLIB_POLICY_METADATA, TRAINING_CHECKPOINT, build_mlp
 from baselines.normaliser import ObservationNormaliser
-from formation_marl import __version__
+from train.common.export import policy_metadata, write_policy
 from train.common.run_logger import RunLogger, read_log
 from train.common.shell import LOG_FILE, TENSORBOARD_FOLDER, ConfigError, RunFolder, Trainer
 from train.data.family import training_task_scenario
@@ -215,12 +215,9 @@ def export_policy(module: Any, path: str, run: Mapping[str, Any], extra: Optiona
     config = RLlibConfig(**run["config"])
     obs_dim = len(run["obs_mean"])
     network = module_to_mlp(module, obs_dim, config.hidden_sizes, config.activation)
-    metadata = {"trainer": "rllib-ppo", "config": dict(run["config"]), "task_or_family": config.name,
-                "package_version": __version__}
-    metadata.update(extra or {})
-    save_mlp_checkpoint(path, network, obs_dim, config.hidden_sizes, config.activation,
-                        obs_mean=np.asarray(run["obs_mean"]), obs_std=np.asarray(run["obs_std"]), extra=metadata)
-    return path
+    metadata = policy_metadata("rllib", "rllib-ppo", config.name, run["config"], **(extra or {}))
+    normaliser = ObservationNormaliser(np.asarray(run["obs_mean"], dtype=np.float64), np.asarray(run["obs_std"], dtype=np.float64))
+    return write_policy(path, network, obs_dim, config.hidden_sizes, config.activation, metadata, normaliser)
 
 
 def load_rllib_module(checkpoint: str):
