@@ -167,7 +167,7 @@ def test_family_rows_stay_fixed_across_formation_redraws(tmp_path):
 
 @pytest.mark.parametrize("argv, message", [
     (["--task", "paper-9", "--out", "OUT"], "unknown training task"),
-    (["--task", "paper-1", "--family", "small", "--out", "OUT"], "exactly one of task or family"),
+    (["--task", "paper-1", "--family", "small", "--out", "OUT"], "give task or family, not both"),
     (["--task", "paper-1", "--timesteps", "0", "--out", "OUT"], "timesteps must be an integer >= 1"),
     (["--task", "paper-1", "--init", "missing.pt", "--out", "OUT"], "BC checkpoint not found"),
 ])
