@@ -20,7 +20,7 @@ from typing import List, Sequence
 
 import numpy as np
 
-from baselines.checkpoints import load_torch_policy
+from baselines.residual import load_torch_policy
 from formation_marl import FormationSpec, ObservationLayout
 from train.data.collect import closed_loop_errors
 from train.data.family import TrainingScenario

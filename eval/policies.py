@@ -31,17 +31,10 @@ from typing import Any, Callable, Dict, List, NamedTuple, Optional, Tuple
 import numpy as np
 
 from baselines import LimitCycleExpert, Policy, RandomPolicy, ZeroPolicy
-from baselines.checkpoints import (
-    TRAINING_CHECKPOINT,
-    PolicyLoadError,
-    RLlibPolicy,
-    SB3Policy,
-    TorchMLPPolicy,
-    build_mlp,
-    is_rllib_checkpoint,
-    load_torch_policy,
-    save_mlp_checkpoint,
-)
+from baselines.checkpoints import TRAINING_CHECKPOINT, PolicyLoadError, is_rllib_checkpoint, save_mlp_checkpoint
+from baselines.learned import RLlibPolicy, SB3Policy, TorchMLPPolicy
+from baselines.networks import build_mlp
+from baselines.residual import load_torch_policy
 from formation_marl.validation import is_real_number
 
 __all__ = [

@@ -65,7 +65,9 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
 import formation_marl
-from baselines.checkpoints import TorchMLPPolicy, build_mlp, save_mlp_checkpoint
+from baselines.checkpoints import save_mlp_checkpoint
+from baselines.learned import TorchMLPPolicy
+from baselines.networks import build_mlp
 from eval.suite import get_task
 
 try:

@@ -19,7 +19,8 @@ import pytest
 
 import formation_marl as fm
 from baselines import LimitCycleExpert, RandomPolicy
-from baselines.checkpoints import PolicyLoadError, build_mlp, save_mlp_checkpoint
+from baselines.checkpoints import PolicyLoadError, save_mlp_checkpoint
+from baselines.networks import build_mlp
 from eval.policies import make_policy
 from eval.report_files import write_report
 from formation_marl.io import atomic_write_text

@@ -14,7 +14,7 @@ pytest.importorskip("benchmarl", reason="BenchMARL is not installed (its own ven
 from benchmarl.experiment import Experiment  # noqa: E402
 from torchrl.envs.utils import check_env_specs  # noqa: E402
 
-from baselines.checkpoints import TorchMLPPolicy  # noqa: E402
+from baselines.learned import TorchMLPPolicy  # noqa: E402
 from eval.suite import DEFAULT_SUITE, get_task  # noqa: E402
 from formation_marl_cli.main import main as formation_marl  # noqa: E402
 from train import benchmarl_run  # noqa: E402

@@ -10,7 +10,8 @@ import pytest
 
 import formation_marl as fm
 from baselines import LimitCycleExpert
-from baselines.checkpoints import PolicyLoadError, build_mlp, save_mlp_checkpoint
+from baselines.checkpoints import PolicyLoadError, save_mlp_checkpoint
+from baselines.networks import build_mlp
 from eval.policies import make_policy
 from eval.scores import SCORE_KEYS, aggregate, build_report, evaluate_policy, interquartile_mean, linear_scores
 from eval.suite import SUITES, TASKS, UnknownTaskError, get_task, random_formation, resolve_tasks

@@ -14,7 +14,7 @@ import pytest
 
 import formation_marl as fm
 from baselines import LimitCycleExpert
-from baselines.checkpoints import load_torch_policy
+from baselines.residual import load_torch_policy
 from train.cli import main as cli_main
 from train.common.shell import ConfigError
 from train.data.collect import FRENET_LAYOUT
@@ -72,8 +72,8 @@ def test_the_written_policy_is_the_fitted_law_exactly(tmp_path):
     ({"law": "oracle"}, "law must be one of ['expert', 'predictive-expert'], got 'oracle'"),
     ({"lam1_values": []}, "lam1_values must be a non-empty list of numbers > 0, got []"),
     ({"mu_values": [1.0, -0.5]}, "mu_values must be a non-empty list of numbers > 0, got [1.0, -0.5]"),
-    ({"min_zero_ratio": 0.5}, "min_zero_ratio must be a number in [1.0, inf], got 0.5"),
-    ({"family": "huge"}, "unknown training family 'huge'; known families: general, small"),
+    ({"min_zero_ratio": 0.5}, "min_zero_ratio must be a number >= 1.0, got 0.5"),
+    ({"family": "huge"}, "family must be one of ['general', 'small'], got 'huge'"),
     ({"max_wound_ratio": -1.0}, "max_wound_ratio must be a number >= 0 or null, got -1.0"),
     ({"alternating_formations": -1}, "alternating_formations must be an integer >= 0, got -1"),
 ])

@@ -10,16 +10,11 @@ import pytest
 torch = pytest.importorskip("torch")
 
 import formation_marl as fm  # noqa: E402
-from baselines.checkpoints import (  # noqa: E402
-    GAP_SCALED_FORMAT,
-    PolicyLoadError,
-    build_network,
-    load_torch_policy,
-    read_mlp_checkpoint,
-    save_mlp_checkpoint,
-)
+from baselines.checkpoints import GAP_SCALED_FORMAT, PolicyLoadError, read_mlp_checkpoint, save_mlp_checkpoint  # noqa: E402
 from baselines.gap_scaled import GapScaledNetwork  # noqa: E402
+from baselines.networks import build_network  # noqa: E402
 from baselines.normaliser import ObservationNormaliser  # noqa: E402
+from baselines.residual import load_torch_policy  # noqa: E402
 from eval.policies import make_policy  # noqa: E402
 from formation_marl import ObservationLayout  # noqa: E402
 from formation_marl.controller import ExpertGains, expert_action, expert_own_part  # noqa: E402

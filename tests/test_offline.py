@@ -10,7 +10,8 @@ import os
 import numpy as np
 import pytest
 
-from baselines.checkpoints import TorchMLPPolicy, read_mlp_checkpoint
+from baselines.checkpoints import read_mlp_checkpoint
+from baselines.learned import TorchMLPPolicy
 from tests.test_train import log_rows, run_cli
 from train.data.datasets import NATIVE_FILE, collect_dataset, load_native, write_native
 from train.data.family import task_scenario
@@ -34,7 +35,7 @@ def state_dict(folder: str) -> dict:
 def test_iql_from_the_command_line_writes_a_policy_that_eval_scores(capsys, tmp_path, medium_dataset):
     out = str(tmp_path / "iql")
     code, error = run_cli(["train", "offline", "--algorithm", "iql", "--dataset", medium_dataset, "--steps", "30",
-                           "--seed", "0", "--hidden-sizes", "16", "16", "--batch-size", "64", "--log-every", "10",
+                           "--seed", "0", "--hidden-sizes", "16", "16", "--batch-size", "64", "--log-every-minibatches", "10",
                            "--no-progress", "--out", out], capsys)
     assert code == 0, error
     assert sorted(os.listdir(out)) == ["config.json", "log.csv", "policy.pt", "run.json", "state.pt", "tensorboard"]

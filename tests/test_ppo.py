@@ -13,7 +13,9 @@ pytest.importorskip("stable_baselines3")
 torch = pytest.importorskip("torch")
 
 import formation_marl as fm  # noqa: E402
-from baselines.checkpoints import PolicyLoadError, SB3Policy, TorchMLPPolicy, build_mlp, save_mlp_checkpoint  # noqa: E402
+from baselines.checkpoints import PolicyLoadError, save_mlp_checkpoint  # noqa: E402
+from baselines.learned import SB3Policy, TorchMLPPolicy  # noqa: E402
+from baselines.networks import build_mlp  # noqa: E402
 from formation_marl_cli.curves import run_curves  # noqa: E402
 from train.cli import run_train  # noqa: E402
 from train.common.curves import LearningCurve, read_marl_eval, summarize, to_marl_eval  # noqa: E402
@@ -80,7 +82,7 @@ def test_exported_policy_is_the_deterministic_sb3_action_on_normalised_inputs(tr
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import VecNormalize
 
-    from baselines.checkpoints import _spaces_only_vec_env
+    from baselines.learned import _spaces_only_vec_env
 
     model = PPO.load(os.path.join(trained_run, "model.zip"), device="cpu")
     normalizer = VecNormalize.load(os.path.join(trained_run, "vecnormalize.pkl"),

@@ -19,13 +19,11 @@ from baselines.checkpoints import (  # noqa: E402
     RESIDUAL_FORMAT,
     RESIDUAL_FORMAT_V1,
     PolicyLoadError,
-    ResidualPolicy,
-    build_mlp,
-    correction_gate,
-    load_torch_policy,
     read_mlp_checkpoint,
     save_mlp_checkpoint,
 )
+from baselines.networks import build_mlp  # noqa: E402
+from baselines.residual import ResidualPolicy, correction_gate, load_torch_policy  # noqa: E402
 from eval.policies import make_policy  # noqa: E402
 from formation_marl import ObservationLayout  # noqa: E402
 from train.common.shell import ConfigError  # noqa: E402

@@ -27,7 +27,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # 2 loaded cores; it guards against hangs and measures nothing.
 HANG_GUARD_S = 600
 # Small enough for a loaded two-core machine: 960 agent-steps an iteration, a 16-16 network.
-TINY_RUN = {"train_batch_size": 960, "minibatch_size": 480, "num_epochs": 1, "horizon": 40, "batch_formations": 4,
+TINY_RUN = {"train_batch_size": 960, "minibatch_size": 480, "n_epochs": 1, "horizon": 40, "batch_formations": 4,
             "hidden_sizes": [16, 16], "normaliser_episodes": 2}
 
 
@@ -112,7 +112,7 @@ def test_two_iterations_two_runners_write_checkpoints_that_eval_scores(tmp_path)
     # The .pt is the RLlib module's deterministic policy, through the shared checkpoint format.
     import torch
 
-    from baselines.checkpoints import TorchMLPPolicy
+    from baselines.learned import TorchMLPPolicy
     from train.rllib.trainer import load_rllib_module
 
     obs_dim = len(json.load(open(os.path.join(out, "normaliser.json")))["obs_mean"])

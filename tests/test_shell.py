@@ -22,10 +22,10 @@ from train.data.family import FORMATION_BLOCKS, SEED_TAGS, START_ROUNDS
 from train.registry import TRAINERS, load_trainer, trainer_names
 
 TINY_BC = ["--task", "paper-1", "--episodes", "2", "--horizon", "5", "--hidden-sizes", "8", "--batch-size", "16",
-           "--steps", "20", "--log-every", "5", "--checkpoint-every", "5", "--seed", "1", "--no-progress"]
+           "--steps", "20", "--log-every-minibatches", "5", "--checkpoint-every-minibatches", "5", "--seed", "1", "--no-progress"]
 TINY_PPO = ["--task", "paper-1", "--timesteps", "768", "--num-envs", "2", "--n-steps", "32", "--batch-size", "128",
-            "--n-epochs", "1", "--hidden-sizes", "8", "--horizon", "40", "--checkpoint-every", "384",
-            "--snapshot-every", "0", "--seed", "3", "--no-progress"]
+            "--n-epochs", "1", "--hidden-sizes", "8", "--horizon", "40", "--checkpoint-every-agent-steps", "384",
+            "--snapshot-every-agent-steps", "0", "--seed", "3", "--no-progress"]
 
 
 def run(argv: List[str], capsys) -> tuple:

@@ -233,7 +233,7 @@ def test_mappo_export_reproduces_the_actors_deterministic_action(mappo, tmp_path
 
 
 def test_mappo_example_trains_and_writes_a_checkpoint_that_eval_loads(mappo, tmp_path):
-    from baselines.checkpoints import TorchMLPPolicy
+    from baselines.learned import TorchMLPPolicy
 
     out = tmp_path / "policy.pt"
     tiny = ["--frames", "256", "--num-envs", "8", "--frames-per-batch", "128", "--minibatch-size", "64"]

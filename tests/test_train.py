@@ -16,8 +16,10 @@ import numpy as np
 import pytest
 
 from baselines import LimitCycleExpert
-from baselines.checkpoints import ResidualPolicy, TorchMLPPolicy, load_torch_policy, read_mlp_checkpoint
+from baselines.checkpoints import read_mlp_checkpoint
+from baselines.learned import TorchMLPPolicy
 from baselines.normaliser import ObservationNormaliser
+from baselines.residual import ResidualPolicy, load_torch_policy
 from formation_marl import FormationSimulator, ObservationLayout
 from formation_marl.controller import ExpertGains, expert_action
 from formation_marl.prediction import predictive_expert_action
@@ -80,7 +82,7 @@ def test_bc_lowers_its_loss_and_its_checkpoint_acts_like_the_trained_network(tmp
     observations, _ = simulator.reset(seed=0)
     policy = TorchMLPPolicy(path, simulator.layout.size)
     state = torch.load(str(tmp_path / "state.pt"), weights_only=True)
-    from baselines.checkpoints import build_mlp
+    from baselines.networks import build_mlp
 
     network = build_mlp(simulator.layout.size, [16])
     network.load_state_dict(state["network"])
@@ -457,7 +459,7 @@ def tiny_flags(out: str) -> List[str]:
     (["train", "bc", "--steps", "0"], "steps must be an integer >= 1, got 0"),
     (["train", "bc", "--task", "nope"], "unknown training task 'nope'; known tasks: paper-1"),
     (["train", "bc", "--family", "nope"], "unknown training family 'nope'; known families: general"),
-    (["train", "bc", "--noise", "nan"], "noise must be a number in [0.0, inf], got nan"),
+    (["train", "bc", "--noise", "nan"], "noise must be a number >= 0.0, got nan"),
     (["train", "bc", "--hidden-sizes", "8", "a"], "Error parsing --hidden-sizes"),
     (["train", "bc", "--stepz", "3"], "Unrecognized options: --stepz"),
     (["train", "bc", "--family", "small", "--large-agent-counts", "12"],

@@ -21,7 +21,9 @@ from benchmarl.experiment.callback import Callback
 from benchmarl.models.mlp import Mlp, MlpConfig
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from baselines.checkpoints import TRAINING_CHECKPOINT, TorchMLPPolicy, build_mlp
+from baselines.checkpoints import TRAINING_CHECKPOINT
+from baselines.learned import TorchMLPPolicy
+from baselines.networks import build_mlp
 from baselines.normaliser import ObservationNormaliser
 from formation_marl.torchrl import GROUP
 from train.benchmarl.config import ALGORITHMS, BenchMARLConfig

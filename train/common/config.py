@@ -38,6 +38,7 @@ __all__ = [
     "check_declared_bounds",
     "TrainerConfig",
     "NetworkConfig",
+    "PPOFields",
     "read_config_file",
     "config_from_values",
     "law_gains",
@@ -227,6 +228,24 @@ class NetworkConfig(TrainerConfig):
     """The normaliser's floor: it divides each observation component by ``sqrt(var + floor²)``."""
     threads: int = integer(1, minimum=1)
     """torch CPU threads (on a shared 2-core machine one thread is often faster than two)."""
+
+
+@dataclass
+class PPOFields:
+    """The hyperparameters of PPO that every PPO trainer (SB3's, RLlib's) has, spelled as SB3 spells them."""
+
+    learning_rate: float = number(3e-4, above=0)
+    """Adam's learning rate (SB3: at step 0, falling linearly to ``learning_rate · final_lr_fraction``)."""
+    gamma: float = number(0.99, above=0, maximum=1.0)
+    """Discount per control step."""
+    gae_lambda: float = number(0.95, minimum=0.0, maximum=1.0)
+    """GAE's λ."""
+    clip_range: float = number(0.2, above=0)
+    """PPO's ratio clip."""
+    ent_coef: float = number(0.0, minimum=0.0)
+    """Entropy bonus weight."""
+    n_epochs: int = integer(5, minimum=1)
+    """Passes over each rollout."""
 
 
 def read_config_file(path: str, config_class: type) -> Dict[str, Any]:

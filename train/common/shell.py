@@ -52,6 +52,7 @@ __all__ = [
     "run_trainer_command",
     "resume_command",
     "usage_error",
+    "python_run_folder",
 ]
 
 RUN_FILE = "run.json"
@@ -235,6 +236,15 @@ def _option_value(arguments: Sequence[str], name: str) -> Optional[str]:
         if argument.startswith(name + "="):
             return argument[len(name) + 1:]
     return None
+
+
+def python_run_folder(out: str, outputs: Sequence[str], trainer: str, config: Any, resume: bool) -> RunFolder:
+    """The run folder of a trainer called from Python (``train(config, out)``): started with the
+    config and an empty command line, or, with ``resume``, taken as it is."""
+    folder = RunFolder(out, outputs)
+    if not resume:
+        folder.start(trainer, config, [])
+    return folder
 
 
 def usage_error(command: str, message: str) -> int:

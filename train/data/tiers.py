@@ -26,7 +26,7 @@ from typing import Any, Dict, List, Optional, Sequence
 
 import numpy as np
 
-from baselines.checkpoints import build_mlp
+from baselines.networks import build_mlp
 from baselines.normaliser import ObservationNormaliser
 from formation_marl.metrics import formation_error, formation_errors, log_scores
 from train.data.collect import Behaviour, Episode, collect, episode_return, flat_rows, zero_behaviour

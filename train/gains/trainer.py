@@ -22,7 +22,7 @@ The run folder gets ``gains.json`` (every candidate's objective, lowest formatio
 chosen gains, the formations) and ``policy.pt``: the chosen law as a
 ``formation-marl-residual-v2`` checkpoint whose correction is exactly zero, so
 ``formation-marl eval --policy DIR`` scores the fitted law like any policy. The chosen gains
-go into a residual's config (``formation-marl train ppo --residual --expert-lam1 ...``).
+go into a residual's config (``formation-marl train ppo --residual-gate-scale 0.02 --law-lam1 ...``).
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ from typing import Any, Dict, List
 import numpy as np
 from tqdm.auto import tqdm
 
-from baselines.checkpoints import build_mlp
+from baselines.networks import build_mlp
 from formation_marl import __version__
 from formation_marl.io import atomic_write_text
 from train.common.export import policy_metadata, write_policy

@@ -10,7 +10,8 @@ from typing import Callable, List, Sequence
 
 import numpy as np
 
-from baselines.checkpoints import TRAINING_CHECKPOINT, load_torch_policy
+from baselines.checkpoints import TRAINING_CHECKPOINT
+from baselines.residual import load_torch_policy
 from formation_marl.io import atomic_write, atomic_write_text
 from train.common.shell import RunFolder
 from train.data.collect import closed_loop_errors

@@ -47,17 +47,15 @@ from typing import Any, Callable, List, Optional, Sequence, Tuple
 import numpy as np
 from tqdm import tqdm
 
-from baselines.checkpoints import (
-    TRAINING_CHECKPOINT,
-    build_network,
-    correction_gate,
-)
+from baselines.checkpoints import TRAINING_CHECKPOINT
+from baselines.networks import build_network
 from baselines.normaliser import ObservationNormaliser
+from baselines.residual import correction_gate
 from formation_marl.controller import ExpertGains, expert_own_part
 from formation_marl.prediction import law_action
 from train.common.export import policy_metadata, write_policy
 from train.common.run_logger import RunLogger
-from train.common.shell import ConfigError, RunFolder, Trainer
+from train.common.shell import ConfigError, RunFolder, Trainer, python_run_folder
 from train.data.collect import FRENET_LAYOUT, collect, flat_rows, teacher_actions
 from train.data.datasets import load_dataset
 from train.data.family import (
@@ -187,7 +185,7 @@ class _ImitationRun:
         self.logger: Optional[RunLogger] = None
 
     # -- data
-    def _rows(self, observations: np.ndarray) -> Any:
+    def tensor_rows(self, observations: np.ndarray) -> Any:
         return self.torch.as_tensor(self.normaliser.apply(observations).astype(np.float32))
 
     def residual_parts(self, observations: np.ndarray) -> Tuple[Any, Any]:
@@ -217,7 +215,7 @@ class _ImitationRun:
         if self.splits_parts:
             # Columns 2-3: the own part's target (see baselines.gap_scaled).
             labels = np.concatenate([labels, expert_own_part(observations, FRENET_LAYOUT, ExpertGains())], axis=-1)
-        new, targets = self._rows(observations), torch.as_tensor(labels.astype(np.float32))
+        new, targets = self.tensor_rows(observations), torch.as_tensor(labels.astype(np.float32))
         first = self.observations is None
         self.observations = new if first else torch.cat([self.observations, new])
         self.targets = targets if first else torch.cat([self.targets, targets])
@@ -258,7 +256,7 @@ class _ImitationRun:
     def policy(self, observations: np.ndarray) -> np.ndarray:
         """The learner as a policy ``(..., obs_dim) -> (..., 2)`` (what ``policy.pt`` will compute)."""
         with self.torch.no_grad():
-            return self.actions(self._rows(observations), *self.residual_parts(observations)).numpy().astype(np.float64)
+            return self.actions(self.tensor_rows(observations), *self.residual_parts(observations)).numpy().astype(np.float64)
 
     def validation_loss(self) -> Optional[float]:
         if self.validation is None:
@@ -405,7 +403,7 @@ def _initial_rows(config: ImitationConfig, show_progress: bool) -> Tuple[Tuple[n
 
 
 def train(config: ImitationConfig, out: str, resume: bool = False, stop_at_step: Optional[int] = None,
-          show_progress: bool = True) -> str:
+          show_progress: bool = True) -> Optional[str]:
     """Run the validated ``config`` into the folder ``out``; returns the path of ``policy.pt``.
 
     Args:
@@ -414,14 +412,11 @@ def train(config: ImitationConfig, out: str, resume: bool = False, stop_at_step:
             as a killed run would (its last ``state.pt`` is what ``resume`` continues from).
         show_progress: tqdm progress bars.
     """
-    folder = RunFolder(out, OUTPUTS)
-    if not resume:
-        folder.start(config.algorithm, config, [])
-    return _train(config, folder, resume, show_progress, stop_at_step)
+    return _train(config, python_run_folder(out, OUTPUTS, config.algorithm, config, resume), resume, show_progress, stop_at_step)
 
 
 def _train(config: ImitationConfig, folder: RunFolder, resume: bool, show_progress: bool,
-           stop_at_step: Optional[int] = None) -> str:
+           stop_at_step: Optional[int] = None) -> Optional[str]:
     run = _ImitationRun(config, folder)
     # Round 0 is collected again on resume (seeded, so the same rows); only the learner-dependent
     # DAgger rounds are kept in data/.
@@ -436,7 +431,7 @@ def _train(config: ImitationConfig, folder: RunFolder, resume: bool, show_progre
         run.labels = int(observations.shape[0])
     run.add_data(observations, labels)
     if validation is not None:
-        run.validation = (run._rows(validation[0]), run.torch.as_tensor(validation[1]), *run.residual_parts(validation[0]))
+        run.validation = (run.tensor_rows(validation[0]), run.torch.as_tensor(validation[1]), *run.residual_parts(validation[0]))
     columns = LOG_COLUMNS if validation is not None else tuple(c for c in LOG_COLUMNS if c != "losses/validation_loss")
     run.logger = RunLogger(folder, columns, resume_step=run.step if resume else None)
     if config.algorithm == "dagger":
@@ -447,7 +442,7 @@ def _train(config: ImitationConfig, folder: RunFolder, resume: bool, show_progre
     with tqdm(total=config.total_steps, initial=run.step, desc=config.algorithm, unit="step",
               disable=not show_progress) as bar:
         if not run.train_until(config.steps, stop_at_step, bar):
-            return ""
+            return None
         if config.algorithm == "dagger":
             run.save_policy("round_0.pt")
             count = config.round_formations or config.formations
@@ -463,7 +458,7 @@ def _train(config: ImitationConfig, folder: RunFolder, resume: bool, show_progre
                     run.labels += int(new_observations.shape[0])
                     run.save_state()
                 if not run.train_until(config.steps + round_index * config.steps_per_round, stop_at_step, bar):
-                    return ""
+                    return None
                 run.save_policy(f"round_{round_index}.pt")
     run.logger.close()
     if config.algorithm == "dagger" and config.select_round:

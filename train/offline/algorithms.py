@@ -27,7 +27,7 @@ from typing import Any, Dict, NamedTuple, Sequence
 
 import torch
 
-from baselines.checkpoints import build_mlp
+from baselines.networks import build_mlp
 
 __all__ = ["Batch", "OfflineAlgorithm", "make_algorithm"]
 

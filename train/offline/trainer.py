@@ -37,7 +37,7 @@ from baselines.checkpoints import TRAINING_CHECKPOINT
 from baselines.normaliser import ObservationNormaliser
 from train.common.export import policy_metadata, write_policy
 from train.common.run_logger import RunLogger
-from train.common.shell import ConfigError, RunFolder, Trainer
+from train.common.shell import ConfigError, RunFolder, Trainer, python_run_folder
 from train.data.datasets import DatasetError, ExpertDataset, load_dataset
 from train.offline.config import ALGORITHMS, OfflineConfig
 
@@ -181,17 +181,14 @@ class _OfflineRun:
 
 
 def train(config: OfflineConfig, out: str, resume: bool = False, stop_at_step: Optional[int] = None,
-          show_progress: bool = False) -> str:
+          show_progress: bool = False) -> Optional[str]:
     """Run the validated ``config`` into the folder ``out``; returns the path of ``policy.pt``
-    (``""`` when stopped at ``stop_at_step`` first, as a killed run would be)."""
-    folder = RunFolder(out, OUTPUTS)
-    if not resume:
-        folder.start("offline", config, [])
-    return _train(config, folder, resume, show_progress, stop_at_step)
+    (``None`` when stopped at ``stop_at_step`` first, as a killed run would be)."""
+    return _train(config, python_run_folder(out, OUTPUTS, "offline", config, resume), resume, show_progress, stop_at_step)
 
 
 def _train(config: OfflineConfig, folder: RunFolder, resume: bool, show_progress: bool,
-           stop_at_step: Optional[int] = None) -> str:
+           stop_at_step: Optional[int] = None) -> Optional[str]:
     run = _OfflineRun(config, folder)
     if resume:
         run.load_state()
@@ -203,7 +200,7 @@ def _train(config: OfflineConfig, folder: RunFolder, resume: bool, show_progress
         with tqdm(total=config.steps, initial=run.step, desc=config.algorithm, unit="step",
                   disable=not show_progress) as bar:
             if not run.train_until(logger, stop_at_step, bar):
-                return ""
+                return None
     finally:
         logger.close()
     return run.save_policy()

@@ -12,6 +12,7 @@ from formation_marl.prediction import EXPERT_LAWS
 from train.common.config import (
     ConfigError,
     NetworkConfig,
+    PPOFields,
     check_env_fields,
     choice,
     integer,
@@ -27,7 +28,7 @@ __all__ = ["PPOConfig", "env_overrides", "residual_gains", "RESIDUAL_LAW_FIELDS"
 
 
 @dataclass
-class PPOConfig(ScenarioFields, NetworkConfig):
+class PPOConfig(ScenarioFields, PPOFields, NetworkConfig):
     """One PPO run. Every field can be set in a ``--config`` JSON file or by its flag."""
 
     timesteps: int = integer(4_000_000, minimum=1)
@@ -75,20 +76,8 @@ class PPOConfig(ScenarioFields, NetworkConfig):
     """Steps per row per rollout (a rollout holds n_steps · rows agent-steps)."""
     batch_size: int = integer(4096, minimum=1)
     """Agent-steps per minibatch."""
-    n_epochs: int = integer(5, minimum=1)
-    """Passes over each rollout."""
-    learning_rate: float = number(3e-4, above=0)
-    """Adam's learning rate at step 0; it falls linearly to ``learning_rate · final_lr_fraction``."""
     final_lr_fraction: float = number(0.1, minimum=0.0, maximum=1.0)
     """The learning rate at the last step as a fraction of the first."""
-    gamma: float = number(0.99, minimum=0.0, maximum=1.0)
-    """Discount per control step."""
-    gae_lambda: float = number(0.95, minimum=0.0, maximum=1.0)
-    """GAE's λ."""
-    clip_range: float = number(0.2, above=0)
-    """PPO's ratio clip."""
-    ent_coef: float = number(0.0, minimum=0.0)
-    """Entropy bonus weight."""
     vf_coef: float = number(0.5, minimum=0.0)
     """Value loss weight."""
     max_grad_norm: float = number(0.5, minimum=0.0)

@@ -13,7 +13,7 @@ from typing import Any, Dict, List, Mapping, Optional, Tuple
 import numpy as np
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecNormalize
 
-from baselines.checkpoints import correction_gate
+from baselines.residual import correction_gate
 from formation_marl import ObservationLayout
 from formation_marl.controller import ExpertGains
 from formation_marl.prediction import law_action

@@ -79,18 +79,14 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import VecNormalize
 from tqdm import tqdm
 
-from baselines.checkpoints import (
-    NEEDS_VECNORMALIZE_ATTRIBUTE,
-    TRAINING_CHECKPOINT,
-    build_mlp,
-    load_torch_policy,
-    read_mlp_checkpoint,
-)
+from baselines.checkpoints import NEEDS_VECNORMALIZE_ATTRIBUTE, TRAINING_CHECKPOINT, read_mlp_checkpoint
+from baselines.networks import build_mlp
 from baselines.normaliser import ObservationNormaliser
+from baselines.residual import load_torch_policy
 from formation_marl.io import atomic_write, atomic_write_text
 from train.common.export import policy_metadata, write_policy
 from train.common.run_logger import RunLogger, read_log
-from train.common.shell import LOG_FILE, TENSORBOARD_FOLDER, ConfigError, RunFolder, Trainer
+from train.common.shell import LOG_FILE, TENSORBOARD_FOLDER, ConfigError, RunFolder, Trainer, python_run_folder
 from train.data.collect import FRENET_LAYOUT
 from train.data.family import FORMATION_BLOCKS, START_ROUNDS, TrainingScenario, formations_and_rings
 from train.data.scoring import score_learners
@@ -381,21 +377,18 @@ def _resume(config: PPOConfig, folder: RunFolder) -> Tuple[PPO, Dict[str, Any]]:
 
 
 def train_ppo(config: PPOConfig, out: str, resume: bool = False, stop_at_step: Optional[int] = None,
-              show_progress: bool = True) -> str:
+              show_progress: bool = True) -> Optional[str]:
     """Train (or, with ``resume``, continue) the validated ``config`` in ``out``; returns the
     path of ``policy.pt``.
 
     ``stop_at_step`` ends the run at the first rollout boundary at or after that many
     agent-steps without writing the final outputs (a stand-in for a killed run in tests).
     """
-    folder = RunFolder(out, OUTPUTS)
-    if not resume:
-        folder.start("ppo", config, [])
-    return _train(config, folder, resume, show_progress, stop_at_step)
+    return _train(config, python_run_folder(out, OUTPUTS, "ppo", config, resume), resume, show_progress, stop_at_step)
 
 
 def _train(config: PPOConfig, folder: RunFolder, resume: bool, show_progress: bool,
-           stop_at_step: Optional[int] = None) -> str:
+           stop_at_step: Optional[int] = None) -> Optional[str]:
     torch.set_num_threads(config.threads)
     if resume and folder.latest_folder(CHECKPOINT_FOLDER, STATE_FILE) is None:
         print(f"no checkpoint in {folder.path} yet: starting the run again")

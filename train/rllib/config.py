@@ -10,6 +10,7 @@ from formation_marl import EnvConfig
 from train.common.config import (
     ConfigError,
     NetworkConfig,
+    PPOFields,
     check_env_fields,
     choice,
     integer,
@@ -34,7 +35,7 @@ OWNED_ENV_FIELDS = ("formation", "target", "max_steps", "initial_speed")
 
 
 @dataclass
-class RLlibConfig(ScenarioFields, NetworkConfig):
+class RLlibConfig(ScenarioFields, PPOFields, NetworkConfig):
     """One RLlib PPO run. Every field is a flag and a key of a ``--config`` JSON file."""
 
     family_formations: int = integer(32, minimum=1)
@@ -56,22 +57,10 @@ class RLlibConfig(ScenarioFields, NetworkConfig):
     challenge conditions, e.g. ``agent_failures=[[10, 2]]`` or ``observation_noise=0.01``."""
     hidden_sizes: List[int] = integers(lambda: [64, 64], minimum=1, non_empty=True)
     """Hidden layer widths of the policy (and of the separate value network)."""
-    learning_rate: float = number(3e-4, above=0)
-    """Adam learning rate."""
-    gamma: float = number(0.99, above=0, maximum=1.0)
-    """Discount factor."""
-    gae_lambda: float = number(0.95, minimum=0.0, maximum=1.0)
-    """GAE lambda."""
     train_batch_size: int = integer(4000, minimum=1)
     """Agent-steps sampled per iteration."""
     minibatch_size: int = integer(500, minimum=1)
     """Agent-steps per gradient step."""
-    num_epochs: int = integer(5, minimum=1)
-    """Passes over each batch."""
-    clip_param: float = number(0.2, minimum=0.0)
-    """PPO's ratio clip."""
-    entropy_coeff: float = number(0.0, minimum=0.0)
-    """Entropy bonus weight."""
     vf_clip_param: float = number(100.0, minimum=0.0)
     """Value-loss clip (rewards are sums of squared errors, so the returns are large)."""
     checkpoint_every_iterations: int = integer(1, minimum=1)
@@ -81,7 +70,8 @@ class RLlibConfig(ScenarioFields, NetworkConfig):
     address: Optional[str] = None
     """A running Ray cluster to join (``HOST:PORT`` of ``ray start --head``, ``ray://HOST:PORT`` or ``auto``); None: start Ray here."""
 
-    RENAMED: ClassVar[Mapping[str, str]] = {"lr": "learning_rate", "checkpoint_every": "checkpoint_every_iterations",
+    RENAMED: ClassVar[Mapping[str, str]] = {"lr": "learning_rate", "clip_param": "clip_range", "entropy_coeff": "ent_coef",
+                                            "num_epochs": "n_epochs", "checkpoint_every": "checkpoint_every_iterations",
                                             "normalizer_episodes": "normaliser_episodes"}
 
     def check(self) -> None:

@@ -60,7 +60,8 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 import numpy as np
 import torch
 
-from baselines.checkpoints import RLLIB_POLICY_METADATA, TRAINING_CHECKPOINT, build_mlp
+from baselines.checkpoints import RLLIB_POLICY_METADATA, TRAINING_CHECKPOINT
+from baselines.networks import build_mlp
 from baselines.normaliser import ObservationNormaliser
 from train.common.export import policy_metadata, write_policy
 from train.common.run_logger import RunLogger, read_log
@@ -132,7 +133,7 @@ def build_algorithm_config(config: RLlibConfig, normaliser: ObservationNormalise
         .rl_module(rl_module_spec=MultiRLModuleSpec(rl_module_specs={POLICY_ID: RLModuleSpec(model_config=model_config)}))
         .training(lr=config.learning_rate, gamma=config.gamma, lambda_=config.gae_lambda,
                   train_batch_size_per_learner=config.train_batch_size, minibatch_size=config.minibatch_size,
-                  num_epochs=config.num_epochs, clip_param=config.clip_param, entropy_coeff=config.entropy_coeff,
+                  num_epochs=config.n_epochs, clip_param=config.clip_range, entropy_coeff=config.ent_coef,
                   vf_clip_param=config.vf_clip_param)
         .fault_tolerance(restart_failed_env_runners=True, max_num_env_runner_restarts=100,
                          delay_between_env_runner_restarts_s=1.0)
