@@ -73,7 +73,7 @@ def test_killed_and_resumed_run_ends_with_the_same_weights(tmp_path, medium_data
 
     config = OfflineConfig(**dict(TINY, algorithm=algorithm, dataset=medium_dataset)).validate()
     train(config, str(tmp_path / "whole"))
-    assert train(config, str(tmp_path / "killed"), stop_at_step=stop) == ""
+    assert train(config, str(tmp_path / "killed"), stop_at_step=stop) is None
     train(config, str(tmp_path / "killed"), resume=True)
     whole, resumed = state_dict(str(tmp_path / "whole")), state_dict(str(tmp_path / "killed"))
     assert all(torch.equal(whole[key], resumed[key]) for key in whole)

@@ -438,7 +438,7 @@ def test_killed_and_resumed_run_ends_with_the_same_weights(tmp_path, algorithm, 
 
     config = dict(TINY, algorithm=algorithm, rounds=2, steps_per_round=10, residual_gate_scale=residual_gate_scale)
     train(ImitationConfig(**config), str(tmp_path / "whole"), show_progress=False)
-    assert train(ImitationConfig(**config), str(tmp_path / "killed"), stop_at_step=stop, show_progress=False) == ""
+    assert train(ImitationConfig(**config), str(tmp_path / "killed"), stop_at_step=stop, show_progress=False) is None
     assert not (tmp_path / "killed" / "policy.pt").exists()
     train(ImitationConfig(**config), str(tmp_path / "killed"), resume=True, show_progress=False)
     whole = read_mlp_checkpoint(str(tmp_path / "whole" / "policy.pt"))["state_dict"]
