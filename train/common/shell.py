@@ -53,6 +53,7 @@ __all__ = [
     "resume_command",
     "usage_error",
     "python_run_folder",
+    "TorchRun",
 ]
 
 RUN_FILE = "run.json"
@@ -236,6 +237,23 @@ def _option_value(arguments: Sequence[str], name: str) -> Optional[str]:
         if argument.startswith(name + "="):
             return argument[len(name) + 1:]
     return None
+
+
+class TorchRun:
+    """What every torch trainer's run starts from: its config and folder, torch's threads, the
+    seeded global and minibatch generators (``config.seed``), and a step and a clock at zero."""
+
+    def __init__(self, config: Any, folder: RunFolder):
+        import torch  # torch is heavy; the shell parses flags without it
+
+        self.torch = torch
+        self.config = config
+        self.folder = folder
+        torch.set_num_threads(config.threads)
+        torch.manual_seed(config.seed)
+        self.generator = torch.Generator().manual_seed(config.seed)
+        self.step = 0
+        self.seconds = 0.0
 
 
 def python_run_folder(out: str, outputs: Sequence[str], trainer: str, config: Any, resume: bool) -> RunFolder:

@@ -29,7 +29,7 @@ from formation_marl.prediction import EXPERT_LAWS, law_action
 from train.data.family import TrainingScenario, reset_seed, scenario_starts, seed_stream
 
 __all__ = ["Episode", "Behaviour", "TEACHERS", "FRENET_LAYOUT", "teacher_actions", "flat_rows", "collect", "zero_behaviour",
-           "reference_returns", "episode_return", "closed_loop_errors", "closed_loop_outcomes", "ClosedLoopOutcome",
+           "episode_return", "closed_loop_errors", "closed_loop_outcomes", "ClosedLoopOutcome",
            "scenario_simulator"]
 
 TEACHERS = EXPERT_LAWS
@@ -205,19 +205,6 @@ def collect(
         )
         for index, length in enumerate(lengths.tolist())
     ]
-
-
-def reference_returns(scenario: TrainingScenario, horizon: int, episodes: int, seed: int, round_index: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """Episode returns ``(B,)`` of the zero policy and of the expert on the same starts as :func:`collect`.
-
-    An episode's return is the sum over its steps of the agents' mean reward.
-    """
-    returns = []
-    for behaviour in (zero_behaviour, None):
-        recorded = collect(scenario, horizon, episodes, seed, round_index=round_index, record_state=False,
-                           behaviour=behaviour)
-        returns.append(np.array([episode_return(episode) for episode in recorded]))
-    return returns[0], returns[1]
 
 
 def episode_return(episode: Episode) -> float:

@@ -55,7 +55,7 @@ from formation_marl.controller import ExpertGains, expert_own_part
 from formation_marl.prediction import law_action
 from train.common.export import policy_metadata, write_policy
 from train.common.run_logger import RunLogger
-from train.common.shell import ConfigError, RunFolder, Trainer, python_run_folder
+from train.common.shell import ConfigError, RunFolder, TorchRun, Trainer, python_run_folder
 from train.data.collect import FRENET_LAYOUT, collect, flat_rows, teacher_actions
 from train.data.datasets import load_dataset
 from train.data.family import (
@@ -154,25 +154,16 @@ def sampling_weights(observations: np.ndarray, power: float, balance_power: floa
 LOG_COLUMNS = ("round", "losses/imitation_loss", "losses/validation_loss", "charts/learning_rate")
 
 
-class _ImitationRun:
+class _ImitationRun(TorchRun):
     """The mutable state of one run: network, optimiser, data, generators, progress."""
 
     def __init__(self, config: ImitationConfig, folder: RunFolder):
-        import torch
-
-        self.torch = torch
-        self.config = config
-        self.folder = folder
-        torch.set_num_threads(config.threads)
-        torch.manual_seed(config.seed)
+        super().__init__(config, folder)
         self.network = None
         self.optimizer = None
-        self.generator = torch.Generator().manual_seed(config.seed)
         self.splits_parts = config.architecture == "gap-scaled" and config.own_weight > 0
-        self.step = 0
         self.round = 0
         self.labels = 0
-        self.seconds = 0.0
         self.normaliser: Optional[ObservationNormaliser] = None
         self.observations: Optional[Any] = None
         self.targets: Optional[Any] = None

@@ -37,7 +37,7 @@ from baselines.checkpoints import TRAINING_CHECKPOINT
 from baselines.normaliser import ObservationNormaliser
 from train.common.export import policy_metadata, write_policy
 from train.common.run_logger import RunLogger
-from train.common.shell import ConfigError, RunFolder, Trainer, python_run_folder
+from train.common.shell import ConfigError, RunFolder, TorchRun, Trainer, python_run_folder
 from train.data.datasets import DatasetError, ExpertDataset, load_dataset
 from train.offline.config import ALGORITHMS, OfflineConfig
 
@@ -73,28 +73,19 @@ class _Data:
         self.size = int(self.observations.shape[0])
 
 
-class _OfflineRun:
+class _OfflineRun(TorchRun):
     """The mutable state of one run: algorithm, generator, step, clock."""
 
     def __init__(self, config: OfflineConfig, folder: RunFolder):
-        import torch
-
         from train.offline.algorithms import make_algorithm
 
-        self.torch = torch
-        self.config = config
-        self.folder = folder
-        torch.set_num_threads(config.threads)
+        super().__init__(config, folder)
         try:
             self.dataset = load_dataset(config.dataset)
         except DatasetError as error:
             raise ConfigError(str(error)) from None
-        self.data = _Data(self.dataset, config, torch)
-        torch.manual_seed(config.seed)
-        self.generator = torch.Generator().manual_seed(config.seed)
+        self.data = _Data(self.dataset, config, self.torch)
         self.algorithm = make_algorithm(config, int(self.data.observations.shape[1]), self.generator)
-        self.step = 0
-        self.seconds = 0.0
 
     def batch(self) -> Any:
         from train.offline.algorithms import Batch

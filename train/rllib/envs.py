@@ -19,7 +19,7 @@ from ray.tune.registry import register_env
 
 from baselines.normaliser import ObservationNormaliser
 from formation_marl import FormationSimulator, parallel_env
-from train.common.shell import parse_env_fields
+from train.common.config import parse_env_fields
 from train.data.family import START_ROUNDS, reset_seed, scenario_starts
 from train.rllib.config import OWNED_ENV_FIELDS, RLlibConfig
 
