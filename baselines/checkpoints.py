@@ -29,11 +29,12 @@ policies by :mod:`baselines.learned` and :mod:`baselines.residual`, scored by ``
 
 from __future__ import annotations
 
+import io
 from typing import Any, Dict, Optional, Sequence
 
 import numpy as np
 
-from formation_marl.io import atomic_write
+from formation_marl.io import atomic_write_bytes
 from formation_marl.prediction import EXPERT_LAWS
 from formation_marl.validation import is_real_number
 
@@ -53,6 +54,7 @@ __all__ = [
     "VECNORMALIZE_NAMES",
     "find_vecnormalize",
     "checkpoint_statistic",
+    "torch_file_bytes",
     "CHECKPOINT_FORMATS",
     "NEEDS_VECNORMALIZE_ATTRIBUTE",
     "RLLIB_CHECKPOINT_MARKER",
@@ -100,7 +102,6 @@ def save_mlp_checkpoint(
     previous checkpoint or the new one, never a partial file. ``extra`` must hold only what
     ``torch.load(weights_only=True)`` reads back: numbers, strings, lists, dicts, tensors.
     """
-    import torch
 
     config = {
         "obs_dim": int(obs_dim),
@@ -125,7 +126,18 @@ def save_mlp_checkpoint(
         checkpoint_format = GAP_SCALED_FORMAT
         config["architecture"] = architecture
     payload = {"format": checkpoint_format, "state_dict": model.state_dict(), "config": config, "extra": extra or {}}
-    atomic_write(path, lambda temporary: torch.save(payload, temporary))
+    atomic_write_bytes(path, torch_file_bytes(payload))
+
+
+def torch_file_bytes(payload: Any) -> bytes:
+    """``torch.save(payload)`` as bytes. Saved to a buffer, not to the temporary file of the atomic
+    write, whose random name torch would record inside the archive: the same payload gives the
+    same bytes."""
+    import torch
+
+    buffer = io.BytesIO()
+    torch.save(payload, buffer)
+    return buffer.getvalue()
 
 
 def read_mlp_checkpoint(path: str) -> Dict[str, Any]:

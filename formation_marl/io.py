@@ -6,7 +6,7 @@ import os
 import tempfile
 from typing import Callable
 
-__all__ = ["atomic_write", "atomic_write_text"]
+__all__ = ["atomic_write", "atomic_write_text", "atomic_write_bytes"]
 
 
 def _default_file_mode() -> int:
@@ -48,3 +48,14 @@ def atomic_write_text(path: str, text: str) -> str:
             stream.write(text)
 
     return atomic_write(path, write)
+
+
+def atomic_write_bytes(path: str, data: bytes) -> str:
+    """Write ``data`` to ``path`` atomically; see :func:`atomic_write`."""
+
+    def write(temporary: str) -> None:
+        with open(temporary, "wb") as stream:
+            stream.write(data)
+
+    return atomic_write(path, write)
+

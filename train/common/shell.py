@@ -36,8 +36,9 @@ from typing import Any, Callable, Dict, Generic, Mapping, Optional, Sequence, Tu
 import tyro
 from typing_extensions import Annotated
 
+from baselines.checkpoints import torch_file_bytes
 from formation_marl import __version__
-from formation_marl.io import atomic_write, atomic_write_text
+from formation_marl.io import atomic_write, atomic_write_bytes, atomic_write_text
 from train.common.config import ConfigError, config_from_values, read_config_file
 
 __all__ = [
@@ -185,10 +186,8 @@ class RunFolder:
         return atomic_write_text(self.file(relative_path), json.dumps(value, indent=2) + "\n")
 
     def save_torch(self, relative_path: str, payload: Any) -> str:
-        """``torch.save(payload)`` to ``relative_path`` atomically."""
-        import torch  # torch is heavy; the shell parses flags without it
-
-        return self.save(relative_path, lambda temporary: torch.save(payload, temporary))
+        """``torch.save(payload)`` to ``relative_path`` atomically (the same payload, the same bytes)."""
+        return atomic_write_bytes(self.file(relative_path), torch_file_bytes(payload))
 
 
 @dataclass
