@@ -17,7 +17,7 @@ from torchrl.envs.utils import check_env_specs  # noqa: E402
 from baselines.learned import TorchMLPPolicy  # noqa: E402
 from eval.suite import DEFAULT_SUITE, get_task  # noqa: E402
 from formation_marl_cli.main import main as formation_marl  # noqa: E402
-from train import benchmarl_run  # noqa: E402
+from train.benchmarl import run as benchmarl_run  # noqa: E402
 from train.benchmarl.config import BenchMARLConfig  # noqa: E402
 from train.benchmarl.run import EXPORT_TOLERANCE, build_experiment, export_difference, export_policy  # noqa: E402
 from train.benchmarl.task import FormationTask, make_task  # noqa: E402
