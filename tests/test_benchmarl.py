@@ -26,7 +26,7 @@ from train.common.shell import ConfigError, RunFolder  # noqa: E402
 pytestmark = [pytest.mark.benchmarl, pytest.mark.filterwarnings("ignore::DeprecationWarning")]
 
 # A few seconds of training: tiny batches, networks and evaluations.
-TINY = ["--frames", "240", "--num-envs", "4", "--frames-per-batch", "120", "--evaluation-every", "120",
+TINY = ["--frames", "240", "--num-envs", "4", "--frames-per-batch", "120", "--evaluation-every-frames", "120",
         "--evaluation-episodes", "2", "--horizon", "30", "--hidden-sizes", "16", "16", "--normaliser-episodes", "2",
         "--overrides", "experiment.on_policy_n_minibatch_iters=1", "experiment.on_policy_minibatch_size=60",
         "experiment.off_policy_n_optimizer_steps=2", "experiment.off_policy_train_batch_size=32"]
