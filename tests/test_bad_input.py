@@ -577,10 +577,14 @@ def interrupted_torch_save(monkeypatch: pytest.MonkeyPatch) -> None:
 
     real_save = torch.save
 
-    def save(payload: Any, path: str, *args: Any, **kwargs: Any) -> None:
-        real_save(payload, path, *args, **kwargs)
-        with open(path, "r+b") as stream:
-            stream.truncate(os.path.getsize(path) // 2)
+    def save(payload: Any, destination: Any, *args: Any, **kwargs: Any) -> None:
+        # Half the bytes written, then the disk is full: to a file or to an in-memory buffer.
+        real_save(payload, destination, *args, **kwargs)
+        if hasattr(destination, "truncate"):
+            destination.truncate(destination.tell() // 2)
+        else:
+            with open(destination, "r+b") as stream:
+                stream.truncate(os.path.getsize(destination) // 2)
         raise OSError(28, "No space left on device")
 
     monkeypatch.setattr(torch, "save", save)
