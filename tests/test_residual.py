@@ -209,12 +209,12 @@ def test_snapshot_selection_writes_the_best_snapshot_and_scores_step_zero_as_the
     path = train_ppo(config, out, show_progress=False)
     report = json.load(open(os.path.join(out, "snapshot_selection.json")))
     names = sorted(os.listdir(os.path.join(out, "snapshots")))
-    assert list(report["snapshots"]) == names and len(names) >= 3
+    assert list(report["candidates"]) == names and len(names) >= 3
     # Step 0 is the paper's law exactly, so it scores exactly 1 against it and winds as it does.
-    step0 = report["snapshots"]["step_0000000000.pt"]
+    step0 = report["candidates"]["step_0000000000.pt"]
     assert step0["objective"] == 1.0 and step0["wound_fraction"] == report["paper_wound_fraction"]
-    assert any(row["objective"] != 1.0 for row in report["snapshots"].values())
-    best = max(names, key=lambda name: report["snapshots"][name]["objective"])
+    assert any(row["objective"] != 1.0 for row in report["candidates"].values())
+    best = max(names, key=lambda name: report["candidates"][name]["objective"])
     assert report["selected"] == best
     with open(path, "rb") as written, open(os.path.join(out, "snapshots", best), "rb") as snapshot:
         assert written.read() == snapshot.read()

@@ -29,8 +29,9 @@ from train.common.curves import load_curves
 from train.common.shell import ConfigError, RunFolder, config_from_values, read_config_file
 from train.data.collect import FRENET_LAYOUT, collect, teacher_actions
 from train.data.datasets import NATIVE_FILE, collect_dataset, write_native
-from train.data.family import alternating_radii_scenarios, task_scenario
-from train.imitation.round_selection import round_errors, selection_scenarios
+from train.data.family import START_ROUNDS, alternating_radii_scenarios, task_scenario
+from train.data.scoring import score_learners
+from train.imitation.round_selection import selection_scenarios
 from train.imitation.trainer import (
     ImitationConfig,
     _ImitationRun,
@@ -406,7 +407,7 @@ SELECTION = dict(algorithm="dagger", family="small", formations=2, selection_age
                  steps_per_round=3, log_every_minibatches=1, seed=1)
 
 
-def test_round_errors_are_one_for_the_expert_and_above_one_for_the_zero_policy():
+def test_the_selection_formations_score_the_paper_law_one_and_no_action_below_it():
     config = ImitationConfig(**{**SELECTION, "horizon": 100}).validate()
     layout = ObservationLayout.for_action_frame("frenet")
 
@@ -416,19 +417,21 @@ def test_round_errors_are_one_for_the_expert_and_above_one_for_the_zero_policy()
     def zero(observations: np.ndarray) -> np.ndarray:
         return np.zeros(observations.shape[:-1] + (2,))
 
-    assert [s.formation.num_agents for s in selection_scenarios(config)][-1] == 14
-    ratios = round_errors(config, [expert, zero])
-    assert ratios[0] == 1.0 and ratios[1] > 1.5
+    scenarios = selection_scenarios(config)
+    assert [s.formation.num_agents for s in scenarios][-1] == 14
+    (expert_row, zero_row), _ = score_learners([expert, zero], scenarios, config.horizon, config.selection_episodes,
+                                              config.seed, START_ROUNDS["validation"])
+    assert expert_row["objective"] == 1.0 and zero_row["objective"] < 0.5
 
 
-def test_round_selection_ships_the_round_with_the_lowest_error(tmp_path):
-    train(ImitationConfig(**SELECTION, select_round=True), str(tmp_path), show_progress=False)
+def test_round_selection_ships_the_round_with_the_highest_score(tmp_path):
+    train(ImitationConfig(**{**SELECTION, "horizon": 100}, select_round=True), str(tmp_path), show_progress=False)
     with open(tmp_path / "round_selection.json") as stream:
         report = json.load(stream)
-    ratios = report["error_ratio_to_expert"]
-    assert sorted(ratios) == ["round_0.pt", "round_1.pt", "round_2.pt"]
-    assert report["selected"] == min(ratios, key=ratios.get)
-    assert len(set(ratios.values())) == 3
+    objectives = {name: row["objective"] for name, row in report["candidates"].items()}
+    assert sorted(objectives) == ["round_0.pt", "round_1.pt", "round_2.pt"]
+    assert report["selected"] == max(objectives, key=objectives.get)
+    assert len(set(objectives.values())) == 3
     assert (tmp_path / "policy.pt").read_bytes() == (tmp_path / report["selected"]).read_bytes()
 
 

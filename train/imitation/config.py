@@ -98,10 +98,10 @@ class ImitationConfig(ScenarioFields, NetworkConfig):
     round_formations: Optional[int] = integer(None, minimum=1, optional=True)
     """DAgger: formations rolled out per round (default: ``formations``)."""
     select_round: bool = switch(False)
-    """DAgger: write ``policy.pt`` from the round (0 … ``rounds``) whose learner, acting alone, has the lowest
-    error relative to the expert's on the selection formations (the family's validation formations and rings of
-    ``selection_agent_counts``, never trained on), with every round's figure in ``round_selection.json``;
-    otherwise ``policy.pt`` is the last round."""
+    """DAgger: write ``policy.pt`` from the round (0 … ``rounds``) whose learner, acting alone, scores highest
+    against the paper's law on the selection formations (the family's validation formations and rings of
+    ``selection_agent_counts``, never trained on; :mod:`train.data.selection`), with every round's figures in
+    ``round_selection.json``; otherwise ``policy.pt`` is the last round."""
     selection_agent_counts: List[int] = integers(list, minimum=13, distinct_sorted=True)
     """Ring sizes N >= 13 of the selection formations beside the family's validation formations (one each)."""
     selection_episodes: int = integer(2, minimum=1)

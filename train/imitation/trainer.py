@@ -453,7 +453,7 @@ def _train(config: ImitationConfig, folder: RunFolder, resume: bool, show_progre
                 run.save_policy(f"round_{round_index}.pt")
     run.logger.close()
     if config.algorithm == "dagger" and config.select_round:
-        return write_selected_round(config, folder, obs_dim)
+        return write_selected_round(config, folder)
     return run.save_policy(TRAINING_CHECKPOINT)
 
 

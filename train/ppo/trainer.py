@@ -39,7 +39,7 @@ clipped (``clip_obs`` is 10⁶), so the exported network sees what the SB3 model
   its step and training wall clock in ``extra`` (``formation-marl curves`` scores them on
   the suite's held-out starts, so the training clock holds training only);
 * ``snapshot_selection.json`` — with ``select_snapshot``, every snapshot's score against the
-  paper's law on held-out training formations (:func:`train.data.scoring.score_learners`), its lowest
+  paper's law on held-out training formations (:func:`train.data.selection.write_selected_policy`), its lowest
   formation and wound fraction, and which snapshot ``policy.pt`` is (the highest score);
 * ``checkpoint/`` — every ``checkpoint_every_agent_steps`` agent-steps, the resume state: SB3's model
   (weights and optimiser) and ``VecNormalize`` statistics as SB3 saves them, and
@@ -63,11 +63,9 @@ PPO's first updates do not follow a random critic's advantages); the action nois
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 import random
-import shutil
 import sys
 import time
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
@@ -82,14 +80,11 @@ from tqdm import tqdm
 from baselines.checkpoints import NEEDS_VECNORMALIZE_ATTRIBUTE, TRAINING_CHECKPOINT, read_mlp_checkpoint
 from baselines.networks import build_mlp
 from baselines.normaliser import ObservationNormaliser
-from baselines.residual import load_torch_policy
-from formation_marl.io import atomic_write, atomic_write_text
 from train.common.export import policy_metadata, write_policy
 from train.common.run_logger import RunLogger, read_log
 from train.common.shell import LOG_FILE, TENSORBOARD_FOLDER, ConfigError, RunFolder, Trainer, python_run_folder
-from train.data.collect import FRENET_LAYOUT
 from train.data.family import FORMATION_BLOCKS, START_ROUNDS, TrainingScenario, formations_and_rings
-from train.data.scoring import score_learners
+from train.data.selection import write_selected_policy
 from train.ppo.config import PPOConfig, residual_gains
 from train.ppo.envs import FamilyVecEnv, make_normalizer, raw_env, residual_wrapper, training_vec_env, wrap_rows
 
@@ -444,26 +439,9 @@ def selection_scenarios(config: PPOConfig) -> List[TrainingScenario]:
 
 def _write_selected_snapshot(config: PPOConfig, folder: RunFolder, show_progress: bool) -> str:
     names = sorted(name for name in os.listdir(folder.file(SNAPSHOT_FOLDER)) if name.endswith(".pt"))
-    learners = [load_torch_policy(folder.file(SNAPSHOT_FOLDER, name), FRENET_LAYOUT.size).act for name in names]
-    scenarios = selection_scenarios(config)
-    rows, paper_wound = score_learners(learners, scenarios, config.horizon, config.selection_episodes, config.seed,
-                                       START_ROUNDS["snapshot_selection"], show_progress=show_progress)
-    # Which starts count depends on the paper's law and the zero policy only: every snapshot is scored or none is.
-    scored = rows[0]["objective"] is not None
-    best = max(range(len(names)), key=lambda index: rows[index]["objective"]) if scored else len(names) - 1
-    report = {"selected": names[best], "snapshots": dict(zip(names, rows)), "paper_wound_fraction": paper_wound,
-              "formations": [scenario.name for scenario in scenarios],
-              "episodes": config.selection_episodes}
-    atomic_write_text(folder.file(SELECTION_FILE), json.dumps(report, indent=1) + "\n")
-    path = folder.file(TRAINING_CHECKPOINT)
-    atomic_write(path, lambda temporary: shutil.copyfile(folder.file(SNAPSHOT_FOLDER, names[best]), temporary))
-    if scored:
-        print(f"snapshot selection: {names[best]} (score {rows[best]['objective']:.3f} against the paper's law; "
-              f"the last snapshot {rows[-1]['objective']:.3f}; every snapshot in {SELECTION_FILE})")
-    else:
-        print(f"snapshot selection: on no selection start does the paper's law hold the formation twice as well as no "
-              f"action within horizon {config.horizon}, so policy.pt is the last snapshot, {names[best]}")
-    return path
+    return write_selected_policy(folder, names, [folder.file(SNAPSHOT_FOLDER, name) for name in names],
+                                 selection_scenarios(config), config.horizon, config.selection_episodes, config.seed,
+                                 START_ROUNDS["snapshot_selection"], SELECTION_FILE, show_progress)
 
 
 OUTPUTS = (TRAINING_CHECKPOINT, MODEL_FILE, VECNORMALIZE_FILE, SNAPSHOT_FOLDER, CHECKPOINT_FOLDER + "*", SELECTION_FILE)
