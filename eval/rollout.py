@@ -23,6 +23,8 @@ class Trajectory(NamedTuple):
             A terminated episode's state is frozen at its last step, so it keeps its last
             error for the rest of the horizon.
         dt: the control period.
+        rewards: ``(T, K, N)`` the env's reward of each agent at each step (0 after the
+            episode terminated).
     """
 
     positions: np.ndarray
@@ -32,6 +34,7 @@ class Trajectory(NamedTuple):
     actions: np.ndarray
     alive: np.ndarray
     dt: float
+    rewards: Optional[np.ndarray] = None
 
     @property
     def times(self) -> np.ndarray:
@@ -66,6 +69,7 @@ def rollout(
     target_positions = np.empty((horizon + 1, episodes, 2))
     target_velocities = np.empty_like(target_positions)
     actions_record = np.zeros((horizon, episodes, num_agents, 2))
+    rewards_record = np.zeros((horizon, episodes, num_agents))
     alive = np.ones((horizon + 1, episodes), dtype=bool)
 
     def record(step: int) -> None:
@@ -84,9 +88,10 @@ def rollout(
         actions[~running] = 0.0
         applied = simulator.clip_actions(simulator.validate_actions(actions))
         world = applied if world_frame else from_frenet(applied, simulator.geometry.heading)
-        observations, _, terminated, _, _ = simulator.step(actions)
+        observations, rewards, terminated, _, _ = simulator.step(actions)
         record(step + 1)
         actions_record[step][running] = world[running]
+        rewards_record[step][running] = rewards[running]
         frozen = ~running
         if frozen.any():
             positions[step + 1][frozen] = positions[step][frozen]
@@ -97,4 +102,5 @@ def rollout(
         alive[step + 1] = running
         if progress is not None:
             progress(step + 1)
-    return Trajectory(positions, velocities, target_positions, target_velocities, actions_record, alive, simulator.config.dt)
+    return Trajectory(positions, velocities, target_positions, target_velocities, actions_record, alive,
+                      simulator.config.dt, rewards_record)

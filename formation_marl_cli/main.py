@@ -26,6 +26,7 @@ if "MPLBACKEND" not in os.environ:
 # Imported after the backend is chosen: eval's plotting modules import pyplot.
 from eval.cli import run_eval, run_tasks  # noqa: E402
 from eval.paper_examples import main as run_paper  # noqa: E402
+from formation_marl_cli.alignment import run_alignment  # noqa: E402
 from formation_marl_cli.analyze import run_analyze  # noqa: E402
 from formation_marl_cli.curves import run_curves  # noqa: E402
 from train.cli import run_dataset, run_train  # noqa: E402
@@ -33,7 +34,7 @@ from train.registry import trainer_names  # noqa: E402
 
 __all__ = ["USAGE", "main"]
 
-USAGE = f"""usage: formation-marl {{eval,tasks,paper,analyze,dataset,train,curves}} [options]
+USAGE = f"""usage: formation-marl {{eval,tasks,paper,analyze,dataset,train,curves,alignment}} [options]
 
   eval      score policies against the expert on the task suite (scores.json, scores.md, plots)
   tasks     list the evaluation tasks and suites
@@ -42,6 +43,7 @@ USAGE = f"""usage: formation-marl {{eval,tasks,paper,analyze,dataset,train,curve
   dataset   collect expert episodes into a data set (native HDF5 or Minari)
   train     train a policy: train {{{'|'.join(trainer_names())}}}, or train --resume DIR (any trainer)
   curves    learning curves of training runs' snapshots on held-out starts (JSON, marl-eval JSON, PNG)
+  alignment whether a reward orders policies as the score does (pairs ordered alike, per task)
 
 Run `formation-marl COMMAND --help` for a command's options."""
 
@@ -77,6 +79,8 @@ def _dispatch(argv: Optional[Sequence[str]]) -> int:
         return run_train(rest)
     if command == "curves":
         return run_curves(rest)
+    if command == "alignment":
+        return run_alignment(rest)
     print(f"formation-marl: unknown command {command!r}\n\n{USAGE}", file=sys.stderr)
     return 2
 

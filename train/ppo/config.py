@@ -9,6 +9,7 @@ from typing import Any, ClassVar, Dict, List, Mapping, Optional
 from baselines.checkpoints import PolicyLoadError, read_mlp_checkpoint
 from formation_marl.controller import ExpertGains
 from formation_marl.prediction import EXPERT_LAWS
+from formation_marl.reward_shaping import REWARD_TRANSFORMS
 from train.common.config import (
     ConfigError,
     NetworkConfig,
@@ -61,7 +62,7 @@ class PPOConfig(ScenarioFields, PPOFields, NetworkConfig):
     env_fields: List[str] = field(default_factory=list)
     """Other ``EnvConfig`` fields of every training env, ``FIELD=VALUE`` with VALUE read as JSON: the
     challenge conditions, e.g. ``observation_delay=5`` or ``disturbance={"kind": "constant", "acceleration": [0.2, 0]}``."""
-    reward_transform: str = choice("none", ("log", "none"))
+    reward_transform: str = choice("none", REWARD_TRANSFORMS)
     """``log``: PPO sees ``-log(1 + c/reward_log_floor²)`` of the environment's cost ``c = -reward``,
     so halving a small error pays as much as halving a large one (the score's log scale);
     ``none``: the environment's reward itself."""

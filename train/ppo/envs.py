@@ -17,6 +17,7 @@ from baselines.residual import correction_gate
 from formation_marl import ObservationLayout
 from formation_marl.controller import ExpertGains
 from formation_marl.prediction import law_action
+from formation_marl.reward_shaping import transformed_reward
 from formation_marl.vec_env import FormationVecEnv
 from train.data.family import (
     FORMATION_BLOCKS,
@@ -212,8 +213,6 @@ class FamilyVecEnv(VecEnv):
 def reward_transform(venv: VecEnv, config: PPOConfig) -> VecEnvWrapper:
     """``venv`` with the configured reward transform and scale."""
     scale = float(config.reward_scale)
-    floor_squared = float(config.reward_log_floor) ** 2
-    log_transform = config.reward_transform == "log"
 
     class RewardTransform(VecEnvWrapper):
         """The configured reward transform and scale (not pickled with the normaliser: both
@@ -224,9 +223,7 @@ def reward_transform(venv: VecEnv, config: PPOConfig) -> VecEnvWrapper:
 
         def step_wait(self) -> Any:
             observations, rewards, dones, infos = self.venv.step_wait()
-            rewards = np.asarray(rewards, dtype=np.float64)
-            if log_transform:
-                rewards = -np.log1p(np.maximum(-rewards, 0.0) / floor_squared)
+            rewards = transformed_reward(rewards, config.reward_transform, config.reward_log_floor)
             return observations, (rewards * scale).astype(np.float32), dones, infos
 
     return RewardTransform(venv)

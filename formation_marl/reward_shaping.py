@@ -1,0 +1,28 @@
+"""Transforms of the env's reward that trainers and the reward-alignment check share.
+
+The env's reward is minus a cost ``c >= 0`` (weighted squared errors and excess effort). The
+``log`` transform is ``-log(1 + c / floor²)``: near the formation (``c << floor²``) it is the
+cost itself over ``floor²``, and far from it halving the cost pays the same whatever its size,
+as the score's log scale does.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+__all__ = ["REWARD_TRANSFORMS", "transformed_reward"]
+
+REWARD_TRANSFORMS = ("none", "log")
+
+
+def transformed_reward(rewards: Any, transform: str, log_floor: float) -> np.ndarray:
+    """``rewards`` (any shape) under ``transform``: ``none`` (as they are) or ``log``
+    (``-log(1 + max(-r, 0) / log_floor²)``), float64."""
+    rewards = np.asarray(rewards, dtype=np.float64)
+    if transform == "none":
+        return rewards
+    if transform == "log":
+        return -np.log1p(np.maximum(-rewards, 0.0) / float(log_floor) ** 2)
+    raise ValueError(f"reward transform must be one of {list(REWARD_TRANSFORMS)}, got {transform!r}")
