@@ -9,7 +9,7 @@ and how many of them it breaks itself (error above 1): where it does, the ratios
 two failures. These rings are probes, not the evaluation suite's tasks: their starts come
 from a stream of their own, keyed by the ring and the rate.
 
-    python benchmarks/rate_probe.py --policy checkpoints/dagger-general-30.pt
+    python benchmarks/rate_probe.py --policy checkpoints/generalist-dagger.pt
 """
 
 from __future__ import annotations

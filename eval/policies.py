@@ -8,6 +8,10 @@ Names:
 * ``expert`` — :class:`baselines.LimitCycleExpert` (the paper's law);
 * ``predictive-expert`` — the same law evaluated half a control period ahead
   (``LimitCycleExpert(predictive=True)``, the sampled-data expert of docs/theory.md);
+* ``fitted-law`` — the predictive law with the gains λ1 = λ2 = 4, μ = 1.5 (σ = -1), chosen by
+  ``formation-marl train gains`` on training formations (:data:`FITTED_LAWS`);
+* ``fitted-law-alternating`` — the predictive law with λ1 = 6, λ2 = 10, μ = 1 (σ = -1), chosen
+  by the same search with alternating-radii formations added and a limit on wound starts;
 * ``zero`` — :class:`baselines.ZeroPolicy`;
 * ``random`` — :class:`baselines.RandomPolicy`, seeded;
 * ``scaled-expert:F`` — the expert's action times ``F`` (e.g. ``scaled-expert:0.5``), a
@@ -42,12 +46,14 @@ from baselines.checkpoints import (
     load_torch_policy,
     save_mlp_checkpoint,
 )
+from formation_marl.controller import ExpertGains
 from formation_marl.validation import is_real_number
 
 __all__ = [
     "BUILTIN_POLICIES",
     "BUILTIN_REGISTRY",
     "BuiltinPolicy",
+    "FITTED_LAWS",
     "builtin_policy_names",
     "PolicyLoadError",
     "ScaledPolicy",
@@ -103,6 +109,26 @@ def _scaled_expert(simulator: Any, seed: Optional[int], text: Optional[str]) -> 
     return ScaledPolicy(LimitCycleExpert(simulator), factor)
 
 
+# The paper's law, evaluated half a control period ahead, with gains that `formation-marl train
+# gains` chose by a grid search on training formations (train/configs/gains-small-rings.json and
+# gains-alternating.json; docs/findings.md). Built in by name so that no network file has to
+# carry three numbers.
+FITTED_LAWS: Dict[str, ExpertGains] = {
+    "fitted-law": ExpertGains(lam1=4.0, lam2=4.0, mu=1.5, sigma=-1.0),
+    "fitted-law-alternating": ExpertGains(lam1=6.0, lam2=10.0, mu=1.0, sigma=-1.0),
+}
+
+
+def _fitted_law(name: str) -> BuiltinPolicy:
+    gains = FITTED_LAWS[name]
+    return BuiltinPolicy(
+        name, None,
+        f"the predictive law with fitted gains λ1 = {gains.lam1:g}, λ2 = {gains.lam2:g}, μ = {gains.mu:g}",
+        lambda simulator, seed, _: LimitCycleExpert(simulator, lam1=gains.lam1, lam2=gains.lam2, mu=gains.mu,
+                                                    sigma=gains.sigma, predictive=True),
+    )  # fmt: skip
+
+
 # The one list of built-in policies: make_policy, the --policy help and the error for an
 # unknown name all read it.
 BUILTIN_REGISTRY: Dict[str, BuiltinPolicy] = {
@@ -112,6 +138,7 @@ BUILTIN_REGISTRY: Dict[str, BuiltinPolicy] = {
                       lambda simulator, seed, _: LimitCycleExpert(simulator)),
         BuiltinPolicy("predictive-expert", None, "the same law evaluated half a control period ahead",
                       lambda simulator, seed, _: LimitCycleExpert(simulator, predictive=True)),
+        *(_fitted_law(name) for name in FITTED_LAWS),
         BuiltinPolicy("zero", None, "no action", lambda simulator, seed, _: ZeroPolicy(simulator)),
         BuiltinPolicy("random", None, "uniform random actions, seeded",
                       lambda simulator, seed, _: RandomPolicy(simulator, seed=seed)),

@@ -6,7 +6,7 @@ formation balance ``formation_balance_power``). This sums the weights of one col
 round's rows by the formation's agent count, for the config's own balance power and any
 others given:
 
-    python examples/minibatch_shares.py train/configs/dagger-general-balanced.json --powers 0 0.5 0.75 1
+    python examples/minibatch_shares.py train/configs/generalist-dagger.json --powers 0 0.5 0.75 1
 
 These are round 0's formations. Rate jitter doubles every row alike, and DAgger's later rounds
 collect the first ``round_formations`` of the same formations, so with ``round_formations``

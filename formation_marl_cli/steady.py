@@ -1,6 +1,6 @@
 """Steady-state errors of policies on a suite task at another control period.
 
-    python -m formation_marl_cli.steady --task paper-2-v0 --dt 0.1 --policy expert --policy checkpoints/ppo-paper-2-dt0.1.pt
+    python -m formation_marl_cli.steady --task paper-2-v0 --dt 0.1 --policy expert --policy runs/ppo-paper-2-dt0.1
 
 Rolls each policy out from the task's held-out starts (the same starts as
 ``formation-marl eval``) at control period ``--dt`` for ``--time`` time units and prints,

@@ -13,7 +13,6 @@ import numpy as np
 import pytest
 
 import eval.plots as plots
-from baselines.checkpoints import RESIDUAL_FORMAT_V1, read_mlp_checkpoint
 from eval.policies import BUILTIN_REGISTRY, builtin_policy_names, make_policy
 from eval.report_files import COLUMN_LEGEND
 from eval.scores import build_report, evaluate_policy, policy_seed
@@ -24,7 +23,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SMALL = ["--episodes", "1", "--horizon", "12", "--resamples", "10", "--no-progress"]
 TWELVE = [
     "expert", "zero", "random", "scaled-expert:0.5", "predictive-expert", "scaled-expert:0.9",
-    "runs/bc/policy.pt", "checkpoints/ppo-paper-1.zip", "runs/dagger", "a.pt", "b.pt", "c.pt",
+    "runs/bc/policy.pt", "checkpoints/paper-1-ppo.pt", "runs/dagger", "a.pt", "b.pt", "c.pt",
 ]  # fmt: skip
 
 
@@ -231,13 +230,13 @@ def test_error_curves_label_time_in_time_units(expert_run):
 
 # ---------------------------------------------------------------- intervals
 def test_policy_seed_is_stable_and_depends_on_the_seed_and_the_name():
-    assert policy_seed(0, "checkpoints/bc-general.pt") == policy_seed(0, "checkpoints/bc-general.pt")
+    assert policy_seed(0, "checkpoints/generalist-bc.pt") == policy_seed(0, "checkpoints/generalist-bc.pt")
     seeds = {policy_seed(seed, name, stream) for seed in (0, 1) for name in ("a.pt", "b.pt") for stream in (0, 1)}
     assert len(seeds) == 8
 
 
 def test_a_policy_gets_the_same_intervals_alone_and_beside_others():
-    checkpoint = os.path.join(ROOT, "checkpoints", "bc-general.pt")
+    checkpoint = os.path.join(ROOT, "checkpoints", "generalist-bc.pt")
     learned = [checkpoint] if os.path.isfile(checkpoint) else []
     names = ["expert", "zero", "random", "scaled-expert:0.5", *learned]
     results = {}
@@ -270,14 +269,16 @@ def test_pyproject_license_is_an_spdx_string():
     assert not [c for c in project["project"].get("classifiers", []) if c.startswith("License ::")]
 
 
-def test_every_shipped_checkpoint_acts_on_a_suite_task_from_this_checkout():
+def test_every_shipped_checkpoint_has_a_card_and_acts_on_a_suite_task_from_this_checkout():
     folder = os.path.join(ROOT, "checkpoints")
-    shipped = sorted(name for name in os.listdir(folder) if name.endswith((".pt", ".zip")))
-    assert "residual-small-rings.pt" in shipped and len(shipped) >= 8
+    shipped = sorted(name for name in os.listdir(folder) if name != "README.md")
+    assert 1 <= len(shipped) <= 8 and all(name.endswith(".pt") for name in shipped)
+    with open(os.path.join(folder, "README.md"), encoding="utf-8") as stream:
+        cards = [line[len("## `"):-1] for line in stream.read().splitlines() if line.startswith("## `")]
+    assert sorted(cards) == shipped
     task = get_task("random-n5-v0")
     for name in shipped:
         simulator = task.make_simulator(2)
         observations, _ = simulator.reset(seed=0)
         actions = make_policy(os.path.join(folder, name), simulator).act(observations)
         assert actions.shape == (2, 5, 2) and np.isfinite(actions).all(), name
-    assert read_mlp_checkpoint(os.path.join(folder, "residual-small-rings.pt"))["format"] == RESIDUAL_FORMAT_V1
