@@ -1,4 +1,4 @@
-"""Score BenchMARL runs on held-out starts: the reference table and learning curves of docs/learning.md.
+"""Score BenchMARL runs on held-out starts: the reference table and learning curves of docs/benchmarl.md.
 
     python docs/make_benchmarl_tables.py --runs runs/benchmarl --task paper-1-v0 \\
         --algorithms mappo ippo masac isac maddpg --seeds 0 1 2 --out docs/figures/benchmarl-paper-1

@@ -110,8 +110,8 @@ def _scaled_expert(simulator: Any, seed: Optional[int], text: Optional[str]) -> 
 
 
 # The paper's law, evaluated half a control period ahead, with gains that `formation-marl train
-# gains` chose by a grid search on training formations (train/configs/gains-small-rings.json and
-# gains-alternating.json; docs/findings.md). Built in by name so that no network file has to
+# gains` chose by a grid search on training formations (train/configs/fitted-law.json and
+# fitted-law-alternating.json; docs/gains.md). Built in by name so that no network file has to
 # carry three numbers.
 FITTED_LAWS: Dict[str, ExpertGains] = {
     "fitted-law": ExpertGains(lam1=4.0, lam2=4.0, mu=1.5, sigma=-1.0),
