@@ -15,16 +15,19 @@ from eval.scores import REPORT_VERSION, ReportVersionError
 from formation_marl.io import atomic_write_text
 from formation_marl.validation import is_integer
 
-__all__ = ["write_report", "load_report", "markdown_report", "aggregate_table", "COLUMN_LEGEND", "DOCS_PAGE"]
+__all__ = ["write_report", "load_report", "markdown_report", "aggregate_table", "format_interval", "format_number",
+           "COLUMN_LEGEND", "DOCS_PAGE"]
 
 
-def _format_interval(entry: Mapping[str, Optional[float]], digits: int = 3) -> str:
+def format_interval(entry: Mapping[str, Optional[float]], digits: int = 3) -> str:
+    """``value [ci_low, ci_high]`` of an interval entry of ``scores.json``, or ``n/a``."""
     if entry["value"] is None or not math.isfinite(entry["value"]):
         return "n/a"
     return f"{entry['value']:.{digits}f} [{entry['ci_low']:.{digits}f}, {entry['ci_high']:.{digits}f}]"
 
 
-def _format_number(value: Optional[float], digits: int = 3) -> str:
+def format_number(value: Optional[float], digits: int = 3) -> str:
+    """``value`` with ``digits`` decimals, or ``n/a`` for ``None`` and non-finite numbers."""
     return "n/a" if value is None or not math.isfinite(value) else f"{value:.{digits}f}"
 
 
@@ -68,9 +71,9 @@ def aggregate_table(report: Mapping[str, Any]) -> str:
     ]
     for name, entry in report["aggregate"].items():
         lines.append(
-            f"| {name} | {_format_interval(entry['iqm'])} | {_format_interval(entry['mean'])} | "
-            f"{_format_interval(entry['error_ratio'], 2)} | {_format_interval(entry['final_error_ratio'], 2)} | "
-            f"{_format_number(entry['converged_fraction'], 2)} | {_format_number(entry['linear_score']['iqm']['value'])} | "
+            f"| {name} | {format_interval(entry['iqm'])} | {format_interval(entry['mean'])} | "
+            f"{format_interval(entry['error_ratio'], 2)} | {format_interval(entry['final_error_ratio'], 2)} | "
+            f"{format_number(entry['converged_fraction'], 2)} | {format_number(entry['linear_score']['iqm']['value'])} | "
             f"{entry['num_scores']} | {entry['undefined_scores']} |"
         )
     return "\n".join(lines)
@@ -124,9 +127,9 @@ def markdown_report(report: Mapping[str, Any], docs_link: str = DOCS_PAGE) -> st
         for name, summary in task["policies"].items():
             lines.append(
                 f"| {task_id} | {task['num_agents']} | {name} | {summary['formation_error']:.4f} | "
-                f"{_format_number(summary['error_ratio']['value'], 2)} | "
-                f"{_format_number(summary['final_error_ratio']['value'], 2)} | "
-                f"{_format_number(summary['score'])} | {_format_number(summary['linear_score'])} | "
+                f"{format_number(summary['error_ratio']['value'], 2)} | "
+                f"{format_number(summary['final_error_ratio']['value'], 2)} | "
+                f"{format_number(summary['score'])} | {format_number(summary['linear_score'])} | "
                 f"{summary['converged_fraction']:.2f} | {summary['wound_fraction']:.2f} | "
                 f"{summary['min_distance']:.3f} | {summary['collision_fraction']:.2f} | {summary['control_effort']:.3g} |"
             )

@@ -1,8 +1,10 @@
-"""The ``formation-marl`` command: ``eval``, ``tasks``, ``paper``, ``analyze``, ``dataset``
-and ``train`` subcommands.
+"""The ``formation-marl`` command: ``eval``, ``tasks``, ``leaderboard``, ``paper``, ``analyze``,
+``dataset``, ``train`` and ``curves`` subcommands.
 
 ``formation-marl eval`` scores policies against the expert on the task suite
 (:func:`eval.cli.run_eval`), ``tasks`` lists the suite (:func:`eval.cli.run_tasks`),
+``leaderboard`` rebuilds the results pages from committed score files
+(:func:`eval.leaderboard.run_leaderboard`),
 ``paper`` simulates the paper's three examples (:func:`eval.paper_examples.main`),
 ``analyze`` prints the paper's theory for a formation
 (:func:`formation_marl_cli.analyze.run_analyze`), ``dataset`` collects expert episodes
@@ -25,6 +27,7 @@ if "MPLBACKEND" not in os.environ:
 
 # Imported after the backend is chosen: eval's plotting modules import pyplot.
 from eval.cli import run_eval, run_tasks  # noqa: E402
+from eval.leaderboard import run_leaderboard  # noqa: E402
 from eval.paper_examples import main as run_paper  # noqa: E402
 from formation_marl_cli.analyze import run_analyze  # noqa: E402
 from formation_marl_cli.curves import run_curves  # noqa: E402
@@ -32,15 +35,16 @@ from train.cli import run_dataset, run_train  # noqa: E402
 
 __all__ = ["USAGE", "main"]
 
-USAGE = """usage: formation-marl {eval,tasks,paper,analyze,dataset,train,curves} [options]
+USAGE = """usage: formation-marl {eval,tasks,paper,analyze,dataset,train,curves,leaderboard} [options]
 
-  eval      score policies against the expert on the task suite (scores.json, scores.md, plots)
-  tasks     list the evaluation tasks and suites
-  paper     simulate the paper's three examples with the expert (figures + final-error table)
-  analyze   the paper's theory for a formation: eigenvalues, convergence rates, stability
-  dataset   collect expert episodes into a data set (native HDF5 or Minari)
-  train     train a policy: train bc|dagger|ppo|rllib, or train --resume DIR (any trainer)
-  curves    learning curves of training runs' snapshots on held-out starts (JSON, marl-eval JSON, PNG)
+  eval         score policies against the expert on the task suite (scores.json, scores.md, plots)
+  tasks        list the evaluation tasks and suites
+  paper        simulate the paper's three examples with the expert (figures + final-error table)
+  analyze      the paper's theory for a formation: eigenvalues, convergence rates, stability
+  dataset      collect expert episodes into a data set (native HDF5 or Minari)
+  train        train a policy: train bc|dagger|ppo|rllib, or train --resume DIR (any trainer)
+  curves       learning curves of training runs' snapshots on held-out starts (JSON, marl-eval JSON, PNG)
+  leaderboard  rebuild docs/results.md, the README's leaderboard and its figure from docs/leaderboard/
 
 Run `formation-marl COMMAND --help` for a command's options."""
 
@@ -66,6 +70,8 @@ def _dispatch(argv: Optional[Sequence[str]]) -> int:
         return run_eval(rest)
     if command == "tasks":
         return run_tasks(rest)
+    if command == "leaderboard":
+        return run_leaderboard(rest)
     if command == "paper":
         return run_paper(rest)
     if command == "analyze":
