@@ -1,6 +1,6 @@
 """RLlib PPO throughput against the number of env runners, beside SB3 PPO on the same task.
 
-    flock /tmp/formation-train.lock python benchmarks/rllib_throughput.py --out benchmarks/rllib_results.json
+    python benchmarks/rllib_throughput.py --out benchmarks/rllib_results.json
 
 For each environment kind (``batched``: the simulator's arrays as one MultiAgentEnv of 8
 formations; ``pettingzoo``: one ``ParallelPettingZooEnv`` per env runner; ``pettingzoox8``:

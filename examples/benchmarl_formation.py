@@ -3,7 +3,7 @@
 BenchMARL 1.5.2 pins ``torchrl<0.12`` and so does not share a virtual environment with
 torchrl 0.15 (the ``torchrl`` extra's newest release); give it its own:
 
-    python3 -m venv /work/venv-benchmarl && . /work/venv-benchmarl/bin/activate
+    python3 -m venv .venv-benchmarl && . .venv-benchmarl/bin/activate
     pip install torch==2.13.0 && pip install -e ".[dev,benchmarl]" torch==2.13.0   # torchrl 0.11.1
     python examples/benchmarl_formation.py --task paper-1 --frames 12000 --out runs/benchmarl
 
