@@ -7,7 +7,7 @@
     formation-marl train bc --task paper-1 --out runs/bc-paper-1
     formation-marl train bc --dataset data/paper-1 --out runs/bc-paper-1-file
     formation-marl train dagger --config train/configs/dagger-general.json --out runs/dagger-general
-    formation-marl train ppo --config train/configs/ppo-paper-1.json --seed 1 --out runs/ppo-paper-1-s1
+    formation-marl train ppo --config train/configs/paper-1-ppo.json --seed 1 --out runs/paper-1-ppo-s1
     formation-marl train rllib --task paper-1-v0 --iterations 20 --out runs/rllib-paper-1
     formation-marl train offline --algorithm iql --dataset data/paper-1-medium --steps 10000 --seed 0 --out runs/iql
     formation-marl train --resume runs/bc-general

@@ -1,7 +1,7 @@
 """BenchMARL's algorithms on the native TorchRL env: ``formation-marl train benchmarl``.
 
     formation-marl train benchmarl --algorithm mappo --task paper-1-v0 --frames 12000 --seed 0 --out runs/bm-mappo
-    formation-marl train benchmarl --config train/configs/benchmarl-masac.json --seed 1 --out runs/bm-masac-s1
+    formation-marl train benchmarl --config train/configs/benchmarl-paper-1.json --algorithm masac --seed 1 --out runs/bm-masac-s1
     formation-marl train benchmarl --algorithm ippo --overrides experiment.lr=3e-4 algorithm.entropy_coef=0.001 --out runs/bm-ippo
     formation-marl eval --policy runs/bm-mappo --task paper-1-v0
 

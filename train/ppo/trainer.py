@@ -1,7 +1,7 @@
 """PPO with parameter sharing: one Stable-Baselines3 policy for every agent row.
 
     formation-marl train ppo --task paper-1 --timesteps 8000000 --seed 0 --out runs/ppo-paper-1-s0
-    formation-marl train ppo --config train/configs/ppo-paper-1.json --seed 1 --out runs/ppo-paper-1-s1
+    formation-marl train ppo --config train/configs/paper-1-ppo.json --seed 1 --out runs/paper-1-ppo-s1
     formation-marl train ppo --family small --init runs/bc-small/policy.pt --timesteps 4000000 --seed 0 --out runs/bc-ppo
     formation-marl train --resume runs/ppo-paper-1-s0
 
