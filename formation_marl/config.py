@@ -28,7 +28,8 @@ REWARD_MODES = ("local", "team", "imitation")
 RENDER_MODES = (None, "human", "rgb_array")
 DTYPES = ("float64", "float32")
 BACKENDS = ("auto", "numba", "numpy")
-
+# PettingZoo's name for the episode length (a keyword of pettingzoo.make): an alias of max_steps.
+MAX_CYCLES = "max_cycles"
 
 
 def _non_negative(name: str, value: Any) -> float:
@@ -56,7 +57,8 @@ class EnvConfig:
         target: a preset name (``static``, ``constant-velocity``, ``circle``, ``figure-eight``),
             a :class:`~formation_marl.targets.Target`, or a callable ``t -> (p, v, a)``.
         dt: control period; the action is held constant (zero-order hold) over it.
-        max_steps: episodes are truncated after this many steps.
+        max_steps: episodes are truncated after this many steps (``max_cycles`` in
+            :meth:`from_kwargs`, PettingZoo's name for it).
         max_acceleration: actions are clipped component-wise to ``[-max, max]``: one number
             for every agent, or one per agent (a sequence of length N, heterogeneous
             saturation; :attr:`acceleration_limits` is always the ``(N,)`` array).
@@ -159,11 +161,24 @@ class EnvConfig:
 
     @classmethod
     def from_kwargs(cls, config: Mapping[str, Any]) -> EnvConfig:
-        """Build from keyword arguments; an unknown key is a ``TypeError`` naming it."""
+        """Build from keyword arguments; an unknown key is a ``TypeError`` naming it.
+
+        ``max_cycles`` (PettingZoo's name for the episode length, a keyword of
+        ``pettingzoo.make``) is accepted for ``max_steps``; giving both with different values
+        is a ``ValueError``."""
+        config = dict(config)
+        if MAX_CYCLES in config:
+            max_cycles = config.pop(MAX_CYCLES)
+            if "max_steps" in config and config["max_steps"] != max_cycles:
+                raise ValueError(
+                    f"max_cycles={max_cycles!r} and max_steps={config['max_steps']!r} disagree: max_cycles is "
+                    "PettingZoo's name for max_steps, give one of them"
+                )
+            config["max_steps"] = max_cycles
         known = {f.name for f in dataclasses.fields(cls) if f.init}
         unknown = sorted(set(config) - known)
         if unknown:
-            raise TypeError(f"unknown config key(s) {unknown}; known keys: {sorted(known)}")
+            raise TypeError(f"unknown config key(s) {unknown}; known keys: {sorted(known | {MAX_CYCLES})}")
         return cls(**config)
 
     @property

@@ -7,8 +7,12 @@ start); agent ``i``'s ring neighbours are ``agent_{i+1}`` and ``agent_{i-1}`` (m
 
 ## Observation Space
 
-``Box(-inf, inf, (obs_dim,), float64)``, the named layout of
-:mod:`formation_marl.observation` (``env.unwrapped.layout``), all in the agent's Frenet frame.
+``Box(low, high, (obs_dim,), dtype)``, the named layout of :mod:`formation_marl.observation`
+(``env.unwrapped.layout``), all in the agent's Frenet frame. The bounds are finite and follow
+from the config's ``bound``, ``max_acceleration``, ``dt`` and formation
+(:mod:`formation_marl.spaces`, ``env.unwrapped.envelope``); every observation is clipped into
+the box, which acts only beyond the physical envelope (the angular rates of close passes
+included).
 
 ## Action Space
 
@@ -24,10 +28,15 @@ angular-rate errors and of its excess control effort; zero at the desired format
 
 ## Episode End
 
-All agents are truncated at ``max_steps``; all are terminated when any agent is farther
+All agents are truncated at ``max_steps`` (``max_cycles``, PettingZoo's name, is accepted for
+it); all are terminated when any agent is farther
 than ``bound`` from the target or the state is not finite (``infos[agent]["termination"]``).
 With ``agent_failures``, a failing agent alone is terminated at its failure step (cause
 ``3``) and leaves ``env.agents``; the others relink their ring around it and go on.
+
+A ``step()`` after the episode's end answers five empty dicts, as PettingZoo's own envs do
+(SuperSuit's ``black_death_v3`` makes that step); a ``step()`` before the first ``reset()``
+is a ``RuntimeError``.
 
 ## Infos
 
@@ -53,7 +62,9 @@ view returns the same dicts.
 
 ## Version History
 
-* v0: initial release.
+* v0: initial release. The bounded observation box, the empty answer to a step after the
+  episode's end and ``max_cycles`` came later without changing an episode's numbers
+  (``CHANGELOG.md``).
 """
 
 from __future__ import annotations
@@ -69,6 +80,7 @@ from pettingzoo.utils.conversions import parallel_to_aec
 from formation_marl.config import EnvConfig
 from formation_marl.formulas import ERROR_NAMES
 from formation_marl.simulator import FormationSimulator
+from formation_marl.spaces import ObservationEnvelope
 from formation_marl.validation import as_real_array
 
 __all__ = ["FormationParallelEnv", "TerminationCause", "INFO_KEYS", "parallel_env", "env", "raw_env"]
@@ -107,13 +119,21 @@ class FormationParallelEnv(ParallelEnv):
         self.agents: list = []
         self._agent_index = {name: i for i, name in enumerate(self.possible_agents)}
         dtype = self.simulator.dtype
-        self._observation_space = gymnasium.spaces.Box(-np.inf, np.inf, (self.layout.size,), dtype)
+        self.envelope = ObservationEnvelope.for_config(self.config)
+        low, high = self.envelope.bounds(self.layout)
+        self._observation_space = gymnasium.spaces.Box(low.astype(dtype), high.astype(dtype), dtype=dtype)
+        # The clip in the simulator's dtype, so that a clipped value is the box's own bound.
+        self._observation_low, self._observation_high = self._observation_space.low, self._observation_space.high
         self._action_spaces = {
             agent: gymnasium.spaces.Box(-limit, limit, (2,), dtype)
             for agent, limit in zip(self.possible_agents, self.config.acceleration_limits.tolist())
         }
+        # The dicts that older PettingZoo client code reads (the AEC view has them too).
+        self.observation_spaces = dict.fromkeys(self.possible_agents, self._observation_space)
+        self.action_spaces = dict(self._action_spaces)
         self.state_space = gymnasium.spaces.Box(-np.inf, np.inf, (self.simulator.state_size,), dtype)
         self._renderer = None
+        self._has_reset = False
 
     # ----------------------------------------------------------------- spaces
     def observation_space(self, agent: str) -> gymnasium.spaces.Box:
@@ -144,27 +164,39 @@ class FormationParallelEnv(ParallelEnv):
         return float(self.simulator.time[0])
 
     @property
+    def np_random(self) -> np.random.Generator:
+        """The simulator's generator (reseeded by ``reset(seed=...)``), which wrappers that
+        draw at random (SuperSuit's ``frame_skip_v0``) share, as Gymnasium envs share theirs."""
+        return self.simulator.rng
+
+    @property
     def target_state(self):
         """Target position, velocity and acceleration, each ``(2,)``, at the current time."""
         return tuple(part[0].copy() for part in self.simulator.target_state)
 
     def state(self) -> np.ndarray:
+        """The centralised state ``(6N + 3,)`` of :meth:`FormationSimulator.global_state`."""
+        if not self._has_reset:
+            raise RuntimeError("state() was called before reset(): call reset() first")
         return self.simulator.global_state()[0]
 
     # ----------------------------------------------------------------- API
     def reset(self, seed: Optional[int] = None, options: Optional[dict] = None):
         observations, infos = self.simulator.reset(seed=seed, options=options)
         self.agents = list(self.possible_agents)
+        self._has_reset = True
         if self._renderer is not None:
             self._renderer.clear_trails()
         self._record_frame()
         return self._per_agent(observations[0]), self._agent_infos(infos)
 
     def step(self, actions: Dict[str, Any]):
-        if not self.agents:
-            raise RuntimeError("the episode is over: call reset() before step()")
+        if not self._has_reset:
+            raise RuntimeError("step() was called before reset(): call reset() first")
         if not isinstance(actions, Mapping):
             raise TypeError(f"actions must be a dict {{agent: action of shape (2,)}}, got {type(actions).__name__}")
+        if not self.agents:
+            return self._after_the_end(actions)
         if actions.keys() != set(self.agents):  # one set comparison on the common path
             missing = [agent for agent in self.agents if agent not in actions]
             if missing:
@@ -204,6 +236,14 @@ class FormationParallelEnv(ParallelEnv):
             self.render()
         return result
 
+    def _after_the_end(self, actions: Mapping[str, Any]) -> tuple:
+        """A step after the episode's end: no agent is left to answer, the state stays."""
+        if actions:
+            gymnasium.logger.warn(
+                f"step() after the episode's end ignores the actions for {sorted(actions)}: call reset() to start a new one"
+            )
+        return {}, {}, {}, {}, {}
+
     def _running_only(self, result: tuple, failed: np.ndarray) -> tuple:
         """``result`` for the agents that ran this step; those that failed in it are
         terminated (alone) and leave :attr:`agents`."""
@@ -232,7 +272,8 @@ class FormationParallelEnv(ParallelEnv):
         return stacked.astype(self.simulator.dtype, copy=False)[None]
 
     def _per_agent(self, observations: np.ndarray) -> Dict[str, np.ndarray]:
-        return dict(zip(self.possible_agents, observations))
+        """One row per agent, clipped into the observation box (a new array, never the simulator's)."""
+        return dict(zip(self.possible_agents, np.clip(observations, self._observation_low, self._observation_high)))
 
     def _agent_infos(self, infos: Dict[str, Any], terminated: bool = False) -> Dict[str, dict]:
         """The simulator's infos of env 0 as one dict per agent with the keys :data:`INFO_KEYS`."""
@@ -259,7 +300,17 @@ class FormationParallelEnv(ParallelEnv):
             self._renderer = FormationRenderer(self.simulator.radii, self.render_mode)
         self._renderer.record(self.simulator.positions[0], self.simulator.target_state[0][0])
 
-    def render(self):
+    def render(self, mode: Optional[str] = None):
+        """The frame of the current state: ``(H, W, 3)`` ``uint8`` in ``rgb_array`` mode.
+
+        ``mode`` is accepted for clients that pass one (RLlib's ``ParallelPettingZooEnv``
+        passes its own ``render_mode``, ``None`` by default): ``None`` or the env's
+        ``render_mode``; the mode is fixed when the env is made."""
+        if mode is not None and mode != self.render_mode:
+            raise ValueError(
+                f"render(mode={mode!r}): this env renders in render_mode={self.render_mode!r}, set when it is made "
+                f"(parallel_env(render_mode={mode!r}))"
+            )
         if self.render_mode is None:
             gymnasium.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human'")
             return None

@@ -15,21 +15,36 @@ class FormationRenderer:
     ``human`` shows the same picture in a matplotlib window."""
 
     def __init__(self, radii: np.ndarray, mode: str, trail_length: int = 200, size_px: int = 480):
+        self.mode = mode
+        self.size_px = size_px
+        self.radii = np.asarray(radii)
+        self.trails: Deque[np.ndarray] = deque(maxlen=trail_length)
+        self.target_trail: Deque[np.ndarray] = deque(maxlen=trail_length)
+        self._open_figure()
+
+    def _open_figure(self) -> None:
         import matplotlib
 
-        if mode == "rgb_array":
+        if self.mode == "rgb_array":
             matplotlib.use("Agg", force=False)
         import matplotlib.pyplot as plt
 
         self.plt = plt
-        self.mode = mode
-        self.radii = np.asarray(radii)
-        self.trails: Deque[np.ndarray] = deque(maxlen=trail_length)
-        self.target_trail: Deque[np.ndarray] = deque(maxlen=trail_length)
         dpi = 100
-        self.figure = plt.figure(figsize=(size_px / dpi, size_px / dpi), dpi=dpi)
+        self.figure = plt.figure(figsize=(self.size_px / dpi, self.size_px / dpi), dpi=dpi)
         self.axes = self.figure.add_subplot(1, 1, 1)
         self.colors = plt.get_cmap("tab10")(np.arange(len(self.radii)) % 10)
+
+    # A pickled or copied renderer keeps its trails and draws on a figure of its own:
+    # matplotlib's pyplot module and a live figure do not pickle.
+    _FIGURE_ATTRIBUTES = ("plt", "figure", "axes", "colors")
+
+    def __getstate__(self) -> dict:
+        return {key: value for key, value in self.__dict__.items() if key not in self._FIGURE_ATTRIBUTES}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._open_figure()
 
     def clear_trails(self) -> None:
         self.trails.clear()

@@ -66,6 +66,10 @@ from formation_marl.starts import label_by_paper_rule, random_relative_start
 from formation_marl.targets import StaticTarget
 from formation_marl.validation import as_real_array, is_integer
 
+# Reset options that client test suites pass only to check that reset() takes options
+# (PettingZoo's api_test and parallel_api_test pass {"options": 1}): ignored without a warning.
+CLIENT_PLACEHOLDER_OPTIONS = frozenset({"options"})
+
 __all__ = [
     "FormationSimulator",
     "ERROR_NAMES",
@@ -331,9 +335,9 @@ class FormationSimulator:
         if options is not None and not isinstance(options, Mapping):
             raise TypeError(f"reset options must be a dict or None, got {options!r}")
         options = dict(options or {})
-        unknown = sorted(set(options) - {"positions", "velocities"})
+        unknown = sorted(set(options) - {"positions", "velocities"} - CLIENT_PLACEHOLDER_OPTIONS)
         if unknown:
-            # A warning, not an error: PettingZoo's own API checks pass {"options": 1}.
+            # A warning, not an error: other envs ignore options they do not know.
             warnings.warn(f"reset options: ignoring unknown key(s) {unknown}; known: ['positions', 'velocities']", stacklevel=3)
         start_times = np.zeros(count)
         target_position, target_velocity, _ = self._target_at(start_times)
