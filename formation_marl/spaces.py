@@ -85,16 +85,19 @@ class ObservationEnvelope:
         _, _, target_acceleration = config.target_trajectory.evaluate(times)
         target_acceleration = np.asarray(target_acceleration, dtype=np.float64)
         largest_target_acceleration = float(np.linalg.norm(target_acceleration, axis=-1).max())
-        relative_acceleration = math.sqrt(2.0) * config.max_acceleration_bound + largest_target_acceleration
-        relative_acceleration += _largest_disturbance(config)
-        start_speed = math.sqrt(2.0) * config.initial_speed
-        dt, bound = config.dt, config.bound
-        inside_speed = math.sqrt(start_speed**2 + 4.0 * relative_acceleration * (bound + relative_acceleration * dt**2 / 8))
-        speed = inside_speed + relative_acceleration * dt
+        # numpy scalars: an extreme config (dt = 1e200) gives an infinite bound, not an error.
+        with np.errstate(over="ignore", invalid="ignore"):
+            relative_acceleration = np.sqrt(2.0) * config.max_acceleration_bound + largest_target_acceleration
+            relative_acceleration += _largest_disturbance(config)
+            start_speed = np.sqrt(2.0) * config.initial_speed
+            dt, bound = np.float64(config.dt), np.float64(config.bound)
+            reach = bound + relative_acceleration * dt**2 / 8
+            speed = np.sqrt(start_speed**2 + 4.0 * relative_acceleration * reach) + relative_acceleration * dt
+            distance = bound + speed * dt
         return cls(
-            distance=bound + speed * dt,
-            speed=speed,
-            relative_acceleration=relative_acceleration,
+            distance=float(distance),
+            speed=float(speed),
+            relative_acceleration=float(relative_acceleration),
             target_acceleration=float(np.abs(target_acceleration).max()),
             max_radius=float(config.spec.R.max()),
             omega=float(config.spec.omega),

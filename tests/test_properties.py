@@ -193,8 +193,14 @@ def test_batched_pettingzoo_and_sb3_give_identical_trajectories(num_agents, seed
     venv.seed(seed)
     row_obs = venv.reset()
     agents = parallel.possible_agents
+    box = parallel.observation_space(agents[0])
+
+    def in_box(observations):
+        # The PettingZoo view clips into its bounded box (the angular rates of close passes).
+        return np.clip(observations, box.low, box.high)
+
     for step in range(steps):
-        np.testing.assert_array_equal(np.stack([agent_obs[a] for a in agents]), batch_obs[0])
+        np.testing.assert_array_equal(np.stack([agent_obs[a] for a in agents]), in_box(batch_obs[0]))
         np.testing.assert_array_equal(row_obs, batch_obs[0])
         actions = action_at(step)
         batch_obs, batch_rewards, terminated, truncated, batch_infos = batched.step(actions[None])
@@ -208,7 +214,7 @@ def test_batched_pettingzoo_and_sb3_give_identical_trajectories(num_agents, seed
         if terminated[0] or truncated[0]:
             # PettingZoo returns the last observation; the auto-resetting adapters keep it aside.
             final = batch_infos["final_observation"][0]
-            np.testing.assert_array_equal(np.stack([agent_obs[a] for a in agents]), final)
+            np.testing.assert_array_equal(np.stack([agent_obs[a] for a in agents]), in_box(final))
             np.testing.assert_array_equal(np.stack([info["terminal_observation"] for info in row_infos]), final)
             assert truncated[0] == (step + 1 == steps) and not parallel.agents
             break
