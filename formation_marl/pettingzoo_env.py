@@ -36,7 +36,9 @@ With ``agent_failures``, a failing agent alone is terminated at its failure step
 
 A ``step()`` after the episode's end answers five empty dicts, as PettingZoo's own envs do
 (SuperSuit's ``black_death_v3`` makes that step); a ``step()`` before the first ``reset()``
-is a ``RuntimeError``.
+is a ``RuntimeError``. Actions for agents that have failed are ignored (TorchRL's
+``PettingZooWrapper`` sends one for every agent); an action for an unknown agent is a
+``ValueError``.
 
 ## Infos
 
@@ -201,10 +203,14 @@ class FormationParallelEnv(ParallelEnv):
             missing = [agent for agent in self.agents if agent not in actions]
             if missing:
                 raise ValueError(f"actions are missing for agent(s) {missing}")
-            extra = [agent for agent in actions if agent not in self.agents]
-            if extra:
-                raise ValueError(f"actions given for unknown or finished agent(s) {extra}")
+            unknown = [agent for agent in actions if agent not in self._agent_index]
+            if unknown:
+                raise ValueError(f"actions given for unknown agent(s) {unknown}; agents: {self.possible_agents}")
+            # Actions for agents that have left (failed) are ignored, as PettingZoo's envs do:
+            # TorchRL's PettingZooWrapper sends one for every agent of its groups.
+            actions = {agent: actions[agent] for agent in self.agents}
         # One conversion for the common case; the per-agent checks below name the bad agent.
+        # (The simulator executes no action for a failed agent, whatever its row holds.)
         batch = self._fast_batch(actions)
         if batch is None:
             # Failed agents take no action: their rows stay zero.

@@ -232,7 +232,7 @@ DICT_ACTION_CASES: List[Tuple[Callable[[Dict[str, np.ndarray]], Any], type, str]
     (lambda actions: {**actions, "agent_3": np.zeros(0)}, ValueError, "action for agent_3 must have shape (2,), got (0,)"),
     (lambda actions: {**actions, "agent_5": np.array([1j, 0])}, TypeError, "action for agent_5 must be real"),
     (lambda actions: {**actions, "agent_5": [np.inf, 0]}, ValueError, "action for agent_5 must be finite, got [inf, 0.0]"),
-    (lambda actions: {**actions, 0: np.zeros(2)}, ValueError, "actions given for unknown or finished agent(s) [0]"),
+    (lambda actions: {**actions, 0: np.zeros(2)}, ValueError, "actions given for unknown agent(s) [0]"),
 ]
 
 

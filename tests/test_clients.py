@@ -389,3 +389,22 @@ def test_render_takes_the_mode_that_clients_pass():
             "render(mode='human'): this env renders in render_mode='rgb_array', set when it is made "
             "(parallel_env(render_mode='human'))")):
         env.render("human")
+
+
+def test_actions_for_failed_agents_are_ignored_and_unknown_agents_refused():
+    # TorchRL's wrapper sends an action for every agent of its groups, failed ones included.
+    every, running = failure_track(), failure_track()
+    every.reset(seed=0)
+    running.reset(seed=0)
+    for _ in range(FAILURE_STEP + 3):
+        pushed = {agent: np.array([5.0, -5.0]) for agent in every.possible_agents}
+        first = every.step(pushed)
+        second = running.step({agent: pushed[agent] for agent in running.agents})
+        for part, twin in zip(first, second):
+            assert part.keys() == twin.keys()
+        for agent in first[0]:
+            np.testing.assert_array_equal(first[0][agent], second[0][agent])
+    assert len(every.agents) == FAILURE_AGENTS - len(FAILED)
+    np.testing.assert_array_equal(every.state(), running.state())
+    with pytest.raises(ValueError, match=re.escape("actions given for unknown agent(s) ['agent_99']")):
+        every.step({**zero_actions(every), "agent_99": np.zeros(2)})

@@ -66,7 +66,7 @@ def test_pettingzoo_actions_errors():
     del missing["agent_2"]
     with pytest.raises(ValueError, match=r"actions are missing for agent\(s\) \['agent_2'\]"):
         env.step(missing)
-    with pytest.raises(ValueError, match=r"unknown or finished agent\(s\) \['agent_9'\]"):
+    with pytest.raises(ValueError, match=r"actions given for unknown agent\(s\) \[.agent_9.\]"):
         env.step({**actions, "agent_9": np.zeros(2)})
     with pytest.raises(ValueError, match=r"action for agent_1 must be finite, got \[nan, 0.0\]"):
         env.step({**actions, "agent_1": np.array([np.nan, 0.0])})

@@ -242,3 +242,69 @@ def test_mappo_example_trains_and_writes_a_checkpoint_that_eval_loads(mappo, tmp
     assert policy.extra["frames"] == 256 and policy.extra["args"]["seed"] == 3
     actions = policy.act(np.zeros((6, 23)))
     assert actions.shape == (6, 2) and np.all(np.abs(actions) <= 20.0)
+
+
+def float32_policy(observation_size: int):
+    """A float32 actor, as written for ``fm.torchrl_env``: observation in, bounded action out."""
+    from tensordict.nn import TensorDictModule
+
+    torch.manual_seed(0)
+    network = torch.nn.Sequential(torch.nn.Linear(observation_size, 16), torch.nn.Tanh(), torch.nn.Linear(16, 2))
+    return TensorDictModule(network, in_keys=[("agent", "observation")], out_keys=[("agent", "action")])
+
+
+def test_one_float32_policy_runs_on_the_native_env_and_on_the_wrapped_parallel_env():
+    from torchrl.envs import DoubleToFloat, TransformedEnv
+
+    config = {"formation": "paper-2", "target": "figure-eight", "max_steps": MAX_STEPS}
+    native = fm.torchrl_env(1, seed=5, **config)
+    policy = float32_policy(native.observation_spec["agent", "observation"].shape[-1])
+    # The parallel env computes in float64; DoubleToFloat gives the policy float32 and the env
+    # float64 back, the conversion the native env makes inside.
+    wrapped = TransformedEnv(
+        PettingZooWrapper(env=fm.parallel_env(**config), use_mask=False, categorical_actions=False,
+                          return_state=True),
+        DoubleToFloat(),
+    )
+    assert wrapped.observation_spec["agent", "observation"].dtype == torch.float32
+    assert wrapped.full_action_spec["agent", "action"].dtype == torch.float32
+    native_rollout = native.rollout(MAX_STEPS, policy=policy)[0]
+    wrapped_rollout = wrapped.rollout(MAX_STEPS, policy=policy, auto_reset=False, tensordict=wrapped.reset(seed=5))
+    for key in (("agent", "observation"), ("agent", "action"), ("next", "agent", "observation"),
+                ("next", "agent", "reward"), ("next", "state"), ("next", "truncated")):
+        assert torch.equal(native_rollout[key], wrapped_rollout[key]), key
+    assert native_rollout["next", "truncated"][-1].item()
+
+
+def test_parallel_env_without_the_transform_is_float64_and_with_dtype_float32_is_float32():
+    float64 = PettingZooWrapper(env=fm.parallel_env(), use_mask=False, categorical_actions=False)
+    assert float64.observation_spec["agent", "observation"].dtype == torch.float64
+    float32 = PettingZooWrapper(env=fm.parallel_env(dtype="float32"), use_mask=False, categorical_actions=False)
+    assert float32.observation_spec["agent", "observation"].dtype == torch.float32
+    policy = float32_policy(float32.observation_spec["agent", "observation"].shape[-1])
+    rollout = float32.rollout(3, policy=policy)
+    assert rollout["next", "agent", "observation"].dtype == torch.float32
+
+
+@pytest.mark.parametrize("group_map", ["ALL_IN_ONE_GROUP", "ONE_GROUP_PER_AGENT"])
+def test_wrapper_group_maps_pass_the_spec_check_on_the_failure_track(group_map):
+    from torchrl.envs.utils import MarlGroupMapType
+
+    config = {**get_task("challenge-failures-v0").config, "max_steps": 205}
+    # done_on_any=False: the episode goes on while some agents run (TorchRL's default for a
+    # parallel env ends it at the first agent that is done).
+    env = PettingZooWrapper(env=fm.parallel_env(**config), use_mask=True, categorical_actions=False,
+                            group_map=getattr(MarlGroupMapType, group_map), done_on_any=False, seed=0)
+    check_env_specs(env)
+    # Zero actions: random ones at the limit leave the bound before the failure.
+    rollout = env.rollout(205, policy=lambda tensordict: tensordict.update(env.full_action_spec.zero()),
+                          break_when_any_done=False)
+    assert not rollout["next", "terminated"].any()
+    # A failed agent is masked out once it has failed (its failure is reported at step 200).
+    mask = {agent: rollout[group, "mask"].reshape(205, -1)[:, index]
+            for group, agents in env.group_map.items() for index, agent in enumerate(agents)}
+    assert sorted(mask) == sorted(f"agent_{index}" for index in range(8))
+    for agent, column in mask.items():
+        assert column[:200].all(), agent
+        assert column[200:].any() == (agent not in ("agent_2", "agent_5")), agent
+    assert rollout["next", "truncated"][-1].item()
