@@ -397,7 +397,7 @@ def test_actions_for_failed_agents_are_ignored_and_unknown_agents_refused():
     every.reset(seed=0)
     running.reset(seed=0)
     for _ in range(FAILURE_STEP + 3):
-        pushed = {agent: np.array([5.0, -5.0]) for agent in every.possible_agents}
+        pushed = {agent: np.array([0.05, -0.02]) for agent in every.possible_agents}
         first = every.step(pushed)
         second = running.step({agent: pushed[agent] for agent in running.agents})
         for part, twin in zip(first, second):
