@@ -210,15 +210,16 @@ def test_a_run_joins_an_existing_cluster_by_address(tmp_path):
 
 # ---------------------------------------------------------------------------- the wrapper's faults
 @needs_ray
-def test_stock_wrapper_render_fails_and_ours_renders():
+def test_stock_wrapper_and_ours_render():
     from ray.rllib.env.wrappers.pettingzoo_env import ParallelPettingZooEnv
 
     import formation_marl as fm
     from train.rllib_envs import FormationPettingZooEnv
 
+    # The stock wrapper calls render(self.render_mode), its own mode (None): the env renders in its.
     stock = ParallelPettingZooEnv(fm.parallel_env(formation="paper-1", render_mode="rgb_array"))
-    with pytest.raises(TypeError):
-        stock.render()
+    stock_frame = stock.render()
+    assert isinstance(stock_frame, np.ndarray) and stock_frame.ndim == 3 and stock_frame.shape[-1] == 3
     ours = FormationPettingZooEnv(fm.parallel_env(formation="paper-1", render_mode="rgb_array"), seed=0)
     ours.reset(seed=1)
     frame = ours.render()
