@@ -8,6 +8,12 @@ and a leading batch dimension ``B = num_envs``, so a policy, loss or BenchMARL t
 for the wrapper runs unchanged, without the wrapper's per-agent Python loop. This module is
 the only one that imports torchrl (the ``[torchrl]`` extra).
 
+The native env's tensors are float32; the parallel env computes and returns float64 by
+default, so the same float32 policy runs on the wrapper inside
+``TransformedEnv(PettingZooWrapper(...), DoubleToFloat())``, which converts as this env does
+(float64 simulation, float32 tensors: equal observations for equal seeds), or on
+``parallel_env(dtype="float32")``, which also simulates in float32 (``docs/clients.md``).
+
 ## Keys
 
 The ``N`` agents form one group ``"agent"`` (the wrapper's group for ``agent_0 ..
