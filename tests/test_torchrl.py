@@ -308,3 +308,9 @@ def test_wrapper_group_maps_pass_the_spec_check_on_the_failure_track(group_map):
         assert column[:200].all(), agent
         assert column[200:].any() == (agent not in ("agent_2", "agent_5")), agent
     assert rollout["next", "truncated"][-1].item()
+
+
+def test_native_env_takes_max_cycles_for_the_episode_length():
+    env = fm.torchrl_env(1, seed=0, max_cycles=4)
+    rollout = env.rollout(4)
+    assert rollout["next", "truncated"].flatten().tolist() == [False, False, False, True]
