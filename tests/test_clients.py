@@ -9,6 +9,7 @@ import copy
 import pickle
 import re
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pettingzoo
@@ -142,6 +143,7 @@ def test_observation_box_is_finite_with_a_positive_width_and_follows_the_config(
     speed = np.sqrt(0.5 + 4 * acceleration * (50 + acceleration * 0.05**2 / 8)) + acceleration * 0.05
     assert envelope.speed == pytest.approx(speed, rel=1e-12)
     assert envelope.distance == pytest.approx(50 + speed * 0.05, rel=1e-12)
+    assert (round(envelope.speed, 1), round(envelope.distance, 1)) == (76.6, 53.8)  # docs/clients.md
     assert box.high[layout["target_distance"]].item() == pytest.approx(envelope.distance)
     assert box.high[layout["angular_rate"]].item() == pytest.approx(np.pi / 0.05)
     wider = fm.parallel_env(bound=80.0).observation_space("agent_0")
@@ -150,6 +152,14 @@ def test_observation_box_is_finite_with_a_positive_width_and_follows_the_config(
     world = fm.parallel_env(action_frame="world")
     heading = world.layout["world_heading"]
     assert world.observation_space("agent_0").high[heading].tolist() == [1.0, 1.0]
+
+
+def test_the_bounds_table_of_the_docs_names_every_field():
+    text = (Path(__file__).resolve().parents[1] / "docs" / "clients.md").read_text(encoding="utf-8")
+    table = text.split("| fields | bound |", 1)[1].split("\n\n", 1)[0]
+    documented = set(re.findall(r"`([a-z_]+)`", "\n".join(line.split("|")[1] for line in table.splitlines()[2:])))
+    layout = fm.parallel_env(action_frame="world").layout
+    assert documented == {name for name, _, _ in layout.fields}
 
 
 # The fields whose bounds are physical (the angular rates grow without limit near the target).
