@@ -76,6 +76,8 @@ def test_parallel_api_test_on_challenge_tracks(config_id):
     api_test(fm.env(**config), num_cycles=FAILURE_HORIZON + 5)
 
 
+# state_test warns that the state's box is unbounded: a failed agent that drifts has no bound.
+@pytest.mark.filterwarnings("ignore:Environment's m:UserWarning")
 def test_parallel_seed_test_and_state_test():
     parallel_seed_test(lambda: fm.parallel_env(**{**FAILURES, "max_steps": 40}))
     state_test(fm.env(max_steps=20), fm.parallel_env(max_steps=20), num_cycles=25)
