@@ -420,3 +420,20 @@ def test_actions_for_failed_agents_are_ignored_and_unknown_agents_refused():
     np.testing.assert_array_equal(every.state(), running.state())
     with pytest.raises(ValueError, match=re.escape("actions given for unknown agent(s) ['agent_99']")):
         every.step({**zero_actions(every), "agent_99": np.zeros(2)})
+
+
+def test_pad_action_space_gives_heterogeneous_saturation_one_box_and_the_env_clips_each_agent():
+    config = {**CHALLENGE_CONFIGS["challenge-saturation-mixed-v0"], "max_steps": 20}
+    limits = fm.parallel_env(**config).config.acceleration_limits
+    with pytest.raises(AssertionError, match="action spaces not consistent"):
+        ss.pettingzoo_env_to_vec_env_v1(fm.parallel_env(**config))
+    padded = ss.pad_action_space_v0(fm.parallel_env(**config))
+    parallel_api_test(padded, num_cycles=25)
+    assert all(padded.action_space(agent).high.tolist() == [limits.max()] * 2 for agent in padded.possible_agents)
+    vec_env = ss.pettingzoo_env_to_vec_env_v1(padded)
+    vec_env.reset(seed=0)
+    own = fm.parallel_env(**config)
+    own.reset(seed=0)
+    observations, *_ = vec_env.step(np.full((len(limits), 2), limits.max()))
+    expected, *_ = own.step({agent: np.full(2, limit) for agent, limit in zip(own.possible_agents, limits)})
+    np.testing.assert_array_equal(observations, np.stack([expected[agent] for agent in own.possible_agents]))
