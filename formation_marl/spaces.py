@@ -50,11 +50,14 @@ from formation_marl.observation import ObservationLayout
 if TYPE_CHECKING:
     from formation_marl.config import EnvConfig
 
-__all__ = ["ObservationEnvelope", "GUST_STANDARD_DEVIATIONS"]
+__all__ = ["ObservationEnvelope", "GUST_STANDARD_DEVIATIONS", "TARGET_SAMPLES"]
 
 # Gaussian gusts have no largest value: the envelope counts them at this many standard
 # deviations of each world component (the clip holds the box beyond it).
 GUST_STANDARD_DEVIATIONS = 6.0
+# The target's acceleration is read at every step time of an episode up to this many steps,
+# and at this many evenly spread step times beyond (a callable target is called once each).
+TARGET_SAMPLES = 1000
 
 
 @dataclass(frozen=True)
@@ -65,7 +68,8 @@ class ObservationEnvelope:
         distance: the largest observed distance ``ρ`` to the target.
         speed: the largest observed speed ``‖v̄‖`` relative to the target.
         relative_acceleration: ``A``, the bound on ``‖d v̄ / dt‖``.
-        target_acceleration: the largest component ``abs(a0)`` over the episode's step times.
+        target_acceleration: the largest component ``abs(a0)`` over the episode's step times
+            (:data:`TARGET_SAMPLES` of them at most, evenly spread).
         max_radius: ``max R``.
         omega: ``Ω``.
         dt: the control period.
@@ -81,7 +85,8 @@ class ObservationEnvelope:
 
     @classmethod
     def for_config(cls, config: EnvConfig) -> ObservationEnvelope:
-        times = config.dt * np.arange(config.max_steps + 1, dtype=np.float64)
+        steps = np.unique(np.linspace(0, config.max_steps, min(config.max_steps, TARGET_SAMPLES) + 1).round())
+        times = config.dt * steps
         _, _, target_acceleration = config.target_trajectory.evaluate(times)
         target_acceleration = np.asarray(target_acceleration, dtype=np.float64)
         largest_target_acceleration = float(np.linalg.norm(target_acceleration, axis=-1).max())
@@ -101,7 +106,7 @@ class ObservationEnvelope:
             target_acceleration=float(np.abs(target_acceleration).max()),
             max_radius=float(config.spec.R.max()),
             omega=float(config.spec.omega),
-            dt=dt,
+            dt=float(dt),
         )
 
     def bounds(self, layout: ObservationLayout) -> Tuple[np.ndarray, np.ndarray]:
