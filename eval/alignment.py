@@ -40,9 +40,9 @@ __all__ = [
     "write_alignment",
 ]
 
-# A ladder of policies around the expert: worse and better, plain and predictive.
+# A ladder of built-in policies around the expert: worse (scaled) and better (predictive, fitted gains).
 DEFAULT_LADDER = ("zero", "scaled-expert:0.5", "scaled-expert:0.8", "scaled-expert:1.2", "scaled-expert:1.5",
-                  "expert", "predictive-expert")
+                  "expert", "predictive-expert", "fitted-law", "fitted-law-alternating")
 # The EnvConfig fields that define the reward; the others belong to the task.
 REWARD_FIELDS = ("reward", "radial_weight", "gap_weight", "rate_weight", "effort_weight")
 
