@@ -181,7 +181,8 @@ def replace_readme_table(readme_text: str, table: str, path: str = "README.md") 
     start, end = readme_text.find(README_START), readme_text.find(README_END)
     if start < 0 or end < start:
         raise LeaderboardError(f"{path}: needs the lines {README_START!r} and {README_END!r}, in that order")
-    return readme_text[: start + len(README_START)] + "\n" + table + "\n" + readme_text[end:]
+    # Blank lines around the table keep it a Markdown block of its own, apart from the markers.
+    return readme_text[: start + len(README_START)] + "\n\n" + table + "\n\n" + readme_text[end:]
 
 
 def score_line(entry: Entry) -> str:
