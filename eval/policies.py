@@ -21,7 +21,7 @@ Checkpoints (loaded by path; the formats are defined in :mod:`baselines.checkpoi
 
 * ``*.pt`` — an MLP checkpoint written by :func:`baselines.checkpoints.save_mlp_checkpoint`;
 * ``*.zip`` — a Stable-Baselines3 PPO model, run on the ``(B·N, obs_dim)`` agent rows, with the
-  ``VecNormalize`` statistics saved beside it (:class:`baselines.checkpoints.SB3Policy`);
+  ``VecNormalize`` statistics saved beside it (:class:`baselines.learned.SB3Policy`);
 * a folder — a training output folder (``formation-marl train``): its ``policy.pt``;
 * an RLlib checkpoint folder (``formation-marl train rllib``, ``RUN/checkpoint``), with Ray installed.
 """

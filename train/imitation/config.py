@@ -72,7 +72,7 @@ class ImitationConfig(ScenarioFields, NetworkConfig):
     residual_gate_scale: Optional[float] = number(None, above=0, optional=True)
     """A number > 0: the student is a **residual policy on the expert**. Its action is the paper's law (the paper's
     gains) from the observation plus the network's output times
-    :func:`baselines.checkpoints.correction_gate` with this scale, which vanishes at the agent's desired state; the
+    :func:`baselines.residual.correction_gate` with this scale, which vanishes at the agent's desired state; the
     network's last layer starts at zero, so before training the student is the expert, and it learns the
     correction that brings the law to the teacher's actions. ``policy.pt`` is then a ``formation-marl-residual-v2``
     checkpoint. ``None``: the network is the whole policy."""

@@ -14,7 +14,7 @@ teacher.
   the expert, adds those rows to the data and trains ``steps_per_round`` more minibatches.
 
 With ``residual_gate_scale`` the student of either is a residual on the paper's law: its action
-is the law's plus the network's output times :func:`baselines.checkpoints.correction_gate`, the
+is the law's plus the network's output times :func:`baselines.residual.correction_gate`, the
 network's last layer starts at zero, and ``policy.pt`` is a residual checkpoint.
 
 A run is a :mod:`train.common.shell` run folder. Besides the shell's ``config.json``, ``run.json``,

@@ -2,7 +2,7 @@
 
 Each algorithm holds its networks in ``modules`` and its optimisers in ``optimizers`` (what
 ``state.pt`` saves) and does one gradient step per :meth:`update`. The policy is
-``actor``: a :func:`baselines.checkpoints.build_mlp` network from the normalised observation
+``actor``: a :func:`baselines.networks.build_mlp` network from the normalised observation
 to the action divided by the data set's per-component action scale, with no output squashing
 (TD3+BC's and IQL's reference implementations end in ``tanh``; the ``.pt`` format is a plain
 MLP, and the BC term and the advantage-weighted regression keep the actions in the data's

@@ -109,7 +109,7 @@ class PPOConfig(ScenarioFields, PPOFields, NetworkConfig):
     """Agent-steps between policy snapshots for learning curves (0: none)."""
     select_snapshot: bool = switch(False)
     """Family: write ``policy.pt`` from the snapshot (step 0 included) with the highest score against the paper's
-    law on held-out formations of the family (:func:`train.gains.trainer.score_learners` on
+    law on held-out formations of the family (:func:`train.data.scoring.score_learners` on
     :func:`train.ppo.trainer.selection_scenarios`: ``selection_formations`` formations and rings of
     ``selection_agent_counts`` that neither PPO's pool nor a gain fit draws, nor the evaluation), every snapshot's
     figures in ``snapshot_selection.json``; otherwise the last step."""

@@ -232,8 +232,8 @@ def reward_transform(venv: VecEnv, config: PPOConfig) -> VecEnvWrapper:
 class ResidualActions(VecEnvWrapper):
     """The residual policy's action: each row executes the expert's action for the row's
     observation (``law`` with ``gains``, :func:`formation_marl.prediction.law_action`) plus the
-    learner's output times :func:`baselines.checkpoints.correction_gate` (what
-    :class:`baselines.checkpoints.ResidualPolicy` computes at test time)."""
+    learner's output times :func:`baselines.residual.correction_gate` (what
+    :class:`baselines.residual.ResidualPolicy` computes at test time)."""
 
     def __init__(self, venv: VecEnv, gate_scale: float, gains: Optional[ExpertGains] = None, law: str = "expert",
                  dt: Optional[float] = None):

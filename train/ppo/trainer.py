@@ -105,7 +105,7 @@ def _policy_layers(policy: Any) -> List[Any]:
 
 
 def export_network(policy: Any, hidden_sizes: Sequence[int], activation: str) -> Any:
-    """The SB3 policy's mean network as a :func:`baselines.checkpoints.build_mlp` network (a copy)."""
+    """The SB3 policy's mean network as a :func:`baselines.networks.build_mlp` network (a copy)."""
     obs_dim = policy.observation_space.shape[0]
     network = build_mlp(obs_dim, hidden_sizes, activation)
     targets = [module for module in network if isinstance(module, torch.nn.Linear)]

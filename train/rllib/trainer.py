@@ -184,7 +184,7 @@ def _module_linears(module: Any) -> List[Any]:
 
 
 def module_to_mlp(module: Any, obs_dim: int, hidden_sizes: Sequence[int], activation: str) -> Any:
-    """The deterministic policy of an RLlib PPO torch module as a :func:`baselines.checkpoints.build_mlp`
+    """The deterministic policy of an RLlib PPO torch module as a :func:`baselines.networks.build_mlp`
     network: the actor's layers and the mean half of the Gaussian head.
 
     Raises:
