@@ -52,6 +52,11 @@ def _eval_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     parser.add_argument("--resamples", type=int, default=2000, help="bootstrap resamples (default 2000)")
     parser.add_argument("--no-plots", action="store_true", help="write only scores.json and scores.md")
+    parser.add_argument(
+        "--plot-workers", type=int, default=None, metavar="P",
+        help="processes that draw the plots while the rollouts go on (default: the CPUs available, "
+        "at most 8; 0 draws them in this process after each task)",
+    )  # fmt: skip
     parser.add_argument("--animate", action="store_true", help="also write a GIF (and MP4 with ffmpeg) per task and policy")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     return parser
@@ -104,6 +109,8 @@ def run_eval(argv: Sequence[str]) -> int:
         parser.error(f"argument --episodes: must be <= {MAX_EPISODES}, got {args.episodes}")
     if args.seed < 0:
         parser.error(f"argument --seed: must be >= 0, got {args.seed}")
+    if args.plot_workers is not None and args.plot_workers < 0:
+        parser.error(f"argument --plot-workers: must be >= 0, got {args.plot_workers}")
     out_problem = _unwritable_folder(args.out)
     if out_problem:
         parser.error(f"argument --out: {out_problem}")
@@ -130,71 +137,56 @@ def run_eval(argv: Sequence[str]) -> int:
     from eval.report_files import aggregate_table, write_report
     from eval.scores import build_report, evaluate_policy
 
-    started = time.perf_counter()
-    total_steps = sum(
-        len(report_policies) * (args.horizon or task.horizon) * 1 for task in tasks
-    )
-    results: Dict[str, Dict[str, object]] = {}
-    with tqdm(total=total_steps, desc="eval", unit="step", disable=args.no_progress, leave=False) as bar:
-        for task in tasks:
-            results[task.task_id] = {}
-            for name in report_policies:
-                bar.set_postfix_str(f"{task.task_id} {labels[name]}", refresh=False)
-                last = [0]
-
-                def advance(done: int, last: List[int] = last) -> None:
-                    bar.update(done - last[0])
-                    last[0] = done
-
-                def factory(simulator, name: str = name):
-                    return make_policy(name, simulator, seed=args.seed)
-
-                try:
-                    results[task.task_id][name] = evaluate_policy(
-                        task, name, factory, args.episodes, args.horizon, progress=advance
-                    )
-                except PolicyLoadError as error:  # e.g. a checkpoint whose obs size fits only some tasks
-                    return _error(str(error))
-    rollout_seconds = time.perf_counter() - started
-
-    plots: List[str] = []
     plot_dir = os.path.join(args.out, "plots")
+    drawer = None
     if not args.no_plots:
-        from eval.plots import animate_episode, plot_episode, plot_error_curves, policy_styles
+        from eval import plots as plotting
 
+        workers = plotting.default_plot_workers() if args.plot_workers is None else args.plot_workers
+        # Started before the rollouts, so the workers draw one task's plots while the next task runs.
+        drawer = plotting.PlotDrawer(workers)
         # One style per policy for the whole run: a policy has the same colour in every plot.
-        styles = policy_styles(report_policies)
-        for task in tqdm(tasks, desc="plots", disable=args.no_progress, leave=False):
-            by_policy = results[task.task_id]
-            plots.append(
-                plot_error_curves(
-                    {name: by_policy[name].step_errors for name in report_policies},
-                    task.env_config().dt,
-                    os.path.join(plot_dir, f"{task.task_id}_errors.png"),
-                    title=f"{task.task_id}: formation error over time\n{task.description}",
-                    tolerance=task.tolerance,
-                    seed=args.seed,
-                    styles=styles,
-                )
-            )
-            for name in report_policies:
-                result = by_policy[name]
-                label = labels[name]
-                plots.append(
-                    plot_episode(
-                        result.trajectory,
-                        task.spec,
-                        os.path.join(plot_dir, f"{task.task_id}_{label}_episode0.png"),
-                        title=f"{task.task_id}, policy {name}, start 0",
-                        safety_radius=task.safety_radius,
-                    )
-                )
-                if args.animate and name in requested:
-                    plots.extend(
-                        animate_episode(
-                            result.trajectory, task.spec, os.path.join(plot_dir, f"{task.task_id}_{label}_episode0.gif")
+        styles = plotting.policy_styles(report_policies)
+    plots: List[str] = []
+    plot_error = None
+    try:
+        started = time.perf_counter()
+        total_steps = sum(len(report_policies) * (args.horizon or task.horizon) for task in tasks)
+        results: Dict[str, Dict[str, object]] = {}
+        with tqdm(total=total_steps, desc="eval", unit="step", disable=args.no_progress, leave=False) as bar:
+            for task in tasks:
+                results[task.task_id] = {}
+                for name in report_policies:
+                    bar.set_postfix_str(f"{task.task_id} {labels[name]}", refresh=False)
+                    last = [0]
+
+                    def advance(done: int, last: List[int] = last) -> None:
+                        bar.update(done - last[0])
+                        last[0] = done
+
+                    def factory(simulator, name: str = name):
+                        return make_policy(name, simulator, seed=args.seed)
+
+                    try:
+                        results[task.task_id][name] = evaluate_policy(
+                            task, name, factory, args.episodes, args.horizon, progress=advance
                         )
-                    )
+                    except PolicyLoadError as error:  # e.g. a checkpoint whose obs size fits only some tasks
+                        return _error(str(error))
+                if drawer is not None:
+                    for job in _plot_jobs(task, results[task.task_id], labels, styles, plot_dir, args.seed,
+                                          animated=requested if args.animate else ()):  # fmt: skip
+                        drawer.submit(job)
+        rollout_seconds = time.perf_counter() - started
+        if drawer is not None:
+            with tqdm(total=drawer.pending, desc="plots", unit="file", disable=args.no_progress, leave=False) as bar:
+                try:
+                    plots = drawer.finish(progress=lambda done: bar.update(done - bar.n))
+                except plotting.PlotError as error:  # the scores are kept; the run fails after writing them
+                    plots, plot_error = error.written, error
+    finally:
+        if drawer is not None:
+            drawer.close(cancel=True)
     extra = {
         "command": ["formation-marl", "eval", *argv],
         "rollout_seconds": round(rollout_seconds, 2),
@@ -212,7 +204,40 @@ def run_eval(argv: Sequence[str]) -> int:
     elif removed:
         closing += f" (removed {removed} earlier plot file(s) from {plot_dir})"
     print(f"\n{closing}")
+    if plot_error is not None:
+        print(f"formation-marl eval: error: {plot_error}", file=sys.stderr)
+        return 1
     return 0
+
+
+def _plot_jobs(task, by_policy, labels, styles, plot_dir, seed, animated) -> List[object]:
+    """The plot files of one task: the error curves of the policies of ``labels`` (name → file
+    label, in report order), then each policy's first episode, and its animation for the
+    policies in ``animated``."""
+    from eval.plots import animation_job, episode_job, error_curves_job
+
+    jobs = [
+        error_curves_job(
+            {name: by_policy[name].step_errors for name in labels},
+            task.env_config().dt,
+            os.path.join(plot_dir, f"{task.task_id}_errors.png"),
+            title=f"{task.task_id}: formation error over time\n{task.description}",
+            tolerance=task.tolerance,
+            seed=seed,
+            styles=styles,
+        )
+    ]
+    for name, label in labels.items():
+        trajectory = by_policy[name].trajectory
+        jobs.append(
+            episode_job(
+                trajectory, task.spec, os.path.join(plot_dir, f"{task.task_id}_{label}_episode0.png"),
+                title=f"{task.task_id}, policy {name}, start 0", safety_radius=task.safety_radius,
+            )  # fmt: skip
+        )
+        if name in animated:
+            jobs.append(animation_job(trajectory, task.spec, os.path.join(plot_dir, f"{task.task_id}_{label}_episode0.gif")))
+    return jobs
 
 
 def _remove_stale_plots(plot_dir: str, written: Sequence[str]) -> int:

@@ -12,6 +12,11 @@ computes it once per run from the run's policy list and passes it to every plot,
 policy looks the same in every figure. Times are in the simulation's time units (the
 control period ``dt`` is one step of them).
 
+:class:`PlotDrawer` draws :class:`PlotJob` s (one file each: :func:`episode_job`,
+:func:`error_curves_job`, :func:`animation_job`) in worker processes while the caller goes
+on, for example with the next task's rollouts; the files and their bytes are the same as
+drawing them one after another in this process (``workers=0``).
+
 Every file is written to a temporary name in the target folder and moved into place.
 Importing this module leaves matplotlib's backend as the program set it; the figures are
 drawn off screen and saved, so a non-interactive backend (``MPLBACKEND=Agg``) suits scripts
@@ -20,9 +25,12 @@ and servers without a display.
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 import shutil
-from typing import Any, Dict, List, Mapping, NamedTuple, Optional, Sequence
+import threading
+from concurrent.futures import Future, ProcessPoolExecutor
+from typing import Any, Callable, Dict, List, Mapping, NamedTuple, Optional, Sequence, Tuple
 
 import matplotlib.pyplot as plt
 import numpy as np
@@ -30,7 +38,7 @@ import numpy as np
 from eval.rollout import Trajectory
 from eval.scores import policy_seed
 from formation_marl.io import atomic_write
-from formation_marl.metrics import formation_errors, pairwise_distances
+from formation_marl.metrics import formation_errors, pair_distances
 from formation_marl.spec import FormationSpec
 
 __all__ = [
@@ -43,6 +51,14 @@ __all__ = [
     "animate_episode",
     "bootstrap_mean_band",
     "TIME_LABEL",
+    "PlotJob",
+    "episode_job",
+    "error_curves_job",
+    "animation_job",
+    "PlotDrawer",
+    "PlotError",
+    "default_plot_workers",
+    "MAX_PLOT_WORKERS",
 ]
 
 # Above this many agents, per-agent and per-pair lines turn into quantile bands.
@@ -55,6 +71,11 @@ PALETTE = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:
 # out: the error curves draw each policy's median dashed.
 LINE_STYLES = ("-", "-.", ":", (0, (5, 1, 1, 1, 1, 1)))
 TIME_LABEL = "time (time units)"
+# Titles at a fixed height over their axes (no axes here has ticks on top): matplotlib then
+# skips measuring every tick label at each draw to place them.
+TITLE_Y = 1.0
+# Each worker holds its own matplotlib (about 100 MB); more than this many rarely pays on a laptop.
+MAX_PLOT_WORKERS = 8
 
 
 class PolicyStyle(NamedTuple):
@@ -91,9 +112,13 @@ def policy_styles(policies: Sequence[str]) -> Dict[str, PolicyStyle]:
     return styles
 
 
-def _save(figure: plt.Figure, path: str, dpi: int = 110) -> str:
+def _save(figure: plt.Figure, path: str, dpi: int = 100) -> str:
+    # zlib level 1 rather than 6: a tenth of the drawing time, files a few percent larger.
+    def write(temporary: str) -> None:
+        figure.savefig(temporary, dpi=dpi, format="png", pil_kwargs={"compress_level": 1})
+
     try:
-        return atomic_write(path, lambda temporary: figure.savefig(temporary, dpi=dpi, format="png"))
+        return atomic_write(path, write)
     finally:
         plt.close(figure)
 
@@ -106,7 +131,9 @@ def _agent_colors(num_agents: int) -> np.ndarray:
 
 def _band(axes: plt.Axes, times: np.ndarray, values: np.ndarray, color: str, label: str) -> None:
     """Median line and 5-95% / min-max bands of ``values`` (T, M) over its columns."""
-    low, q05, median, q95, high = np.nanpercentile(values, [0, 5, 50, 95, 100], axis=1)
+    # np.percentile is several times faster than np.nanpercentile; a NaN (if any) needs the latter.
+    percentile = np.nanpercentile if np.isnan(values).any() else np.percentile
+    low, q05, median, q95, high = percentile(values, [0, 5, 50, 95, 100], axis=1)
     axes.fill_between(times, low, high, color=color, alpha=0.12, linewidth=0)
     axes.fill_between(times, q05, q95, color=color, alpha=0.3, linewidth=0)
     axes.plot(times, median, color=color, linewidth=1.2, label=label)
@@ -163,7 +190,7 @@ def episode_figure(
     plane.set_aspect("equal", adjustable="datalim")
     plane.set_xlabel("x")
     plane.set_ylabel("y")
-    plane.set_title("trajectories in the plane")
+    plane.set_title("trajectories in the plane", y=TITLE_Y)
     plane.legend(loc="upper right", fontsize=8)
 
     if many:
@@ -175,7 +202,7 @@ def episode_figure(
         radial.axhline(radius, color="0.4", linestyle="--", linewidth=0.8)
     radial.set_xlabel(TIME_LABEL)
     radial.set_ylabel("ρ_i = |p_i − p_0|")
-    radial.set_title("distance of each agent to the target (dashed: R_i)")
+    radial.set_title("distance of each agent to the target (dashed: R_i)", y=TITLE_Y)
     if not many:
         radial.legend(fontsize=7, ncol=2, loc="upper right")
 
@@ -191,25 +218,26 @@ def episode_figure(
     gaps.set_xlabel(TIME_LABEL)
     gaps.set_ylabel("α̂_i − d_i  [rad]")
     winding = int(np.rint(errors.gap_next[-1].sum() / (2 * np.pi)))
-    gaps.set_title("current minus desired neighbour gaps" + ("" if winding == 1 else f" (wound: Σα̂ = {winding}·2π)"))
+    gaps.set_title("current minus desired neighbour gaps" + ("" if winding == 1 else f" (wound: Σα̂ = {winding}·2π)"),
+                   y=TITLE_Y)
 
-    distances = pairwise_distances(positions)
-    rows, columns = np.triu_indices(num_agents, k=1)
-    pair_distances = distances[:, rows, columns]
+    distances = pair_distances(positions)  # (T + 1, N(N-1)/2)
     if many:
-        _band(pairs, times, pair_distances, "tab:purple", "pair distances (median, 5-95%, min-max)")
+        _band(pairs, times, distances, "tab:purple", "pair distances (median, 5-95%, min-max)")
     else:
-        pairs.plot(times, pair_distances, linewidth=0.8, alpha=0.8)
-    pairs.plot(times, pair_distances.min(axis=1), color="k", linewidth=1.4, label="minimum")
+        pairs.plot(times, distances, linewidth=0.8, alpha=0.8)
+    pairs.plot(times, distances.min(axis=1), color="k", linewidth=1.4, label="minimum")
     if safety_radius is not None:
         pairs.axhline(safety_radius, color="tab:red", linestyle="--", linewidth=1.0, label=f"safety radius {safety_radius:g}")
     pairs.set_xlabel(TIME_LABEL)
     pairs.set_ylabel("|p_i − p_j|")
-    pairs.set_title(f"distances between all pairs of agents (min {pair_distances.min():.3f})")
+    pairs.set_title(f"distances between all pairs of agents (min {distances.min():.3f})", y=TITLE_Y)
     pairs.legend(fontsize=8, loc="upper right")
 
     figure.suptitle(title)
-    figure.tight_layout()
+    # Fixed margins: tight_layout measured every text twice more per figure, half its drawing time.
+    figure.subplots_adjust(left=0.075, right=0.985, bottom=0.06, top=0.9 if "\n" in title else 0.92,
+                           wspace=0.25, hspace=0.28)
     return figure
 
 
@@ -282,10 +310,10 @@ def error_curves_figure(
     axes.set_yscale("log")
     axes.set_xlabel(TIME_LABEL)
     axes.set_ylabel("formation error E (mean, 95% CI; dashed: median)")
-    axes.set_title(title or "formation error over time", fontsize=10)
+    axes.set_title(title or "formation error over time", fontsize=10, y=TITLE_Y)
     axes.grid(True, which="major", alpha=0.3)
     axes.legend(fontsize=8, loc="best")
-    figure.tight_layout()
+    figure.subplots_adjust(left=0.1, right=0.98, bottom=0.11, top=0.88 if "\n" in title else 0.92)
     return figure
 
 
@@ -352,3 +380,184 @@ def animate_episode(
     finally:
         plt.close(figure)
     return written
+
+
+class PlotJob(NamedTuple):
+    """One file to draw: ``draw(**arguments)`` writes ``path`` and returns the written path
+    (or a list of them). ``draw`` is a module-level function, so a job can be sent to a
+    worker process."""
+
+    path: str
+    draw: Callable[..., Any]
+    arguments: Mapping[str, Any]
+
+
+def _one_episode(trajectory: Trajectory, episode: int) -> Trajectory:
+    """``trajectory`` cut down to ``episode`` (as episode 0), so a job carries one episode's records."""
+    keep = slice(episode, episode + 1)
+    return trajectory._replace(
+        positions=trajectory.positions[:, keep],
+        velocities=trajectory.velocities[:, keep],
+        target_positions=trajectory.target_positions[:, keep],
+        target_velocities=trajectory.target_velocities[:, keep],
+        actions=trajectory.actions[:, keep],
+        alive=trajectory.alive[:, keep],
+    )
+
+
+def episode_job(
+    trajectory: Trajectory,
+    spec: FormationSpec,
+    path: str,
+    episode: int = 0,
+    title: str = "",
+    safety_radius: Optional[float] = None,
+) -> PlotJob:
+    """A job for :func:`plot_episode` of ``episode`` of ``trajectory``."""
+    arguments = dict(trajectory=_one_episode(trajectory, episode), spec=spec, path=path, title=title,
+                     safety_radius=safety_radius)  # fmt: skip
+    return PlotJob(path, plot_episode, arguments)
+
+
+def error_curves_job(
+    step_errors: Mapping[str, np.ndarray],
+    dt: float,
+    path: str,
+    title: str = "",
+    tolerance: Optional[float] = None,
+    seed: int = 0,
+    styles: Optional[Mapping[str, PolicyStyle]] = None,
+) -> PlotJob:
+    """A job for :func:`plot_error_curves` (same arguments)."""
+    arguments = dict(step_errors=dict(step_errors), dt=dt, path=path, title=title, tolerance=tolerance, seed=seed,
+                     styles=None if styles is None else dict(styles))  # fmt: skip
+    return PlotJob(path, plot_error_curves, arguments)
+
+
+def animation_job(trajectory: Trajectory, spec: FormationSpec, path: str, episode: int = 0) -> PlotJob:
+    """A job for :func:`animate_episode` of ``episode`` of ``trajectory`` (the GIF, and an MP4 with ffmpeg)."""
+    return PlotJob(path, animate_episode, dict(trajectory=_one_episode(trajectory, episode), spec=spec, path=path))
+
+
+class PlotError(RuntimeError):
+    """Some plots could not be drawn.
+
+    Attributes:
+        failures: ``(path, exception)`` of each failed job, in submission order; the
+            exception of a worker carries the worker's traceback as its ``__cause__``.
+        written: the paths the other jobs wrote, in submission order.
+    """
+
+    def __init__(self, failures: Sequence[Tuple[str, BaseException]], written: Sequence[str]) -> None:
+        path, error = failures[0]
+        more = f" (and {len(failures) - 1} more plot(s))" if len(failures) > 1 else ""
+        super().__init__(f"could not draw {path}: {type(error).__name__}: {error}{more}")
+        self.failures = list(failures)
+        self.written = list(written)
+
+
+def default_plot_workers() -> int:
+    """The CPUs this process may run on, at most :data:`MAX_PLOT_WORKERS`."""
+    available = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    return max(1, min(MAX_PLOT_WORKERS, available))
+
+
+def _draw(job: PlotJob) -> List[str]:
+    written = job.draw(**job.arguments)
+    return [written] if isinstance(written, str) else list(written)
+
+
+def _worker_context() -> multiprocessing.context.BaseContext:
+    """A fork server where there is one, else spawn: workers start from a fresh process that
+    has imported the main script and this module, never as forks of a caller that runs numba
+    or torch threads."""
+    if "forkserver" not in multiprocessing.get_all_start_methods():
+        return multiprocessing.get_context("spawn")
+    context = multiprocessing.get_context("forkserver")
+    # Imported once in the server rather than in every worker (matplotlib takes seconds). The
+    # main script too: a worker would otherwise run it again (only its imports, being guarded).
+    context.set_forkserver_preload(["__main__", __name__])
+    return context
+
+
+class PlotDrawer:
+    """Draws :class:`PlotJob` s in ``workers`` processes, or in this process when ``workers`` is 0.
+
+    ``submit`` returns at once; :meth:`finish` waits for every job and returns the written
+    paths in submission order, so the list does not depend on which worker was faster.
+    Use it as a context manager: leaving the block shuts the workers down (waiting for
+    the running jobs, dropping the queued ones if the block raised)::
+
+        with PlotDrawer(workers=2) as drawer:
+            drawer.submit(episode_job(...))
+            written = drawer.finish()
+    """
+
+    def __init__(self, workers: int) -> None:
+        if isinstance(workers, bool) or not isinstance(workers, int) or workers < 0:
+            raise ValueError(f"PlotDrawer.workers must be an integer >= 0, got {workers!r}")
+        self.workers = workers
+        self._submitted: List[Tuple[PlotJob, Future]] = []
+        self._executor = None
+        self._warm_up = None
+        if workers:
+            self._executor = ProcessPoolExecutor(workers, mp_context=_worker_context())
+            # The first worker starts once the fork server has imported matplotlib (seconds): a
+            # thread waits for that, so the caller's rollouts go on meanwhile.
+            self._warm_up = threading.Thread(target=self._executor.submit, args=(os.getpid,), daemon=True)
+            self._warm_up.start()
+
+    def submit(self, job: PlotJob) -> None:
+        """Queue ``job`` (with ``workers=0``, draw it now); a failure is reported by :meth:`finish`."""
+        future: Future = Future()
+        try:
+            if self._executor is not None:
+                future = self._executor.submit(_draw, job)
+            else:
+                future.set_result(_draw(job))
+        except Exception as error:  # reported with the path by finish(), as a worker's would be
+            future.set_exception(error)
+        self._submitted.append((job, future))
+
+    @property
+    def pending(self) -> int:
+        """Jobs submitted and not yet collected by :meth:`finish`."""
+        return len(self._submitted)
+
+    def finish(self, progress: Optional[Callable[[int], None]] = None) -> List[str]:
+        """Wait for every submitted job; returns the written paths in submission order.
+
+        ``progress(jobs_done)`` is called as jobs complete, in submission order.
+
+        Raises:
+            PlotError: when a job failed (its exception, or a worker that died); the other
+                jobs are drawn first, and the error lists what they wrote.
+        """
+        written: List[str] = []
+        failures: List[Tuple[str, BaseException]] = []
+        for done, (job, future) in enumerate(self._submitted, start=1):
+            try:
+                written.extend(future.result())
+            except Exception as error:
+                failures.append((job.path, error))
+            if progress is not None:
+                progress(done)
+        self._submitted = []
+        if failures:
+            raise PlotError(failures, written)
+        return written
+
+    def close(self, cancel: bool = False) -> None:
+        """Stop the workers (``cancel``: drop the jobs not yet started)."""
+        if self._warm_up is not None:
+            self._warm_up.join()
+            self._warm_up = None
+        if self._executor is not None:
+            self._executor.shutdown(wait=True, cancel_futures=cancel)
+            self._executor = None
+
+    def __enter__(self) -> PlotDrawer:
+        return self
+
+    def __exit__(self, error_type, error, traceback) -> None:
+        self.close(cancel=error_type is not None)

@@ -52,6 +52,7 @@ __all__ = [
     "rate_scale",
     "convergence_time",
     "pairwise_distances",
+    "pair_distances",
     "minimum_distance",
     "collision_pairs",
     "control_effort",
@@ -172,16 +173,23 @@ def pairwise_distances(positions: np.ndarray) -> np.ndarray:
     return np.hypot(difference[..., 0], difference[..., 1])
 
 
+def pair_distances(positions: np.ndarray) -> np.ndarray:
+    """Distances of the pairs ``i < j``: ``(..., N, 2)`` → ``(..., N(N-1)/2)``, pairs in
+    ``numpy.triu_indices(N, k=1)`` order (half the work and memory of :func:`pairwise_distances`)."""
+    positions = np.asarray(positions, dtype=np.float64)
+    rows, columns = np.triu_indices(positions.shape[-2], k=1)
+    # Gathering along a contiguous last axis is about three times faster than along the agent axis.
+    x, y = np.ascontiguousarray(positions[..., 0]), np.ascontiguousarray(positions[..., 1])
+    return np.hypot(x[..., rows] - x[..., columns], y[..., rows] - y[..., columns])
+
+
 def _upper_pairs(positions: np.ndarray, chunk_size: int):
     """Yield ``(flat index slice, distances of the pairs i < j (chunk, N(N-1)/2))`` over leading dims."""
-    num_agents = positions.shape[-2]
-    flat = positions.reshape(-1, num_agents, 2)
-    rows, columns = np.triu_indices(num_agents, k=1)
+    flat = positions.reshape(-1, positions.shape[-2], 2)
     # Chunks bound memory: all pairs of N = 200 agents over a whole rollout would not fit.
     for start in range(0, flat.shape[0], chunk_size):
         block = flat[start : start + chunk_size]
-        difference = block[:, rows] - block[:, columns]
-        yield slice(start, start + block.shape[0]), np.hypot(difference[..., 0], difference[..., 1])
+        yield slice(start, start + block.shape[0]), pair_distances(block)
 
 
 def minimum_distance(positions: np.ndarray, chunk_size: int = 256) -> np.ndarray:

@@ -1,5 +1,5 @@
 """The ``formation-marl`` command's success paths, checked by what they write and print:
-``paper``, ``tasks``, ``analyze``, ``eval --animate``, no arguments and ``--help``.
+``paper``, ``tasks``, ``analyze``, ``eval --animate``, ``eval --plot-workers``, no arguments and ``--help``.
 Small options throughout (one task, one episode, short horizons)."""
 
 import json
@@ -170,3 +170,46 @@ def test_eval_without_animate_writes_no_gif(tmp_path, capsys):
     assert "paper-1-v0_expert_episode0.png" in plots
     assert not [name for name in plots if name.endswith((".gif", ".mp4"))]
     capsys.readouterr()
+
+
+def plot_bytes(folder):
+    return {name: (folder / "plots" / name).read_bytes() for name in os.listdir(folder / "plots")}
+
+
+def test_plots_drawn_in_worker_processes_are_the_files_drawn_in_this_one(tmp_path, capsys):
+    two_tasks = [*EVAL[:2], "paper-1-v0,random-n3-v0", *EVAL[3:], "--animate", "--policy", "expert"]
+    reports = {}
+    for workers in ("0", "2"):
+        assert main([*two_tasks, "--plot-workers", workers, "--out", str(tmp_path / workers)]) == 0
+        reports[workers] = json.loads((tmp_path / workers / "scores.json").read_text())
+    capsys.readouterr()
+    in_process, parallel = plot_bytes(tmp_path / "0"), plot_bytes(tmp_path / "2")
+    assert sorted(parallel) == sorted(in_process)
+    assert len(in_process) == 2 * (1 + 2 + 1)  # per task: errors, two episodes, one animation (GIF)
+    assert all(parallel[name] == in_process[name] for name in in_process)
+    # Listed in the same (report) order, whichever worker finished first.
+    assert reports["2"]["plots"] == reports["0"]["plots"]
+    assert reports["2"]["plots"][:2] == ["plots/paper-1-v0_errors.png", "plots/paper-1-v0_expert_episode0.png"]
+
+
+@pytest.mark.parametrize("workers", ["0", "2"])
+def test_a_plot_that_cannot_be_written_fails_the_run_after_the_scores_naming_the_file(tmp_path, capsys, workers):
+    out = tmp_path / "run"
+    blocked = out / "plots" / "paper-1-v0_zero_episode0.png"
+    blocked.mkdir(parents=True)  # a folder where the zero policy's plot goes
+    assert main([*EVAL, "--policy", "expert", "--plot-workers", workers, "--out", str(out)]) == 1
+    captured = capsys.readouterr()
+    # One line naming the file and the worker's exception, as it would be in this process.
+    assert captured.err.startswith(f"formation-marl eval: error: could not draw {blocked}: IsADirectoryError: ")
+    assert captured.err.count("\n") == 1
+    report = json.loads((out / "scores.json").read_text())
+    assert report["plots"] == ["plots/paper-1-v0_errors.png", "plots/paper-1-v0_expert_episode0.png"]
+    assert "2 plot file(s)" in captured.out
+    assert blocked.is_dir() and (out / "plots" / "paper-1-v0_expert_episode0.png").read_bytes()[:8] == PNG_MAGIC
+
+
+def test_plot_workers_below_zero_is_a_usage_error(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main([*EVAL, "--plot-workers", "-1", "--out", str(tmp_path)])
+    assert exit_info.value.code == 2
+    assert "argument --plot-workers: must be >= 0, got -1" in capsys.readouterr().err

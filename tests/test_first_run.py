@@ -90,7 +90,9 @@ def test_the_cli_passes_one_style_mapping_to_every_error_plot(tmp_path, monkeypa
 
     monkeypatch.setattr(plots, "plot_error_curves", recording)
     policies = ["--policy", "scaled-expert:0.5", "--policy", "scaled-expert:0.8", "--policy", "random"]
-    assert main(["eval", "--task", "paper-1-v0,random-n3-v0", *SMALL, *policies, "--out", str(tmp_path)]) == 0
+    # Drawn in this process, where the recording stand-in is seen (a worker process imports its own).
+    workers = ["--plot-workers", "0"]
+    assert main(["eval", "--task", "paper-1-v0,random-n3-v0", *SMALL, *policies, *workers, "--out", str(tmp_path)]) == 0
     capsys.readouterr()
     assert len(seen) == 2 and seen[0] == seen[1]
     names, styles = seen[0]
