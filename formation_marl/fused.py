@@ -80,7 +80,14 @@ except ImportError as error:  # numba is an optional extra
     numba = None
     _NUMBA_IMPORT_ERROR = error
 
-__all__ = ["numba_available", "FusedKernels", "KernelOutputs", "compiled_expert_action", "PARALLEL_MIN_AGENTS"]
+__all__ = [
+    "numba_available",
+    "FusedKernels",
+    "KernelOutputs",
+    "compiled_expert_action",
+    "kernel_angles_are_numpys",
+    "PARALLEL_MIN_AGENTS",
+]
 
 # Below this many agents in all (or with one environment) the serial kernel is faster
 # than waking the thread pool; threads split the environments, never one environment.
@@ -226,9 +233,10 @@ if numba is not None:
         return _observed_limit_cycle(row, FIELD_COLUMNS, gains[0], gains[1], gains[2], gains[3])
 
     @_kernel
-    def _geometry_env(env, positions, velocities, target_position, target_velocity, work, non_finite):
+    def _geometry_env(env, positions, velocities, target_position, target_velocity, work, non_finite, with_angles):
         """First pass of a refresh for environment ``env``: relative state, distance, heading
-        and angular rate of each agent into the ``work`` planes ``(WORK_COLUMNS, B, N)``."""
+        and angular rate of each agent into the ``work`` planes ``(WORK_COLUMNS, B, N)``, and
+        with ``with_angles`` its polar angle (see :func:`kernel_angles_are_numpys`)."""
         finite = True
         for agent in range(positions.shape[1]):
             rel_x = positions[env, agent, 0] - target_position[env, 0]
@@ -247,16 +255,18 @@ if numba is not None:
             work[_COS, env, agent] = cos
             work[_SIN, env, agent] = sin
             work[_RATE, env, agent] = _angular_rate_of(rel_x, rel_y, vel_x, vel_y, safe_distance)
+            if with_angles:
+                work[_ANGLE, env, agent] = np.arctan2(rel_y, rel_x)
         non_finite[env] = not finite
 
     @_kernel
-    def _measure_env(env, work, noise, noise_scale, noise_keys):
+    def _measure_env(env, work, noise, noise_scale, noise_keys, with_angles):
         """With sensing noise, after :func:`_geometry_env`: the standard normal draws of
         ``env`` (:mod:`formation_marl.normals` of ``noise_keys`` ``(key, derived key)``, at
         element ``(env · N + agent) · 12 + column``) into ``noise[env]``, then the positions
         each agent measures (its own, its successor's, its predecessor's, plus
         ``noise_scale · noise[env, agent]`` at columns 0-1, 4-5, 8-9) into the
-        ``_MEASURED_*`` planes."""
+        ``_MEASURED_*`` planes, and with ``with_angles`` their polar angles."""
         count = work.shape[2]
         columns = noise.shape[2]
         for agent in range(count):
@@ -267,6 +277,8 @@ if numba is not None:
                 x, y, source = _MEASURED_X[which], _MEASURED_Y[which], sources[which]
                 work[x, env, agent] = work[_REL_X, env, source] + noise_scale * noise[env, agent, 4 * which]
                 work[y, env, agent] = work[_REL_Y, env, source] + noise_scale * noise[env, agent, 4 * which + 1]
+                if with_angles:
+                    work[_MEASURED_ANGLE[which], env, agent] = np.arctan2(work[y, env, agent], work[x, env, agent])
 
     @_kernel
     def _features_env(
@@ -285,8 +297,9 @@ if numba is not None:
         # comparisons, not a floating-point sum, so no long chain of additions.
         finite = True
         for agent in range(num_agents):
-            successor = (agent + 1) % num_agents
-            predecessor = (agent - 1 + num_agents) % num_agents
+            # Ring neighbours without an integer division each (they cost as much as a formula).
+            successor = agent + 1 if agent + 1 < num_agents else 0
+            predecessor = agent - 1 if agent > 0 else num_agents - 1
             cos, sin, distance = work[_COS, env, agent], work[_SIN, env, agent], work[_DISTANCE, env, agent]
             angle, rate = work[_ANGLE, env, agent], work[_RATE, env, agent]
             rel_x, rel_y = work[_REL_X, env, agent], work[_REL_Y, env, agent]
@@ -441,7 +454,7 @@ if numba is not None:
         def first_pass(
             with_step, positions, velocities, actions, frenet_actions, limits, dt, old_target_acceleration, omega,
             reward_code, expert, rewards, steps, target_position, target_velocity, work, non_finite, envs,
-            with_disturbance, disturbance, with_noise, noise, noise_scale, noise_keys,
+            with_disturbance, disturbance, with_noise, noise, noise_scale, noise_keys, with_angles,
         ):  # fmt: skip
             for position in loop_range(envs.shape[0]):
                 env = envs[position]
@@ -450,9 +463,9 @@ if numba is not None:
                         env, positions, velocities, actions, frenet_actions, limits, dt, old_target_acceleration,
                         omega, reward_code, expert, rewards, steps, work, with_disturbance, disturbance,
                     )  # fmt: skip
-                _geometry_env(env, positions, velocities, target_position, target_velocity, work, non_finite)
+                _geometry_env(env, positions, velocities, target_position, target_velocity, work, non_finite, with_angles)
                 if with_noise:
-                    _measure_env(env, work, noise, noise_scale, noise_keys)
+                    _measure_env(env, work, noise, noise_scale, noise_keys, with_angles)
 
         def second_pass(
             with_finish, target_acceleration, radii, gaps, omega, with_heading, bound, gains, limits,
@@ -493,8 +506,37 @@ if numba is not None:
         expert_rows.__name__ = expert_rows.__qualname__ = f"expert_rows_{'parallel' if parallel else 'serial'}"
         return _kernel(expert_rows, parallel=parallel)
 
+    @_kernel
+    def _atan2_loop(y, x, out):
+        """``out = arctan2(y, x)`` as the kernels compute it, for :func:`kernel_angles_are_numpys`."""
+        for index in range(x.shape[0]):
+            out[index] = np.arctan2(y[index], x[index])
+
     _EXPERT_SERIAL = _make_expert(parallel=False)
     _EXPERT_PARALLEL = _make_expert(parallel=True)
+
+
+@functools.lru_cache(maxsize=1)
+def kernel_angles_are_numpys() -> bool:
+    """Whether the kernel's own ``atan2`` gives numpy's ``arctan2`` bit for bit, on probes
+    from 1e-300 to 1e300 in every quadrant, signed zeros and infinities.
+
+    Then the first pass computes each agent's angle itself, in its threads, beside the
+    agent's other geometry; otherwise (a numpy whose ``arctan2`` has a SIMD implementation
+    of its own, e.g. SVML with AVX-512) numpy computes them between the passes, so that
+    both paths keep the same angles to the last bit either way."""
+    if numba is None:
+        return False
+    rng = np.random.default_rng(0)
+    # Ratios near one (where an implementation's polynomial does its work) and far from it.
+    near = rng.normal(size=(2, 20_000))
+    far = rng.choice([-1.0, 1.0], size=(2, 20_000)) * 10.0 ** rng.uniform(-300, 300, size=(2, 20_000))
+    special = np.array([0.0, -0.0, 1.0, -1.0, np.inf, -np.inf, 1e-310, -1e-310])
+    y = np.concatenate([near[0], far[0], np.repeat(special, special.size)])
+    x = np.concatenate([near[1], far[1], np.tile(special, special.size)])
+    compiled = np.empty_like(x)
+    _atan2_loop(y, x, compiled)
+    return bool(np.array_equal(compiled.view(np.uint64), np.arctan2(y, x).view(np.uint64)))
 
 
 @functools.lru_cache(maxsize=16)
@@ -571,6 +613,7 @@ class FusedKernels:
         parallel = self.num_envs >= 2 and self.num_envs * self.num_agents >= PARALLEL_MIN_AGENTS
         self.first_pass, self.second_pass = _PARALLEL if parallel else _SERIAL
         self.all_envs = np.arange(self.num_envs)
+        self.kernel_angles = kernel_angles_are_numpys()
         self.limits = np.ascontiguousarray(config.acceleration_limits, dtype=np.float64)
         # Stand-ins for the step-only actions of a refresh and for perturbations that are off.
         self._no_actions = np.zeros((1, 1, 2), dtype=self.dtype)
@@ -622,14 +665,13 @@ class FusedKernels:
             rewards, steps, position, velocity, work, non_finite, envs,
             disturbance is not None, self._no_disturbance if disturbance is None else disturbance,
             noise is not None, self._no_noise if noise is None else noise.values, self.noise_scale,
-            self._no_noise_keys if noise is None else noise.keys,
+            self._no_noise_keys if noise is None else noise.keys, self.kernel_angles,
         )  # fmt: skip
-        # numpy's arctan2 is vectorised (SIMD), several times faster than the scalar libm
-        # call a compiled loop makes, and it is the very function the numpy path uses.
-        np.arctan2(work[_REL_Y], work[_REL_X], out=work[_ANGLE])
-        if noise is not None:
-            for x, y, angle in zip(_MEASURED_X, _MEASURED_Y, _MEASURED_ANGLE):
-                np.arctan2(work[y], work[x], out=work[angle])
+        if not self.kernel_angles:
+            np.arctan2(work[_REL_Y], work[_REL_X], out=work[_ANGLE])
+            if noise is not None:
+                for x, y, angle in zip(_MEASURED_X, _MEASURED_Y, _MEASURED_ANGLE):
+                    np.arctan2(work[y], work[x], out=work[angle])
         self.second_pass(
             with_step, acceleration, self.radii, self.gaps, self.omega, self.with_heading,
             config.bound, self.gains, self.limits, self.with_expert, work,

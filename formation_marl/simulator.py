@@ -62,6 +62,7 @@ from formation_marl.geometry import (
 )
 from formation_marl.observation import ObservationLayout, build_measured_observations, build_observations
 from formation_marl.perturbations import MeasurementDraws, Perturbations
+from formation_marl.planes import lazy_zeros
 from formation_marl.starts import label_by_paper_rule, random_relative_start
 from formation_marl.targets import StaticTarget
 from formation_marl.validation import as_real_array, is_integer
@@ -496,7 +497,7 @@ class FormationSimulator:
         if self.autoreset and done.any():
             # Only the finished rows are copied (the contract: rows valid where done; the
             # others are zeros); the reset then writes the new episodes' rows.
-            final_observation = np.zeros_like(observations)
+            final_observation = lazy_zeros(observations.shape, observations.dtype)
             final_observation[done] = observations[done]
             infos["final_observation"] = final_observation
             self._reset_envs(done, None, in_place=True)

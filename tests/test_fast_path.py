@@ -107,6 +107,22 @@ def test_parallel_and_serial_kernels_agree():
             np.testing.assert_array_equal(a, b)
 
 
+@pytest.mark.parametrize("num_envs, noise", [(2, 0.0), (fused.PARALLEL_MIN_AGENTS // 6 + 1, 0.0), (80, 0.01)])
+def test_the_kernel_s_angles_are_numpy_s_arctan2_bit_for_bit(num_envs, noise):
+    # Whether the kernel's threads compute the angles or numpy does between the passes
+    # (fused.kernel_angles_are_numpys), the angle planes are np.arctan2 of the relative positions.
+    env = fm.batched_env(num_envs, formation="paper-3", target="circle", observation_noise=noise)
+    env.reset(seed=1)
+    rng = np.random.default_rng(1)
+    for _ in range(30):  # random accelerations end episodes: the auto-reset's refresh is covered too
+        env.step(rng.uniform(-4.0, 4.0, size=(num_envs, env.num_agents, 2)))
+        work = env._kernels.work
+        np.testing.assert_array_equal(work[fused._ANGLE], np.arctan2(work[fused._REL_Y], work[fused._REL_X]))
+        if noise:
+            for x, y, angle in zip(fused._MEASURED_X, fused._MEASURED_Y, fused._MEASURED_ANGLE):
+                np.testing.assert_array_equal(work[angle], np.arctan2(work[y], work[x]))
+
+
 def test_float32_agrees_with_float64_within_the_stated_tolerance():
     config = dict(formation="paper-2", target="circle")
     wide = run("numba", steps=FLOAT32_STEPS, policy="expert", **config)

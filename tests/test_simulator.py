@@ -7,6 +7,7 @@ import pytest
 import formation_marl as fm
 from baselines import LimitCycleExpert
 from formation_marl.pettingzoo_env import TerminationCause
+from formation_marl.planes import LAZY_ZEROS_MIN_BYTES
 from formation_marl.targets import CallableTarget, CircleTarget
 from tests.helpers import paper_world_frame_control, rotation
 
@@ -168,6 +169,29 @@ def test_autoreset_returns_the_new_episode_and_keeps_the_final_observation():
     np.testing.assert_array_equal(env.steps, [0, 0])
     np.testing.assert_array_equal(obs, env.observations)
     assert not np.array_equal(infos["final_observation"], obs)
+
+
+def test_a_large_batch_s_final_observation_holds_the_ended_rows_and_zeros_elsewhere():
+    # Large enough for lazily mapped zeros (formation_marl.planes.LAZY_ZEROS_MIN_BYTES).
+    num_envs = 2048
+    env = fm.batched_env(num_envs, formation="paper-1", bound=4.0)
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    finals = []
+    while len(finals) < 3:
+        before = env.observations.copy()
+        obs, _, terminated, truncated, infos = env.step(rng.uniform(-1.0, 1.0, size=(num_envs, 6, 2)))
+        done = terminated | truncated
+        if not done.any():
+            continue
+        final = infos["final_observation"]
+        assert final.shape == obs.shape and final.dtype == obs.dtype and final.flags.writeable
+        assert final.nbytes >= LAZY_ZEROS_MIN_BYTES
+        assert not np.array_equal(final[done], before[done])  # the state after the last step, not before
+        np.testing.assert_array_equal(final[~done], 0.0)
+        finals.append((final, final[done].copy()))
+    for final, rows in finals:  # each step's array is its own: later steps do not write into it
+        np.testing.assert_array_equal(final[np.any(final != 0.0, axis=(1, 2))], rows)
 
 
 def test_termination_when_an_agent_leaves_the_bound():
