@@ -17,6 +17,11 @@ control period ``dt`` is one step of them).
 on, for example with the next task's rollouts; the files and their bytes are the same as
 drawing them one after another in this process (``workers=0``).
 
+:func:`plot_episode` and :func:`plot_error_curves` draw into a figure each that they keep
+between calls (outside pyplot), cleared of the last plot: the same image as a fresh
+figure, for a third less drawing time. :func:`episode_figure` and
+:func:`error_curves_figure` return fresh pyplot figures.
+
 Every file is written to a temporary name in the target folder and moved into place.
 Importing this module leaves matplotlib's backend as the program set it; the figures are
 drawn off screen and saved, so a non-interactive backend (``MPLBACKEND=Agg``) suits scripts
@@ -25,6 +30,7 @@ and servers without a display.
 
 from __future__ import annotations
 
+import functools
 import multiprocessing
 import os
 import shutil
@@ -34,6 +40,8 @@ from typing import Any, Callable, Dict, List, Mapping, NamedTuple, Optional, Seq
 
 import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
 
 from eval.rollout import Trajectory
 from eval.scores import policy_seed
@@ -71,6 +79,9 @@ PALETTE = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:
 # out: the error curves draw each policy's median dashed.
 LINE_STYLES = ("-", "-.", ":", (0, (5, 1, 1, 1, 1, 1)))
 TIME_LABEL = "time (time units)"
+PNG_DPI = 100
+EPISODE_FIGSIZE = (11, 8.5)
+ERROR_CURVES_FIGSIZE = (8, 4.5)
 # Titles at a fixed height over their axes (no axes here has ticks on top): matplotlib then
 # skips measuring every tick label at each draw to place them.
 TITLE_Y = 1.0
@@ -112,13 +123,14 @@ def policy_styles(policies: Sequence[str]) -> Dict[str, PolicyStyle]:
     return styles
 
 
-def _save(figure: plt.Figure, path: str, dpi: int = 100) -> str:
+def _write_png(figure: Figure, path: str) -> None:
     # zlib level 1 rather than 6: a tenth of the drawing time, files a few percent larger.
-    def write(temporary: str) -> None:
-        figure.savefig(temporary, dpi=dpi, format="png", pil_kwargs={"compress_level": 1})
+    figure.savefig(path, dpi=PNG_DPI, format="png", pil_kwargs={"compress_level": 1})
 
+
+def _save(figure: plt.Figure, path: str) -> str:
     try:
-        return atomic_write(path, write)
+        return atomic_write(path, functools.partial(_write_png, figure))
     finally:
         plt.close(figure)
 
@@ -139,6 +151,24 @@ def _band(axes: plt.Axes, times: np.ndarray, values: np.ndarray, color: str, lab
     axes.plot(times, median, color=color, linewidth=1.2, label=label)
 
 
+# The figures plot_episode and plot_error_curves draw into, kept between calls (one each per
+# process, outside pyplot): axes, ticks and text renderer built once, a third of a figure's cost.
+_KEPT_FIGURES: Dict[str, Figure] = {}
+
+
+def _kept_figure(name: str, figsize: Tuple[float, float], rows: int, columns: int) -> Figure:
+    """The kept figure ``name``, its axes cleared of the last plot (see :func:`_clear_data`)."""
+    if name not in _KEPT_FIGURES:
+        figure = Figure(figsize=figsize)
+        FigureCanvasAgg(figure)
+        figure.subplots(rows, columns)
+        _KEPT_FIGURES[name] = figure
+    figure = _KEPT_FIGURES[name]
+    for axes in figure.axes:
+        _clear_data(axes)
+    return figure
+
+
 def plot_episode(
     trajectory: Trajectory,
     spec: FormationSpec,
@@ -147,8 +177,30 @@ def plot_episode(
     title: str = "",
     safety_radius: Optional[float] = None,
 ) -> str:
-    """:func:`episode_figure` written to ``path``; returns ``path``."""
-    return _save(episode_figure(trajectory, spec, episode, title, safety_radius), path)
+    """:func:`episode_figure` written to ``path`` (the same image); returns ``path``.
+
+    Draws into a figure of its own that it keeps for the next call (outside pyplot, so
+    ``plt.gcf()`` and ``plt.close("all")`` never see it), clearing the last episode's
+    lines, legends and limits first.
+    """
+    figure = _kept_figure("episode", EPISODE_FIGSIZE, 2, 2)
+    _draw_episode(figure, trajectory, spec, episode, title, safety_radius)
+    return atomic_write(path, functools.partial(_write_png, figure))
+
+
+def _clear_data(axes: plt.Axes) -> None:
+    """Remove what an episode drew on ``axes`` and forget its data limits and colour cycle, as
+    on new axes (the axes, their ticks and their labels stay)."""
+    for artist in [*axes.lines, *axes.collections, *axes.patches, *axes.texts]:
+        artist.remove()
+    if axes.get_legend() is not None:
+        axes.get_legend().remove()
+    axes.set_prop_cycle(None)
+    # New axes are linear while the artists go in; a log axis set afterwards scales alike.
+    if axes.get_yscale() != "linear":
+        axes.set_yscale("linear")
+    axes.ignore_existing_data_limits = True
+    axes.set_autoscale_on(True)
 
 
 def episode_figure(
@@ -159,6 +211,20 @@ def episode_figure(
     safety_radius: Optional[float] = None,
 ) -> plt.Figure:
     """The four panels of the paper's Fig. 2 for ``episode`` of ``trajectory``; the caller closes the figure."""
+    figure, _ = plt.subplots(2, 2, figsize=EPISODE_FIGSIZE)
+    _draw_episode(figure, trajectory, spec, episode, title, safety_radius)
+    return figure
+
+
+def _draw_episode(
+    figure: Figure,
+    trajectory: Trajectory,
+    spec: FormationSpec,
+    episode: int,
+    title: str,
+    safety_radius: Optional[float],
+) -> None:
+    """:func:`episode_figure`'s panels on the four (empty) axes of ``figure``."""
     positions = trajectory.positions[:, episode]  # (T + 1, N, 2)
     targets = trajectory.target_positions[:, episode]
     times = trajectory.times
@@ -170,8 +236,7 @@ def episode_figure(
     colors = _agent_colors(num_agents)
     many = num_agents > MAX_LINES_AGENTS
 
-    figure, axes = plt.subplots(2, 2, figsize=(11, 8.5))
-    plane, radial, gaps, pairs = axes.ravel()
+    plane, radial, gaps, pairs = figure.axes[:4]
 
     plane.plot(targets[:, 0], targets[:, 1], color="k", linewidth=1.0, linestyle=":", label="target")
     plane.scatter(*targets[-1], marker="*", s=160, color="k", zorder=5)
@@ -238,7 +303,6 @@ def episode_figure(
     # Fixed margins: tight_layout measured every text twice more per figure, half its drawing time.
     figure.subplots_adjust(left=0.075, right=0.985, bottom=0.06, top=0.9 if "\n" in title else 0.92,
                            wspace=0.25, hspace=0.28)
-    return figure
 
 
 def bootstrap_mean_band(values: np.ndarray, seed: int = 0, resamples: int = 1000) -> np.ndarray:
@@ -265,8 +329,22 @@ def plot_error_curves(
     seed: int = 0,
     styles: Optional[Mapping[str, PolicyStyle]] = None,
 ) -> str:
-    """:func:`error_curves_figure` written to ``path``; returns ``path``."""
-    return _save(error_curves_figure(step_errors, dt, title, tolerance, seed, styles), path)
+    """:func:`error_curves_figure` written to ``path`` (the same image, drawn into a kept
+    figure as :func:`plot_episode` does); returns ``path``."""
+    styles = _checked_styles(step_errors, styles)
+    figure = _kept_figure("error curves", ERROR_CURVES_FIGSIZE, 1, 1)
+    _draw_error_curves(figure, step_errors, dt, title, tolerance, seed, styles)
+    return atomic_write(path, functools.partial(_write_png, figure))
+
+
+def _checked_styles(
+    step_errors: Mapping[str, np.ndarray], styles: Optional[Mapping[str, PolicyStyle]]
+) -> Mapping[str, PolicyStyle]:
+    styles = policy_styles(list(step_errors)) if styles is None else styles
+    missing = [name for name in step_errors if name not in styles]
+    if missing:
+        raise ValueError(f"styles has no entry for policies {missing}; it covers {sorted(styles)}")
+    return styles
 
 
 def error_curves_figure(
@@ -291,11 +369,23 @@ def error_curves_figure(
     Returns:
         the figure; the caller closes it.
     """
-    styles = policy_styles(list(step_errors)) if styles is None else styles
-    missing = [name for name in step_errors if name not in styles]
-    if missing:
-        raise ValueError(f"styles has no entry for policies {missing}; it covers {sorted(styles)}")
-    figure, axes = plt.subplots(1, 1, figsize=(8, 4.5))
+    styles = _checked_styles(step_errors, styles)
+    figure, _ = plt.subplots(1, 1, figsize=ERROR_CURVES_FIGSIZE)
+    _draw_error_curves(figure, step_errors, dt, title, tolerance, seed, styles)
+    return figure
+
+
+def _draw_error_curves(
+    figure: Figure,
+    step_errors: Mapping[str, np.ndarray],
+    dt: float,
+    title: str,
+    tolerance: Optional[float],
+    seed: int,
+    styles: Mapping[str, PolicyStyle],
+) -> None:
+    """:func:`error_curves_figure`'s curves on the (empty) axes of ``figure``."""
+    axes = figure.axes[0]
     for name, errors in step_errors.items():
         times = np.arange(errors.shape[0]) * dt
         mean, low, high = bootstrap_mean_band(errors, seed=policy_seed(seed, name))
@@ -314,7 +404,6 @@ def error_curves_figure(
     axes.grid(True, which="major", alpha=0.3)
     axes.legend(fontsize=8, loc="best")
     figure.subplots_adjust(left=0.1, right=0.98, bottom=0.11, top=0.88 if "\n" in title else 0.92)
-    return figure
 
 
 def animate_episode(

@@ -186,7 +186,7 @@ def test_plots_drawn_in_worker_processes_are_the_files_drawn_in_this_one(tmp_pat
     in_process, parallel = plot_bytes(tmp_path / "0"), plot_bytes(tmp_path / "2")
     assert sorted(parallel) == sorted(in_process)
     assert len(in_process) == 2 * (1 + 2 + 1)  # per task: errors, two episodes, one animation (GIF)
-    assert all(parallel[name] == in_process[name] for name in in_process)
+    assert [name for name in in_process if parallel[name] != in_process[name]] == []
     # Listed in the same (report) order, whichever worker finished first.
     assert reports["2"]["plots"] == reports["0"]["plots"]
     assert reports["2"]["plots"][:2] == ["plots/paper-1-v0_errors.png", "plots/paper-1-v0_expert_episode0.png"]

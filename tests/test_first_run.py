@@ -283,3 +283,27 @@ def test_every_shipped_checkpoint_acts_on_a_suite_task_from_this_checkout():
         actions = make_policy(os.path.join(folder, name), simulator).act(observations)
         assert actions.shape == (2, 5, 2) and np.isfinite(actions).all(), name
     assert read_mlp_checkpoint(os.path.join(folder, "residual-small-rings.pt"))["format"] == RESIDUAL_FORMAT_V1
+
+
+def test_the_kept_figures_draw_the_images_of_fresh_ones(expert_run, tmp_path):
+    # plot_episode and plot_error_curves reuse one figure each between calls: what one plot
+    # drew (two radii, its lines, legends, limits, colour cycle) must not show in the next.
+    task, results = expert_run
+    other = get_task("random-n5-v0")
+    other_results = run_policies(other, ["zero"], episodes=2, horizon=20)
+    for index, (case, result) in enumerate([(task, results["expert"]), (other, other_results["zero"]),
+                                            (task, results["zero"])]):  # fmt: skip
+        kept = plots.plot_episode(result.trajectory, case.spec, str(tmp_path / f"kept{index}.png"), title=f"case {index}",
+                                  safety_radius=case.safety_radius)  # fmt: skip
+        fresh = plots._save(plots.episode_figure(result.trajectory, case.spec, title=f"case {index}",
+                                                 safety_radius=case.safety_radius), str(tmp_path / f"fresh{index}.png"))  # fmt: skip
+        assert open(kept, "rb").read() == open(fresh, "rb").read()
+    rng = np.random.default_rng(0)
+    wide = {"a.pt": rng.uniform(1e-3, 1e3, (13, 2)), "b.pt": rng.uniform(1.0, 2.0, (13, 2))}
+    narrow = {"a.pt": rng.uniform(0.1, 1.0, (601, 3)), "expert": rng.uniform(0.5, 0.6, (601, 3))}
+    for index, curves in enumerate([{name: r.step_errors for name, r in results.items()}, wide, narrow,
+                                    {"zero": other_results["zero"].step_errors}]):  # fmt: skip
+        kept = plots.plot_error_curves(curves, 0.05, str(tmp_path / f"kept_errors{index}.png"), tolerance=0.1)
+        fresh = plots._save(plots.error_curves_figure(curves, 0.05, tolerance=0.1), str(tmp_path / f"fresh_errors{index}.png"))
+        assert open(kept, "rb").read() == open(fresh, "rb").read()
+    assert not plt.get_fignums()  # the kept figures are not pyplot's
