@@ -289,7 +289,7 @@ def main(argv: Optional[List[str]] = None) -> Dict:
         ("formation parallel_env N=6, numpy fallback", results[parallel_key + " (numpy fallback)"], mpe, mpe_reference, "MPE2"),
         ("MPE2 simple_formation_v1 N=6", mpe, mpe, mpe_reference, "MPE2"),
         (f"formation batched B={large} N=6, random", results[batched_key + " random"], flocking, flocking_reference, "VMAS flocking (goal 15x)"),
-        (f"formation batched B={large} N=6, LimitCycleExpert", results[batched_key + " expert"], flocking, flocking_reference, "VMAS flocking (goal 10x)"),
+        (f"formation batched B={large} N=6, LimitCycleExpert", results[batched_key + " expert"], flocking, flocking_reference, "VMAS flocking (goal 15x)"),
         (f"formation batched B={large} N=6, random, numpy fallback", results[batched_key + " random (numpy fallback)"], flocking, flocking_reference, "VMAS flocking"),
         (f"formation batched B={large} N=6, random, noise 0.01 + delay 2", results[batched_key + " random, noise 0.01 + delay 2"], results[batched_key + " random"], None, "formation batched, random (goal 0.5x)"),
         (f"VMAS flocking N=6 B={large} (no obstacles)", flocking, flocking, flocking_reference, "VMAS flocking"),
