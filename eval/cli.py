@@ -140,11 +140,12 @@ def run_eval(argv: Sequence[str]) -> int:
     plot_dir = os.path.join(args.out, "plots")
     drawer = None
     if not args.no_plots:
+        from eval import plot_jobs
         from eval import plots as plotting
 
-        workers = plotting.default_plot_workers() if args.plot_workers is None else args.plot_workers
+        workers = plot_jobs.default_plot_workers() if args.plot_workers is None else args.plot_workers
         # Started before the rollouts, so the workers draw one task's plots while the next task runs.
-        drawer = plotting.PlotDrawer(workers)
+        drawer = plot_jobs.PlotDrawer(workers)
         # One style per policy for the whole run: a policy has the same colour in every plot.
         styles = plotting.policy_styles(report_policies)
     plots: List[str] = []
@@ -182,7 +183,7 @@ def run_eval(argv: Sequence[str]) -> int:
             with tqdm(total=drawer.pending, desc="plots", unit="file", disable=args.no_progress, leave=False) as bar:
                 try:
                     plots = drawer.finish(progress=lambda done: bar.update(done - bar.n))
-                except plotting.PlotError as error:  # the scores are kept; the run fails after writing them
+                except plot_jobs.PlotError as error:  # the scores are kept; the run fails after writing them
                     plots, plot_error = error.written, error
     finally:
         if drawer is not None:
@@ -214,7 +215,7 @@ def _plot_jobs(task, by_policy, labels, styles, plot_dir, seed, animated) -> Lis
     """The plot files of one task: the error curves of the policies of ``labels`` (name → file
     label, in report order), then each policy's first episode, and its animation for the
     policies in ``animated``."""
-    from eval.plots import animation_job, episode_job, error_curves_job
+    from eval.plot_jobs import animation_job, episode_job, error_curves_job
 
     jobs = [
         error_curves_job(
