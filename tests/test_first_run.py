@@ -290,6 +290,7 @@ def test_the_kept_figures_draw_the_images_of_fresh_ones(expert_run, tmp_path):
     # plot_episode and plot_error_curves reuse one figure each between calls: what one plot
     # drew (two radii, its lines, legends, limits, colour cycle) must not show in the next.
     task, results = expert_run
+    open_before = set(plt.get_fignums())  # figures other tests left open in pyplot
     other = get_task("random-n5-v0")
     other_results = run_policies(other, ["zero"], episodes=2, horizon=20)
     for index, (case, result) in enumerate([(task, results["expert"]), (other, other_results["zero"]),
@@ -307,4 +308,4 @@ def test_the_kept_figures_draw_the_images_of_fresh_ones(expert_run, tmp_path):
         kept = plots.plot_error_curves(curves, 0.05, str(tmp_path / f"kept_errors{index}.png"), tolerance=0.1)
         fresh = plots._save(plots.error_curves_figure(curves, 0.05, tolerance=0.1), str(tmp_path / f"fresh_errors{index}.png"))
         assert open(kept, "rb").read() == open(fresh, "rb").read()
-    assert not plt.get_fignums()  # the kept figures are not pyplot's
+    assert set(plt.get_fignums()) <= open_before  # the kept figures are not pyplot's
