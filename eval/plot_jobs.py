@@ -50,32 +50,19 @@ def _one_episode(trajectory: Trajectory, episode: int) -> Trajectory:
     )
 
 
-def episode_job(
-    trajectory: Trajectory,
-    spec: FormationSpec,
-    path: str,
-    episode: int = 0,
-    title: str = "",
-    safety_radius: Optional[float] = None,
-) -> PlotJob:
-    """A job for :func:`eval.plots.plot_episode` of ``episode`` of ``trajectory``."""
-    arguments = dict(trajectory=_one_episode(trajectory, episode), spec=spec, path=path, title=title,
-                     safety_radius=safety_radius)  # fmt: skip
+def episode_job(trajectory: Trajectory, spec: FormationSpec, path: str, episode: int = 0, **options: Any) -> PlotJob:
+    """A job for :func:`eval.plots.plot_episode` of ``episode`` of ``trajectory`` (the job carries
+    that episode alone); ``options`` are its keyword options (``title``, ``safety_radius``)."""
+    arguments = dict(trajectory=_one_episode(trajectory, episode), spec=spec, path=path, **options)
     return PlotJob(path, plots.plot_episode, arguments)
 
 
-def error_curves_job(
-    step_errors: Mapping[str, np.ndarray],
-    dt: float,
-    path: str,
-    title: str = "",
-    tolerance: Optional[float] = None,
-    seed: int = 0,
-    styles: Optional[Mapping[str, PolicyStyle]] = None,
-) -> PlotJob:
-    """A job for :func:`eval.plots.plot_error_curves` (same arguments)."""
-    arguments = dict(step_errors=dict(step_errors), dt=dt, path=path, title=title, tolerance=tolerance, seed=seed,
-                     styles=None if styles is None else dict(styles))  # fmt: skip
+def error_curves_job(step_errors: Mapping[str, np.ndarray], dt: float, path: str,
+                     styles: Optional[Mapping[str, PolicyStyle]] = None, **options: Any) -> PlotJob:
+    """A job for :func:`eval.plots.plot_error_curves` of these curves; ``options`` are its
+    keyword options (``title``, ``tolerance``, ``seed``)."""
+    arguments = dict(step_errors=dict(step_errors), dt=dt, path=path,
+                     styles=None if styles is None else dict(styles), **options)  # fmt: skip
     return PlotJob(path, plots.plot_error_curves, arguments)
 
 
