@@ -95,7 +95,7 @@ def _sb3_run(task: str, agent_steps: int, batch: int, minibatch: int, epochs: in
 
 def main(argv: List[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--task", default="paper-1-v0")
+    parser.add_argument("--task", default="paper-1-v1")
     parser.add_argument("--runners", default="1,2", help="numbers of env runners, comma-separated")
     parser.add_argument("--envs", default="batched,pettingzoo,pettingzoox8",
                         help="environment kinds, comma-separated; KINDxM steps M envs in each env runner")

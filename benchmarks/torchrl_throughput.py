@@ -49,7 +49,7 @@ def _frames_per_second(make_env: Callable[[], Any], steps: int, repeats: int) ->
 
 def main(argv: List[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--task", default="paper-1-v0", help="an evaluation task id: its formation and target")
+    parser.add_argument("--task", default="paper-1-v1", help="an evaluation task id: its formation and target")
     parser.add_argument("--num-envs", default="1,16,64,256", help="batch sizes of the native env, comma-separated")
     parser.add_argument("--backends", default="numpy,numba", help="simulator backends of the native env")
     parser.add_argument("--steps", type=int, default=400, help="steps per timed rollout")

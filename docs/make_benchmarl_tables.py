@@ -1,6 +1,6 @@
 """Score BenchMARL runs on held-out starts: the reference table and learning curves of docs/benchmarl.md.
 
-    python docs/make_benchmarl_tables.py --runs runs/benchmarl --task paper-1-v0 \\
+    python docs/make_benchmarl_tables.py --runs runs/benchmarl --task paper-1-v1 \\
         --algorithms mappo ippo masac isac maddpg --seeds 0 1 2 --out docs/figures/benchmarl-paper-1
 
     python docs/make_benchmarl_tables.py --runs runs/benchmarl --prefix family- --task default \\
@@ -89,7 +89,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", required=True, help="the folder of the PREFIXALGORITHM-sSEED run folders")
     parser.add_argument("--prefix", default="", help="the run folders' common prefix (e.g. family-)")
-    parser.add_argument("--task", default="paper-1-v0", help="the evaluation tasks or suite (eval's --task)")
+    parser.add_argument("--task", default="paper-1-v1", help="the evaluation tasks or suite (eval's --task)")
     parser.add_argument("--algorithms", nargs="+", required=True)
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--out", required=True, help="PREFIX of the table, the eval report and the curves")

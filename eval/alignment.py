@@ -1,16 +1,16 @@
 """Does a reward agree with the score? Pairs of policies ordered alike by their return and their score.
 
-For a reward (the env's reward fields, an optional transform) and a ladder of policies, every
+For a reward (the env's reward fields) and a ladder of policies, every
 policy runs from each task's held-out starts. Per start, each policy has a score (the suite's
 ``log(Z / P) / log(Z / X)``, :func:`formation_marl.metrics.log_scores`) and a return per
-discount ``γ`` (the mean over agents of ``Σ_t γ^t r_t``, the transformed reward while the
-episode runs). Two policies whose scores on that start differ by at least ``min_score_gap``,
+discount ``γ`` (the mean over agents of ``Σ_t γ^t r_t``, the env's reward while the episode
+runs). Two policies whose scores on that start differ by at least ``min_score_gap``,
 both in the near-expert range, form a pair; the pair **agrees** when the returns order the two as
 the scores do. The fraction of pairs that agree, over all tasks and per task, says how far a
 learner that maximises that return is pushed toward a better score.
 
     formation-marl alignment --out results/alignment
-    formation-marl alignment --env reward=team --reward-transform log --gamma 0.99 1 --out results/alignment-log
+    formation-marl alignment --env reward_transform=none --gamma 0.99 1 --out results/alignment-untransformed
 """
 
 from __future__ import annotations
@@ -28,7 +28,6 @@ from eval.suite import EvalTask
 from formation_marl import EnvConfig
 from formation_marl.io import atomic_write_text
 from formation_marl.metrics import log_scores
-from formation_marl.reward_shaping import REWARD_TRANSFORMS, transformed_reward
 
 __all__ = [
     "DEFAULT_LADDER",
@@ -44,23 +43,20 @@ __all__ = [
 DEFAULT_LADDER = ("zero", "scaled-expert:0.5", "scaled-expert:0.8", "scaled-expert:1.2", "scaled-expert:1.5",
                   "expert", "predictive-expert", "fitted-law", "fitted-law-alternating")
 # The EnvConfig fields that define the reward; the others belong to the task.
-REWARD_FIELDS = ("reward", "radial_weight", "gap_weight", "rate_weight", "effort_weight")
+REWARD_FIELDS = ("reward", "radial_weight", "gap_weight", "rate_weight", "effort_weight", "reward_transform",
+                 "reward_log_floor")
 
 
 @dataclass(frozen=True)
 class RewardSpec:
-    """A reward to check: env reward fields, a transform and the discounts to measure.
+    """A reward to check: env reward fields and the discounts to measure.
 
     Attributes:
         env_fields: values of :data:`REWARD_FIELDS` that replace each task's (empty: the env's default).
-        transform: ``none`` or ``log`` (:func:`formation_marl.reward_shaping.transformed_reward`).
-        log_floor: the ``log`` transform's floor.
         gammas: discounts per control step, each in ``(0, 1]``.
     """
 
     env_fields: Mapping[str, Any] = field(default_factory=dict)
-    transform: str = "none"
-    log_floor: float = 0.05
     gammas: Tuple[float, ...] = (0.99, 1.0)
 
     def __post_init__(self) -> None:
@@ -68,10 +64,6 @@ class RewardSpec:
         if unknown:
             raise ValueError(f"env_fields: {unknown} are not reward fields; reward fields: {list(REWARD_FIELDS)}")
         EnvConfig.from_kwargs({"formation": "paper-1", **self.env_fields})
-        if self.transform not in REWARD_TRANSFORMS:
-            raise ValueError(f"transform must be one of {list(REWARD_TRANSFORMS)}, got {self.transform!r}")
-        if not (isinstance(self.log_floor, (int, float)) and np.isfinite(self.log_floor) and self.log_floor > 0):
-            raise ValueError(f"log_floor must be a number > 0, got {self.log_floor!r}")
         if not self.gammas or not all(isinstance(g, (int, float)) and 0 < g <= 1 for g in self.gammas):
             raise ValueError(f"gammas must be numbers in (0, 1], got {list(self.gammas)!r}")
 
@@ -143,9 +135,8 @@ def measure_alignment(tasks: Sequence[EvalTask], ladder: Sequence[str], spec: Re
                            for name in ladder])
         row: Dict[str, Any] = {"scores": {name: scores[i].tolist() for i, name in enumerate(ladder)}, "returns": {}}
         for gamma in spec.gammas:
-            returns = np.stack([discounted_returns(transformed_reward(results[name].trajectory.rewards, spec.transform,
-                                                                      spec.log_floor),
-                                                   results[name].trajectory.alive, gamma) for name in ladder])
+            returns = np.stack([discounted_returns(results[name].trajectory.rewards, results[name].trajectory.alive, gamma)
+                                for name in ladder])
             agreeing, pairs = agreeing_pairs(scores, returns, min_score_gap, score_range)
             totals[gamma][0] += agreeing
             totals[gamma][1] += pairs
@@ -153,7 +144,7 @@ def measure_alignment(tasks: Sequence[EvalTask], ladder: Sequence[str], spec: Re
             row[str(gamma)] = _fraction(agreeing, pairs)
         per_task[task.task_id] = row
     return {
-        "reward": {"env_fields": dict(spec.env_fields), "transform": spec.transform, "log_floor": spec.log_floor},
+        "reward": {"env_fields": dict(spec.env_fields)},
         "ladder": list(ladder),
         "min_score_gap": min_score_gap,
         "score_range": list(score_range),
@@ -178,8 +169,7 @@ def alignment_markdown(report: Mapping[str, Any]) -> str:
     lines = [
         "# Reward alignment",
         "",
-        f"Reward: {fields}; transform `{reward['transform']}`"
-        + (f" (floor {reward['log_floor']})" if reward["transform"] == "log" else "") + ".",
+        f"Reward: {fields}.",
         f"Ladder: {', '.join(f'`{name}`' for name in report['ladder'])}. A pair: two policies on one start, scores "
         f"at least {report['min_score_gap']} apart, both in [{report['score_range'][0]}, {report['score_range'][1]}].",
         "",

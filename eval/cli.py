@@ -41,7 +41,7 @@ def _eval_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--task", action="append", metavar="TASK",
-        help="task id (e.g. paper-1-v0), suite (default, paper, moving, random, scale, challenge, all; default = all but challenge) or fresh:K[:S] (K formations outside every suite and family, seed S); repeatable",
+        help="task id (e.g. paper-1-v1), suite (default, paper, moving, random, scale, challenge, all; default = all but challenge) or fresh:K[:S] (K formations outside every suite and family, seed S); repeatable",
     )
     parser.add_argument("--episodes", type=int, default=None, metavar="K", help=f"starts per task, at most {MAX_EPISODES} (default: the task's)")
     parser.add_argument("--horizon", type=int, default=None, metavar="STEPS", help="steps per episode (default: the task's)")

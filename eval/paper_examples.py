@@ -1,6 +1,6 @@
 """The paper's three examples simulated with the limit-cycle expert (``formation-marl paper``).
 
-For each example: the first ``episodes`` held-out starts of the suite task ``paper-K-v0``
+For each example: the first ``episodes`` held-out starts of the suite task ``paper-K-v1``
 (so these numbers and ``formation-marl eval`` share their starts), the expert in the loop
 for ``horizon`` time units, a figure with the panels of the paper's Fig. 2
 (:func:`eval.plots.plot_episode`), and a table of the final errors. A start that ends with
@@ -86,7 +86,7 @@ def simulate_example(
         raise ValueError(f"task: unknown paper example {task!r}; known: {sorted(fm.PAPER_TASKS)}")
     steps = int(round(horizon / dt))
     tail_steps = max(1, min(steps, int(round(tail / dt))))
-    suite_task = get_task(f"{task}-v0")
+    suite_task = get_task(f"{task}-v1")
     suite_task = dataclasses.replace(suite_task, config=dict(suite_task.config, dt=dt), horizon=steps)
     bar = None
     if progress:

@@ -13,11 +13,11 @@ agents are then labelled counter-clockwise by the paper's rule. Task seeds start
 
 | family | ids | what |
 |---|---|---|
-| paper | ``paper-{1,2,3}-v0`` | the paper's three examples (``formation_marl.PAPER_TASKS``) |
-| moving | ``paper-1-figure-eight-v0``, ``paper-2-circle-v0``, ``paper-3-constant-velocity-v0`` | paper formations around other moving targets |
-| random | ``random-n{3..12}-v0`` | random admissible general formations (fixed generator seed) |
-| scale | ``scale-n50-v0``, ``scale-n200-v0`` | regular polygons of 50 and 200 agents |
-| challenge | ``challenge-*-v0`` | one perturbation at one level each (saturation, noise, delay, wind, gusts, failures, a 64-agent ring from random starts, a combination): in ``all``, not in ``default`` (docs/challenges.md) |
+| paper | ``paper-{1,2,3}-v1`` | the paper's three examples (``formation_marl.PAPER_TASKS``) |
+| moving | ``paper-1-figure-eight-v1``, ``paper-2-circle-v1``, ``paper-3-constant-velocity-v1`` | paper formations around other moving targets |
+| random | ``random-n{3..12}-v1`` | random admissible general formations (fixed generator seed) |
+| scale | ``scale-n50-v1``, ``scale-n200-v1`` | regular polygons of 50 and 200 agents |
+| challenge | ``challenge-*-v1`` | one perturbation at one level each (saturation, noise, delay, wind, gusts, failures, a 64-agent ring from random starts, a combination): in ``all``, not in ``default`` (docs/challenges.md) |
 
 Beyond the named tasks, ``fresh:K[:S]`` (in :func:`resolve_tasks`, so on every ``--task``)
 draws ``K`` formations that no suite or training family holds (:func:`fresh_tasks`): how a
@@ -34,7 +34,7 @@ from typing import Any, Dict, List, Mapping, Sequence, Tuple
 
 import numpy as np
 
-from formation_marl import PAPER_TASKS, EnvConfig, FormationSimulator, FormationSpec
+from formation_marl import PAPER_TASKS, TASK_SUFFIX, EnvConfig, FormationSimulator, FormationSpec
 from formation_marl.spec import gaps_from_weights
 from formation_marl.starts import label_by_paper_rule, near_ring_relative_start, random_relative_start
 from formation_marl.validation import is_integer
@@ -84,7 +84,7 @@ class EvalTask:
     """One evaluation task.
 
     Attributes:
-        task_id: versioned id, e.g. ``paper-1-v0``.
+        task_id: versioned id, e.g. ``paper-1-v1``.
         family: ``paper``, ``moving``, ``random``, ``scale``, ``challenge`` or ``fresh``.
         config: :class:`~formation_marl.EnvConfig` keywords (``formation``, ``target``, ...);
             ``max_steps`` is set from ``horizon``.
@@ -223,7 +223,7 @@ def fresh_tasks(count: int, seed: int = 0) -> List[EvalTask]:
         neighbour = np.sqrt(radii**2 + np.roll(radii, -1) ** 2 - 2 * radii * np.roll(radii, -1) * np.cos(gaps))
         tasks.append(
             EvalTask(
-                f"{spec.name}-v0",
+                f"{spec.name}{TASK_SUFFIX}",
                 "fresh",
                 {"formation": spec, "target": target},
                 episodes=4 if spec.num_agents > 32 else 8,
@@ -252,11 +252,11 @@ def _build_tasks() -> Dict[str, EvalTask]:
         "paper-3": "paper example 3: right triangle, Ω=0, figure-eight target",
     }
     for name, kwargs in PAPER_TASKS.items():
-        tasks.append(EvalTask(f"{name}-v0", "paper", dict(kwargs), description=descriptions.get(name, name)))
+        tasks.append(EvalTask(f"{name}{TASK_SUFFIX}", "paper", dict(kwargs), description=descriptions.get(name, name)))
     for formation, target in (("paper-1", "figure-eight"), ("paper-2", "circle"), ("paper-3", "constant-velocity")):
         tasks.append(
             EvalTask(
-                f"{formation}-{target}-v0",
+                f"{formation}-{target}{TASK_SUFFIX}",
                 "moving",
                 {"formation": formation, "target": target},
                 description=f"{formation} formation, {target} target",
@@ -268,7 +268,7 @@ def _build_tasks() -> Dict[str, EvalTask]:
         target = random_targets[num_agents % 3]
         tasks.append(
             EvalTask(
-                f"random-n{num_agents}-v0",
+                f"random-n{num_agents}{TASK_SUFFIX}",
                 "random",
                 {"formation": spec, "target": target},
                 description=f"random general formation, N={num_agents}, Ω={spec.omega:g}, {target} target",
@@ -279,7 +279,7 @@ def _build_tasks() -> Dict[str, EvalTask]:
         # Neighbours of the desired 200-gon are 2R sin(π/N) ≈ 0.063 apart: a 0.05 radius would flag the goal.
         tasks.append(
             EvalTask(
-                f"scale-n{num_agents}-v0",
+                f"scale-n{num_agents}{TASK_SUFFIX}",
                 "scale",
                 {"formation": spec, "target": "static", "initial_speed": 0.05},
                 episodes=episodes,
@@ -293,7 +293,7 @@ def _build_tasks() -> Dict[str, EvalTask]:
 
 
 def _challenge_tasks() -> List[EvalTask]:
-    """One perturbation at one level each, on the formation and target of ``random-n8-v0``
+    """One perturbation at one level each, on the formation and target of ``random-n8-v1``
     (N = 8, Ω = 0.2, figure-eight target), plus a 64-agent ring from random starts."""
     base = {"formation": random_formation(8), "target": "figure-eight"}
     gusts = {"kind": "gusts", "scale": 0.3, "correlation_time": 2.0}
@@ -324,7 +324,7 @@ def _challenge_tasks() -> List[EvalTask]:
     )
     tasks = [
         EvalTask(
-            f"challenge-{name}-v0",
+            f"challenge-{name}{TASK_SUFFIX}",
             "challenge",
             dict(base, **perturbation),
             description=f"random-n8 formation, figure-eight target; {description}",
@@ -334,7 +334,7 @@ def _challenge_tasks() -> List[EvalTask]:
     ring = FormationSpec.regular_polygon(64, radius=2.0, omega=0.5)
     tasks.append(
         EvalTask(
-            "challenge-ring-n64-v0",
+            f"challenge-ring-n64{TASK_SUFFIX}",
             "challenge",
             {"formation": ring, "target": "static"},
             episodes=4,
@@ -365,6 +365,12 @@ def get_task(task_id: str) -> EvalTask:
     try:
         return TASKS[task_id]
     except KeyError:
+        renamed = f"{task_id[:-3]}{TASK_SUFFIX}" if task_id.endswith("-v0") else None
+        if renamed in TASKS:
+            raise UnknownTaskError(
+                f"task {task_id!r} is now {renamed!r}: the default reward became the log reward (same formation, "
+                "starts and scores)"
+            ) from None
         raise UnknownTaskError(
             f"unknown task {task_id!r}; known tasks: {', '.join(TASKS)}; suites: {', '.join(SUITES)}"
         ) from None

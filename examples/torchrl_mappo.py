@@ -2,9 +2,9 @@
 
     pip install -e ".[torchrl]"
     python examples/torchrl_mappo.py --frames 1000000 --seed 0 --out runs/torchrl_mappo/policy.pt
-    formation-marl eval --policy runs/torchrl_mappo/policy.pt --task paper-1-v0
+    formation-marl eval --policy runs/torchrl_mappo/policy.pt --task paper-1-v1
 
-The task is ``paper-1-v0``'s config (circle R = 1, Ω = -0.2, static target, six agents),
+The task is ``paper-1-v1``'s config (circle R = 1, Ω = -0.2, static target, six agents),
 with training episodes of ``--train-horizon`` steps. The six agents form one TorchRL group
 ``"agent"``, so every per-agent tensor is ``(..., 6, ...)``. Two environments give the same
 keys and shapes:
@@ -101,7 +101,7 @@ class Args:
     """Seeds torch, the environment's starts and the normaliser's rollouts."""
     out: str = "runs/torchrl_mappo/policy.pt"
     """Where the ``.pt`` checkpoint is written."""
-    task: str = "paper-1-v0"
+    task: str = "paper-1-v1"
     """The evaluation task whose formation and target the training environment uses."""
     train_horizon: int = 200
     """Steps per training episode (``max_steps``); shorter than the task's evaluation

@@ -27,7 +27,7 @@ from formation_marl.targets import (
     Target,
     make_target,
 )
-from formation_marl.tasks import PAPER_TASKS, register_tasks, task_id
+from formation_marl.tasks import PAPER_TASKS, TASK_SUFFIX, register_tasks, task_id
 
 __version__ = "0.1.0"
 
@@ -40,6 +40,7 @@ __all__ = [
     "FormationSpec",
     "ObservationLayout",
     "PAPER_TASKS",
+    "TASK_SUFFIX",
     "Target",
     "TerminationCause",
     "StaticTarget",

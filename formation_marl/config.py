@@ -17,6 +17,7 @@ from formation_marl.perturbations import (
     check_disturbance,
     check_observation_delay,
 )
+from formation_marl.reward_shaping import REWARD_TRANSFORMS
 from formation_marl.spec import FormationSpec, make_formation
 from formation_marl.targets import Target, make_target
 from formation_marl.validation import is_integer, is_real_number, positive_number
@@ -66,6 +67,13 @@ class EnvConfig:
         reward: ``"local"`` (own errors), ``"team"`` (mean of all agents' local rewards) or
             ``"imitation"`` (closeness to the expert's action).
         radial_weight, gap_weight, rate_weight, effort_weight: weights of the reward terms.
+        reward_transform: ``"log"`` (default): the reward is ``-log(1 + c / reward_log_floor²)``
+            of the mode's cost ``c >= 0`` (minus the untransformed reward: an agent's weighted
+            squared errors and excess effort, the team's mean of them, or the squared action
+            error), so that halving a large error pays as much as halving a small one, as the
+            score's log scale does; ``"none"``: the reward is ``-c`` (the ``-v0`` tasks).
+        reward_log_floor: the cost scale ``f > 0`` of the log transform: below ``c = f²`` the
+            reward is close to ``-c / f²``.
         spawn_radius: random starts place agents at a distance in ``[min, max]`` of the
             target (uniform in area); ``min`` is the minimum start distance to the target.
         initial_speed: random starts draw each velocity component relative to the target
@@ -107,6 +115,8 @@ class EnvConfig:
     gap_weight: float = 1.0
     rate_weight: float = 1.0
     effort_weight: float = 0.01
+    reward_transform: str = "log"
+    reward_log_floor: float = 0.05
     spawn_radius: Tuple[float, float] = (0.5, 3.0)
     initial_speed: float = 0.5
     bound: float = 50.0
@@ -126,7 +136,7 @@ class EnvConfig:
     def __post_init__(self) -> None:
         object.__setattr__(self, "spec", make_formation(self.formation))
         object.__setattr__(self, "target_trajectory", make_target(self.target))
-        for name in ("dt", "bound"):
+        for name in ("dt", "bound", "reward_log_floor"):
             object.__setattr__(self, name, positive_number(name, getattr(self, name)))
         num_agents = self.spec.num_agents
         limit, limits = check_acceleration_limits(self.max_acceleration, num_agents)
@@ -141,6 +151,7 @@ class EnvConfig:
             raise ValueError(f"max_steps must be >= 1, got {self.max_steps!r}")
         _choice("action_frame", self.action_frame, ACTION_FRAMES)
         _choice("reward", self.reward, REWARD_MODES)
+        _choice("reward_transform", self.reward_transform, REWARD_TRANSFORMS)
         _choice("render_mode", self.render_mode, RENDER_MODES)
         _choice("dtype", self.dtype, DTYPES)
         _choice("backend", self.backend, BACKENDS)

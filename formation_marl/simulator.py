@@ -63,6 +63,7 @@ from formation_marl.geometry import (
 from formation_marl.observation import ObservationLayout, build_measured_observations, build_observations
 from formation_marl.perturbations import MeasurementDraws, Perturbations
 from formation_marl.planes import lazy_zeros
+from formation_marl.reward_shaping import transformed_reward
 from formation_marl.starts import label_by_paper_rule, random_relative_start
 from formation_marl.targets import StaticTarget
 from formation_marl.validation import as_real_array, is_integer
@@ -483,6 +484,10 @@ class FormationSimulator:
             rewards = floor_reward(np.where(non_finite[:, None], MIN_REWARD, rewards))
             terminated = out_of_bounds.any(axis=1) | non_finite
             truncated = (self.steps >= self.config.max_steps) & ~terminated
+        if self.config.reward_transform != "none":
+            rewards = transformed_reward(rewards, self.config.reward_transform, self.config.reward_log_floor).astype(
+                rewards.dtype, copy=False
+            )
         if non_finite.any():
             self._keep_last_finite(non_finite, previous_observations, previous_errors)
         if perturbations is not None and perturbations.delay:

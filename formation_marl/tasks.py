@@ -11,7 +11,7 @@ from typing import Any, Dict
 
 import pettingzoo
 
-__all__ = ["PAPER_TASKS", "register_tasks", "task_id"]
+__all__ = ["PAPER_TASKS", "TASK_SUFFIX", "TASK_VERSION", "TASK_VERSIONS", "register_tasks", "task_id"]
 
 PAPER_TASKS: Dict[str, Dict[str, Any]] = {
     "paper-1": {"formation": "paper-1", "target": "static"},
@@ -21,15 +21,27 @@ PAPER_TASKS: Dict[str, Dict[str, Any]] = {
 
 NAMESPACE = "formation_marl"
 
+# The current version of every task id. A task's version changes when what an agent
+# experiences in it changes (its dynamics, observations or default reward); the score does
+# not depend on the reward, so a task keeps its scores across versions.
+TASK_VERSION = 1
+# What each version sets on top of the task's own fields: v0 is the untransformed reward
+# ``-c``, v1 the log reward ``-log(1 + c / 0.05²)`` (EnvConfig's default).
+TASK_VERSIONS: Dict[int, Dict[str, Any]] = {0: {"reward_transform": "none"}, 1: {}}
+# The end of every current task id (``paper-1-v1``, ``random-n8-v1``, ...).
+TASK_SUFFIX = f"-v{TASK_VERSION}"
 
-def task_id(name: str, version: int = 0) -> str:
+
+def task_id(name: str, version: int = TASK_VERSION) -> str:
     return f"{NAMESPACE}/{name}-v{version}"
 
 
 def register_tasks() -> None:
-    """Register ``formation_marl/paper-{1,2,3}-v0`` for ``pettingzoo.make("parallel"|"aec", id)``."""
-    for name, kwargs in PAPER_TASKS.items():
-        identifier = task_id(name)
+    """Register ``formation_marl/paper-{1,2,3}-v1`` (and the earlier ``-v0``, whose reward is
+    the untransformed ``-c``) for ``pettingzoo.make("parallel"|"aec", id)``."""
+    for (name, task_kwargs), version in ((item, version) for item in PAPER_TASKS.items() for version in TASK_VERSIONS):
+        kwargs = {**task_kwargs, **TASK_VERSIONS[version]}
+        identifier = task_id(name, version)
         if identifier not in pettingzoo.parallel_registry:
             pettingzoo.register(
                 "parallel", identifier, entry_point="formation_marl.pettingzoo_env:parallel_env", kwargs=kwargs

@@ -1,8 +1,8 @@
 """``formation-marl alignment``: does a reward order policies as the score does?
 
     formation-marl alignment --out results/alignment
-    formation-marl alignment --env reward=team --reward-transform log --gamma 0.99 1 --out results/alignment-log
-    formation-marl alignment --task paper-1-v0 --policy expert --policy scaled-expert:0.8 --policy checkpoints/x.pt
+    formation-marl alignment --env reward_transform=none --gamma 0.99 1 --out results/alignment-untransformed
+    formation-marl alignment --task paper-1-v1 --policy expert --policy scaled-expert:0.8 --policy checkpoints/x.pt
 
 Writes ``alignment.json`` (every start's scores and returns) and ``alignment.md`` (the fraction of
 pairs ordered as the score, overall and per task) into ``--out`` (:mod:`eval.alignment`).
@@ -30,7 +30,6 @@ from eval.alignment import (
 from eval.cli import MAX_EPISODES
 from eval.policies import PolicyLoadError, builtin_policy_names, make_policy
 from eval.suite import UnknownTaskError, resolve_tasks
-from formation_marl.reward_shaping import REWARD_TRANSFORMS
 
 __all__ = ["run_alignment"]
 
@@ -48,9 +47,6 @@ def _parser() -> argparse.ArgumentParser:
                              f"(repeatable; default: {', '.join(DEFAULT_LADDER)})")
     parser.add_argument("--env", action="append", default=[], metavar="FIELD=VALUE",
                         help=f"a reward field of the env ({', '.join(REWARD_FIELDS)}), VALUE read as JSON (repeatable)")
-    parser.add_argument("--reward-transform", choices=REWARD_TRANSFORMS, default="none",
-                        help="none (the env's reward) or log (-log(1 + cost / floor²))")
-    parser.add_argument("--reward-log-floor", type=float, default=0.05, metavar="F", help="the log transform's floor")
     parser.add_argument("--gamma", type=float, nargs="+", default=[0.99, 1.0], metavar="G",
                         help="discounts per control step, each in (0, 1] (default 0.99 1)")
     parser.add_argument("--episodes", type=int, default=4, metavar="K", help="starts per task (default 4)")
@@ -88,7 +84,7 @@ def run_alignment(argv: Sequence[str]) -> int:
     if not (math.isfinite(low) and math.isfinite(high) and low < high):
         parser.error(f"argument --score-range: must be two finite numbers LOW < HIGH, got {low} {high}")
     try:
-        spec = RewardSpec(_env_fields(args.env, parser), args.reward_transform, args.reward_log_floor, tuple(args.gamma))
+        spec = RewardSpec(_env_fields(args.env, parser), tuple(args.gamma))
         tasks = resolve_tasks(args.task or ["default"])
     except (ValueError, TypeError, UnknownTaskError) as error:
         print(f"formation-marl alignment: error: {error.args[0] if error.args else error}", file=sys.stderr)

@@ -1,9 +1,9 @@
 """``formation-marl curves``: learning curves of training runs on the suite's held-out starts.
 
-    formation-marl curves --run runs/ppo-s0 --run runs/ppo-s1 --run runs/ppo-s2 --task paper-1-v0 \\
+    formation-marl curves --run runs/ppo-s0 --run runs/ppo-s1 --run runs/ppo-s2 --task paper-1-v1 \\
         --label ppo --out docs/figures/ppo-paper-1
     formation-marl curves --run mappo=runs/mappo-s0 --run mappo=runs/mappo-s1 --run masac=runs/masac-s0 \\
-        --task paper-1-v0 --out docs/figures/benchmarl-paper-1     # several algorithms, one file
+        --task paper-1-v1 --out docs/figures/benchmarl-paper-1     # several algorithms, one file
 
 A ``--run LABEL=DIR`` names the run's algorithm (runs without one get ``--label``); every
 algorithm's seeds go into the same files, as marl-eval reads them.

@@ -1,6 +1,6 @@
 """Steady-state errors of policies on a suite task at another control period.
 
-    python -m formation_marl_cli.steady --task paper-2-v0 --dt 0.1 --policy expert --policy runs/ppo-paper-2-dt0.1
+    python -m formation_marl_cli.steady --task paper-2-v1 --dt 0.1 --policy expert --policy runs/ppo-paper-2-dt0.1
 
 Rolls each policy out from the task's held-out starts (the same starts as
 ``formation-marl eval``) at control period ``--dt`` for ``--time`` time units and prints,
@@ -33,7 +33,7 @@ def run_steady(argv: Sequence[str]) -> int:
     from formation_marl.metrics import formation_error, formation_errors, winding_number
 
     parser = argparse.ArgumentParser(prog="python -m formation_marl_cli.steady", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--task", default="paper-2-v0")
+    parser.add_argument("--task", default="paper-2-v1")
     parser.add_argument("--dt", type=float, default=0.1)
     parser.add_argument("--policy", action="append", required=True)
     parser.add_argument("--episodes", type=int, default=16)

@@ -43,8 +43,8 @@ def test_the_log_transform_is_the_cost_over_the_floor_squared_near_zero_and_loga
 @pytest.mark.parametrize("fields, message", [
     ({"env_fields": {"formation": "paper-2"}}, "env_fields: ['formation'] are not reward fields"),
     ({"gammas": (0.0,)}, "gammas must be numbers in (0, 1], got [0.0]"),
-    ({"transform": "sqrt"}, "transform must be one of ['none', 'log'], got 'sqrt'"),
-    ({"log_floor": -1.0}, "log_floor must be a number > 0, got -1.0"),
+    ({"env_fields": {"reward_transform": "sqrt"}}, "reward_transform must be one of ['none', 'log'], got 'sqrt'"),
+    ({"env_fields": {"reward_log_floor": -1.0}}, "reward_log_floor must be a finite number > 0, got -1.0"),
 ])
 def test_a_bad_reward_spec_is_refused_naming_the_field(fields, message):
     with pytest.raises(ValueError, match=f"^{__import__('re').escape(message)}"):
@@ -53,22 +53,22 @@ def test_a_bad_reward_spec_is_refused_naming_the_field(fields, message):
 
 def test_the_command_writes_every_starts_scores_and_returns_and_counts_their_pairs(tmp_path, capsys):
     out = tmp_path / "alignment"
-    code = main(["alignment", "--task", "paper-1-v0", "--episodes", "2", "--policy", "expert", "--policy",
-                 "scaled-expert:0.8", "--policy", "scaled-expert:0.6", "--reward-transform", "log", "--gamma", "0.99",
+    code = main(["alignment", "--task", "paper-1-v1", "--episodes", "2", "--policy", "expert", "--policy",
+                 "scaled-expert:0.8", "--policy", "scaled-expert:0.6", "--env", "reward_transform=none", "--gamma", "0.99",
                  "--out", str(out), "--no-progress"])
     assert code == 0, capsys.readouterr().err
     report = json.loads((out / "alignment.json").read_text())
-    row = report["tasks"]["paper-1-v0"]
+    row = report["tasks"]["paper-1-v1"]
     assert row["scores"]["expert"] == [1.0, 1.0]
     scores = np.array([row["scores"][name] for name in report["ladder"]])
     returns = np.array([row["returns"]["0.99"][name] for name in report["ladder"]])
     agreeing, pairs = agreeing_pairs(scores, returns, 0.02, (0.5, 2.0))
     assert row["0.99"] == report["overall"]["0.99"] == {"agreeing": agreeing, "pairs": pairs,
                                                          "fraction": agreeing / pairs if pairs else None}
-    assert "| paper-1-v0 |" in (out / "alignment.md").read_text()
+    assert "| paper-1-v1 |" in (out / "alignment.md").read_text()
 
 
 def test_the_command_refuses_a_field_that_is_not_the_rewards(tmp_path, capsys):
-    code = main(["alignment", "--task", "paper-1-v0", "--env", "dt=0.1", "--out", str(tmp_path), "--no-progress"])
+    code = main(["alignment", "--task", "paper-1-v1", "--env", "dt=0.1", "--out", str(tmp_path), "--no-progress"])
     assert code == 2
     assert "env_fields: ['dt'] are not reward fields" in capsys.readouterr().err

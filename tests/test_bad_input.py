@@ -352,7 +352,7 @@ def test_random_policy_rejects_wrong_observation_size(simulator):
 
 
 # ---------------------------------------------------------------- CLI (formation_marl_cli main, in process)
-QUICK = ["--task", "paper-1-v0", "--episodes", "1", "--horizon", "2", "--no-plots", "--no-progress", "--resamples", "10"]
+QUICK = ["--task", "paper-1-v1", "--episodes", "1", "--horizon", "2", "--no-plots", "--no-progress", "--resamples", "10"]
 
 CLI_CASES: List[Tuple[List[str], str]] = [
     (["bogus"], "formation-marl: unknown command 'bogus'"),
@@ -364,9 +364,9 @@ CLI_CASES: List[Tuple[List[str], str]] = [
     (["eval", "--policy"], "argument --policy: expected one argument"),
     (["eval", "--task", ""], "formation-marl eval: error: no task given"),
     (["eval", "--task", ","], "formation-marl eval: error: no task given"),
-    (["eval", "--policy", "", "--task", "paper-1-v0"], "formation-marl eval: error: unknown policy ''"),
-    (["eval", "--policy", "scaled-expert:", "--task", "paper-1-v0"], "scaled-expert needs a number after ':', got ''"),
-    (["eval", "--policy", "scaled-expert:x", "--task", "paper-1-v0"], "scaled-expert needs a number after ':', got 'x'"),
+    (["eval", "--policy", "", "--task", "paper-1-v1"], "formation-marl eval: error: unknown policy ''"),
+    (["eval", "--policy", "scaled-expert:", "--task", "paper-1-v1"], "scaled-expert needs a number after ':', got ''"),
+    (["eval", "--policy", "scaled-expert:x", "--task", "paper-1-v1"], "scaled-expert needs a number after ':', got 'x'"),
     (["tasks", "--bogus"], "formation-marl tasks: error: unrecognized arguments: --bogus"),
     (["paper", "--dt", "0"], "--horizon and --dt must be > 0"),
     (["paper", "--episodes", "0"], "--episodes must be >= 1, got 0"),
@@ -424,7 +424,7 @@ CLI_FINDINGS = [
 def test_cli_numeric_edge_values_exit_2_naming_the_flag(argv, fragment, capsys, tmp_path):
     extra = [] if argv[0] == "paper" else [a for a in QUICK if a not in argv[1:]]
     if "--episodes" in argv:
-        extra = ["--task", "paper-1-v0", "--horizon", "2", "--no-plots", "--no-progress"]
+        extra = ["--task", "paper-1-v1", "--horizon", "2", "--no-plots", "--no-progress"]
     elif argv[0] == "eval":
         extra = QUICK
     out = ["--out", str(tmp_path / "out")]

@@ -49,7 +49,7 @@ def test_every_suite_task_is_a_benchmarl_task_on_the_native_env(task_id):
 
 def test_paper_task_enum_is_the_paper_config():
     task = FormationTask.PAPER_2.get_task(config={"env": {"max_steps": 7}})
-    assert task.name == "paper-2-v0"
+    assert task.name == "paper-2-v1"
     assert task.config["env"] == {"formation": "paper-2", "target": "figure-eight", "max_steps": 7}
 
 
@@ -79,7 +79,7 @@ def test_export_reproduces_the_actors_deterministic_action(algorithm, tmp_path):
 
 def test_bad_configs_name_the_field():
     for fields, message in (({"algorithm": "qmix"}, "algorithm must be one of"),
-                            ({"task": "random-n6-v0"}, "held out"),
+                            ({"task": "random-n6-v1"}, "held out"),
                             ({"frames_per_batch": 121}, "multiple of num_envs"),
                             ({"overrides": ["lr=1"]}, "SECTION.FIELD=VALUE")):
         with pytest.raises(ConfigError, match=message):
@@ -90,20 +90,20 @@ def test_bad_configs_name_the_field():
 
 def test_train_benchmarl_writes_a_policy_that_eval_scores(tmp_path, capsys):
     out = tmp_path / "run"
-    code = formation_marl(["train", "benchmarl", "--algorithm", "mappo", "--task", "paper-1-v0", "--seed", "3",
+    code = formation_marl(["train", "benchmarl", "--algorithm", "mappo", "--task", "paper-1-v1", "--seed", "3",
                            *TINY, "--out", str(out), "--no-progress"])
     assert code == 0
     assert sorted(path.name for path in (out / "snapshots").iterdir()) == [
         "step_0000000000.pt", "step_0000000120.pt", "step_0000000240.pt"]
     marl_eval = json.loads((out / "benchmarl.marl-eval.json").read_text())
-    assert "formation_marl" in marl_eval and "paper-1-v0" in marl_eval["formation_marl"]
+    assert "formation_marl" in marl_eval and "paper-1-v1" in marl_eval["formation_marl"]
     policy = TorchMLPPolicy(str(out / "policy.pt"), 23)
     assert policy.extra["frames"] == 240 and policy.extra["config"]["seed"] == 3
     assert np.all(np.abs(policy.act(np.zeros((6, 23)))) <= 20.0)
     log = (out / "log.csv").read_text().splitlines()
     assert log[0].startswith("step,agent_steps,wall_seconds") and len(log) == 3
     capsys.readouterr()
-    assert formation_marl(["eval", "--policy", str(out), "--task", "paper-1-v0", "--episodes", "2", "--no-plots",
+    assert formation_marl(["eval", "--policy", str(out), "--task", "paper-1-v1", "--episodes", "2", "--no-plots",
                            "--out", str(tmp_path / "eval"), "--no-progress"]) == 0
     scores = json.loads((tmp_path / "eval" / "scores.json").read_text())
     assert str(out) in json.dumps(scores)

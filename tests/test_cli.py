@@ -56,7 +56,7 @@ def test_tasks_prints_one_row_per_task_and_the_suites(capsys):
     for row, task in zip(rows, TASKS.values()):
         cells = [cell.strip() for cell in row.strip("|").split("|")]
         assert cells == [task.task_id, task.family, str(task.num_agents), str(task.horizon), str(task.episodes), task.description]
-    assert rows[0].startswith("| paper-1-v0 | paper | 6 |")
+    assert rows[0].startswith("| paper-1-v1 | paper | 6 |")
     assert lines[2 + len(TASKS)] == ""
     suites = lines[3 + len(TASKS)]
     assert suites == "suites: " + "; ".join(f"{name} ({len(ids)} tasks)" for name, ids in SUITES.items())
@@ -145,7 +145,7 @@ def gif_frame_count(path):
         return image.n_frames
 
 
-EVAL = ["eval", "--task", "paper-1-v0", "--episodes", "1", "--horizon", "12", "--resamples", "10", "--no-progress"]
+EVAL = ["eval", "--task", "paper-1-v1", "--episodes", "1", "--horizon", "12", "--resamples", "10", "--no-progress"]
 
 
 def test_eval_animate_writes_a_gif_per_requested_policy(tmp_path, capsys):
@@ -154,12 +154,12 @@ def test_eval_animate_writes_a_gif_per_requested_policy(tmp_path, capsys):
     plots = sorted(os.listdir(out / "plots"))
     gifs = [name for name in plots if name.endswith(".gif")]
     # The zero policy is added to the report as a reference, not requested: no animation.
-    assert gifs == ["paper-1-v0_expert_episode0.gif"]
-    assert "paper-1-v0_zero_episode0.png" in plots
+    assert gifs == ["paper-1-v1_expert_episode0.gif"]
+    assert "paper-1-v1_zero_episode0.png" in plots
     # One frame per recorded state (start + 12 steps), at most 60.
     assert gif_frame_count(out / "plots" / gifs[0]) == 13
     report = json.loads((out / "scores.json").read_text())
-    assert "plots/paper-1-v0_expert_episode0.gif" in report["plots"]
+    assert "plots/paper-1-v1_expert_episode0.gif" in report["plots"]
     assert f"{len(report['plots'])} plot file(s)" in capsys.readouterr().out
 
 
@@ -167,7 +167,7 @@ def test_eval_without_animate_writes_no_gif(tmp_path, capsys):
     out = tmp_path / "still"
     assert main([*EVAL, "--policy", "expert", "--out", str(out)]) == 0
     plots = os.listdir(out / "plots")
-    assert "paper-1-v0_expert_episode0.png" in plots
+    assert "paper-1-v1_expert_episode0.png" in plots
     assert not [name for name in plots if name.endswith((".gif", ".mp4"))]
     capsys.readouterr()
 
@@ -177,7 +177,7 @@ def plot_bytes(folder):
 
 
 def test_plots_drawn_in_worker_processes_are_the_files_drawn_in_this_one(tmp_path, capsys):
-    two_tasks = [*EVAL[:2], "paper-1-v0,random-n3-v0", *EVAL[3:], "--animate", "--policy", "expert"]
+    two_tasks = [*EVAL[:2], "paper-1-v1,random-n3-v1", *EVAL[3:], "--animate", "--policy", "expert"]
     reports = {}
     for workers in ("0", "2"):
         assert main([*two_tasks, "--plot-workers", workers, "--out", str(tmp_path / workers)]) == 0
@@ -189,13 +189,13 @@ def test_plots_drawn_in_worker_processes_are_the_files_drawn_in_this_one(tmp_pat
     assert [name for name in in_process if parallel[name] != in_process[name]] == []
     # Listed in the same (report) order, whichever worker finished first.
     assert reports["2"]["plots"] == reports["0"]["plots"]
-    assert reports["2"]["plots"][:2] == ["plots/paper-1-v0_errors.png", "plots/paper-1-v0_expert_episode0.png"]
+    assert reports["2"]["plots"][:2] == ["plots/paper-1-v1_errors.png", "plots/paper-1-v1_expert_episode0.png"]
 
 
 @pytest.mark.parametrize("workers", ["0", "2"])
 def test_a_plot_that_cannot_be_written_fails_the_run_after_the_scores_naming_the_file(tmp_path, capsys, workers):
     out = tmp_path / "run"
-    blocked = out / "plots" / "paper-1-v0_zero_episode0.png"
+    blocked = out / "plots" / "paper-1-v1_zero_episode0.png"
     blocked.mkdir(parents=True)  # a folder where the zero policy's plot goes
     assert main([*EVAL, "--policy", "expert", "--plot-workers", workers, "--out", str(out)]) == 1
     captured = capsys.readouterr()
@@ -203,9 +203,9 @@ def test_a_plot_that_cannot_be_written_fails_the_run_after_the_scores_naming_the
     assert captured.err.startswith(f"formation-marl eval: error: could not draw {blocked}: IsADirectoryError: ")
     assert captured.err.count("\n") == 1
     report = json.loads((out / "scores.json").read_text())
-    assert report["plots"] == ["plots/paper-1-v0_errors.png", "plots/paper-1-v0_expert_episode0.png"]
+    assert report["plots"] == ["plots/paper-1-v1_errors.png", "plots/paper-1-v1_expert_episode0.png"]
     assert "2 plot file(s)" in captured.out
-    assert blocked.is_dir() and (out / "plots" / "paper-1-v0_expert_episode0.png").read_bytes()[:8] == PNG_MAGIC
+    assert blocked.is_dir() and (out / "plots" / "paper-1-v1_expert_episode0.png").read_bytes()[:8] == PNG_MAGIC
 
 
 def test_plot_workers_below_zero_is_a_usage_error(tmp_path, capsys):

@@ -25,7 +25,7 @@ ss = pytest.importorskip("supersuit", reason="supersuit is not installed (pip in
 
 TASK_IDS = [fm.task_id(name) for name in fm.PAPER_TASKS]
 CHALLENGE_CONFIGS = {task_id: get_task(task_id).config for task_id in SUITES["challenge"]}
-FAILURES = CHALLENGE_CONFIGS["challenge-failures-v0"]
+FAILURES = CHALLENGE_CONFIGS["challenge-failures-v1"]
 # The failure track's agents fail at t = 10, step 200 at dt = 0.05: a horizon just past it.
 FAILURE_STEP = 200
 FAILURE_HORIZON = 210
@@ -69,7 +69,7 @@ def test_max_cycles_and_max_steps_must_agree():
         fm.parallel_env(max_cycles=0)
 
 
-@pytest.mark.parametrize("config_id", ["challenge-failures-v0", "challenge-combined-v0", "challenge-gusts-v0"])
+@pytest.mark.parametrize("config_id", ["challenge-failures-v1", "challenge-combined-v1", "challenge-gusts-v1"])
 def test_parallel_api_test_on_challenge_tracks(config_id):
     config = {**CHALLENGE_CONFIGS[config_id], "max_steps": FAILURE_HORIZON}
     parallel_api_test(fm.parallel_env(**config), num_cycles=FAILURE_HORIZON + 5)
@@ -172,8 +172,8 @@ ROLLOUT_CONFIGS = {
     "paper-2": {"formation": "paper-2", "target": "figure-eight"},
     "world-frame": {"formation": "paper-3", "target": "circle", "action_frame": "world"},
     **{task_id: CHALLENGE_CONFIGS[task_id] for task_id in (
-        "challenge-failures-v0", "challenge-wind-v0", "challenge-actuator-noise-v0", "challenge-delay-5-v0",
-        "challenge-saturation-mixed-v0")},
+        "challenge-failures-v1", "challenge-wind-v1", "challenge-actuator-noise-v1", "challenge-delay-5-v1",
+        "challenge-saturation-mixed-v1")},
 }
 
 
@@ -203,7 +203,7 @@ def test_physical_bounds_hold_before_the_clip_over_rollouts_that_leave_the_bound
         assert largest_distance > 6.0  # the last step's overshoot, inside the envelope
 
 
-@pytest.mark.parametrize("config_id", ["challenge-sensing-noise-high-v0", "challenge-gusts-v0", "challenge-combined-v0"])
+@pytest.mark.parametrize("config_id", ["challenge-sensing-noise-high-v1", "challenge-gusts-v1", "challenge-combined-v1"])
 def test_every_observation_is_in_the_box_and_the_clip_acts_only_outside_it(config_id):
     config = {**CHALLENGE_CONFIGS[config_id], "max_steps": 150}
     env = fm.parallel_env(**config)
@@ -423,7 +423,7 @@ def test_actions_for_failed_agents_are_ignored_and_unknown_agents_refused():
 
 
 def test_pad_action_space_gives_heterogeneous_saturation_one_box_and_the_env_clips_each_agent():
-    config = {**CHALLENGE_CONFIGS["challenge-saturation-mixed-v0"], "max_steps": 20}
+    config = {**CHALLENGE_CONFIGS["challenge-saturation-mixed-v1"], "max_steps": 20}
     limits = fm.parallel_env(**config).config.acceleration_limits
     with pytest.raises(AssertionError, match="action spaces not consistent"):
         ss.pettingzoo_env_to_vec_env_v1(fm.parallel_env(**config))

@@ -190,14 +190,14 @@ def test_training_seeds_are_disjoint_from_the_evaluation_suite():
             assert not same, (scenario.name, spec.name)
     assert max(s.formation.num_agents for s in scenarios) >= 200
     # Training starts of the paper tasks differ from the suite's held-out starts.
-    for task_id in ("paper-1-v0", "paper-2-v0", "paper-3-v0"):
+    for task_id in ("paper-1-v1", "paper-2-v1", "paper-3-v1"):
         held_out, _ = TASKS[task_id].initial_states(8)
         episodes = collect(task_scenario(task_id), 1, 16, seed=0, record_state=True)
         trained = np.stack([episode.state[0, : 2 * 6] for episode in episodes]).reshape(16, 6, 2)
         distances = np.abs(trained[:, None] - held_out[None]).max(axis=(2, 3))
         assert distances.min() > 1e-3
     near_ring = next(s for s in scenarios if s.start_spread is not None)
-    for task_id in ("scale-n50-v0", "scale-n200-v0"):
+    for task_id in ("scale-n50-v1", "scale-n200-v1"):
         assert TASKS[task_id].spec.num_agents != near_ring.formation.num_agents or not np.allclose(
             scenario_starts(near_ring, near_ring.env_config(10), 0, 2)[0], TASKS[task_id].initial_states(2)[0])
 

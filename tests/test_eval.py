@@ -25,16 +25,16 @@ def run_policies(task, names, episodes=3, horizon=120):
 
 # ---------------------------------------------------------------- suite
 def test_suite_has_the_documented_tasks():
-    assert all(task_id.endswith("-v0") for task_id in TASKS)
-    assert set(SUITES["paper"]) == {"paper-1-v0", "paper-2-v0", "paper-3-v0"}
+    assert all(task_id.endswith("-v1") for task_id in TASKS)
+    assert set(SUITES["paper"]) == {"paper-1-v1", "paper-2-v1", "paper-3-v1"}
     assert len(SUITES["moving"]) == 3
     assert [TASKS[t].num_agents for t in SUITES["random"]] == list(range(3, 13))
     assert [TASKS[t].num_agents for t in SUITES["scale"]] == [50, 200]
-    assert get_task("paper-2-v0").env_config().target == "figure-eight"
+    assert get_task("paper-2-v1").env_config().target == "figure-eight"
 
 
 def test_initial_states_are_fixed_and_prefix_stable():
-    task = get_task("random-n7-v0")
+    task = get_task("random-n7-v1")
     positions, velocities = task.initial_states(5)
     again_positions, again_velocities = task.initial_states(3)
     np.testing.assert_array_equal(positions[:3], again_positions)
@@ -46,7 +46,7 @@ def test_initial_states_are_fixed_and_prefix_stable():
     angles = np.mod(np.arctan2(relative[..., 1], relative[..., 0]), 2 * np.pi)
     assert np.all(np.diff(angles, axis=1) > 0)
     # Pinned values: a change here changes the v0 tasks and must bump the version.
-    paper_positions, paper_velocities = get_task("paper-1-v0").initial_states(2)
+    paper_positions, paper_velocities = get_task("paper-1-v1").initial_states(2)
     np.testing.assert_allclose(paper_positions[0, 0], [2.250244579702347, 1.319438800278313], rtol=1e-12)
     np.testing.assert_allclose(paper_velocities[1, 2], [0.17122999842052355, -0.4388330087688167], rtol=1e-12)
 
@@ -64,14 +64,14 @@ def test_random_formations_are_admissible_and_pinned():
 
 def test_unknown_task_message():
     with pytest.raises(UnknownTaskError) as raised:
-        get_task("nope-v0")
-    assert str(raised.value).startswith("unknown task 'nope-v0'; known tasks: paper-1-v0, paper-2-v0")
-    assert [task.task_id for task in resolve_tasks(["paper-1-v0,paper", "paper-2-v0"])] == list(SUITES["paper"])
+        get_task("nope-v1")
+    assert str(raised.value).startswith("unknown task 'nope-v1'; known tasks: paper-1-v1, paper-2-v1")
+    assert [task.task_id for task in resolve_tasks(["paper-1-v1,paper", "paper-2-v1"])] == list(SUITES["paper"])
 
 
 # ---------------------------------------------------------------- scores
 def test_linear_scores_expert_one_zero_zero_and_a_half_gain_expert_lands_between():
-    task = get_task("paper-1-v0")
+    task = get_task("paper-1-v1")
     results = run_policies(task, ["expert", "zero", "scaled-expert:0.5"], episodes=3, horizon=200)
     errors = {name: result.metrics["formation_error"] for name, result in results.items()}
     expert_scores = linear_scores(errors["expert"], errors["expert"], errors["zero"])
@@ -85,13 +85,13 @@ def test_linear_scores_expert_one_zero_zero_and_a_half_gain_expert_lands_between
     assert report["aggregate"]["zero"]["mean"] == {"value": 0.0, "ci_low": 0.0, "ci_high": 0.0}
     half_iqm = report["aggregate"]["scaled-expert:0.5"]["iqm"]
     assert 0.0 < half_iqm["ci_low"] <= half_iqm["value"] <= half_iqm["ci_high"] < 1.0
-    summary = report["tasks"]["paper-1-v0"]["policies"]["scaled-expert:0.5"]
+    summary = report["tasks"]["paper-1-v1"]["policies"]["scaled-expert:0.5"]
     assert set(SCORE_KEYS) <= set(summary)
     assert summary["error_ratio"]["value"] > 1.0
 
 
 def test_same_task_gives_identical_expert_results():
-    task = get_task("paper-3-v0")
+    task = get_task("paper-3-v1")
     first = run_policies(task, ["expert"], episodes=2, horizon=30)["expert"]
     second = run_policies(task, ["expert"], episodes=2, horizon=30)["expert"]
     np.testing.assert_array_equal(first.step_errors, second.step_errors)
@@ -127,7 +127,7 @@ def test_bootstrap_intervals_cover_the_true_value_at_about_the_stated_rate():
 
 # ---------------------------------------------------------------- policies
 def test_missing_and_foreign_checkpoints_have_clear_errors(tmp_path):
-    simulator = get_task("paper-1-v0").make_simulator(1, 1)
+    simulator = get_task("paper-1-v1").make_simulator(1, 1)
     missing = str(tmp_path / "missing.pt")
     with pytest.raises(PolicyLoadError, match="^checkpoint not found: .*missing.pt$"):
         make_policy(missing, simulator)
@@ -148,7 +148,7 @@ def test_missing_and_foreign_checkpoints_have_clear_errors(tmp_path):
 def test_torch_mlp_checkpoint_round_trip(tmp_path):
     import torch
 
-    task = get_task("paper-1-v0")
+    task = get_task("paper-1-v1")
     simulator = task.make_simulator(2, 5)
     obs_dim = simulator.layout.size
     torch.manual_seed(0)
@@ -177,7 +177,7 @@ def test_torch_mlp_checkpoint_round_trip(tmp_path):
 def test_sb3_zip_checkpoint_predicts_per_agent_rows(tmp_path):
     gymnasium = pytest.importorskip("gymnasium")
     stable_baselines3 = pytest.importorskip("stable_baselines3")
-    simulator = get_task("paper-1-v0").make_simulator(2, 5)
+    simulator = get_task("paper-1-v1").make_simulator(2, 5)
     obs_dim = simulator.layout.size
 
     class RowEnv(gymnasium.Env):
@@ -210,14 +210,14 @@ def test_sb3_zip_checkpoint_predicts_per_agent_rows(tmp_path):
 # ---------------------------------------------------------------- CLI
 def test_cli_eval_end_to_end_writes_documented_files(tmp_path, capsys):
     out = tmp_path / "run"
-    code = main(["eval", "--task", "paper-1-v0", "--episodes", "2", "--horizon", "20",
+    code = main(["eval", "--task", "paper-1-v1", "--episodes", "2", "--horizon", "20",
                  "--seed", "3", "--out", str(out), "--no-progress", "--resamples", "100"])
     assert code == 0
     report = json.loads((out / "scores.json").read_text())
     assert {"version", "seed", "policies", "tasks", "aggregate", "command", "plots", "total_seconds"} <= set(report)
     assert report["policies"] == ["expert", "zero", "random", "scaled-expert:0.5"]
-    assert set(report["tasks"]) == {"paper-1-v0"}
-    task = report["tasks"]["paper-1-v0"]
+    assert set(report["tasks"]) == {"paper-1-v1"}
+    task = report["tasks"]["paper-1-v1"]
     assert {"num_agents", "episodes", "horizon", "policies"} <= set(task)
     assert task["episodes"] == 2 and task["horizon"] == 20
     assert set(SCORE_KEYS) <= set(task["policies"]["random"])
@@ -226,23 +226,23 @@ def test_cli_eval_end_to_end_writes_documented_files(tmp_path, capsys):
     assert report["version"] == 2
     assert report["aggregate"]["expert"]["iqm"]["value"] == 1.0
     markdown = (out / "scores.md").read_text()
-    assert "| policy | IQM score [95% CI] |" in markdown and "| paper-1-v0 | 6 | random |" in markdown
+    assert "| policy | IQM score [95% CI] |" in markdown and "| paper-1-v1 | 6 | random |" in markdown
     assert "| error ratio to expert [95% CI] | final-error ratio to expert [95% CI] |" in markdown
     for plot in report["plots"]:
         assert (out / plot).stat().st_size > 1000
-    assert "plots/paper-1-v0_errors.png" in report["plots"]
+    assert "plots/paper-1-v1_errors.png" in report["plots"]
     assert not [name for name in os.listdir(out) if name.startswith(".tmp-")]
     assert "| expert | 1.000 [1.000, 1.000]" in capsys.readouterr().out
 
 
 def test_cli_unknown_task_and_missing_checkpoint_exit_2(tmp_path, capsys):
-    assert main(["eval", "--task", "nope-v0", "--out", str(tmp_path)]) == 2
+    assert main(["eval", "--task", "nope-v1", "--out", str(tmp_path)]) == 2
     error = capsys.readouterr().err
-    assert error.startswith("formation-marl eval: error: unknown task 'nope-v0'; known tasks: paper-1-v0,")
+    assert error.startswith("formation-marl eval: error: unknown task 'nope-v1'; known tasks: paper-1-v1,")
     missing = str(tmp_path / "missing.pt")
-    assert main(["eval", "--policy", missing, "--task", "paper-1-v0", "--out", str(tmp_path)]) == 2
+    assert main(["eval", "--policy", missing, "--task", "paper-1-v1", "--out", str(tmp_path)]) == 2
     assert capsys.readouterr().err == f"formation-marl eval: error: checkpoint not found: {missing}\n"
-    assert main(["eval", "--policy", "nope", "--task", "paper-1-v0", "--out", str(tmp_path)]) == 2
+    assert main(["eval", "--policy", "nope", "--task", "paper-1-v1", "--out", str(tmp_path)]) == 2
     assert "unknown policy 'nope'" in capsys.readouterr().err
     assert not (tmp_path / "scores.json").exists()
 
@@ -272,7 +272,7 @@ def test_cli_analyze_forwards_its_arguments(monkeypatch):
 def test_animation_writes_a_gif(tmp_path):
     from eval.plots import animate_episode
 
-    task = get_task("paper-3-v0")
+    task = get_task("paper-3-v1")
     result = run_policies(task, ["expert"], episodes=1, horizon=10)["expert"]
     written = animate_episode(result.trajectory, task.spec, str(tmp_path / "movie.gif"), max_frames=4)
     assert written[0].endswith("movie.gif")

@@ -91,7 +91,7 @@ def test_the_cli_passes_one_style_mapping_to_every_error_plot(tmp_path, monkeypa
     policies = ["--policy", "scaled-expert:0.5", "--policy", "scaled-expert:0.8", "--policy", "random"]
     # Drawn in this process, where the recording stand-in is seen (a worker process imports its own).
     workers = ["--plot-workers", "0"]
-    assert main(["eval", "--task", "paper-1-v0,random-n3-v0", *SMALL, *policies, *workers, "--out", str(tmp_path)]) == 0
+    assert main(["eval", "--task", "paper-1-v1,random-n3-v1", *SMALL, *policies, *workers, "--out", str(tmp_path)]) == 0
     capsys.readouterr()
     assert len(seen) == 2 and seen[0] == seen[1]
     names, styles = seen[0]
@@ -102,15 +102,15 @@ def test_the_cli_passes_one_style_mapping_to_every_error_plot(tmp_path, monkeypa
 # ---------------------------------------------------------------- one run per folder
 def test_a_run_replaces_the_previous_run_s_plots_and_says_where_it_wrote(tmp_path, capsys):
     out = tmp_path / "results"
-    assert main(["eval", "--task", "paper-1-v0", *SMALL, "--policy", "scaled-expert:0.5", "--out", str(out)]) == 0
+    assert main(["eval", "--task", "paper-1-v1", *SMALL, "--policy", "scaled-expert:0.5", "--out", str(out)]) == 0
     first = capsys.readouterr().out.strip().splitlines()[-1]
     assert first.startswith(f"wrote scores.json, scores.md and 4 plot file(s) to {out} in ")
     assert "previous" not in first
-    assert "paper-1-v0_scaled-expert_0.5_episode0.png" in os.listdir(out / "plots")
+    assert "paper-1-v1_scaled-expert_0.5_episode0.png" in os.listdir(out / "plots")
     (out / "notes.txt").write_text("the user's own file")
 
     # Fewer policies: the dropped policy's plot goes, the others are rewritten.
-    assert main(["eval", "--task", "paper-1-v0", *SMALL, "--policy", "expert", "--out", str(out)]) == 0
+    assert main(["eval", "--task", "paper-1-v1", *SMALL, "--policy", "expert", "--out", str(out)]) == 0
     second = capsys.readouterr().out.strip().splitlines()[-1]
     assert f"3 plot file(s) to {out} in " in second
     assert second.endswith("(replaced the previous run's results; removed 1 of its plot file(s))")
@@ -118,7 +118,7 @@ def test_a_run_replaces_the_previous_run_s_plots_and_says_where_it_wrote(tmp_pat
     assert sorted(os.listdir(out / "plots")) == sorted(os.path.basename(path) for path in report["plots"])
 
     # --no-plots: no plot of an earlier run is left beside a report that lists none.
-    assert main(["eval", "--task", "paper-1-v0", *SMALL, "--policy", "expert", "--no-plots", "--out", str(out)]) == 0
+    assert main(["eval", "--task", "paper-1-v1", *SMALL, "--policy", "expert", "--no-plots", "--out", str(out)]) == 0
     third = capsys.readouterr().out.strip().splitlines()[-1]
     assert f"0 plot file(s) to {out} in " in third and "removed 3 of its plot file(s)" in third
     assert json.loads((out / "scores.json").read_text())["plots"] == []
@@ -132,7 +132,7 @@ def test_a_subfolder_of_plots_is_left_alone(tmp_path, capsys):
     (out / "plots" / "mine").mkdir(parents=True)
     (out / "plots" / "mine" / "keep.png").write_bytes(b"x")
     (out / "plots" / "old_errors.png").write_bytes(b"x")
-    assert main(["eval", "--task", "paper-1-v0", *SMALL, "--policy", "expert", "--no-plots", "--out", str(out)]) == 0
+    assert main(["eval", "--task", "paper-1-v1", *SMALL, "--policy", "expert", "--no-plots", "--out", str(out)]) == 0
     assert capsys.readouterr().out.strip().endswith(f"(removed 1 earlier plot file(s) from {out / 'plots'})")
     assert os.listdir(out / "plots") == ["mine"] and (out / "plots" / "mine" / "keep.png").exists()
 
@@ -150,7 +150,7 @@ def table_headers(markdown):
 
 def test_scores_md_names_its_command_every_column_the_docs_and_the_wound_equilibrium(tmp_path, capsys):
     out = tmp_path / "run"
-    argv = ["eval", "--task", "paper-1-v0", *SMALL, "--policy", "scaled-expert:0.5", "--seed", "4", "--out", str(out)]
+    argv = ["eval", "--task", "paper-1-v1", *SMALL, "--policy", "scaled-expert:0.5", "--seed", "4", "--out", str(out)]
     assert main(argv) == 0
     capsys.readouterr()
     markdown = (out / "scores.md").read_text()
@@ -187,7 +187,7 @@ def test_eval_help_lists_every_built_in_policy(monkeypatch, capsys):
 
 
 def test_every_registry_entry_builds_a_policy():
-    simulator = get_task("paper-1-v0").make_simulator(2, 5)
+    simulator = get_task("paper-1-v1").make_simulator(2, 5)
     observations, _ = simulator.reset(seed=0)
     for policy in BUILTIN_REGISTRY.values():
         name = policy.name if policy.argument is None else f"{policy.name}:0.5"
@@ -198,7 +198,7 @@ def test_every_registry_entry_builds_a_policy():
 # ---------------------------------------------------------------- plot labels
 @pytest.fixture(scope="module")
 def expert_run():
-    task = get_task("paper-2-v0")  # two desired radii
+    task = get_task("paper-2-v1")  # two desired radii
     return task, run_policies(task, ["expert", "zero"], episodes=2, horizon=20)
 
 
@@ -242,7 +242,7 @@ def test_a_policy_gets_the_same_intervals_alone_and_beside_others():
     learned = [checkpoint] if os.path.isfile(checkpoint) else []
     names = ["expert", "zero", "random", "scaled-expert:0.5", *learned]
     results = {}
-    for task_id in ("paper-1-v0", "random-n5-v0"):
+    for task_id in ("paper-1-v1", "random-n5-v1"):
         task = get_task(task_id)
         results[task_id] = run_policies(task, names, episodes=6, horizon=150)
     crowded = build_report(results, names, seed=0, resamples=300)
@@ -278,7 +278,7 @@ def test_every_shipped_checkpoint_has_a_card_and_acts_on_a_suite_task_from_this_
     with open(os.path.join(folder, "README.md"), encoding="utf-8") as stream:
         cards = [line[len("## `"):-1] for line in stream.read().splitlines() if line.startswith("## `")]
     assert sorted(cards) == shipped
-    task = get_task("random-n5-v0")
+    task = get_task("random-n5-v1")
     for name in shipped:
         simulator = task.make_simulator(2)
         observations, _ = simulator.reset(seed=0)
@@ -291,7 +291,7 @@ def test_the_kept_figures_draw_the_images_of_fresh_ones(expert_run, tmp_path):
     # drew (two radii, its lines, legends, limits, colour cycle) must not show in the next.
     task, results = expert_run
     open_before = set(plt.get_fignums())  # figures other tests left open in pyplot
-    other = get_task("random-n5-v0")
+    other = get_task("random-n5-v1")
     other_results = run_policies(other, ["zero"], episodes=2, horizon=20)
     for index, (case, result) in enumerate([(task, results["expert"]), (other, other_results["zero"]),
                                             (task, results["zero"])]):  # fmt: skip

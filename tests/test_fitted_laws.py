@@ -35,7 +35,7 @@ def test_the_fitted_laws_hold_the_gains_of_their_fits():
 
 
 @pytest.mark.parametrize("name", sorted(FITTED_LAWS))
-@pytest.mark.parametrize("task_id", ["paper-2-v0", "random-n5-v0"])
+@pytest.mark.parametrize("task_id", ["paper-2-v1", "random-n5-v1"])
 def test_a_fitted_law_scores_exactly_as_its_zero_correction_file(tmp_path, name, task_id):
     task = get_task(task_id)
     path = zero_correction_file(tmp_path / f"{name}.pt", FITTED_LAWS[name], task.env_config().dt)

@@ -29,16 +29,16 @@ def test_fresh_formations_are_admissible_irregular_and_not_the_suites():
         gaps = np.asarray(task.spec.d)
         assert gaps.sum() == pytest.approx(2 * math.pi, abs=1e-9)
         assert tuple(np.round(gaps, 6)) not in suite_formations
-        assert task.family == "fresh" and task.task_id.endswith("-v0")
+        assert task.family == "fresh" and task.task_id.endswith("-v1")
     assert max(np.ptp(task.spec.R) for task in tasks) > 1.5
     assert max(np.max(task.spec.d) / np.min(task.spec.d) for task in tasks) > 3.0
     assert {task.config["target"] for task in tasks} == {"static", "circle", "figure-eight", "constant-velocity"}
 
 
 def test_resolve_tasks_reads_fresh_entries_beside_task_ids():
-    tasks = resolve_tasks(["paper-1-v0,fresh:3:7"])
+    tasks = resolve_tasks(["paper-1-v1,fresh:3:7"])
     assert [task.task_id for task in tasks[1:]] == [task.task_id for task in fresh_tasks(3, 7)]
-    assert tasks[0].task_id == "paper-1-v0"
+    assert tasks[0].task_id == "paper-1-v1"
     assert resolve_tasks(["fresh:2"])[1].task_id == fresh_tasks(2, 0)[1].task_id
 
 

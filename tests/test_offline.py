@@ -48,7 +48,7 @@ def test_iql_from_the_command_line_writes_a_policy_that_eval_scores(capsys, tmp_
     assert extra["algorithm"] == "iql" and extra["quality"] == "medium"
     assert extra["dataset_id"] == "formation/paper-1/medium-v0" and 0.0 < extra["behaviour_score"] < 1.0
     evaluation = str(tmp_path / "eval")
-    code, error = run_cli(["eval", "--policy", out, "--task", "paper-1-v0", "--episodes", "2", "--horizon", "20",
+    code, error = run_cli(["eval", "--policy", out, "--task", "paper-1-v1", "--episodes", "2", "--horizon", "20",
                            "--no-plots", "--no-progress", "--out", evaluation], capsys)
     assert code == 0, error
     report = json.load(open(os.path.join(evaluation, "scores.json")))

@@ -101,7 +101,7 @@ def test_eval_of_the_zip_with_its_statistics_matches_the_exported_policy(trained
     from eval.scores import evaluate_policy
     from eval.suite import get_task
 
-    task = get_task("paper-1-v0")
+    task = get_task("paper-1-v1")
     zipped = evaluate_policy(task, "zip", lambda sim: make_policy(os.path.join(trained_run, "model.zip"), sim), 2, 40)
     exported = evaluate_policy(task, "pt", lambda sim: make_policy(os.path.join(trained_run, "policy.pt"), sim), 2, 40)
     np.testing.assert_allclose(zipped.metrics["formation_error"], exported.metrics["formation_error"], rtol=1e-5)
@@ -115,7 +115,7 @@ def test_zip_that_needs_statistics_and_has_none_is_refused(trained_run, tmp_path
         SB3Policy(lonely, OBS_DIM)
     from formation_marl_cli.main import main
 
-    assert main(["eval", "--policy", lonely, "--task", "paper-1-v0", "--episodes", "1", "--no-plots",
+    assert main(["eval", "--policy", lonely, "--task", "paper-1-v1", "--episodes", "1", "--no-plots",
                  "--out", str(tmp_path / "eval")]) == 2
     assert "VecNormalize" in capsys.readouterr().err
     # Beside its statistics under the name SB3 users give them, the same model loads.
@@ -191,12 +191,12 @@ def test_bad_flag_and_existing_output_exit_2(trained_run, capsys):
 def test_marl_eval_layout_and_round_trip(tmp_path):
     curves = []
     for seed in range(3):
-        curve = LearningCurve("ppo", "paper-1-v0", seed)
+        curve = LearningCurve("ppo", "paper-1-v1", seed)
         for index in range(4):
             curve.add(index * 100, index * 1.5, score=[0.1 * index + 0.01 * seed] * 8, converged=[1.0] * 8)
         curves.append(curve)
     data = to_marl_eval(curves)
-    run = data["formation_marl"]["paper-1-v0"]["ppo"]["seed_2"]
+    run = data["formation_marl"]["paper-1-v1"]["ppo"]["seed_2"]
     assert list(run)[-1] == "absolute_metrics" and run["step_3"]["step_count"] == 300
     assert run["absolute_metrics"]["score"] == run["step_3"]["score"] and len(run["step_0"]["score"]) == 8
     path = str(tmp_path / "curves.json")
@@ -224,15 +224,15 @@ def test_curve_summary_keeps_the_last_point_when_seeds_end_at_different_steps():
 
 def test_curves_of_labelled_runs_put_every_algorithm_in_one_marl_eval_file(trained_run, tmp_path, capsys):
     out = str(tmp_path / "both")
-    assert run_curves(["--run", f"first={trained_run}", "--run", f"second={trained_run}", "--task", "paper-1-v0",
+    assert run_curves(["--run", f"first={trained_run}", "--run", f"second={trained_run}", "--task", "paper-1-v1",
                        "--episodes", "1", "--every", "99", "--out", out]) == 0
     data = json.loads(open(out + ".marl-eval.json").read())
-    runs = data["formation_marl"]["paper-1-v0"]
+    runs = data["formation_marl"]["paper-1-v1"]
     assert sorted(runs) == ["first", "second"]
     assert runs["first"] == runs["second"] and list(runs["first"]) == ["seed_3"]
     assert os.path.getsize(out + ".png") > 0
     # The same algorithm and seed twice cannot go into one marl-eval file.
-    assert run_curves(["--run", trained_run, "--run", trained_run, "--task", "paper-1-v0", "--episodes", "1",
+    assert run_curves(["--run", trained_run, "--run", trained_run, "--task", "paper-1-v1", "--episodes", "1",
                        "--every", "99", "--out", str(tmp_path / "twice")]) == 2
-    assert "two curves for formation_marl/paper-1-v0/ppo/seed_3" in capsys.readouterr().err
+    assert "two curves for formation_marl/paper-1-v1/ppo/seed_3" in capsys.readouterr().err
     assert not os.path.exists(str(tmp_path / "twice.curves.json"))

@@ -5,17 +5,22 @@ docs/environment.md (## Rewards):
              + effort_weight · |u_i − (a0 − Ω² p̄_i)|² )
 
 with the errors of the state after the step and the excess effort at the step's start;
-``team`` is the mean over agents, ``imitation`` is ``−|u_i − u_i^expert|²``. The reference
+``team`` is the mean over agents, ``imitation`` is ``−|u_i − u_i^expert|²``. That is the
+reward with ``reward_transform="none"`` (``-c``); the default ``log`` reward is
+``−log(1 + c / reward_log_floor²)`` of the same cost ``c``. The reference
 below integrates the double integrator, evaluates the target and measures ρ, the gaps and
 the rates itself; the expert comes from ``tests/helpers.py`` (the paper's world-frame law).
 """
 
+import dataclasses
 import math
 
 import numpy as np
+import pettingzoo
 import pytest
 
 import formation_marl as fm
+from eval.suite import UnknownTaskError, get_task
 from formation_marl.spec import FormationSpec
 from tests.helpers import paper_world_frame_control
 
@@ -61,6 +66,7 @@ def make_env(backend, **config):
         dt=DT,
         max_acceleration=MAX_ACCELERATION,
         backend=backend,
+        reward_transform="none",
     )
     settings.update(config)
     return fm.parallel_env(**settings)
@@ -251,7 +257,7 @@ def test_batched_rewards_equal_the_formula_in_every_env():
     # Two envs from different starts in one batch: each row has its own reward.
     env = fm.batched_env(
         2, formation=SPEC, target=fm.CircleTarget(center=tuple(CENTER), radius=RADIUS, angular_rate=RATE, phase=PHASE),
-        dt=DT, max_acceleration=MAX_ACCELERATION, **WEIGHT_CASES["distinct"],
+        dt=DT, max_acceleration=MAX_ACCELERATION, reward_transform="none", **WEIGHT_CASES["distinct"],
     )  # fmt: skip
     other_positions = POSITIONS * 1.2 + 0.05
     env.reset(options={"positions": np.stack([POSITIONS, other_positions]), "velocities": np.stack([VELOCITIES, -VELOCITIES])})
@@ -261,3 +267,43 @@ def test_batched_rewards_equal_the_formula_in_every_env():
     second, _ = hand_rollout(ACTIONS[:, ::-1], "frenet", weights, positions=other_positions, velocities=-VELOCITIES)
     np.testing.assert_allclose(got[:, 0], first, rtol=1e-10)
     np.testing.assert_allclose(got[:, 1], second, rtol=1e-10)
+
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("mode", ["local", "team", "imitation"])
+@pytest.mark.parametrize("floor", [None, 0.3], ids=["default floor 0.05", "floor 0.3"])
+def test_the_default_log_reward_is_minus_log_one_plus_the_cost_over_the_floor_squared(floor, mode, backend):
+    config = {"reward": mode, **WEIGHT_CASES["distinct"]}
+    cost = -env_rollout(make_env(backend, **config), ACTIONS)[0]
+    assert np.all(cost > 1e-3)
+    log_config = {**config, "reward_transform": "log"}
+    if floor is not None:
+        log_config["reward_log_floor"] = floor
+    rewards, _ = env_rollout(make_env(backend, **log_config), ACTIONS)
+    np.testing.assert_allclose(rewards, -np.log1p(cost / (0.05 if floor is None else floor) ** 2), rtol=1e-12)
+
+
+def test_an_env_built_without_reward_fields_has_the_log_reward_with_floor_0_05():
+    config = fm.EnvConfig()
+    assert (config.reward_transform, config.reward_log_floor) == ("log", 0.05)
+
+
+@pytest.mark.parametrize("name", list(fm.PAPER_TASKS))
+def test_the_v0_tasks_keep_the_untransformed_reward_and_the_v1_tasks_have_the_log_reward(name):
+    old, new = (pettingzoo.make("parallel", fm.task_id(name, version)) for version in (0, 1))
+    assert fm.task_id(name) == f"formation_marl/{name}-v1"
+    assert (old.config.reward_transform, new.config.reward_transform) == ("none", "log")
+    assert dataclasses.replace(old.config, reward_transform="log") == new.config
+    actions = {agent: np.array([0.3, -0.2]) for agent in new.possible_agents}
+    old.reset(seed=4)
+    new.reset(seed=4)
+    _, old_rewards, *_ = old.step(actions)
+    _, new_rewards, *_ = new.step(actions)
+    for agent in new.possible_agents:
+        assert new_rewards[agent] == pytest.approx(-math.log1p(-old_rewards[agent] / 0.05**2), rel=1e-12)
+
+
+def test_an_old_suite_task_id_names_its_new_id():
+    with pytest.raises(UnknownTaskError, match=r"task 'paper-1-v0' is now 'paper-1-v1': the default reward became"):
+        get_task("paper-1-v0")

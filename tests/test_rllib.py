@@ -60,7 +60,7 @@ def _tiny_config(tmp_path, **fields) -> str:
 
 def _train(tmp_path, out: str, iterations: int, *extra: str, **fields) -> subprocess.Popen:
     return subprocess.Popen(
-        _command("train", "rllib", "--task", "paper-1-v0", "--iterations", str(iterations), "--num-env-runners", "2",
+        _command("train", "rllib", "--task", "paper-1-v1", "--iterations", str(iterations), "--num-env-runners", "2",
                  "--seed", "0", "--out", out, "--config", _tiny_config(tmp_path, **fields), *extra),
         cwd=ROOT, env=_environment(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
         start_new_session=True)
@@ -126,12 +126,12 @@ def test_two_iterations_two_runners_write_checkpoints_that_eval_scores(tmp_path)
     for policy_path in (out, os.path.join(out, "checkpoint")):
         scores = tmp_path / ("scores-" + os.path.basename(policy_path))
         result = subprocess.run(
-            _command("eval", "--policy", policy_path, "--task", "paper-1-v0", "--episodes", "2", "--no-plots",
+            _command("eval", "--policy", policy_path, "--task", "paper-1-v1", "--episodes", "2", "--no-plots",
                      "--no-progress", "--resamples", "50", "--out", str(scores)),
             cwd=ROOT, env=_environment(), capture_output=True, text=True, timeout=HANG_GUARD_S)
         assert result.returncode == 0, result.stderr[-4000:]
         report = json.load(open(scores / "scores.json"))
-        assert "paper-1-v0" in json.dumps(report)
+        assert "paper-1-v1" in json.dumps(report)
 
 
 @needs_ray
@@ -249,7 +249,7 @@ def test_batched_env_reports_each_formation_until_it_ends():
     from train.rllib.envs import make_env
     from train.rllib.trainer import RLlibConfig, measure_normalizer
 
-    config = RLlibConfig(task="paper-1-v0", horizon=5, batch_formations=3, normaliser_episodes=1)
+    config = RLlibConfig(task="paper-1-v1", horizon=5, batch_formations=3, normaliser_episodes=1)
     env = make_env({"run": dataclasses.asdict(config), **measure_normalizer(config).checkpoint_fields()})
     observations, _ = env.reset()
     assert len(observations) == 18 and all(value.dtype == np.float32 for value in observations.values())
@@ -267,7 +267,7 @@ def test_batched_env_terminates_a_failed_agent_alone_and_drops_it():
     from train.rllib.trainer import RLlibConfig, measure_normalizer
 
     # paper-1 at dt = 0.05: agent 2 fails at t = 0.1, the end of step 2.
-    config = RLlibConfig(task="paper-1-v0", horizon=6, batch_formations=2, normaliser_episodes=1,
+    config = RLlibConfig(task="paper-1-v1", horizon=6, batch_formations=2, normaliser_episodes=1,
                          env_fields=["agent_failures=[[0.1, 2]]", 'failed_agents="vanish"'])
     env = make_env({"run": dataclasses.asdict(config), **measure_normalizer(config).checkpoint_fields()})
     observations, _ = env.reset()
@@ -290,12 +290,12 @@ def test_env_fields_reach_the_training_envs_and_bad_ones_name_the_entry():
     from train.common.shell import ConfigError
     from train.rllib.trainer import RLlibConfig
 
-    config = RLlibConfig(task="paper-1-v0", env_fields=["observation_delay=3"]).validate()
+    config = RLlibConfig(task="paper-1-v1", env_fields=["observation_delay=3"]).validate()
     assert config.env_config(config.scenarios()[0]).observation_delay == 3
     with pytest.raises(ConfigError, match="env_fields: formation is set by the trainer's own fields"):
-        RLlibConfig(task="paper-1-v0", env_fields=["formation=paper-2"]).validate()
+        RLlibConfig(task="paper-1-v1", env_fields=["formation=paper-2"]).validate()
     with pytest.raises(ConfigError, match="env_fields: observation_noise must be"):
-        RLlibConfig(task="paper-1-v0", env_fields=["observation_noise=-1"]).validate()
+        RLlibConfig(task="paper-1-v1", env_fields=["observation_noise=-1"]).validate()
 
 
 @needs_ray
@@ -323,25 +323,25 @@ def _run(*arguments: str, timeout: float = 60) -> subprocess.CompletedProcess:
 
 
 def test_unknown_task_is_a_usage_error(tmp_path):
-    result = _run("--task", "nope-v0", "--out", str(tmp_path / "run"))
+    result = _run("--task", "nope-v1", "--out", str(tmp_path / "run"))
     assert result.returncode == 2
-    assert "unknown training task 'nope-v0'" in result.stderr and "paper-1" in result.stderr
+    assert "unknown training task 'nope-v1'" in result.stderr and "paper-1" in result.stderr
 
 
 def test_task_takes_the_suite_paper_and_moving_ids_but_not_its_held_out_formations():
     from train.data.family import training_task_scenario
 
-    assert training_task_scenario("paper-2-v0").target == "figure-eight"
-    moving = training_task_scenario("paper-1-figure-eight-v0")
+    assert training_task_scenario("paper-2-v1").target == "figure-eight"
+    moving = training_task_scenario("paper-1-figure-eight-v1")
     assert (moving.target, moving.formation.num_agents) == ("figure-eight", 6)
-    assert moving.formation == training_task_scenario("paper-1-v0").formation
-    for held_out in ("random-n8-v0", "scale-n50-v0"):
+    assert moving.formation == training_task_scenario("paper-1-v1").formation
+    for held_out in ("random-n8-v1", "scale-n50-v1"):
         with pytest.raises(ValueError, match="held out"):
             training_task_scenario(held_out)
 
 
 def test_zero_env_runners_is_a_usage_error(tmp_path):
-    result = _run("--task", "paper-1-v0", "--num-env-runners", "0", "--out", str(tmp_path / "run"))
+    result = _run("--task", "paper-1-v1", "--num-env-runners", "0", "--out", str(tmp_path / "run"))
     assert result.returncode == 2
     assert "num_env_runners must be an integer >= 1, got 0" in result.stderr
 
@@ -349,14 +349,14 @@ def test_zero_env_runners_is_a_usage_error(tmp_path):
 def test_unreachable_address_fails_fast(tmp_path):
     started = time.monotonic()
     # A port nothing listens on: refused at once (an unroutable host would time out in 3 s).
-    result = _run("--task", "paper-1-v0", "--out", str(tmp_path / "run"), "--address", "127.0.0.1:9")
+    result = _run("--task", "paper-1-v1", "--out", str(tmp_path / "run"), "--address", "127.0.0.1:9")
     assert result.returncode == 2
     assert "no Ray cluster answers at 127.0.0.1:9" in result.stderr
     assert time.monotonic() - started < 30
 
 
 def test_malformed_address_is_a_usage_error(tmp_path):
-    result = _run("--task", "paper-1-v0", "--out", str(tmp_path / "run"), "--address", "somewhere")
+    result = _run("--task", "paper-1-v1", "--out", str(tmp_path / "run"), "--address", "somewhere")
     assert result.returncode == 2
     assert "address must be HOST:PORT" in result.stderr
 
@@ -374,7 +374,7 @@ def test_check_address_times_out_on_an_unroutable_host():
 
 @pytest.mark.skipif(_ray_available(), reason="Ray RLlib is installed here: the missing-Ray message cannot show")
 def test_without_ray_the_command_says_how_to_install_it(tmp_path):
-    result = _run("--task", "paper-1-v0", "--out", str(tmp_path / "run"))
+    result = _run("--task", "paper-1-v1", "--out", str(tmp_path / "run"))
     assert result.returncode == 2
     assert "Ray RLlib is not installed" in result.stderr and ".[rllib]" in result.stderr
 

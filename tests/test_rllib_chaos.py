@@ -35,7 +35,7 @@ def _kill_iterations(seed: int) -> list:
 @needs_ray
 def test_env_runners_killed_at_three_random_iterations_and_a_resume_after_a_loss_finish(tmp_path):
     out = str(tmp_path / "run")
-    arguments = ["train", "rllib", "--task", "paper-1-v0", "--iterations", str(ITERATIONS), "--num-env-runners", "2",
+    arguments = ["train", "rllib", "--task", "paper-1-v1", "--iterations", str(ITERATIONS), "--num-env-runners", "2",
                  "--seed", "0", "--out", out, "--config", _tiny_config(tmp_path)]
     process = _start(arguments, out)
     pids_file = os.path.join(out, "env_runner_pids.json")
@@ -64,7 +64,7 @@ def test_env_runners_killed_at_three_random_iterations_and_a_resume_after_a_loss
 def test_the_whole_run_killed_at_three_random_iterations_and_resumed_each_time_finishes(tmp_path):
     out = str(tmp_path / "run")
     iterations = 20
-    arguments = ["train", "rllib", "--task", "paper-1-v0", "--iterations", str(iterations), "--num-env-runners", "2",
+    arguments = ["train", "rllib", "--task", "paper-1-v1", "--iterations", str(iterations), "--num-env-runners", "2",
                  "--seed", "0", "--out", out, "--config", _tiny_config(tmp_path)]
     rng = np.random.default_rng([24, 1])
     for kill_at in sorted(int(k) for k in rng.choice(np.arange(2, iterations - 2), size=KILLS, replace=False)):

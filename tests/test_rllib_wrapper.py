@@ -17,7 +17,7 @@ pytestmark = pytest.mark.rllib
 ray = pytest.importorskip("ray", reason="Ray RLlib is not installed (pip install -e '.[rllib]')")
 from ray.rllib.env.wrappers.pettingzoo_env import ParallelPettingZooEnv  # noqa: E402
 
-FAILURES = get_task("challenge-failures-v0").config
+FAILURES = get_task("challenge-failures-v1").config
 FAILURE_STEP = 200
 
 

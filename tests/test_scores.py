@@ -1,6 +1,6 @@
 """The headline score ``log(Z / P) / log(Z / X)`` and the error ratios, on real rollouts.
 
-Every property is checked on ``paper-1-v0`` (static target, N = 6) and ``random-n8-v0``
+Every property is checked on ``paper-1-v1`` (static target, N = 6) and ``random-n8-v1``
 (figure-eight target, N = 8) with the first 4 starts and 200 steps: long enough for the
 expert to beat the zero policy by a factor of 1.8 to 12 on every start, short enough to run
 in seconds.
@@ -30,7 +30,7 @@ from eval.scores import (
 )
 from eval.suite import get_task
 
-TASK_IDS = ("paper-1-v0", "random-n8-v0")
+TASK_IDS = ("paper-1-v1", "random-n8-v1")
 EPISODES = 4
 HORIZON = 200
 FACTORS = ("0.3", "0.6", "0.9")
@@ -118,7 +118,7 @@ def test_half_the_expert_error_adds_log_2_over_the_log_range_on_every_start(resu
 
 
 def test_score_decreases_strictly_with_the_policy_error(results):
-    expert_error, zero_error = errors(results["paper-1-v0"]["expert"]), errors(results["paper-1-v0"]["zero"])
+    expert_error, zero_error = errors(results["paper-1-v1"]["expert"]), errors(results["paper-1-v1"]["zero"])
     for start in range(EPISODES):
         policy_errors = np.geomspace(expert_error[start] / 10, zero_error[start] * 10, 50)
         scores = log_scores(policy_errors, expert_error[start], zero_error[start])
@@ -146,7 +146,7 @@ def test_aggregate_ordering_and_linear_score_saturation(report):
 
 
 def test_undefined_scores_are_counted(results):
-    task_id = "paper-1-v0"
+    task_id = "paper-1-v1"
     by_policy = dict(results[task_id])
     expert_error, zero_error = errors(by_policy["expert"]), errors(by_policy["zero"])
     # Start 1: the zero policy no better off than the expert (X >= Z); start 2: X > Z.

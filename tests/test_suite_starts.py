@@ -8,7 +8,7 @@ from formation_marl.metrics import episode_metrics
 
 
 def test_scale_task_starts_keep_the_desired_ring_order():
-    for task_id in ("scale-n50-v0", "scale-n200-v0"):
+    for task_id in ("scale-n50-v1", "scale-n200-v1"):
         task = get_task(task_id)
         positions, velocities = task.initial_states()
         count = positions.shape[0]
@@ -19,7 +19,7 @@ def test_scale_task_starts_keep_the_desired_ring_order():
 
 
 def test_expert_converges_on_the_50_agent_scale_task_without_collision():
-    task = get_task("scale-n50-v0")
+    task = get_task("scale-n50-v1")
     trajectory = rollout(task, LimitCycleExpert, episodes=2, horizon=200)
     metrics = episode_metrics(
         trajectory.positions, trajectory.velocities, trajectory.target_positions, trajectory.target_velocities,

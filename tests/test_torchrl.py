@@ -290,7 +290,7 @@ def test_parallel_env_without_the_transform_is_float64_and_with_dtype_float32_is
 def test_wrapper_group_maps_pass_the_spec_check_on_the_failure_track(group_map):
     from torchrl.envs.utils import MarlGroupMapType
 
-    config = {**get_task("challenge-failures-v0").config, "max_steps": 205}
+    config = {**get_task("challenge-failures-v1").config, "max_steps": 205}
     # done_on_any=False: the episode goes on while some agents run (TorchRL's default for a
     # parallel env ends it at the first agent that is done).
     env = PettingZooWrapper(env=fm.parallel_env(**config), use_mask=True, categorical_actions=False,

@@ -534,7 +534,7 @@ def test_existing_outputs_are_never_overwritten_without_force(capsys, tmp_path):
 def test_eval_scores_a_training_output_folder(capsys, tmp_path):
     out = str(tmp_path / "run")
     assert run_cli(["train", "bc", *tiny_flags(out)], capsys)[0] == 0
-    code, error = run_cli(["eval", "--policy", out, "--task", "paper-1-v0", "--episodes", "1", "--horizon", "3",
+    code, error = run_cli(["eval", "--policy", out, "--task", "paper-1-v1", "--episodes", "1", "--horizon", "3",
                            "--no-plots", "--no-progress", "--out", str(tmp_path / "eval")], capsys)
     assert code == 0, error
     assert (tmp_path / "eval" / "scores.json").exists()
@@ -544,7 +544,7 @@ def test_curves_of_a_dagger_run_have_one_point_per_round_against_expert_labels(t
     config = ImitationConfig(**{**TINY, "algorithm": "dagger", "rounds": 2, "steps_per_round": 10, "beta": 0.5})
     train(config, str(tmp_path / "run"), show_progress=False)
     out = str(tmp_path / "dagger")
-    assert run_curves(["--run", f"dagger={tmp_path / 'run'}", "--task", "paper-1-v0", "--episodes", "1",
+    assert run_curves(["--run", f"dagger={tmp_path / 'run'}", "--task", "paper-1-v1", "--episodes", "1",
                        "--out", out]) == 0
     (curve,) = load_curves(out + ".curves.json")
     labels = [int(read_mlp_checkpoint(str(tmp_path / "run" / f"round_{k}.pt"))["extra"]["expert_labels"])

@@ -8,7 +8,7 @@
     formation-marl train bc --dataset data/paper-1 --out runs/bc-paper-1-file
     formation-marl train dagger --config train/configs/dagger-general.json --out runs/dagger-general
     formation-marl train ppo --config train/configs/paper-1-ppo.json --seed 1 --out runs/paper-1-ppo-s1
-    formation-marl train rllib --task paper-1-v0 --iterations 20 --out runs/rllib-paper-1
+    formation-marl train rllib --task paper-1-v1 --iterations 20 --out runs/rllib-paper-1
     formation-marl train offline --algorithm iql --dataset data/paper-1-medium --steps 10000 --seed 0 --out runs/iql
     formation-marl train --resume runs/bc-general
 
@@ -71,7 +71,7 @@ def _dataset_parser() -> argparse.ArgumentParser:
         description="Collect episodes of a behaviour policy (a quality tier) into a data set (native HDF5, or Minari).",
     )
     source = parser.add_mutually_exclusive_group(required=True)
-    source.add_argument("--task", help="a paper task: paper-1, paper-2, paper-3 (or the -v0 id)")
+    source.add_argument("--task", help="a paper task: paper-1, paper-2, paper-3 (or the -v1 id)")
     source.add_argument("--family", help="a training family of random formations: general, small")
     parser.add_argument("--formations", type=int, default=240, metavar="M", help="formations of the family (default 240)")
     parser.add_argument("--episodes", type=int, required=True, metavar="K", help="starts per formation")

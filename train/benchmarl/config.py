@@ -6,6 +6,7 @@ import os
 from dataclasses import dataclass, field
 from typing import ClassVar, List, Mapping, Optional
 
+from formation_marl.reward_shaping import REWARD_TRANSFORMS
 from train.common.config import ConfigError, NetworkConfig, choice, integer, integers, number
 from train.data.family import (
     FAMILIES,
@@ -34,8 +35,8 @@ class BenchMARLConfig(NetworkConfig):
 
     algorithm: str = choice("mappo", ALGORITHMS)
     """A continuous-action BenchMARL algorithm: mappo, ippo, masac, isac, maddpg, iddpg."""
-    task: str = "paper-1-v0"
-    """A training task: ``paper-K-v0`` or a suite moving-target task ``paper-K-TARGET-v0``."""
+    task: str = "paper-1-v1"
+    """A training task: ``paper-K-v1`` or a suite moving-target task ``paper-K-TARGET-v1``."""
     family: Optional[str] = choice(None, tuple(FAMILIES), optional=True)
     """A training family (``small``, ``general``) to train on instead of ``task``: its first
     ``family_formations`` formations of ``family_agents`` agents, their targets and random starts."""
@@ -61,6 +62,8 @@ class BenchMARLConfig(NetworkConfig):
     """Episodes of each BenchMARL evaluation (formations stepped together)."""
     normaliser_episodes: int = integer(16, minimum=0)
     """Expert episodes of ``horizon`` steps whose observations fit the normaliser (0: no normaliser)."""
+    reward_transform: str = choice("log", REWARD_TRANSFORMS)
+    """The env's ``reward_transform``: ``log`` (the env's default, ``-log(1 + c/0.05²)`` of the cost ``c``) or ``none`` (``-c``)."""
     backend: str = choice("numpy", ("numpy", "numba", "auto"))
     """The simulator's backend: ``numpy`` (its threads do not contend with torch's), ``numba`` or ``auto``."""
     experiment_file: Optional[str] = None

@@ -11,8 +11,8 @@ applied to ``("agent", "observation")`` as a fixed ``ObservationNorm``. BenchMAR
 ``"state"`` for the critics of MAPPO, MASAC and MADDPG.
 
     from train.benchmarl.task import FormationTask, make_task
-    task = FormationTask.PAPER_1.get_task()                 # paper-1-v0, episodes of 200 steps
-    task = make_task("random-n6-v0", {"formation": spec, "target": "static", "max_steps": 200})
+    task = FormationTask.PAPER_1.get_task()                 # paper-1-v1, episodes of 200 steps
+    task = make_task("random-n6-v1", {"formation": spec, "target": "static", "max_steps": 200})
     task = make_family_task("small-family-n6", [config_a, config_b, ...])   # same N in each
 
 This module imports BenchMARL (the ``[benchmarl]`` extra).
@@ -106,7 +106,7 @@ class FormationTaskClass(TaskClass):
 
 
 class FormationTask(Task):
-    """The paper's examples: ``FormationTask.PAPER_1.get_task()`` is ``paper-1-v0``'s formation
+    """The paper's examples: ``FormationTask.PAPER_1.get_task()`` is ``paper-1-v1``'s formation
     and target with episodes of :data:`DEFAULT_MAX_STEPS`; ``get_task(config={"env": {...}})``
     adds or replaces :class:`EnvConfig` fields."""
 
@@ -122,7 +122,7 @@ class FormationTask(Task):
         name = self.name.lower().replace("_", "-")
         config = dict(config or {})
         config["env"] = {**PAPER_TASKS[name], **dict(config.get("env", {}))}
-        return FormationTaskClass(name=f"{name}-v0", config=config)
+        return FormationTaskClass(name=f"{name}-v1", config=config)
 
 
 def _with_normaliser(config: Dict[str, Any], normaliser: Optional[ObservationNormaliser]) -> Dict[str, Any]:

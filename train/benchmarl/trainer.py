@@ -1,9 +1,9 @@
 """BenchMARL's algorithms on the native TorchRL env: ``formation-marl train benchmarl``.
 
-    formation-marl train benchmarl --algorithm mappo --task paper-1-v0 --frames 12000 --seed 0 --out runs/bm-mappo
+    formation-marl train benchmarl --algorithm mappo --task paper-1-v1 --frames 12000 --seed 0 --out runs/bm-mappo
     formation-marl train benchmarl --config train/configs/benchmarl-paper-1.json --algorithm masac --seed 1 --out runs/bm-masac-s1
     formation-marl train benchmarl --algorithm ippo --overrides experiment.lr=3e-4 algorithm.entropy_coef=0.001 --out runs/bm-ippo
-    formation-marl eval --policy runs/bm-mappo --task paper-1-v0
+    formation-marl eval --policy runs/bm-mappo --task paper-1-v1
 
 One BenchMARL ``Experiment`` on the task of :mod:`train.benchmarl.task`: ``num_envs``
 formations in one :class:`formation_marl.torchrl.FormationTorchRLEnv`, one group

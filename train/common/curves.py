@@ -114,7 +114,7 @@ class LearningCurve:
 
     Attributes:
         algorithm: e.g. ``ppo``, ``bc+ppo``, ``rllib-ppo``.
-        task: the evaluation task (``paper-1-v0``) or suite (``default``) the points score.
+        task: the evaluation task (``paper-1-v1``) or suite (``default``) the points score.
         seed: the run's seed.
         points: in increasing ``step`` order.
         step_unit: what ``step`` counts (``agent_steps`` for the SB3 trainer).

@@ -30,7 +30,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from formation_marl import PAPER_TASKS, EnvConfig, FormationSpec
+from formation_marl import PAPER_TASKS, TASK_SUFFIX, EnvConfig, FormationSpec
 from formation_marl.spec import gaps_from_weights
 from formation_marl.starts import near_ring_relative_start
 from formation_marl.validation import is_integer
@@ -148,10 +148,12 @@ class TrainingScenario:
 
 
 def resolve_task_name(name: str) -> str:
-    """``paper-1`` or ``paper-1-v0`` → ``paper-1``; ``ValueError`` listing the known tasks otherwise."""
-    base = name[:-3] if name.endswith("-v0") else name
+    """``paper-1`` or ``paper-1-v1`` → ``paper-1``; ``ValueError`` listing the known tasks otherwise."""
+    base = name.removesuffix(TASK_SUFFIX)
     if base not in PAPER_TASKS:
-        raise ValueError(f"unknown training task {name!r}; known tasks: {', '.join(PAPER_TASKS)} (or their -v0 ids)")
+        raise ValueError(
+            f"unknown training task {name!r}; known tasks: {', '.join(PAPER_TASKS)} (or their {TASK_SUFFIX} ids)"
+        )
     return base
 
 
@@ -291,15 +293,15 @@ def reset_seed(scenario: TrainingScenario, seed: int, round_index: int = 0) -> i
 def training_task_scenario(task: str) -> TrainingScenario:
     """The formation, target and control period of a suite task id, with the trainer's own starts.
 
-    ``paper-K-v0`` (or ``paper-K``) is paper example K; ``paper-K-TARGET-v0`` (the suite's
-    moving-target tasks, e.g. ``paper-1-figure-eight-v0``) is paper formation K with that
+    ``paper-K-v1`` (or ``paper-K``) is paper example K; ``paper-K-TARGET-v1`` (the suite's
+    moving-target tasks, e.g. ``paper-1-figure-eight-v1``) is paper formation K with that
     target. The suite's random and scale tasks are refused: their formations belong to the
     evaluation, so a family is the training counterpart.
     """
     try:
         return task_scenario(task)
     except ValueError as error:
-        base = task[:-3] if task.endswith("-v0") else task
+        base = task.removesuffix(TASK_SUFFIX)
         for target in TRAINING_TARGETS:
             formation_name = base[: -len(target) - 1]
             if base.endswith("-" + target) and formation_name:
@@ -308,5 +310,5 @@ def training_task_scenario(task: str) -> TrainingScenario:
                 except ValueError:
                     break
                 return TrainingScenario(base, paper.formation, target, seed_key=(1, TRAINING_TARGETS.index(target)))
-        raise ValueError(f"{error}; also paper-K-TARGET-v0 with TARGET one of {', '.join(TRAINING_TARGETS)} "
+        raise ValueError(f"{error}; also paper-K-TARGET-v1 with TARGET one of {', '.join(TRAINING_TARGETS)} "
                          "(the suite's random-* and scale-* formations are held out: train on --family)") from None

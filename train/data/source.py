@@ -16,7 +16,7 @@ class ScenarioFields:
     """The fields of a trainer that trains on a paper task or on a training family."""
 
     task: Optional[str] = None
-    """A suite task to train on (``paper-1``, ``paper-2``, ``paper-3`` or the ``-v0`` id); or use ``family``."""
+    """A suite task to train on (``paper-1``, ``paper-2``, ``paper-3`` or the ``-v1`` id); or use ``family``."""
     family: Optional[str] = None
     """A training family (``general``, ``small``) to train on; or use ``task``."""
     horizon: int = integer(300, minimum=1)
@@ -24,7 +24,7 @@ class ScenarioFields:
 
     def check_source(self, required: bool = True, moving_targets: bool = False) -> None:
         """``task`` names a trainable task and ``family`` a family; with ``required``, exactly one of
-        them is given. ``moving_targets``: the suite's ``paper-K-TARGET-v0`` tasks are trainable too
+        them is given. ``moving_targets``: the suite's ``paper-K-TARGET-v1`` tasks are trainable too
         (:func:`train.data.family.training_task_scenario`)."""
         if self.task is not None and self.family is not None:
             raise ConfigError(f"give task or family, not both (got task {self.task!r} and family {self.family!r})")

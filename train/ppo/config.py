@@ -62,12 +62,12 @@ class PPOConfig(ScenarioFields, PPOFields, NetworkConfig):
     env_fields: List[str] = field(default_factory=list)
     """Other ``EnvConfig`` fields of every training env, ``FIELD=VALUE`` with VALUE read as JSON: the
     challenge conditions, e.g. ``observation_delay=5`` or ``disturbance={"kind": "constant", "acceleration": [0.2, 0]}``."""
-    reward_transform: str = choice("none", REWARD_TRANSFORMS)
-    """``log``: PPO sees ``-log(1 + c/reward_log_floor²)`` of the environment's cost ``c = -reward``,
-    so halving a small error pays as much as halving a large one (the score's log scale);
-    ``none``: the environment's reward itself."""
+    reward_transform: str = choice("log", REWARD_TRANSFORMS)
+    """The training env's ``reward_transform``: ``log`` (the env's default), the reward
+    ``-log(1 + c/reward_log_floor²)`` of the cost ``c``, so halving a small error pays as much as
+    halving a large one (the score's log scale); ``none``: ``-c``."""
     reward_log_floor: float = number(0.05, above=0)
-    """The error size below which the ``log`` transform is nearly linear again."""
+    """The training env's ``reward_log_floor``: the cost scale below which the ``log`` reward is nearly linear."""
     reward_scale: float = number(1.0, above=0)
     """Rewards (after the transform) are multiplied by this before PPO sees them."""
     hidden_sizes: List[int] = integers(lambda: [64, 64], minimum=1, non_empty=True)
@@ -175,11 +175,12 @@ def residual_gains(config: PPOConfig) -> ExpertGains:
 
 # The env fields that PPO's own fields (and each training scenario) set; env_fields sets the others.
 OWNED_ENV_FIELDS = ("formation", "target", "max_steps", "initial_speed", "dt", "reward", "effort_weight",
-                    "radial_weight", "gap_weight", "rate_weight")
+                    "radial_weight", "gap_weight", "rate_weight", "reward_transform", "reward_log_floor")
 
 
 def env_overrides(config: PPOConfig) -> Dict[str, Any]:
     """The environment fields a PPO config sets (control period, reward and ``env_fields``)."""
     return {"dt": float(config.dt), "reward": config.reward, "effort_weight": float(config.effort_weight),
             "radial_weight": float(config.radial_weight), "gap_weight": float(config.gap_weight),
-            "rate_weight": float(config.rate_weight), **parse_env_fields(config.env_fields, OWNED_ENV_FIELDS)}
+            "rate_weight": float(config.rate_weight), "reward_transform": config.reward_transform,
+            "reward_log_floor": float(config.reward_log_floor), **parse_env_fields(config.env_fields, OWNED_ENV_FIELDS)}

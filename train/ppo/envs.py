@@ -17,7 +17,6 @@ from baselines.residual import correction_gate
 from formation_marl import ObservationLayout
 from formation_marl.controller import ExpertGains
 from formation_marl.prediction import law_action
-from formation_marl.reward_shaping import transformed_reward
 from formation_marl.vec_env import FormationVecEnv
 from train.data.family import (
     FORMATION_BLOCKS,
@@ -31,7 +30,7 @@ from train.data.family import (
 )
 from train.ppo.config import PPOConfig, env_overrides, residual_gains
 
-__all__ = ["ScenarioVecEnv", "ResidualActions", "TaskVecEnv", "FamilyVecEnv", "training_vec_env", "reward_transform", "make_normalizer", "raw_env", "residual_wrapper", "wrap_rows", "NO_CLIP"]
+__all__ = ["ScenarioVecEnv", "ResidualActions", "TaskVecEnv", "FamilyVecEnv", "training_vec_env", "reward_scale", "make_normalizer", "raw_env", "residual_wrapper", "wrap_rows", "NO_CLIP"]
 
 # Observations are not clipped: the exported .pt network has no clip, and the two must agree.
 NO_CLIP = 1e6
@@ -210,23 +209,21 @@ class FamilyVecEnv(VecEnv):
         return [None for _ in range(self.num_envs)]
 
 
-def reward_transform(venv: VecEnv, config: PPOConfig) -> VecEnvWrapper:
-    """``venv`` with the configured reward transform and scale."""
+def reward_scale(venv: VecEnv, config: PPOConfig) -> VecEnvWrapper:
+    """``venv`` with its rewards times the configured scale (the env applies the transform)."""
     scale = float(config.reward_scale)
 
-    class RewardTransform(VecEnvWrapper):
-        """The configured reward transform and scale (not pickled with the normaliser: both
-        live in the config)."""
+    class RewardScale(VecEnvWrapper):
+        """The configured reward scale (not pickled with the normaliser: it lives in the config)."""
 
         def reset(self) -> Any:
             return self.venv.reset()
 
         def step_wait(self) -> Any:
             observations, rewards, dones, infos = self.venv.step_wait()
-            rewards = transformed_reward(rewards, config.reward_transform, config.reward_log_floor)
-            return observations, (rewards * scale).astype(np.float32), dones, infos
+            return observations, (np.asarray(rewards, dtype=np.float64) * scale).astype(np.float32), dones, infos
 
-    return RewardTransform(venv)
+    return RewardScale(venv)
 
 
 class ResidualActions(VecEnvWrapper):
@@ -263,10 +260,10 @@ class ResidualActions(VecEnvWrapper):
 
 
 def wrap_rows(venv: VecEnv, config: PPOConfig) -> VecEnvWrapper:
-    """The rows as the normaliser sees them: the residual action (if any), then the reward transform."""
+    """The rows as the normaliser sees them: the residual action (if any), then the reward scale."""
     if config.residual:
         venv = ResidualActions(venv, config.residual_gate_scale, residual_gains(config), config.law, config.dt)
-    return reward_transform(venv, config)
+    return reward_scale(venv, config)
 
 
 def make_normalizer(venv: VecEnv, config: PPOConfig) -> VecNormalize:

@@ -1,6 +1,6 @@
 """``formation-marl train rllib``: PPO with one shared policy on Ray RLlib, locally or on a Ray cluster.
 
-    formation-marl train rllib --task paper-1-v0 --iterations 20 --num-env-runners 2 --seed 0 --out runs/rllib-paper-1
+    formation-marl train rllib --task paper-1-v1 --iterations 20 --num-env-runners 2 --seed 0 --out runs/rllib-paper-1
     formation-marl train rllib --family small --iterations 50 --num-env-runners 8 --seed 0 --out runs/rllib-small \\
         --address 10.0.0.1:6379
     formation-marl train --resume runs/rllib-paper-1
