@@ -58,7 +58,7 @@ ERROR_NAMES = ("radial_error", "gap_error", "prev_gap_error", "rate_error", "spe
 # observations or error components non-finite (overflow from a huge dt, huge actions or an
 # extreme start) terminates that env with ``infos["non_finite"]``; its returned observation
 # and error components are the last finite ones (those the action was chosen from), and each
-# of its agents gets MIN_REWARD. Every reward is floored at MIN_REWARD, which is finite in
+# of its agents gets MIN_REWARD (under the env's reward transform, which is monotone). Every reward is floored at MIN_REWARD, which is finite in
 # float32 (SB3 casts rewards to float32), so the worst outcome is never better than a blow-up.
 # A power of two (about -1.27e30), so that it is the same number in float32 and float64.
 MIN_REWARD = -(2.0**100)

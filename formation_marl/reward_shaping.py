@@ -12,7 +12,9 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["REWARD_TRANSFORMS", "transformed_reward"]
+from formation_marl.formulas import MIN_REWARD
+
+__all__ = ["REWARD_TRANSFORMS", "lowest_reward", "transformed_reward"]
 
 REWARD_TRANSFORMS = ("none", "log")
 
@@ -26,3 +28,9 @@ def transformed_reward(rewards: Any, transform: str, log_floor: float) -> np.nda
     if transform == "log":
         return -np.log1p(np.maximum(-rewards, 0.0) / float(log_floor) ** 2)
     raise ValueError(f"reward transform must be one of {list(REWARD_TRANSFORMS)}, got {transform!r}")
+
+
+def lowest_reward(transform: str, log_floor: float) -> float:
+    """The reward of a step that overflowed (``MIN_REWARD``, the floor of every reward, under
+    ``transform``): no finite outcome has a lower one."""
+    return float(transformed_reward(MIN_REWARD, transform, log_floor))

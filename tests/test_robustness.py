@@ -8,7 +8,7 @@ Decisions (docs/reliability.md):
 * two agents on one ray / coincident agents: a zero gap (or 2π), zero relative vectors; all
   finite, no special case.
 * overflow: the env is terminated with ``infos["non_finite"]``, returns its last finite
-  observation and errors and ``MIN_REWARD``; rewards are floored at ``MIN_REWARD``.
+  observation and errors and ``MIN_REWARD`` under the reward transform; rewards are floored at ``MIN_REWARD`` before it.
 * a start whose observation would overflow is a ValueError at reset.
 """
 
@@ -25,7 +25,7 @@ import formation_marl as fm
 from baselines import LimitCycleExpert
 from formation_marl.config import EnvConfig
 from formation_marl.pettingzoo_env import TerminationCause
-from formation_marl.simulator import MIN_REWARD
+from formation_marl.reward_shaping import lowest_reward
 from formation_marl.vec_env import sb3_vec_env
 
 BACKENDS = ["numpy", "numba"] if "backend" in {f.name for f in dataclasses.fields(EnvConfig)} else [None]
@@ -116,6 +116,11 @@ def test_agents_on_one_ray_and_coincident_agents_stay_finite(backend):
         assert not infos["non_finite"].any()
 
 
+def blow_up_reward(config, dtype):
+    """``MIN_REWARD`` under the config's reward transform, in the rewards' dtype."""
+    return np.asarray(lowest_reward(config.reward_transform, config.reward_log_floor)).astype(dtype)
+
+
 OVERFLOW_CONFIGS: List[Dict[str, Any]] = [
     dict(dt=1e200, max_acceleration=1e200),
     dict(max_acceleration=1e300),
@@ -142,7 +147,7 @@ def test_overflow_terminates_with_the_last_finite_observation(backend, config):
         np.testing.assert_array_equal(infos["final_observation"], before)
         for key in ERROR_KEYS:
             np.testing.assert_array_equal(infos[key], before_errors[key])
-        np.testing.assert_array_equal(rewards, MIN_REWARD)
+        np.testing.assert_array_equal(rewards, blow_up_reward(env.config, rewards.dtype))
         # The auto-reset started a fresh, finite episode.
         assert (env.steps == 0).all() and np.isfinite(env.positions).all()
 
@@ -156,7 +161,7 @@ def test_pettingzoo_and_sb3_report_overflow_without_non_finite_values(backend):
     last, rewards, terminations, truncations, infos = env.step(actions)
     for agent in env.possible_agents:
         np.testing.assert_array_equal(last[agent], observations[agent])
-        assert rewards[agent] == MIN_REWARD and terminations[agent] and not truncations[agent]
+        assert rewards[agent] == lowest_reward("log", 0.05) and terminations[agent] and not truncations[agent]
         assert infos[agent]["termination"] == TerminationCause.NON_FINITE
         assert all(np.isfinite(value) for value in infos[agent].values())
     assert env.agents == []
@@ -176,7 +181,7 @@ def test_rewards_are_floored_and_finite_in_float32(backend):
     env.reset(seed=0)
     observations, rewards, terminated, _, infos = env.step(np.full((1, 6, 2), 1e200))
     assert_all_finite(observations, rewards, infos)
-    np.testing.assert_array_equal(rewards, MIN_REWARD)
+    np.testing.assert_array_equal(rewards, blow_up_reward(env.config, rewards.dtype))
     assert not infos["non_finite"].any() and not terminated.any()
     assert np.isfinite(rewards.astype(np.float32)).all()
 

@@ -207,7 +207,7 @@ def test_termination_when_an_agent_leaves_the_bound():
 def test_reward_is_zero_at_the_desired_formation_under_the_expert():
     for task in ("paper-1", "paper-2"):
         spec = fm.FORMATION_PRESETS[task]
-        env = fm.batched_env(1, formation=task, target="static", dt=0.01)
+        env = fm.batched_env(1, formation=task, target="static", dt=0.01, reward_transform="none")
         p = spec.desired_points()
         tangent = np.stack([-p[:, 1], p[:, 0]], axis=1) * spec.omega
         env.reset(options={"positions": p, "velocities": tangent})
@@ -220,13 +220,13 @@ def test_reward_is_zero_at_the_desired_formation_under_the_expert():
 
 @pytest.mark.parametrize("mode", ["team", "imitation"])
 def test_reward_modes(mode):
-    env = fm.batched_env(2, formation="paper-1", reward=mode)
+    env = fm.batched_env(2, formation="paper-1", reward=mode, reward_transform="none")
     obs, _ = env.reset(seed=1)
     expert = LimitCycleExpert(env)
     actions = expert.act(obs)
     _, rewards, *_ = env.step(actions)
     if mode == "team":
-        local = fm.batched_env(2, formation="paper-1", reward="local")
+        local = fm.batched_env(2, formation="paper-1", reward="local", reward_transform="none")
         local.reset(seed=1)
         _, local_rewards, *_ = local.step(actions)
         np.testing.assert_allclose(rewards, np.repeat(local_rewards.mean(axis=1, keepdims=True), 6, axis=1))
