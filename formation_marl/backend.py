@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import os
 
-from formation_marl.fused import numba_available
+from formation_marl.jit import numba_available
 
 __all__ = ["BACKEND_VARIABLE", "resolve_backend", "numba_enabled"]
 

@@ -18,7 +18,8 @@ The kernels take arrays and return arrays: :class:`FusedKernels` is built from t
 configuration and the formation, and each call receives the state arrays it advances
 (in place) and returns new output arrays. It knows nothing of the simulator.
 
-numba is optional (the ``fast`` extra). :func:`numba_available` says whether it imports;
+numba is optional (the ``fast`` extra). :func:`formation_marl.jit.numba_available` says
+whether it imports (:mod:`formation_marl.jit` holds the compiling machinery);
 :mod:`formation_marl.backend` decides when this path runs.
 
 Environments are independent, so the loop over them runs in parallel threads
@@ -29,17 +30,10 @@ Environments are independent, so the loop over them runs in parallel threads
 from __future__ import annotations
 
 import functools
-import hashlib
-import inspect
-import types
 from typing import Any, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
 
-import formation_marl.formulas
-import formation_marl.geometry
-import formation_marl.normals
-import formation_marl.observation
 from formation_marl.config import EnvConfig
 from formation_marl.formulas import (
     ERROR_NAMES,
@@ -68,17 +62,17 @@ from formation_marl.geometry import (
     world_components,
     wrap_angle_difference,
 )
+from formation_marl.jit import (
+    NUMBA_IMPORT_ERROR,
+    inlined_formula,
+    kernel,
+    kernel_angles_are_numpys,
+    numba,
+    numba_available,
+)
 from formation_marl.normals import fill_normals
 from formation_marl.observation import OBSERVATION_FIELDS, WORLD_HEADING_FIELD, FieldColumns, ObservationLayout
 from formation_marl.planes import padded_planes
-
-try:
-    import numba
-
-    _NUMBA_IMPORT_ERROR: Optional[ImportError] = None
-except ImportError as error:  # numba is an optional extra
-    numba = None
-    _NUMBA_IMPORT_ERROR = error
 
 __all__ = [
     "numba_available",
@@ -110,24 +104,6 @@ FIELD_COLUMNS: FieldColumns = _FRENET_LAYOUT.field_columns
 HEADING_COLUMN = ObservationLayout.for_action_frame("world")[WORLD_HEADING_FIELD[0]].start
 
 
-def _sources_digest(*modules: types.ModuleType) -> str:
-    digest = hashlib.sha256()
-    for module in modules:
-        digest.update(inspect.getsource(module).encode("utf-8"))
-    return digest.hexdigest()[:12]
-
-
-# numba's on-disk cache of a kernel goes stale only when this file changes, yet the kernels
-# compile in the formulas and freeze the layout's columns. Every cached kernel's name
-# carries a digest of those files, so an edited formula or a new field compiles afresh
-# instead of loading a kernel that writes the old columns.
-KERNEL_SOURCES = (formation_marl.geometry, formation_marl.formulas, formation_marl.observation, formation_marl.normals)
-SOURCES_DIGEST = _sources_digest(*KERNEL_SOURCES)
-
-
-def numba_available() -> bool:
-    """Whether numba imports (install the ``fast`` extra to get it)."""
-    return numba is not None
 
 
 def layout_offsets(layout: ObservationLayout) -> Tuple[FieldColumns, int]:
@@ -172,67 +148,33 @@ class KernelOutputs(NamedTuple):
 
 if numba is not None:
 
-    def _kernel(function, parallel: bool = False):
-        """``numba.njit(cache=True)``, its cache entry named with :data:`SOURCES_DIGEST`."""
-        function.__qualname__ = f"{function.__qualname__}_{SOURCES_DIGEST}"
-        return numba.njit(cache=True, parallel=parallel)(function)
 
-    _compiled_formulas = {}
-    _formula_modules = {module.__name__ for module in KERNEL_SOURCES}
+    _frenet_heading = inlined_formula(frenet_heading)
+    _angular_rate_of = inlined_formula(angular_rate_of)
+    _wrap_angle_difference = inlined_formula(wrap_angle_difference)
+    _vector_norm = inlined_formula(vector_norm)
+    _frenet_components = inlined_formula(frenet_components)
+    _world_components = inlined_formula(world_components)
+    _local_observation = inlined_formula(local_observation)
+    _measured_observation = inlined_formula(measured_observation_of_angles)
+    _error_components = inlined_formula(error_components)
+    _limit_cycle_components = inlined_formula(limit_cycle_components)
+    _observed_limit_cycle = inlined_formula(observed_limit_cycle)
+    _zero_order_hold = inlined_formula(zero_order_hold)
+    _holding_acceleration = inlined_formula(holding_acceleration)
+    _excess_effort = inlined_formula(excess_effort)
+    _imitation_error = inlined_formula(imitation_error)
+    _local_reward = inlined_formula(local_reward)
+    _clip_acceleration = inlined_formula(clip_acceleration)
+    _floor_reward = inlined_formula(floor_reward)
+    _fill_normals = inlined_formula(fill_normals)
 
-    def _jit(function):
-        """``function`` compiled to be inlined into the kernels, with every formula it calls
-        (a function of :data:`KERNEL_SOURCES`) bound to its compiled version, compiled first
-        if need be: numba resolves a function's globals when it compiles it and cannot call
-        a plain Python function. The same code object, other bindings of those names.
-
-        Inlined into the kernels' numba IR, a formula is cached as part of them; no cache
-        of its own, which would not see an edit of a callee in another file."""
-        if function in _compiled_formulas:
-            return _compiled_formulas[function]
-        namespace = function.__globals__
-        callees = {
-            name: _jit(namespace[name])
-            for name in function.__code__.co_names
-            if isinstance(namespace.get(name), types.FunctionType) and namespace[name].__module__ in _formula_modules
-        }
-        if callees:
-            rebound = types.FunctionType(
-                function.__code__, dict(namespace, **callees), function.__name__, function.__defaults__
-            )
-            rebound.__qualname__ = function.__qualname__
-            compiled = numba.njit(inline="always")(rebound)
-        else:
-            compiled = numba.njit(inline="always")(function)
-        _compiled_formulas[function] = compiled
-        return compiled
-
-    _frenet_heading = _jit(frenet_heading)
-    _angular_rate_of = _jit(angular_rate_of)
-    _wrap_angle_difference = _jit(wrap_angle_difference)
-    _vector_norm = _jit(vector_norm)
-    _frenet_components = _jit(frenet_components)
-    _world_components = _jit(world_components)
-    _local_observation = _jit(local_observation)
-    _measured_observation = _jit(measured_observation_of_angles)
-    _error_components = _jit(error_components)
-    _limit_cycle_components = _jit(limit_cycle_components)
-    _observed_limit_cycle = _jit(observed_limit_cycle)
-    _zero_order_hold = _jit(zero_order_hold)
-    _holding_acceleration = _jit(holding_acceleration)
-    _excess_effort = _jit(excess_effort)
-    _imitation_error = _jit(imitation_error)
-    _local_reward = _jit(local_reward)
-    _clip_acceleration = _jit(clip_acceleration)
-    _floor_reward = _jit(floor_reward)
-    _fill_normals = _jit(fill_normals)
-
-    @_kernel
+    @kernel
     def _expert_of_row(row, gains):
         """The paper's law on one observation row, its inputs read at :data:`FIELD_COLUMNS`."""
         return _observed_limit_cycle(row, FIELD_COLUMNS, gains[0], gains[1], gains[2], gains[3])
 
-    @_kernel
+    @kernel
     def _geometry_env(env, positions, velocities, target_position, target_velocity, work, non_finite, with_angles):
         """First pass of a refresh for environment ``env``: relative state, distance, heading
         and angular rate of each agent into the ``work`` planes ``(WORK_COLUMNS, B, N)``, and
@@ -259,7 +201,7 @@ if numba is not None:
                 work[_ANGLE, env, agent] = np.arctan2(rel_y, rel_x)
         non_finite[env] = not finite
 
-    @_kernel
+    @kernel
     def _measure_env(env, work, noise, noise_scale, noise_keys, with_angles):
         """With sensing noise, after :func:`_geometry_env`: the standard normal draws of
         ``env`` (:mod:`formation_marl.normals` of ``noise_keys`` ``(key, derived key)``, at
@@ -280,7 +222,7 @@ if numba is not None:
                 if with_angles:
                     work[_MEASURED_ANGLE[which], env, agent] = np.arctan2(work[y, env, agent], work[x, env, agent])
 
-    @_kernel
+    @kernel
     def _features_env(
         env, target_acceleration, radii, gaps, omega, with_heading, bound, gains, limits, with_expert,
         work, observations, errors, expert, out_of_bounds, non_finite, with_noise, noise, noise_scale,
@@ -375,7 +317,7 @@ if numba is not None:
         if not finite:
             non_finite[env] = True
 
-    @_kernel
+    @kernel
     def _step_env(
         env, positions, velocities, actions, frenet_actions, limits, dt, old_target_acceleration, omega,
         reward_code, expert, rewards, steps, work, with_disturbance, disturbance,
@@ -414,7 +356,7 @@ if numba is not None:
             positions[env, agent, 1] = position
             velocities[env, agent, 1] = velocity
 
-    @_kernel
+    @kernel
     def _finish_env(
         env, reward_code, weights, errors, non_finite, rewards, out_of_bounds, steps, max_steps, terminated, truncated
     ):  # fmt: skip
@@ -489,7 +431,7 @@ if numba is not None:
         suffix = "parallel" if parallel else "serial"
         first_pass.__name__ = first_pass.__qualname__ = f"first_pass_{suffix}"
         second_pass.__name__ = second_pass.__qualname__ = f"second_pass_{suffix}"
-        return _kernel(first_pass, parallel=parallel), _kernel(second_pass, parallel=parallel)
+        return kernel(first_pass, parallel=parallel), kernel(second_pass, parallel=parallel)
 
     _SERIAL = _make_loops(parallel=False)
     _PARALLEL = _make_loops(parallel=True)
@@ -504,39 +446,13 @@ if numba is not None:
                 out[row, 1] = tangential
 
         expert_rows.__name__ = expert_rows.__qualname__ = f"expert_rows_{'parallel' if parallel else 'serial'}"
-        return _kernel(expert_rows, parallel=parallel)
+        return kernel(expert_rows, parallel=parallel)
 
-    @_kernel
-    def _atan2_loop(y, x, out):
-        """``out = arctan2(y, x)`` as the kernels compute it, for :func:`kernel_angles_are_numpys`."""
-        for index in range(x.shape[0]):
-            out[index] = np.arctan2(y[index], x[index])
 
     _EXPERT_SERIAL = _make_expert(parallel=False)
     _EXPERT_PARALLEL = _make_expert(parallel=True)
 
 
-@functools.lru_cache(maxsize=1)
-def kernel_angles_are_numpys() -> bool:
-    """Whether the kernel's own ``atan2`` gives numpy's ``arctan2`` bit for bit, on probes
-    from 1e-300 to 1e300 in every quadrant, signed zeros and infinities.
-
-    Then the first pass computes each agent's angle itself, in its threads, beside the
-    agent's other geometry; otherwise (a numpy whose ``arctan2`` has a SIMD implementation
-    of its own, e.g. SVML with AVX-512) numpy computes them between the passes, so that
-    both paths keep the same angles to the last bit either way."""
-    if numba is None:
-        return False
-    rng = np.random.default_rng(0)
-    # Ratios near one (where an implementation's polynomial does its work) and far from it.
-    near = rng.normal(size=(2, 20_000))
-    far = rng.choice([-1.0, 1.0], size=(2, 20_000)) * 10.0 ** rng.uniform(-300, 300, size=(2, 20_000))
-    special = np.array([0.0, -0.0, 1.0, -1.0, np.inf, -np.inf, 1e-310, -1e-310])
-    y = np.concatenate([near[0], far[0], np.repeat(special, special.size)])
-    x = np.concatenate([near[1], far[1], np.tile(special, special.size)])
-    compiled = np.empty_like(x)
-    _atan2_loop(y, x, compiled)
-    return bool(np.array_equal(compiled.view(np.uint64), np.arctan2(y, x).view(np.uint64)))
 
 
 @functools.lru_cache(maxsize=16)
@@ -591,7 +507,7 @@ class FusedKernels:
         if numba is None:
             raise ImportError(
                 "backend='numba' needs numba: pip install 'formation-marl[fast]'"
-            ) from _NUMBA_IMPORT_ERROR
+            ) from NUMBA_IMPORT_ERROR
         offsets = layout_offsets(layout)
         if not _is_kernel_layout(offsets):
             raise ValueError(f"fused kernel: layout columns {offsets}, expected {(FIELD_COLUMNS, HEADING_COLUMN)}")

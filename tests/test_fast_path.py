@@ -6,7 +6,7 @@ import pytest
 
 import formation_marl as fm
 from baselines.policies import LimitCycleExpert
-from formation_marl import fused
+from formation_marl import fused, jit
 from formation_marl.simulator import BACKEND_VARIABLE, FormationSimulator, resolve_backend
 
 pytest.importorskip("numba")
@@ -188,6 +188,7 @@ def test_backend_selection(monkeypatch):
     monkeypatch.delenv(BACKEND_VARIABLE)
     with pytest.raises(ValueError, match="backend"):
         fm.batched_env(1, backend="cuda")
+    monkeypatch.setattr(jit, "numba", None)
     monkeypatch.setattr(fused, "numba", None)
     assert resolve_backend("auto") == "numpy"
     with pytest.raises(ImportError, match="fast"):

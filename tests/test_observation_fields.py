@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 import formation_marl as fm
-from formation_marl import formulas, fused
+from formation_marl import formulas, fused, jit
 from formation_marl.controller import ExpertGains, expert_action
 from formation_marl.geometry import compute_geometry
 from formation_marl.observation import (
@@ -168,7 +168,7 @@ def test_every_cached_kernel_is_named_by_the_sources_it_compiles():
     numba = pytest.importorskip("numba")
     dispatchers = [value for value in vars(fused).values() if isinstance(value, numba.core.dispatcher.Dispatcher)]
     dispatchers += [*fused._SERIAL, *fused._PARALLEL, fused._EXPERT_SERIAL, fused._EXPERT_PARALLEL]
-    digested = {Path(module.__file__) for module in fused.KERNEL_SOURCES}
+    digested = {Path(module.__file__) for module in jit.KERNEL_SOURCES}
     assert {Path(formulas.__file__), Path(fm.geometry.__file__), Path(fm.observation.__file__)} <= digested
     for dispatcher in dispatchers:
         function = dispatcher.py_func
@@ -177,7 +177,7 @@ def test_every_cached_kernel_is_named_by_the_sources_it_compiles():
             assert Path(function.__code__.co_filename) in digested, function.__qualname__
             assert isinstance(dispatcher._cache, numba.core.caching.NullCache), function.__qualname__
         else:
-            assert function.__qualname__.endswith("_" + fused.SOURCES_DIGEST), function.__qualname__
+            assert function.__qualname__.endswith("_" + jit.SOURCES_DIGEST), function.__qualname__
 
 
 NEW_FIELD_SCRIPT = textwrap.dedent(
