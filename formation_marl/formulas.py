@@ -42,6 +42,7 @@ __all__ = [
     "imitation_error",
     "local_reward",
     "floor_reward",
+    "log_reward",
     "clip_acceleration",
     "error_components",
     "local_observation",
@@ -109,6 +110,12 @@ def local_reward(
 def floor_reward(reward):
     """``reward`` floored at :data:`MIN_REWARD` (``fmax``: a NaN becomes ``MIN_REWARD`` too)."""
     return np.fmax(reward, MIN_REWARD)
+
+
+def log_reward(reward, floor_squared):
+    """The log reward of a reward ``-c`` (floats or arrays): ``-log(1 + max(c, 0) / floor²)``,
+    close to ``-c / floor²`` near the formation and logarithmic in the cost far from it."""
+    return -np.log1p(np.maximum(-reward, 0.0) / floor_squared)
 
 
 def clip_acceleration(value, limit):

@@ -50,6 +50,7 @@ from formation_marl.formulas import (
     limit_cycle_components,
     local_observation,
     local_reward,
+    log_reward,
     measured_observation_of_angles,
     observed_limit_cycle,
     zero_order_hold,
@@ -133,7 +134,7 @@ class KernelOutputs(NamedTuple):
         errors: ``(5, B, N)``, rows in the order of :data:`formation_marl.formulas.ERROR_NAMES`.
         out_of_bounds: ``(B, N)`` bool, ``ρ > bound``.
         non_finite: ``(B,)`` bool, the state or an output is not finite.
-        rewards: ``(B, N)``, floored at ``MIN_REWARD`` (a step only).
+        rewards: ``(B, N)``, floored at ``MIN_REWARD``, then log-transformed if so configured (a step only).
         terminated, truncated: ``(B,)`` bool (a step only).
     """
 
@@ -167,6 +168,7 @@ if numba is not None:
     _local_reward = inlined_formula(local_reward)
     _clip_acceleration = inlined_formula(clip_acceleration)
     _floor_reward = inlined_formula(floor_reward)
+    _log_reward = inlined_formula(log_reward)
     _fill_normals = inlined_formula(fill_normals)
 
     @kernel
@@ -361,7 +363,8 @@ if numba is not None:
         env, reward_code, weights, errors, non_finite, rewards, out_of_bounds, steps, max_steps, terminated, truncated
     ):  # fmt: skip
         """Turn the step's effort term (or imitation error) into the reward of ``env``, floored
-        at ``MIN_REWARD`` (all of it where the env is not finite); set its episode-end flags."""
+        at ``MIN_REWARD`` (all of it where the env is not finite), then through the log
+        transform when ``weights[4]`` (its floor squared) is not 0; set its episode-end flags."""
         num_agents = rewards.shape[1]
         ended = non_finite[env]
         for agent in range(num_agents):
@@ -371,24 +374,26 @@ if numba is not None:
         if non_finite[env]:
             for agent in range(num_agents):
                 rewards[env, agent] = MIN_REWARD
-            return
-        if reward_code == IMITATION_REWARD:
+        elif reward_code == IMITATION_REWARD:
             for agent in range(num_agents):
                 rewards[env, agent] = _floor_reward(-rewards[env, agent])
-            return
-        total = 0.0
-        for agent in range(num_agents):
-            # Error rows in the order of ERROR_NAMES: radial, gap, prev_gap, rate.
-            reward = _local_reward(
-                errors[0, env, agent], errors[1, env, agent], errors[2, env, agent], errors[3, env, agent],
-                rewards[env, agent], weights[0], weights[1], weights[2], weights[3],
-            )  # fmt: skip
-            rewards[env, agent] = _floor_reward(reward)
-            total += reward
-        if reward_code == TEAM_REWARD:
-            mean = _floor_reward(total / num_agents)
+        else:
+            total = 0.0
             for agent in range(num_agents):
-                rewards[env, agent] = mean
+                # Error rows in the order of ERROR_NAMES: radial, gap, prev_gap, rate.
+                reward = _local_reward(
+                    errors[0, env, agent], errors[1, env, agent], errors[2, env, agent], errors[3, env, agent],
+                    rewards[env, agent], weights[0], weights[1], weights[2], weights[3],
+                )  # fmt: skip
+                rewards[env, agent] = _floor_reward(reward)
+                total += reward
+            if reward_code == TEAM_REWARD:
+                mean = _floor_reward(total / num_agents)
+                for agent in range(num_agents):
+                    rewards[env, agent] = mean
+        if weights[4] != 0.0:
+            for agent in range(num_agents):
+                rewards[env, agent] = _log_reward(rewards[env, agent], weights[4])
 
     def _make_loops(parallel: bool):
         loop_range = numba.prange if parallel else range
@@ -517,7 +522,11 @@ class FusedKernels:
         self.dtype = np.dtype(config.dtype)
         self.radii, self.gaps, self.omega = radii, gaps, config.spec.omega
         self.gains = np.asarray(gains, dtype=np.float64)
-        self.weights = np.array([config.radial_weight, config.gap_weight, config.rate_weight, config.effort_weight])
+        # The reward's weights, then the log transform's floor squared (0: no transform).
+        log_floor_squared = config.reward_log_floor**2 if config.reward_transform == "log" else 0.0
+        self.weights = np.array(
+            [config.radial_weight, config.gap_weight, config.rate_weight, config.effort_weight, log_floor_squared]
+        )
         self.reward_code = REWARD_CODES[config.reward]
         self.with_expert = self.reward_code == IMITATION_REWARD
         self.frenet_actions = config.action_frame == "frenet"

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from formation_marl.formulas import MIN_REWARD
+from formation_marl.formulas import MIN_REWARD, log_reward
 
 __all__ = ["REWARD_TRANSFORMS", "lowest_reward", "transformed_reward"]
 
@@ -26,7 +26,7 @@ def transformed_reward(rewards: Any, transform: str, log_floor: float) -> np.nda
     if transform == "none":
         return rewards
     if transform == "log":
-        return -np.log1p(np.maximum(-rewards, 0.0) / float(log_floor) ** 2)
+        return log_reward(rewards, float(log_floor) ** 2)
     raise ValueError(f"reward transform must be one of {list(REWARD_TRANSFORMS)}, got {transform!r}")
 
 

@@ -466,8 +466,8 @@ class FormationSimulator:
             disturbance = perturbations.step_disturbance(self.rng)
             noise = perturbations.measurement_noise(self.rng)
         if self._kernels is not None:
-            # The fused kernel also counts the step, checks its outputs, floors its rewards
-            # and sets the episode-end flags as it writes them.
+            # The fused kernel also counts the step, checks its outputs, floors and transforms
+            # its rewards and sets the episode-end flags as it writes them.
             new_target_state = self._static_target or self._target_at((self.steps + 1) * self.config.dt)
             outputs = self._kernels.step(
                 self.positions, self.velocities, self.steps, self.expert_cache, actions, self.target_state,
@@ -482,12 +482,11 @@ class FormationSimulator:
             out_of_bounds, non_finite = self._bounds
             non_finite = non_finite | self._non_finite_outputs()
             rewards = floor_reward(np.where(non_finite[:, None], MIN_REWARD, rewards))
-            terminated = out_of_bounds.any(axis=1) | non_finite
-            truncated = (self.steps >= self.config.max_steps) & ~terminated
-        if self.config.reward_transform != "none":
             rewards = transformed_reward(rewards, self.config.reward_transform, self.config.reward_log_floor).astype(
                 rewards.dtype, copy=False
             )
+            terminated = out_of_bounds.any(axis=1) | non_finite
+            truncated = (self.steps >= self.config.max_steps) & ~terminated
         if non_finite.any():
             self._keep_last_finite(non_finite, previous_observations, previous_errors)
         if perturbations is not None and perturbations.delay:
