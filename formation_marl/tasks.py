@@ -39,8 +39,8 @@ def task_id(name: str, version: int = TASK_VERSION) -> str:
 def register_tasks() -> None:
     """Register ``formation_marl/paper-{1,2,3}-v1`` (and the earlier ``-v0``, whose reward is
     the untransformed ``-c``) for ``pettingzoo.make("parallel"|"aec", id)``."""
-    for (name, task_kwargs), version in ((item, version) for item in PAPER_TASKS.items() for version in TASK_VERSIONS):
-        kwargs = {**task_kwargs, **TASK_VERSIONS[version]}
+    for name, version in ((name, version) for name in PAPER_TASKS for version in TASK_VERSIONS):
+        kwargs = {**PAPER_TASKS[name], **TASK_VERSIONS[version]}
         identifier = task_id(name, version)
         if identifier not in pettingzoo.parallel_registry:
             pettingzoo.register(
