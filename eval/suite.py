@@ -9,7 +9,8 @@ random draws cannot move them: episode ``k`` of a task uses its own generator
 ``numpy.random.default_rng([task.seed, k])`` to draw distances uniform in area in the spawn
 annulus, angles uniform, and relative velocities uniform in ``[-initial_speed, initial_speed]²``;
 agents are then labelled counter-clockwise by the paper's rule. Task seeds start at
-1,000,000 (crc32 of the id plus that offset), away from the small seeds used in training.
+1,000,000 (crc32 of the task's first id, ``NAME-v0``, plus that offset, so every version of a
+task has the same starts), away from the small seeds used in training.
 
 | family | ids | what |
 |---|---|---|
@@ -113,7 +114,9 @@ class EvalTask:
     seed: int = field(init=False)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "seed", SEED_OFFSET + zlib.crc32(self.task_id.encode()))
+        # Seeded by the task's first id, so that a new version (a new reward) keeps its starts.
+        first_id = self.task_id.removesuffix(TASK_SUFFIX) + "-v0"
+        object.__setattr__(self, "seed", SEED_OFFSET + zlib.crc32(first_id.encode()))
         if self.start_spread is not None and not 0.0 < self.start_spread < 1.0:
             raise ValueError(f"EvalTask.start_spread must be None or in (0, 1), got {self.start_spread!r}")
 
