@@ -12,6 +12,7 @@ import torch
 pytest.importorskip("benchmarl", reason="BenchMARL is not installed (its own venv: pip install -e '.[benchmarl]')")
 
 from benchmarl.experiment import Experiment  # noqa: E402
+from tensordict import TensorDict  # noqa: E402
 from torchrl.envs.utils import check_env_specs  # noqa: E402
 
 from baselines.learned import TorchMLPPolicy  # noqa: E402
@@ -21,6 +22,7 @@ from train.benchmarl import run as benchmarl_run  # noqa: E402
 from train.benchmarl.config import BenchMARLConfig  # noqa: E402
 from train.benchmarl.run import EXPORT_TOLERANCE, build_experiment, export_difference, export_policy  # noqa: E402
 from train.benchmarl.task import FormationTask, make_task  # noqa: E402
+from train.common.run_logger import RunLogger  # noqa: E402
 from train.common.shell import ConfigError, RunFolder  # noqa: E402
 
 pytestmark = [pytest.mark.benchmarl, pytest.mark.filterwarnings("ignore::DeprecationWarning")]
@@ -140,3 +142,22 @@ def test_a_diverged_run_says_so_and_names_its_last_finite_snapshot(tmp_path, mon
     with pytest.raises(RuntimeError, match=r"training diverged: .* the last finite policy is .*step_0000000000\.pt"):
         benchmarl_run.train_benchmarl(config, folder, show_progress=False)
     assert (tmp_path / "run" / "snapshots" / "step_0000000000.pt").is_file()
+
+
+def test_reward_scale_reaches_the_learner_and_not_the_logs(tmp_path):
+    config = _config(reward_scale=0.25)
+    folder = RunFolder(str(tmp_path / "run"))
+    folder.start("benchmarl", config, [])
+    logger = RunLogger(folder, benchmarl_run.LOG_COLUMNS)
+    callback = benchmarl_run._RunCallback(config, folder, logger, 6)
+    reward = -torch.arange(2 * 3 * 6, dtype=torch.float32).reshape(2, 3, 6, 1)
+    done = torch.tensor([[False, True, False], [True, False, False]]).unsqueeze(-1)
+    batch = TensorDict({"next": {"agent": {"reward": reward.clone(), "episode_reward": reward.clone()},
+                                 "done": done}}, batch_size=[2, 3])
+    callback.on_batch_collected(batch)
+    logger.close()
+    # BenchMARL computes advantages from the batch after this callback: they see the scaled reward.
+    assert torch.equal(batch["next", "agent", "reward"], reward * 0.25)
+    assert callback.batch_values["charts/mean_reward"] == pytest.approx(float(reward.mean()))
+    assert callback.batch_values["charts/episode_reward_mean"] == pytest.approx(
+        float(reward.mean(-2).squeeze(-1)[done.squeeze(-1)].mean()))

@@ -64,6 +64,10 @@ class BenchMARLConfig(NetworkConfig):
     """Expert episodes of ``horizon`` steps whose observations fit the normaliser (0: no normaliser)."""
     reward_transform: str = choice("log", REWARD_TRANSFORMS)
     """The env's ``reward_transform``: ``log`` (the env's default, ``-log(1 + c/0.05²)`` of the cost ``c``) or ``none`` (``-c``)."""
+    reward_scale: float = number(1.0, above=0)
+    """The env's rewards are multiplied by this before BenchMARL's learner sees them (advantages,
+    value targets); logs and evaluations stay in the env's units. MAPPO's and IPPO's advantages
+    are not normalised, so this sets the scale of their critic's targets and of the policy gradient."""
     backend: str = choice("numpy", ("numpy", "numba", "auto"))
     """The simulator's backend: ``numpy`` (its threads do not contend with torch's), ``numba`` or ``auto``."""
     experiment_file: Optional[str] = None

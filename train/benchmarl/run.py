@@ -221,6 +221,10 @@ class _RunCallback(Callback):
         returns = batch["next", GROUP, "episode_reward"].mean(-2).squeeze(-1)[done]
         self.batch_values = {"charts/mean_reward": float(reward.mean()),
                              "charts/episode_reward_mean": float(returns.mean()) if returns.numel() else None}
+        # BenchMARL calls this before the algorithm computes advantages from the batch, so
+        # only the learner sees the scaled reward (BenchMARL logged the batch just before).
+        if self.config.reward_scale != 1.0:
+            batch.set_(("next", GROUP, "reward"), reward * self.config.reward_scale)
 
     def on_train_end(self, training_td: Any, group: str) -> None:
         losses = {f"losses/{name}": float(training_td[name].mean()) for name in LOSS_COLUMNS if name in training_td.keys()}
