@@ -482,9 +482,10 @@ class FormationSimulator:
             out_of_bounds, non_finite = self._bounds
             non_finite = non_finite | self._non_finite_outputs()
             rewards = floor_reward(np.where(non_finite[:, None], MIN_REWARD, rewards))
-            rewards = transformed_reward(rewards, self.config.reward_transform, self.config.reward_log_floor).astype(
-                rewards.dtype, copy=False
-            )
+            if self.config.reward_transform != "none":
+                rewards = transformed_reward(rewards, self.config.reward_transform, self.config.reward_log_floor).astype(
+                    rewards.dtype, copy=False
+                )
             terminated = out_of_bounds.any(axis=1) | non_finite
             truncated = (self.steps >= self.config.max_steps) & ~terminated
         if non_finite.any():
