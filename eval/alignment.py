@@ -44,7 +44,7 @@ DEFAULT_LADDER = ("zero", "scaled-expert:0.5", "scaled-expert:0.8", "scaled-expe
                   "expert", "predictive-expert", "fitted-law", "fitted-law-alternating")
 # The EnvConfig fields that define the reward; the others belong to the task.
 REWARD_FIELDS = ("reward", "radial_weight", "gap_weight", "rate_weight", "effort_weight", "reward_transform",
-                 "reward_log_floor")
+                 "reward_log_floor", "termination_reward")
 
 
 @dataclass(frozen=True)

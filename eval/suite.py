@@ -371,8 +371,8 @@ def get_task(task_id: str) -> EvalTask:
         renamed = f"{task_id[:-3]}{TASK_SUFFIX}" if task_id.endswith("-v0") else None
         if renamed in TASKS:
             raise UnknownTaskError(
-                f"task {task_id!r} is now {renamed!r}: the default reward became the log reward (same formation, "
-                "starts and scores)"
+                f"task {task_id!r} is now {renamed!r}: the default reward became the log reward, and an early end "
+                "pays its last reward for every step left (same formation, starts and scores)"
             ) from None
         raise UnknownTaskError(
             f"unknown task {task_id!r}; known tasks: {', '.join(TASKS)}; suites: {', '.join(SUITES)}"

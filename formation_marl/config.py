@@ -17,7 +17,7 @@ from formation_marl.perturbations import (
     check_disturbance,
     check_observation_delay,
 )
-from formation_marl.reward_shaping import REWARD_TRANSFORMS
+from formation_marl.reward_shaping import REWARD_TRANSFORMS, TERMINATION_REWARDS
 from formation_marl.spec import FormationSpec, make_formation
 from formation_marl.targets import Target, make_target
 from formation_marl.validation import is_integer, is_real_number, positive_number
@@ -74,6 +74,12 @@ class EnvConfig:
             score's log scale does; ``"none"``: the reward is ``-c`` (the ``-v0`` tasks).
         reward_log_floor: the cost scale ``f > 0`` of the log transform: below ``c = f²`` the
             reward is close to ``-c / f²``.
+        termination_reward: ``"frozen"`` (default): the step that ends an episode early (an
+            agent beyond ``bound``, or a non-finite state) pays its reward once for itself and
+            once for every step left before ``max_steps``, as if the state froze there, which
+            is how the score counts an episode that ends early; so leaving the bound never
+            shortens a run of negative rewards. ``"step"``: that step pays its own reward
+            only (the ``-v0`` tasks).
         spawn_radius: random starts place agents at a distance in ``[min, max]`` of the
             target (uniform in area); ``min`` is the minimum start distance to the target.
         initial_speed: random starts draw each velocity component relative to the target
@@ -117,6 +123,7 @@ class EnvConfig:
     effort_weight: float = 0.01
     reward_transform: str = "log"
     reward_log_floor: float = 0.05
+    termination_reward: str = "frozen"
     spawn_radius: Tuple[float, float] = (0.5, 3.0)
     initial_speed: float = 0.5
     bound: float = 50.0
@@ -152,6 +159,7 @@ class EnvConfig:
         _choice("action_frame", self.action_frame, ACTION_FRAMES)
         _choice("reward", self.reward, REWARD_MODES)
         _choice("reward_transform", self.reward_transform, REWARD_TRANSFORMS)
+        _choice("termination_reward", self.termination_reward, TERMINATION_REWARDS)
         _choice("render_mode", self.render_mode, RENDER_MODES)
         _choice("dtype", self.dtype, DTYPES)
         _choice("backend", self.backend, BACKENDS)

@@ -4,6 +4,12 @@ The env's reward is minus a cost ``c >= 0`` (weighted squared errors and excess 
 ``log`` transform is ``-log(1 + c / floor²)``: near the formation (``c << floor²``) it is the
 cost itself over ``floor²``, and far from it halving the cost pays the same whatever its size,
 as the score's log scale does.
+
+An episode that ends early (an agent beyond the bound, a non-finite state) is scored as if
+its last state stayed for the rest of the episode; under ``termination_reward = "frozen"``
+its last step's reward counts that way too (:func:`with_frozen_termination`), so that a
+learner cannot trade a short flight out of bounds for the negative rewards it would have
+collected by staying.
 """
 
 from __future__ import annotations
@@ -14,9 +20,10 @@ import numpy as np
 
 from formation_marl.formulas import MIN_REWARD, log_reward
 
-__all__ = ["REWARD_TRANSFORMS", "lowest_reward", "transformed_reward"]
+__all__ = ["REWARD_TRANSFORMS", "TERMINATION_REWARDS", "lowest_reward", "transformed_reward", "with_frozen_termination"]
 
 REWARD_TRANSFORMS = ("none", "log")
+TERMINATION_REWARDS = ("frozen", "step")
 
 
 def transformed_reward(rewards: Any, transform: str, log_floor: float) -> np.ndarray:
@@ -34,3 +41,13 @@ def lowest_reward(transform: str, log_floor: float) -> float:
     """The reward of a step that overflowed (``MIN_REWARD``, the floor of every reward, under
     ``transform``): no finite outcome has a lower one."""
     return float(transformed_reward(MIN_REWARD, transform, log_floor))
+
+
+def with_frozen_termination(rewards: np.ndarray, terminated: np.ndarray, steps_left: np.ndarray) -> np.ndarray:
+    """``rewards`` ``(B, N)`` where each terminated row ``(B,)`` pays its step's reward once
+    more for each of its ``steps_left`` ``(B,)`` steps before the episode's end (a new array
+    where any row terminated, else ``rewards`` itself)."""
+    if not terminated.any():
+        return rewards
+    repeats = np.where(terminated, 1 + np.maximum(steps_left, 0), 1).astype(rewards.dtype)
+    return rewards * repeats[:, None]

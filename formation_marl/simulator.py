@@ -63,7 +63,7 @@ from formation_marl.geometry import (
 from formation_marl.observation import ObservationLayout, build_measured_observations, build_observations
 from formation_marl.perturbations import MeasurementDraws, Perturbations
 from formation_marl.planes import lazy_zeros
-from formation_marl.reward_shaping import transformed_reward
+from formation_marl.reward_shaping import transformed_reward, with_frozen_termination
 from formation_marl.starts import label_by_paper_rule, random_relative_start
 from formation_marl.targets import StaticTarget
 from formation_marl.validation import as_real_array, is_integer
@@ -488,6 +488,8 @@ class FormationSimulator:
                 )
             terminated = out_of_bounds.any(axis=1) | non_finite
             truncated = (self.steps >= self.config.max_steps) & ~terminated
+        if self.config.termination_reward == "frozen":
+            rewards = with_frozen_termination(rewards, terminated, self.config.max_steps - self.steps)
         if non_finite.any():
             self._keep_last_finite(non_finite, previous_observations, previous_errors)
         if perturbations is not None and perturbations.delay:

@@ -26,8 +26,9 @@ NAMESPACE = "formation_marl"
 # not depend on the reward, so a task keeps its scores across versions.
 TASK_VERSION = 1
 # What each version sets on top of the task's own fields: v0 is the untransformed reward
-# ``-c``, v1 the log reward ``-log(1 + c / 0.05²)`` (EnvConfig's default).
-TASK_VERSIONS: Dict[int, Dict[str, Any]] = {0: {"reward_transform": "none"}, 1: {}}
+# ``-c`` with no charge for ending early, v1 EnvConfig's defaults: the log reward
+# ``-log(1 + c / 0.05²)``, and an early end paying its last reward for every step left.
+TASK_VERSIONS: Dict[int, Dict[str, Any]] = {0: {"reward_transform": "none", "termination_reward": "step"}, 1: {}}
 # The end of every current task id (``paper-1-v1``, ``random-n8-v1``, ...).
 TASK_SUFFIX = f"-v{TASK_VERSION}"
 

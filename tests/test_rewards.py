@@ -284,17 +284,61 @@ def test_the_default_log_reward_is_minus_log_one_plus_the_cost_over_the_floor_sq
     np.testing.assert_allclose(rewards, -np.log1p(cost / (0.05 if floor is None else floor) ** 2), rtol=1e-12)
 
 
-def test_an_env_built_without_reward_fields_has_the_log_reward_with_floor_0_05():
+def test_an_env_built_without_reward_fields_has_the_log_reward_with_floor_0_05_and_the_frozen_end():
     config = fm.EnvConfig()
-    assert (config.reward_transform, config.reward_log_floor) == ("log", 0.05)
+    assert (config.reward_transform, config.reward_log_floor, config.termination_reward) == ("log", 0.05, "frozen")
+
+
+def fly_out_rollout(backend, termination_reward, max_steps=300):
+    """Rewards ``(T, 3, N)``, terminated flags ``(T, 3)`` and each row's step count before each
+    step ``(T, 3)`` of a batch where agent 0 of rows 0 and 1 accelerates outward at full
+    thrust, until both rows have left the bound once (rows reset on their own as they end)."""
+    env = fm.batched_env(3, formation="paper-1", backend=backend, max_steps=max_steps, termination_reward=termination_reward)
+    env.reset(seed=2)
+    actions = np.zeros((3, 6, 2))
+    actions[:2, 0, 0] = env.config.max_acceleration  # the Frenet frame's first axis points away from the target
+    rewards, terminated, steps = [], [], []
+    while not terminated or not np.any(terminated, axis=0)[:2].all():
+        steps.append(env.steps.copy())
+        _, step_rewards, step_terminated, _, _ = env.step(actions)
+        rewards.append(step_rewards)
+        terminated.append(step_terminated)
+        if len(rewards) > max_steps:
+            raise AssertionError("the flying agents never left the bound")
+    return np.array(rewards), np.array(terminated), np.array(steps)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_an_early_end_pays_its_last_reward_for_every_step_left(backend):
+    frozen, ended, steps = fly_out_rollout(backend, "frozen")
+    step, step_ended, _ = fly_out_rollout(backend, "step")
+    np.testing.assert_array_equal(ended, step_ended)
+    np.testing.assert_array_equal(frozen[~ended], step[~ended])
+    for step_index, row in zip(*np.nonzero(ended)):
+        steps_left = 300 - (steps[step_index, row] + 1)
+        assert steps_left > 0
+        np.testing.assert_array_equal(frozen[step_index, row], step[step_index, row] * (1 + steps_left))
+    assert ended[:, :2].any(axis=0).all() and not ended[:, 2].any()
+
+
+def test_leaving_the_bound_does_not_pay_more_than_staying_still():
+    # Under "step" rewards a flight out of bounds ends a run of negative rewards early; the
+    # frozen end charges the rest of the episode, as the score does.
+    frozen, ended, _ = fly_out_rollout("numpy", "frozen")
+    step, _, _ = fly_out_rollout("numpy", "step")
+    first_end = int(np.argmax(ended[:, 0]))
+    flight = slice(0, first_end + 1)
+    still_return = frozen[:, 2].mean(axis=-1).sum() * 300 / len(frozen)
+    assert step[flight, 0].mean(axis=-1).sum() > still_return > frozen[flight, 0].mean(axis=-1).sum()
 
 
 @pytest.mark.parametrize("name", list(fm.PAPER_TASKS))
-def test_the_v0_tasks_keep_the_untransformed_reward_and_the_v1_tasks_have_the_log_reward(name):
+def test_the_v0_tasks_keep_the_former_reward_and_the_v1_tasks_have_the_log_reward_and_the_frozen_end(name):
     old, new = (pettingzoo.make("parallel", fm.task_id(name, version)) for version in (0, 1))
     assert fm.task_id(name) == f"formation_marl/{name}-v1"
     assert (old.config.reward_transform, new.config.reward_transform) == ("none", "log")
-    assert dataclasses.replace(old.config, reward_transform="log") == new.config
+    assert (old.config.termination_reward, new.config.termination_reward) == ("step", "frozen")
+    assert dataclasses.replace(old.config, reward_transform="log", termination_reward="frozen") == new.config
     actions = {agent: np.array([0.3, -0.2]) for agent in new.possible_agents}
     old.reset(seed=4)
     new.reset(seed=4)

@@ -116,9 +116,11 @@ def test_agents_on_one_ray_and_coincident_agents_stay_finite(backend):
         assert not infos["non_finite"].any()
 
 
-def blow_up_reward(config, dtype):
-    """``MIN_REWARD`` under the config's reward transform, in the rewards' dtype."""
-    return np.asarray(lowest_reward(config.reward_transform, config.reward_log_floor)).astype(dtype)
+def blow_up_reward(config, dtype, steps_left):
+    """``MIN_REWARD`` under the config's reward transform, in the rewards' dtype, paid for the
+    step and each of its ``steps_left`` (the frozen end of an episode)."""
+    lowest = np.asarray(lowest_reward(config.reward_transform, config.reward_log_floor)).astype(dtype)
+    return lowest * np.asarray(1 + steps_left, dtype=dtype)
 
 
 OVERFLOW_CONFIGS: List[Dict[str, Any]] = [
@@ -147,7 +149,7 @@ def test_overflow_terminates_with_the_last_finite_observation(backend, config):
         np.testing.assert_array_equal(infos["final_observation"], before)
         for key in ERROR_KEYS:
             np.testing.assert_array_equal(infos[key], before_errors[key])
-        np.testing.assert_array_equal(rewards, blow_up_reward(env.config, rewards.dtype))
+        np.testing.assert_array_equal(rewards, blow_up_reward(env.config, rewards.dtype, env.config.max_steps - 1))
         # The auto-reset started a fresh, finite episode.
         assert (env.steps == 0).all() and np.isfinite(env.positions).all()
 
@@ -161,7 +163,8 @@ def test_pettingzoo_and_sb3_report_overflow_without_non_finite_values(backend):
     last, rewards, terminations, truncations, infos = env.step(actions)
     for agent in env.possible_agents:
         np.testing.assert_array_equal(last[agent], observations[agent])
-        assert rewards[agent] == lowest_reward("log", 0.05) and terminations[agent] and not truncations[agent]
+        assert rewards[agent] == lowest_reward("log", 0.05) * env.config.max_steps
+        assert terminations[agent] and not truncations[agent]
         assert infos[agent]["termination"] == TerminationCause.NON_FINITE
         assert all(np.isfinite(value) for value in infos[agent].values())
     assert env.agents == []
@@ -181,7 +184,7 @@ def test_rewards_are_floored_and_finite_in_float32(backend):
     env.reset(seed=0)
     observations, rewards, terminated, _, infos = env.step(np.full((1, 6, 2), 1e200))
     assert_all_finite(observations, rewards, infos)
-    np.testing.assert_array_equal(rewards, blow_up_reward(env.config, rewards.dtype))
+    np.testing.assert_array_equal(rewards, blow_up_reward(env.config, rewards.dtype, 0))
     assert not infos["non_finite"].any() and not terminated.any()
     assert np.isfinite(rewards.astype(np.float32)).all()
 

@@ -6,7 +6,7 @@ import os
 from dataclasses import dataclass, field
 from typing import ClassVar, List, Mapping, Optional
 
-from formation_marl.reward_shaping import REWARD_TRANSFORMS
+from formation_marl.reward_shaping import REWARD_TRANSFORMS, TERMINATION_REWARDS
 from train.common.config import ConfigError, NetworkConfig, choice, integer, integers, number
 from train.data.family import (
     FAMILIES,
@@ -64,6 +64,9 @@ class BenchMARLConfig(NetworkConfig):
     """Expert episodes of ``horizon`` steps whose observations fit the normaliser (0: no normaliser)."""
     reward_transform: str = choice("log", REWARD_TRANSFORMS)
     """The env's ``reward_transform``: ``log`` (the env's default, ``-log(1 + c/0.05²)`` of the cost ``c``) or ``none`` (``-c``)."""
+    termination_reward: str = choice("frozen", TERMINATION_REWARDS)
+    """The env's ``termination_reward``: ``frozen`` (the env's default: a step that ends an episode
+    early pays its reward for every step left) or ``step`` (its own reward only)."""
     reward_scale: float = number(1.0, above=0)
     """The env's rewards are multiplied by this before BenchMARL's learner sees them (advantages,
     value targets); logs and evaluations stay in the env's units. MAPPO's and IPPO's advantages

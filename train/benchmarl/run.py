@@ -89,9 +89,10 @@ def build_experiment(config: BenchMARLConfig, save_folder: str, callbacks: List[
     """The BenchMARL experiment of ``config``, logging into ``save_folder``."""
     env_configs = [{"formation": scenario.formation, "target": scenario.target, "max_steps": config.horizon,
                     "initial_speed": scenario.initial_speed, "backend": config.backend,
-                    "reward_transform": config.reward_transform}
+                    "reward_transform": config.reward_transform, "termination_reward": config.termination_reward}
                    for scenario in config.scenarios()]
-    normaliser = fit_normaliser(config, {"backend": config.backend, "reward_transform": config.reward_transform})
+    normaliser = fit_normaliser(config, {"backend": config.backend, "reward_transform": config.reward_transform,
+                                         "termination_reward": config.termination_reward})
     if config.family is None:
         task = make_task(config.name, env_configs[0], normaliser)
     else:
