@@ -20,7 +20,7 @@ from eval.suite import DEFAULT_SUITE, get_task  # noqa: E402
 from formation_marl_cli.main import main as formation_marl  # noqa: E402
 from train.benchmarl import run as benchmarl_run  # noqa: E402
 from train.benchmarl.config import BenchMARLConfig  # noqa: E402
-from train.benchmarl.run import EXPORT_TOLERANCE, build_experiment, export_difference, export_policy  # noqa: E402
+from train.benchmarl.run import EXPORT_TOLERANCE, build_experiment, export_difference, export_network, export_policy  # noqa: E402
 from train.benchmarl.task import FormationTask, make_task  # noqa: E402
 from train.common.run_logger import RunLogger  # noqa: E402
 from train.common.shell import ConfigError, RunFolder  # noqa: E402
@@ -161,3 +161,21 @@ def test_reward_scale_reaches_the_learner_and_not_the_logs(tmp_path):
     assert callback.batch_values["charts/mean_reward"] == pytest.approx(float(reward.mean()))
     assert callback.batch_values["charts/episode_reward_mean"] == pytest.approx(
         float(reward.mean(-2).squeeze(-1)[done.squeeze(-1)].mean()))
+
+
+def test_actor_output_gain_scales_the_actors_output_layer_and_nothing_else(tmp_path):
+    plain, scaled = (export_network(build_experiment(_config(seed=5, actor_output_gain=gain), str(tmp_path),
+                                                     []))[0].state_dict() for gain in (None, 0.01))
+    assert plain.keys() == scaled.keys()
+    for name in plain:
+        factor = 0.01 if name.startswith("4.") else 1.0  # 4: the output layer of the 16-16 actor
+        torch.testing.assert_close(scaled[name], plain[name] * factor, rtol=1e-6, atol=0.0)
+
+
+def test_normalize_advantage_reaches_the_ppo_loss_and_is_refused_off_policy(tmp_path):
+    for algorithm in ("mappo", "ippo"):
+        for flag in (False, True):
+            experiment = build_experiment(_config(algorithm=algorithm, normalize_advantage=flag), str(tmp_path), [])
+            assert [loss.normalize_advantage for loss in experiment.losses.values()] == [flag]
+    with pytest.raises(ConfigError, match="normalize_advantage: only mappo and ippo have advantages, not masac"):
+        _config(algorithm="masac", normalize_advantage=True)

@@ -56,6 +56,14 @@ class BenchMARLConfig(NetworkConfig):
     """Hidden widths of the actor and the critic (BenchMARL's ``MlpConfig.num_cells``)."""
     learning_rate: Optional[float] = number(None, above=0, optional=True)
     """Adam's learning rate; None: BenchMARL's experiment default (5e-5)."""
+    normalize_advantage: bool = False
+    """MAPPO and IPPO: standardise each minibatch's advantages (TorchRL's ``ClipPPOLoss`` option,
+    which BenchMARL leaves off), so that the policy step does not depend on the reward's scale
+    and offset; other algorithms refuse it."""
+    actor_output_gain: Optional[float] = number(None, above=0, optional=True)
+    """The actor's output layer (weights and bias) is multiplied by this before training: 0.01
+    starts from a policy that acts near zero and has the spread of ``algorithm.scale_mapping``'s
+    bias, as SB3's PPO starts; None: BenchMARL's initialisation (a random feedback law)."""
     evaluation_every_frames: int = integer(120_000, minimum=1)
     """Frames between BenchMARL's evaluations, each also a policy snapshot (a multiple of ``frames_per_batch``)."""
     evaluation_episodes: int = integer(8, minimum=1)
@@ -97,6 +105,8 @@ class BenchMARLConfig(NetworkConfig):
         if self.evaluation_every_frames % self.frames_per_batch:
             raise ConfigError(f"evaluation_every_frames ({self.evaluation_every_frames}) must be a multiple of frames_per_batch "
                               f"({self.frames_per_batch})")
+        if self.normalize_advantage and self.algorithm not in ("mappo", "ippo"):
+            raise ConfigError(f"normalize_advantage: only mappo and ippo have advantages, not {self.algorithm}")
         for name in ("experiment_file", "algorithm_file", "model_file", "critic_model_file"):
             path = getattr(self, name)
             if path is not None and not os.path.isfile(path):

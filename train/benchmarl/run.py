@@ -34,7 +34,7 @@ from train.common.shell import ConfigError, RunFolder
 from train.data.family import START_ROUNDS
 from train.data.normaliser_fit import fit_expert_normaliser
 
-__all__ = ["train_benchmarl", "build_experiment", "export_policy", "fit_normaliser", "EXPORT_TOLERANCE"]
+__all__ = ["train_benchmarl", "build_experiment", "export_policy", "fit_normaliser", "scale_actor_output", "EXPORT_TOLERANCE"]
 
 # The checkpoint normalises in float64 and the actor in float32: their actions differ by the
 # float32 rounding of the input times the network's gain (and TorchRL's tanh clamp, 1e-6).
@@ -124,8 +124,14 @@ def build_experiment(config: BenchMARLConfig, save_folder: str, callbacks: List[
     if not experiment.share_policy_params:
         raise ConfigError("overrides: experiment.share_policy_params must stay true (the checkpoint is one network "
                           "shared by every agent)")
-    return Experiment(task=task, algorithm_config=algorithm, model_config=model, critic_model_config=critic_model,
-                      seed=config.seed, config=experiment, callbacks=callbacks)
+    built = Experiment(task=task, algorithm_config=algorithm, model_config=model, critic_model_config=critic_model,
+                       seed=config.seed, config=experiment, callbacks=callbacks)
+    if config.actor_output_gain is not None:
+        scale_actor_output(built, config.actor_output_gain)
+    if config.normalize_advantage:
+        for loss in built.losses.values():
+            loss.normalize_advantage = True
+    return built
 
 
 # ---------------------------------------------------------------------------- export
@@ -135,6 +141,17 @@ def _actor_network(experiment: Experiment) -> Tuple[Any, bool]:
     algorithm = experiment.algorithm_config
     squashed = bool(getattr(algorithm, "use_tanh_normal", getattr(algorithm, "use_tanh_mapping", False)))
     return actor.mlp, squashed
+
+
+def scale_actor_output(experiment: Experiment, gain: float) -> None:
+    """Multiply the actor's output layer, weights and bias, by ``gain`` in place (its optimiser
+    keeps the same tensors)."""
+    network, _ = _actor_network(experiment)
+    output = str(2 * len(experiment.model_config.num_cells))
+    with torch.no_grad():
+        for (layer, _), value in network.params.items(include_nested=True, leaves_only=True):
+            if layer == output:
+                value.mul_(gain)
 
 
 def export_network(experiment: Experiment) -> Tuple[torch.nn.Sequential, List[int], str]:
