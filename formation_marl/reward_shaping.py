@@ -38,8 +38,9 @@ def transformed_reward(rewards: Any, transform: str, log_floor: float) -> np.nda
 
 
 def lowest_reward(transform: str, log_floor: float) -> float:
-    """The reward of a step that overflowed (``MIN_REWARD``, the floor of every reward, under
-    ``transform``): no finite outcome has a lower one."""
+    """The reward of a step that overflowed (``MIN_REWARD``, the floor of every step's reward,
+    under ``transform``): no finite outcome of one step has a lower one. Under the frozen end
+    (:func:`with_frozen_termination`) the step that overflows pays it once per step left too."""
     return float(transformed_reward(MIN_REWARD, transform, log_floor))
 
 
