@@ -87,12 +87,12 @@ def fit_normaliser(config: BenchMARLConfig, env_config: Dict[str, Any]) -> Optio
 
 def build_experiment(config: BenchMARLConfig, save_folder: str, callbacks: List[Callback]) -> Experiment:
     """The BenchMARL experiment of ``config``, logging into ``save_folder``."""
+    shared = {"backend": config.backend, "reward_transform": config.reward_transform,
+              "termination_reward": config.termination_reward}
     env_configs = [{"formation": scenario.formation, "target": scenario.target, "max_steps": config.horizon,
-                    "initial_speed": scenario.initial_speed, "backend": config.backend,
-                    "reward_transform": config.reward_transform, "termination_reward": config.termination_reward}
+                    "initial_speed": scenario.initial_speed, **shared}
                    for scenario in config.scenarios()]
-    normaliser = fit_normaliser(config, {"backend": config.backend, "reward_transform": config.reward_transform,
-                                         "termination_reward": config.termination_reward})
+    normaliser = fit_normaliser(config, shared)
     if config.family is None:
         task = make_task(config.name, env_configs[0], normaliser)
     else:
