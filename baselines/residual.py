@@ -6,6 +6,8 @@ correction a ``.pt`` network of :class:`baselines.learned.TorchMLPPolicy`; the f
 
 from __future__ import annotations
 
+from typing import Optional
+
 import numpy as np
 
 from baselines.checkpoints import (
@@ -20,7 +22,7 @@ from formation_marl import ObservationLayout
 from formation_marl.controller import ExpertGains
 from formation_marl.prediction import law_action
 
-__all__ = ["correction_gate", "ResidualPolicy", "load_torch_policy"]
+__all__ = ["correction_gate", "residual_action", "ResidualPolicy", "load_torch_policy"]
 
 
 def correction_gate(observations: np.ndarray, layout: ObservationLayout, scale: float) -> np.ndarray:
@@ -32,6 +34,14 @@ def correction_gate(observations: np.ndarray, layout: ObservationLayout, scale: 
     gap_prev = layout.get(observations, "gap_prev") - layout.get(observations, "desired_gap_prev")
     rate = layout.get(observations, "angular_rate") - layout.get(observations, "desired_rate")
     return np.tanh(np.sqrt(radial ** 2 + gap_next ** 2 + gap_prev ** 2 + rate ** 2) / scale)
+
+
+def residual_action(observations: np.ndarray, layout: ObservationLayout, gains: ExpertGains, law: str,
+                    dt: Optional[float], gate_scale: float, correction: np.ndarray) -> np.ndarray:
+    """The executed Frenet-frame action ``(..., 2)`` of a residual policy: the law's action plus
+    ``correction`` ``(..., 2)`` times :func:`correction_gate`."""
+    gate = correction_gate(observations, layout, gate_scale)
+    return law_action(observations, layout, gains, law, dt) + gate[..., None] * correction
 
 
 class ResidualPolicy(TorchMLPPolicy):
@@ -65,9 +75,8 @@ class ResidualPolicy(TorchMLPPolicy):
 
     def act(self, observations: np.ndarray) -> np.ndarray:
         observations = np.asarray(observations, dtype=np.float64)
-        gate = correction_gate(observations, self.layout, self.gate_scale)
-        base = law_action(observations, self.layout, self.gains, self.law, self.dt)
-        return base + gate[..., None] * super().act(observations)
+        return residual_action(observations, self.layout, self.gains, self.law, self.dt, self.gate_scale,
+                               super().act(observations))
 
 
 def load_torch_policy(path: str, obs_dim: int) -> TorchMLPPolicy:

@@ -1,6 +1,6 @@
 """Chaos: training runs SIGKILLed at seeded random points and resumed with
 ``formation-marl train --resume`` end with the weights of an uninterrupted run (BC, DAgger,
-PPO, offline promise an exact resume); a kill while a checkpoint is written leaves the previous
+PPO, offline and evolution strategies promise an exact resume); a kill while a checkpoint is written leaves the previous
 one usable. RLlib's faults (a lost env runner, the whole run killed) are in
 ``tests/test_rllib_chaos.py`` in the ``[rllib]`` venv.
 
@@ -34,9 +34,13 @@ TRAINERS = {
     "ppo": ["--task", "paper-1", "--timesteps", "40000", "--num-envs", "4", "--n-steps", "64", "--batch-size", "512",
             "--n-epochs", "2", "--hidden-sizes", "16", "--horizon", "60", "--checkpoint-every-agent-steps", "3000",
             "--snapshot-every-agent-steps", "0", "--seed", "5"],
+    "es": ["--formations", "3", "--large-agent-counts", "--alternating-formations", "1", "--formations-per-generation",
+           "2", "--episodes", "2", "--horizon", "40", "--population", "3", "--hidden-sizes", "8", "--generations", "40",
+           "--checkpoint-every-generations", "3", "--snapshot-every-generations", "10", "--selection-formations", "2",
+           "--selection-agent-counts", "--selection-episodes", "2", "--seed", "5"],
 }
 # The log row a kill waits for, as a fraction of the run's last step (drawn from a seeded generator).
-LAST_STEP = {"bc": 3000, "dagger": 3000, "ppo": 40000}
+LAST_STEP = {"bc": 3000, "dagger": 3000, "ppo": 40000, "es": 40}
 
 
 def _command(*arguments: str) -> List[str]:

@@ -40,6 +40,8 @@ TRAINERS = (
                       "offline RL or BC from a data set's executed actions (bc, td3+bc, iql)"),
     RegisteredTrainer("gains", "train.gains.trainer", "GAINS_TRAINER",
                       "the paper's law with its gains fitted on training formations"),
+    RegisteredTrainer("es", "train.es.trainer", "ES_TRAINER",
+                      "evolution strategies on a correction to the law, climbing the evaluation's score"),
 )
 _BY_NAME = {entry.name: entry for entry in TRAINERS}
 

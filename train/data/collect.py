@@ -26,6 +26,7 @@ from formation_marl.controller import ExpertGains
 from formation_marl.metrics import formation_error, formation_errors, winding_number
 from formation_marl.observation import ObservationLayout
 from formation_marl.prediction import EXPERT_LAWS, law_action
+from formation_marl.validation import is_integer
 from train.data.family import TrainingScenario, reset_seed, scenario_starts, seed_stream
 
 __all__ = ["Episode", "Behaviour", "TEACHERS", "FRENET_LAYOUT", "teacher_actions", "flat_rows", "collect", "zero_behaviour",
@@ -110,12 +111,20 @@ def scenario_simulator(scenario: TrainingScenario, horizon: int, episodes: int, 
     return FormationSimulator(int(episodes), scenario.env_config(horizon, **overrides), autoreset=False)
 
 
-def _reset(simulator: FormationSimulator, scenario: TrainingScenario, seed: int, round_index: int) -> np.ndarray:
-    starts = scenario_starts(scenario, simulator.config, seed, simulator.num_envs, round_index)
-    if starts is None:
+def _reset(simulator: FormationSimulator, scenario: TrainingScenario, seed: int, round_index: int,
+           repeats: int = 1) -> np.ndarray:
+    episodes = simulator.num_envs // repeats
+    starts = scenario_starts(scenario, simulator.config, seed, episodes, round_index)
+    if starts is None and repeats == 1:
         observations, _ = simulator.reset(seed=reset_seed(scenario, seed, round_index))
-    else:
-        observations, _ = simulator.reset(options={"positions": starts[0], "velocities": starts[1]})
+        return observations
+    if starts is None:
+        # The random starts of ``episodes`` rows, drawn as a simulator of that many rows draws them.
+        probe = FormationSimulator(episodes, simulator.config, autoreset=False)
+        probe.reset(seed=reset_seed(scenario, seed, round_index))
+        starts = probe.positions, probe.velocities
+    positions, velocities = (np.tile(values, (repeats, 1, 1)) for values in starts)
+    observations, _ = simulator.reset(options={"positions": positions, "velocities": velocities})
     return observations
 
 
@@ -228,13 +237,19 @@ class ClosedLoopOutcome:
 
 
 def closed_loop_outcomes(scenario: TrainingScenario, horizon: int, episodes: int, seed: int, round_index: int,
-                         learner: Optional[Learner] = None) -> ClosedLoopOutcome:
+                         learner: Optional[Learner] = None, repeats: int = 1) -> ClosedLoopOutcome:
     """The time-mean formation error and final winding number of ``learner`` acting alone (the
     expert when ``None``) from the starts :func:`collect` draws for ``seed`` and ``round_index``; an
-    episode that terminates keeps its last values, as the evaluation freezes a finished episode."""
-    simulator = scenario_simulator(scenario, horizon, episodes)
+    episode that terminates keeps its last values, as the evaluation freezes a finished episode.
+
+    With ``repeats`` > 1 the simulator holds ``repeats`` copies of those starts, copy ``c`` in rows
+    ``c · episodes`` to ``(c + 1) · episodes - 1``, so that policies acting on different copies meet the
+    same starts; the outcomes have ``repeats · episodes`` rows in that order."""
+    if not is_integer(repeats) or repeats < 1:
+        raise ValueError(f"repeats must be an integer >= 1, got {repeats!r}")
+    simulator = scenario_simulator(scenario, horizon, episodes * repeats)
     expert = LimitCycleExpert(simulator)
-    observations = _reset(simulator, scenario, seed, round_index)
+    observations = _reset(simulator, scenario, seed, round_index, repeats)
     spec = scenario.formation
 
     def current() -> Tuple[np.ndarray, np.ndarray]:

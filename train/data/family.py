@@ -62,6 +62,7 @@ SEED_TAGS = {
     "noise": 7_303,  # DART's action noise
     "family_order": 7_304,  # the order in which PPO's family slots draw their formations
     "rate_jitter": 7_305,  # the moved formation rates of imitation's relabelled rows
+    "evolution": 7_306,  # the perturbations and formations of an evolution-strategies generation
 }
 # Blocks of the round index of the start and noise streams (``round_index`` below): DAgger's
 # rounds count up from 0; every other consumer has a block of its own.
@@ -73,6 +74,8 @@ START_ROUNDS = {
     "rllib_training": 1_000_000,  # RLlib's env runners: this times (1 + runner slot), plus the episode
     "benchmarl_normaliser": 900_001,  # the expert episodes that fit BenchMARL's normaliser
     "snapshot_selection": 3_001,  # the starts PPO's snapshot selection scores on (train.ppo.trainer)
+    "es_normaliser": 900_002,  # the expert episodes that fit the evolution-strategies normaliser
+    "es": 100_000_000,  # evolution strategies: this plus the generation (train.es.trainer)
 }
 # Blocks of formation indices of a family: training formations count up from 0; PPO's pool
 # and the imitation validation formations (after ``formations``) start higher up, and the
