@@ -2,9 +2,10 @@
 
 The gradient-free counterpart of the residual PPO run (``formation-marl train ppo
 --residual-gate-scale``): the same policy, ``a = law(o) + tanh(e(o) / residual_gate_scale) · δ(o)``
-(:func:`baselines.residual.residual_action`), with the correction network ``δ`` searched by
-antithetic evolution strategies instead of a policy gradient. Its weights start at zero, so
-generation 0 is the law exactly.
+(:func:`baselines.residual.residual_action`), with the weights ``θ`` of the correction network
+``δ`` searched by antithetic evolution strategies instead of a policy gradient. The output layer
+starts at zero (the hidden layers at torch's seeded initialisation), so generation 0 is the law
+exactly.
 
 Each generation:
 
@@ -12,16 +13,18 @@ Each generation:
   ``formations``, one ring of each ``large_agent_counts`` size, ``alternating_formations``
   formations with alternating radii; never an evaluation formation) and ``episodes`` fresh
   starts of each;
-* runs ``2 · population`` perturbed networks ``θ ± noise_std · ε`` and ``θ`` itself side by
-  side on the same starts (:func:`train.data.collect.closed_loop_outcomes` with ``repeats``);
+* runs ``2 · population`` perturbed networks ``θ ± noise_std · ε``, ``θ`` itself and the law
+  (the starting weights) side by side on the same starts
+  (:func:`train.data.collect.closed_loop_outcomes` with ``repeats``);
 * gives each network the evaluation's score against the paper's law (the mean over formations of
-  the mean over kept starts of ``log(Z / P) / log(Z / X)``, :func:`train.data.scoring.formation_scores`),
-  the fitness: the search climbs the score itself, not a reward;
+  the mean over kept starts of ``log(Z / P) / log(Z / X)``, :func:`train.data.scoring.formation_scores`)
+  as its fitness: the search climbs the score itself, not a reward;
 * steps ``θ`` with Adam along ``Σ (u⁺ − u⁻) ε / (2 · population · noise_std)``, ``u`` the
-  centred ranks of the fitnesses.
+  centred ranks of the perturbed networks' fitnesses.
 
-The run folder gets ``log.csv`` (per generation: the fitness of ``θ``, the population's mean and
-best, the weights' distance from the start, agent-steps, wall clock), ``snapshots/generation_*.pt`` (generation 0 included),
+The run folder gets ``log.csv`` (per generation: the fitness of ``θ`` and its lead over the law's
+on the same starts, the population's mean and best, the weights' distance from the start,
+agent-steps, wall clock), ``snapshots/generation_*.pt`` (generation 0 included),
 ``es_state.npz`` (the resumable state: weights, Adam's moments, the generation) and
 ``policy.pt``: with ``select_snapshot``, the snapshot that scores best on held-out formations of
 the family (``snapshot_selection.json``), otherwise the last generation. A generation's noise and
@@ -288,7 +291,7 @@ def _run(config: EvolutionConfig, folder: RunFolder, resume: bool, show_progress
     os.makedirs(folder.file(SNAPSHOT_FOLDER), exist_ok=True)
     if state.generation == 0:
         _write_policy(_snapshot_path(folder, 0), networks, state.weights, normaliser, config, dt, {"generation": 0})
-    logger = RunLogger(folder, ("charts/fitness", "charts/population_fitness_mean", "charts/population_fitness_best",
+    logger = RunLogger(folder, ("charts/fitness", "charts/fitness_over_law", "charts/population_fitness_mean", "charts/population_fitness_best",
                                 "charts/distance_from_start"), resume_step=state.generation if resume else None)
     started = time.time() - state.seconds
     with tqdm(total=config.generations, initial=state.generation, desc="es", unit="generation",
@@ -297,20 +300,22 @@ def _run(config: EvolutionConfig, folder: RunFolder, resume: bool, show_progress
             rng = seed_stream("evolution", config.seed, state.generation)
             picks = rng.choice(len(pool), size=config.formations_per_generation, replace=False)
             noise = rng.standard_normal((config.population, networks.size))
-            weights = np.concatenate([state.weights[None],
+            # Rows: θ, the law (the starting weights), then the perturbed pairs, all on the same starts.
+            weights = np.concatenate([state.weights[None], state.initial[None],
                                       state.weights + config.noise_std * noise,
                                       state.weights - config.noise_std * noise])
             fitness, agent_steps = generation_fitness(config, [pool[index] for index in sorted(picks)], weights,
                                                       networks, normaliser, state.generation)
-            gradient = antithetic_gradient(fitness[1:1 + config.population], fitness[1 + config.population:], noise,
+            current, law, perturbed = fitness[0], fitness[1], fitness[2:]
+            gradient = antithetic_gradient(perturbed[:config.population], perturbed[config.population:], noise,
                                            config.noise_std)
             state.adam_step(gradient, config.learning_rate, config.weight_decay)
             state.generation += 1
             state.agent_steps += agent_steps
             state.seconds = time.time() - started
-            finite = fitness[1:][np.isfinite(fitness[1:])]
+            finite = perturbed[np.isfinite(perturbed)]
             logger.log(step=state.generation, agent_steps=state.agent_steps, wall_seconds=round(state.seconds, 1),
-                       **{"charts/fitness": fitness[0],
+                       **{"charts/fitness": current, "charts/fitness_over_law": current - law,
                           "charts/population_fitness_mean": float(finite.mean()) if finite.size else None,
                           "charts/population_fitness_best": float(finite.max()) if finite.size else None,
                           "charts/distance_from_start": float(np.linalg.norm(state.weights - state.initial))})
@@ -320,7 +325,7 @@ def _run(config: EvolutionConfig, folder: RunFolder, resume: bool, show_progress
             if state.generation % config.checkpoint_every_generations == 0 or state.generation == config.generations:
                 state.save(folder)
             bar.update(1)
-            bar.set_postfix(fitness=f"{fitness[0]:.3f}")
+            bar.set_postfix(fitness=f"{current:.3f}", over_law=f"{current - law:+.4f}")
     logger.close()
     if config.select_snapshot:
         names = sorted(name for name in os.listdir(folder.file(SNAPSHOT_FOLDER)) if name.endswith(".pt"))
