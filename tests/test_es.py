@@ -48,7 +48,7 @@ def observations(count: int, seed: int = 0) -> np.ndarray:
 def test_generation_zero_is_the_law_exactly(tmp_path):
     config = tiny(generations=1)
     train(config, str(tmp_path / "run"), show_progress=False)
-    policy = load_torch_policy(str(tmp_path / "run" / "snapshots" / "generation_000000.pt"), FRENET_LAYOUT.size)
+    policy = load_torch_policy(str(tmp_path / "run" / "snapshots" / "step_000000000000.pt"), FRENET_LAYOUT.size)
     seen = observations(3)
     law = law_action(seen, FRENET_LAYOUT, config.gains(), "predictive-expert", 0.05)
     np.testing.assert_array_equal(policy.act(seen), law)

@@ -24,7 +24,7 @@ Each generation:
 
 The run folder gets ``log.csv`` (per generation: the fitness of ``θ`` and its lead over the law's
 on the same starts, the population's mean and best, the weights' distance from the start,
-agent-steps, wall clock), ``snapshots/generation_*.pt`` (generation 0 included),
+agent-steps, wall clock), ``snapshots/step_*.pt`` (named by agent-steps, generation 0 included),
 ``es_state.npz`` (the resumable state: weights, Adam's moments, the generation) and
 ``policy.pt``: with ``select_snapshot``, the snapshot that scores best on held-out formations of
 the family (``snapshot_selection.json``), otherwise the last generation. A generation's noise and
@@ -253,8 +253,13 @@ def generation_fitness(config: EvolutionConfig, scenarios: Sequence[TrainingScen
     return fitness, agent_steps
 
 
-def _snapshot_path(folder: RunFolder, generation: int) -> str:
-    return folder.file(SNAPSHOT_FOLDER, f"generation_{generation:06d}.pt")
+def _write_snapshot(folder: RunFolder, networks: CorrectionNetworks, normaliser: ObservationNormaliser,
+                    config: EvolutionConfig, dt: float, state: EvolutionState) -> str:
+    """``snapshots/step_AGENTSTEPS.pt`` (the name and ``step`` of every trainer's snapshots, which
+    ``formation-marl curves`` reads), with the generation and the wall clock."""
+    return _write_policy(folder.file(SNAPSHOT_FOLDER, f"step_{state.agent_steps:012d}.pt"), networks, state.weights,
+                         normaliser, config, dt, {"step": state.agent_steps, "generation": state.generation,
+                                                  "train_seconds": round(state.seconds, 1)})
 
 
 def _write_policy(path: str, networks: CorrectionNetworks, weights: np.ndarray, normaliser: ObservationNormaliser,
@@ -290,7 +295,7 @@ def _run(config: EvolutionConfig, folder: RunFolder, resume: bool, show_progress
         state = EvolutionState.fresh(networks.initial_weights(config.seed))
     os.makedirs(folder.file(SNAPSHOT_FOLDER), exist_ok=True)
     if state.generation == 0:
-        _write_policy(_snapshot_path(folder, 0), networks, state.weights, normaliser, config, dt, {"generation": 0})
+        _write_snapshot(folder, networks, normaliser, config, dt, state)
     logger = RunLogger(folder, ("charts/fitness", "charts/fitness_over_law", "charts/population_fitness_mean", "charts/population_fitness_best",
                                 "charts/distance_from_start"), resume_step=state.generation if resume else None)
     started = time.time() - state.seconds
@@ -320,8 +325,7 @@ def _run(config: EvolutionConfig, folder: RunFolder, resume: bool, show_progress
                           "charts/population_fitness_best": float(finite.max()) if finite.size else None,
                           "charts/distance_from_start": float(np.linalg.norm(state.weights - state.initial))})
             if state.generation % config.snapshot_every_generations == 0 or state.generation == config.generations:
-                _write_policy(_snapshot_path(folder, state.generation), networks, state.weights, normaliser, config,
-                              dt, {"generation": state.generation})
+                _write_snapshot(folder, networks, normaliser, config, dt, state)
             if state.generation % config.checkpoint_every_generations == 0 or state.generation == config.generations:
                 state.save(folder)
             bar.update(1)
@@ -333,7 +337,7 @@ def _run(config: EvolutionConfig, folder: RunFolder, resume: bool, show_progress
                                      selection_scenarios(config), config.horizon, config.selection_episodes,
                                      config.seed, START_ROUNDS["snapshot_selection"], SELECTION_FILE, show_progress)
     return _write_policy(folder.file(TRAINING_CHECKPOINT), networks, state.weights, normaliser, config, dt,
-                         {"generation": state.generation})
+                         {"step": state.agent_steps, "generation": state.generation})
 
 
 OUTPUTS = (TRAINING_CHECKPOINT, STATE_FILE, SNAPSHOT_FOLDER, SELECTION_FILE)
