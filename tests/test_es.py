@@ -1,10 +1,12 @@
 """Evolution strategies on a correction to the law (``formation-marl train es``): generation 0 is
 the law exactly, the numpy population runs the network the checkpoint holds, a generation's
 fitness is the score of the policy it writes, the search direction follows a linear fitness,
-copies of a start are the same start, and a resumed run ends with the uninterrupted run's weights."""
+copies of a start are the same start, the shipped snapshot is the best one allowed, and a resumed
+run ends with the uninterrupted run's weights."""
 
 from __future__ import annotations
 
+import json
 import os
 
 import numpy as np
@@ -17,6 +19,7 @@ from train.data.collect import FRENET_LAYOUT, closed_loop_outcomes
 from train.data.family import START_ROUNDS
 from train.data.scoring import PAPER_GAINS, formation_scores, law_outcome
 from train.es.trainer import (
+    SELECTION_FILE,
     STATE_FILE,
     CorrectionNetworks,
     EvolutionConfig,
@@ -131,3 +134,25 @@ def test_a_resumed_run_ends_with_the_uninterrupted_runs_weights(tmp_path):
 def test_bad_configs_name_the_field_and_the_value(overrides, message):
     with pytest.raises(ConfigError, match=message.replace("(", r"\(").replace(")", r"\)").replace("+", r"\+")):
         tiny(**overrides)
+
+
+@pytest.mark.parametrize("drop", [0.0, None])
+def test_the_shipped_snapshot_is_the_best_one_that_drops_on_no_formation_more_than_allowed(tmp_path, drop):
+    config = tiny(horizon=100, min_zero_ratio=1.0, generations=4, snapshot_every_generations=1, noise_std=0.2,
+                  learning_rate=0.05, select_snapshot=True, selection_formations=3, selection_agent_counts=[],
+                  selection_episodes=2, selection_max_formation_drop=drop)
+    out = tmp_path / "run"
+    train(config, str(out), show_progress=False)
+    report = json.loads((out / SELECTION_FILE).read_text())
+    names = sorted(report["candidates"])
+    first = report["candidates"][names[0]]["formation_scores"]
+    allowed = [name for name in names
+               if drop is None or all(mine >= theirs - drop
+                                      for mine, theirs in zip(report["candidates"][name]["formation_scores"], first)
+                                      if mine is not None and theirs is not None)]
+    assert report["eligible"] == allowed and names[0] in allowed
+    best = max(allowed, key=lambda name: report["candidates"][name]["objective"])
+    assert report["selected"] == best
+    shipped = torch.load(out / "policy.pt", weights_only=True)["state_dict"]
+    chosen = torch.load(out / "snapshots" / best, weights_only=True)["state_dict"]
+    assert all(torch.equal(shipped[key], chosen[key]) for key in chosen)

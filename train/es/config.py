@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import List
+from typing import List, Optional
 
 from formation_marl.controller import ExpertGains
 from formation_marl.prediction import EXPERT_LAWS
@@ -68,10 +68,13 @@ class EvolutionConfig(NetworkConfig):
     held-out formations of the family; otherwise the last generation."""
     selection_formations: int = integer(30, minimum=1)
     """Snapshot selection: how many of the family's formations (a block no trainer draws from)."""
-    selection_agent_counts: List[int] = integers(lambda: [24, 64], minimum=13, distinct_sorted=True)
+    selection_agent_counts: List[int] = integers(lambda: [24, 64, 200], minimum=13, distinct_sorted=True)
     """Snapshot selection: one ring of each size beside them."""
     selection_episodes: int = integer(4, minimum=1)
     """Snapshot selection: starts per formation."""
+    selection_max_formation_drop: Optional[float] = number(0.02, minimum=0, optional=True)
+    """Snapshot selection: pass over snapshots that score on some held-out formation more than this below
+    generation 0 (the law); None: no limit."""
 
     def check(self) -> None:
         """The checks across fields."""

@@ -27,7 +27,8 @@ on the same starts, the population's mean and best, the weights' distance from t
 agent-steps, wall clock), ``snapshots/step_*.pt`` (named by agent-steps, generation 0 included),
 ``es_state.npz`` (the resumable state: weights, Adam's moments, the generation) and
 ``policy.pt``: with ``select_snapshot``, the snapshot that scores best on held-out formations of
-the family (``snapshot_selection.json``), otherwise the last generation. A generation's noise and
+the family among those no more than ``selection_max_formation_drop`` below the law on any of them
+(``snapshot_selection.json``), otherwise the last generation. A generation's noise and
 formations come from its own seeded stream, so a resumed run ends with the uninterrupted run's
 weights.
 """
@@ -335,7 +336,8 @@ def _run(config: EvolutionConfig, folder: RunFolder, resume: bool, show_progress
         names = sorted(name for name in os.listdir(folder.file(SNAPSHOT_FOLDER)) if name.endswith(".pt"))
         return write_selected_policy(folder, names, [folder.file(SNAPSHOT_FOLDER, name) for name in names],
                                      selection_scenarios(config), config.horizon, config.selection_episodes,
-                                     config.seed, START_ROUNDS["snapshot_selection"], SELECTION_FILE, show_progress)
+                                     config.seed, START_ROUNDS["snapshot_selection"], SELECTION_FILE, show_progress,
+                                     config.selection_max_formation_drop)
     return _write_policy(folder.file(TRAINING_CHECKPOINT), networks, state.weights, normaliser, config, dt,
                          {"step": state.agent_steps, "generation": state.generation})
 
