@@ -18,6 +18,7 @@ from train.common.shell import ConfigError, RunFolder
 from train.data.collect import FRENET_LAYOUT, closed_loop_outcomes
 from train.data.family import START_ROUNDS
 from train.data.scoring import PAPER_GAINS, formation_scores, law_outcome
+from train.data.selection import write_selected_policy
 from train.es.trainer import (
     SELECTION_FILE,
     STATE_FILE,
@@ -28,6 +29,7 @@ from train.es.trainer import (
     centred_ranks,
     generation_fitness,
     pool_scenarios,
+    selection_scenarios,
     train,
 )
 
@@ -136,23 +138,27 @@ def test_bad_configs_name_the_field_and_the_value(overrides, message):
         tiny(**overrides)
 
 
-@pytest.mark.parametrize("drop", [0.0, None])
-def test_the_shipped_snapshot_is_the_best_one_that_drops_on_no_formation_more_than_allowed(tmp_path, drop):
-    config = tiny(horizon=100, min_zero_ratio=1.0, generations=4, snapshot_every_generations=1, noise_std=0.2,
-                  learning_rate=0.05, select_snapshot=True, selection_formations=3, selection_agent_counts=[],
-                  selection_episodes=2, selection_max_formation_drop=drop)
+def test_the_shipped_snapshot_is_the_best_one_that_drops_on_no_formation_more_than_allowed(tmp_path):
+    config = tiny(horizon=100, min_zero_ratio=1.0, generations=3, snapshot_every_generations=1, noise_std=0.2,
+                  learning_rate=0.05, selection_formations=3, selection_agent_counts=[], selection_episodes=2)
     out = tmp_path / "run"
     train(config, str(out), show_progress=False)
-    report = json.loads((out / SELECTION_FILE).read_text())
-    names = sorted(report["candidates"])
-    first = report["candidates"][names[0]]["formation_scores"]
-    allowed = [name for name in names
-               if drop is None or all(mine >= theirs - drop
-                                      for mine, theirs in zip(report["candidates"][name]["formation_scores"], first)
-                                      if mine is not None and theirs is not None)]
-    assert report["eligible"] == allowed and names[0] in allowed
-    best = max(allowed, key=lambda name: report["candidates"][name]["objective"])
-    assert report["selected"] == best
-    shipped = torch.load(out / "policy.pt", weights_only=True)["state_dict"]
-    chosen = torch.load(out / "snapshots" / best, weights_only=True)["state_dict"]
-    assert all(torch.equal(shipped[key], chosen[key]) for key in chosen)
+    names = sorted(os.listdir(out / "snapshots"))
+    paths = [str(out / "snapshots" / name) for name in names]
+    for drop in (0.0, None):
+        write_selected_policy(RunFolder(str(out)), names, paths, selection_scenarios(config), config.horizon,
+                              config.selection_episodes, config.seed, START_ROUNDS["snapshot_selection"],
+                              SELECTION_FILE, max_formation_drop=drop)
+        report = json.loads((out / SELECTION_FILE).read_text())
+        first = report["candidates"][names[0]]["formation_scores"]
+        allowed = [name for name in names
+                   if drop is None or all(mine >= theirs - drop
+                                          for mine, theirs in zip(report["candidates"][name]["formation_scores"], first)
+                                          if mine is not None and theirs is not None)]
+        assert report["eligible"] == allowed and names[0] in allowed
+        best = max(allowed, key=lambda name: report["candidates"][name]["objective"])
+        assert report["selected"] == best
+        shipped = torch.load(out / "policy.pt", weights_only=True)["state_dict"]
+        chosen = torch.load(out / "snapshots" / best, weights_only=True)["state_dict"]
+        assert all(torch.equal(shipped[key], chosen[key]) for key in chosen)
+    assert report["eligible"] == names  # no limit: every snapshot may be shipped
