@@ -47,6 +47,8 @@ __all__ = [
     "sized_scenarios",
     "alternating_radii_scenarios",
     "formations_and_rings",
+    "scored_training_formations",
+    "snapshot_selection_scenarios",
     "task_scenario",
     "training_task_scenario",
     "resolve_task_name",
@@ -254,6 +256,20 @@ def formations_and_rings(family: str, count: int, ring_sizes: Sequence[int], fir
     of PPO's snapshot selection."""
     scenarios = family_scenarios(family, count, first=first)
     return scenarios + [sized_scenarios(size, 1, first=first)[0] for size in ring_sizes]
+
+
+def scored_training_formations(family: str, count: int, ring_sizes: Sequence[int],
+                               alternating: int) -> List[TrainingScenario]:
+    """The family's first ``count`` formations, one ring of each of ``ring_sizes`` agents, then
+    ``alternating`` formations with alternating radii: the formations a gain fit scores and an
+    evolution-strategies run draws from."""
+    return formations_and_rings(family, count, ring_sizes) + alternating_radii_scenarios(alternating)
+
+
+def snapshot_selection_scenarios(family: str, count: int, ring_sizes: Sequence[int]) -> List[TrainingScenario]:
+    """The held-out formations a snapshot selection scores on: ``count`` of the family's and one ring of
+    each of ``ring_sizes`` agents, from a block of formation indices that no trainer trains on."""
+    return formations_and_rings(family, count, ring_sizes, first=FORMATION_BLOCKS["snapshot_selection"])
 
 
 def _near_ring_relative_start(

@@ -47,17 +47,17 @@ from tqdm.auto import tqdm
 from baselines.networks import build_mlp
 from baselines.normaliser import ObservationNormaliser
 from baselines.residual import residual_action
+from formation_marl.io import atomic_write_bytes
 from train.common.export import policy_metadata, write_policy
 from train.common.run_logger import RunLogger
 from train.common.shell import RunFolder, Trainer, python_run_folder
 from train.data.collect import FRENET_LAYOUT, closed_loop_outcomes
 from train.data.family import (
-    FORMATION_BLOCKS,
     START_ROUNDS,
     TrainingScenario,
-    alternating_radii_scenarios,
-    formations_and_rings,
+    scored_training_formations,
     seed_stream,
+    snapshot_selection_scenarios,
 )
 from train.data.normaliser_fit import fit_expert_normaliser
 from train.data.scoring import PAPER_GAINS, formation_scores, law_outcome
@@ -79,15 +79,14 @@ ADAM_EPSILON = 1e-8
 def pool_scenarios(config: EvolutionConfig) -> List[TrainingScenario]:
     """The formations the generations draw from: the family's first ``formations``, one ring of each
     ``large_agent_counts`` size, then the alternating-radii formations."""
-    return (formations_and_rings(config.family, config.formations, config.large_agent_counts)
-            + alternating_radii_scenarios(config.alternating_formations))
+    return scored_training_formations(config.family, config.formations, config.large_agent_counts,
+                                      config.alternating_formations)
 
 
 def selection_scenarios(config: EvolutionConfig) -> List[TrainingScenario]:
     """The held-out formations snapshot selection scores on (the block PPO's selection uses, which
     no trainer trains on and the evaluation never draws)."""
-    return formations_and_rings(config.family, config.selection_formations, config.selection_agent_counts,
-                                first=FORMATION_BLOCKS["snapshot_selection"])
+    return snapshot_selection_scenarios(config.family, config.selection_formations, config.selection_agent_counts)
 
 
 def centred_ranks(values: np.ndarray) -> np.ndarray:
@@ -207,7 +206,7 @@ class EvolutionState:
         np.savez(buffer, initial=self.initial, weights=self.weights, first_moment=self.first_moment,
                  second_moment=self.second_moment, generation=self.generation, agent_steps=self.agent_steps,
                  seconds=self.seconds)
-        folder.save(STATE_FILE, lambda temporary: open(temporary, "wb").write(buffer.getvalue()))
+        atomic_write_bytes(folder.file(STATE_FILE), buffer.getvalue())
 
     @classmethod
     def load(cls, folder: RunFolder) -> EvolutionState:

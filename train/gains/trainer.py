@@ -48,8 +48,7 @@ from train.data.collect import FRENET_LAYOUT
 from train.data.family import (
     START_ROUNDS,
     TrainingScenario,
-    alternating_radii_scenarios,
-    formations_and_rings,
+    scored_training_formations,
 )
 from train.data.scoring import PAPER_GAINS, RolloutJob, law_outcome, score_row
 from train.gains.config import GainsConfig
@@ -63,8 +62,8 @@ GAIN_NAMES = ("lam1", "lam2", "mu")
 def training_formations(config: GainsConfig) -> List[TrainingScenario]:
     """The scored formations: the family's first ``formations``, one ring of each large size, then the
     alternating-radii formations."""
-    return (formations_and_rings(config.family, config.formations, config.large_agent_counts)
-            + alternating_radii_scenarios(config.alternating_formations))
+    return scored_training_formations(config.family, config.formations, config.large_agent_counts,
+                                      config.alternating_formations)
 
 
 class NoCandidate(ConfigError):

@@ -83,7 +83,7 @@ from baselines.normaliser import ObservationNormaliser
 from train.common.export import policy_metadata, write_policy
 from train.common.run_logger import RunLogger, read_log
 from train.common.shell import LOG_FILE, TENSORBOARD_FOLDER, ConfigError, RunFolder, Trainer, python_run_folder
-from train.data.family import FORMATION_BLOCKS, START_ROUNDS, TrainingScenario, formations_and_rings
+from train.data.family import START_ROUNDS, TrainingScenario, snapshot_selection_scenarios
 from train.data.selection import write_selected_policy
 from train.ppo.config import PPOConfig, residual_gains
 from train.ppo.envs import FamilyVecEnv, make_normalizer, raw_env, residual_wrapper, training_vec_env, wrap_rows
@@ -433,8 +433,7 @@ def selection_scenarios(config: PPOConfig) -> List[TrainingScenario]:
     """The formations :attr:`PPOConfig.select_snapshot` scores snapshots on: ``selection_formations``
     of the family and one ring of each ``selection_agent_counts`` size, from a block of formation
     indices that neither PPO's pool nor a gain fit draws from."""
-    return formations_and_rings(config.family, config.selection_formations, config.selection_agent_counts,
-                                first=FORMATION_BLOCKS["snapshot_selection"])
+    return snapshot_selection_scenarios(config.family, config.selection_formations, config.selection_agent_counts)
 
 
 def _write_selected_snapshot(config: PPOConfig, folder: RunFolder, show_progress: bool) -> str:
