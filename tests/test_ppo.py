@@ -20,6 +20,7 @@ from formation_marl_cli.curves import run_curves  # noqa: E402
 from train.cli import run_train  # noqa: E402
 from train.common.curves import LearningCurve, read_marl_eval, summarize, to_marl_eval  # noqa: E402
 from train.ppo.trainer import PPOConfig, train_ppo  # noqa: E402
+from stable_baselines3 import PPO  # noqa: E402
 
 
 def run_ppo(argv):
@@ -159,6 +160,20 @@ def test_killed_run_resumes_to_the_uninterrupted_weights(trained_run, tmp_path):
     assert steps == sorted(set(steps)), "a resumed run logs each rollout once"
 
 
+@pytest.mark.parametrize("sample_every", [8, -1])
+def test_state_dependent_exploration_resumes_to_the_uninterrupted_weights(sample_every, tmp_path):
+    config = small_config(use_sde=True, sde_sample_freq=sample_every, init_log_std=-2.0)
+    whole, killed = str(tmp_path / "whole"), str(tmp_path / "killed")
+    train_ppo(config, whole, show_progress=False)
+    train_ppo(config, killed, stop_at_step=1100, show_progress=False)
+    assert run_train(["--resume", killed, "--no-progress"]) == 0
+    assert_same_weights(weights(os.path.join(whole, "policy.pt")), weights(os.path.join(killed, "policy.pt")))
+    model = PPO.load(os.path.join(whole, "model.zip"), device="cpu")
+    assert model.use_sde and model.sde_sample_freq == sample_every
+    # One exploration weight per hidden unit of the policy's last layer and per action component.
+    assert tuple(model.policy.log_std.shape) == (16, 2)
+
+
 def test_family_rows_stay_fixed_across_formation_redraws(tmp_path):
     out = str(tmp_path / "family")
     config = small_config(task=None, family="small", envs_per_agent_count=1, resample_every=1, timesteps=600, n_steps=8,
@@ -172,6 +187,9 @@ def test_family_rows_stay_fixed_across_formation_redraws(tmp_path):
     (["--task", "paper-1", "--family", "small", "--out", "OUT"], "give task or family, not both"),
     (["--task", "paper-1", "--timesteps", "0", "--out", "OUT"], "timesteps must be an integer >= 1"),
     (["--task", "paper-1", "--init", "missing.pt", "--out", "OUT"], "BC checkpoint not found"),
+    (["--task", "paper-1", "--use-sde", "--sde-sample-freq", "0", "--out", "OUT"],
+     "sde_sample_freq must be -1 (once per rollout) or >= 1 steps, got 0"),
+    (["--task", "paper-1", "--sde-sample-freq", "4", "--out", "OUT"], "sde_sample_freq 4 sets gSDE's draws: give use_sde too"),
 ])
 def test_bad_configuration_exits_2_naming_the_field(argv, message, tmp_path, capsys):
     argv = [str(tmp_path / "out") if value == "OUT" else value for value in argv]

@@ -72,7 +72,16 @@ class PPOConfig(ScenarioFields, PPOFields, NetworkConfig):
     """Rewards (after the transform) are multiplied by this before PPO sees them."""
     hidden_sizes: List[int] = integers(lambda: [64, 64], minimum=1, non_empty=True)
     init_log_std: float = number(-0.5, minimum=-20.0, maximum=5.0)
-    """The log standard deviation of the action noise at step 0, every component."""
+    """The log standard deviation of the action noise at step 0, every component (with ``use_sde``: of
+    every weight of the exploration matrix)."""
+    use_sde: bool = switch(False)
+    """Generalised state-dependent exploration (SB3's gSDE): the action noise is the policy's last hidden
+    layer times a random matrix, drawn for each row every ``sde_sample_freq`` steps, so a row explores
+    one consistent deviation over many steps instead of fresh noise at every step; False: independent
+    Gaussian noise at every step."""
+    sde_sample_freq: int = integer(-1, minimum=-1)
+    """With ``use_sde``: steps between draws of each row's exploration matrix; -1: once per rollout
+    (with ``n_steps`` = ``horizon``, once per episode)."""
     n_steps: int = integer(64, minimum=1)
     """Steps per row per rollout (a rollout holds n_steps · rows agent-steps)."""
     batch_size: int = integer(4096, minimum=1)
@@ -154,6 +163,10 @@ class PPOConfig(ScenarioFields, PPOFields, NetworkConfig):
             except PolicyLoadError as error:
                 raise ConfigError(f"init: {error}") from None
         check_env_fields(self.env_fields, OWNED_ENV_FIELDS)
+        if self.sde_sample_freq == 0:
+            raise ConfigError("sde_sample_freq must be -1 (once per rollout) or >= 1 steps, got 0")
+        if self.sde_sample_freq != -1 and not self.use_sde:
+            raise ConfigError(f"sde_sample_freq {self.sde_sample_freq} sets gSDE's draws: give use_sde too")
         if self.select_snapshot:
             if self.family is None:
                 raise ConfigError("select_snapshot scores snapshots on a family's formations: give family too")

@@ -211,7 +211,7 @@ def _build_model(config: PPOConfig, normalizer: VecNormalize) -> PPO:
                n_steps=config.n_steps, batch_size=batch_size, n_epochs=config.n_epochs, gamma=config.gamma,
                gae_lambda=config.gae_lambda, clip_range=config.clip_range, ent_coef=config.ent_coef,
                vf_coef=config.vf_coef, max_grad_norm=config.max_grad_norm, target_kl=config.target_kl,
-               policy_kwargs=policy_kwargs, seed=config.seed, device="cpu", verbose=0)
+               use_sde=config.use_sde, sde_sample_freq=config.sde_sample_freq, policy_kwargs=policy_kwargs, seed=config.seed, device="cpu", verbose=0)
 
 
 def sb3_rollout_state(model: PPO) -> Dict[str, Any]:
@@ -219,6 +219,22 @@ def sb3_rollout_state(model: PPO) -> Dict[str, Any]:
     the last observations and episode starts (the normaliser's last raw observations too)."""
     return {"last_obs": model._last_obs, "last_episode_starts": model._last_episode_starts,
             "old_obs": model.get_env().old_obs}
+
+
+def exploration_state(model: PPO) -> Optional[Dict[str, torch.Tensor]]:
+    """With gSDE, the exploration matrices of the rollout under way (SB3 draws them before the
+    rollout-start callback that checkpoints, so the generator state alone would draw new ones)."""
+    if not model.use_sde:
+        return None
+    distribution = model.policy.action_dist
+    return {"matrix": distribution.exploration_mat.clone(), "matrices": distribution.exploration_matrices.clone()}
+
+
+def set_exploration_state(model: PPO, state: Optional[Mapping[str, torch.Tensor]]) -> None:
+    """The inverse of :func:`exploration_state`."""
+    if state is not None:
+        model.policy.action_dist.exploration_mat = state["matrix"].clone()
+        model.policy.action_dist.exploration_matrices = state["matrices"].clone()
 
 
 def set_sb3_rollout_state(model: PPO, state: Mapping[str, Any]) -> None:
@@ -243,6 +259,8 @@ class _PPORun:
         self.iteration = 0
         self.episode_errors: List[float] = []
         self.rewards: List[float] = []
+        # A resumed run's checkpointed exploration and generator state, put back at its first rollout start.
+        self.resumed_exploration: Optional[Mapping[str, Any]] = None
 
     @property
     def seconds(self) -> float:
@@ -276,6 +294,7 @@ class _PPORun:
             # VecNormalize.save leaves out the running discounted returns its reward scale follows.
             "returns": normalizer.returns,
             "sb3": sb3_rollout_state(model),
+            "exploration": exploration_state(model),
             "random": {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()},
         }
 
@@ -305,6 +324,11 @@ class _PPOCallback(BaseCallback):
 
     def _on_rollout_start(self) -> None:
         run, model = self.run, self.model
+        if run.resumed_exploration is not None:
+            # SB3 drew this rollout's gSDE matrices from the restored generator: take the checkpoint's instead.
+            set_exploration_state(model, run.resumed_exploration["exploration"])
+            torch.set_rng_state(run.resumed_exploration["torch"])
+            run.resumed_exploration = None
         step = model.num_timesteps
         if step > self.last_logged:
             run.log(model)
@@ -410,6 +434,8 @@ def _train(config: PPOConfig, folder: RunFolder, resume: bool, show_progress: bo
               disable=not show_progress) as bar:
         run = _PPORun(config, folder, logger, float(state["seconds"]), stop_at_step, bar)
         run.iteration = int(state["iteration"])
+        if resume and state.get("exploration") is not None:
+            run.resumed_exploration = {"exploration": state["exploration"], "torch": state["random"]["torch"]}
         if remaining > 0:
             model.learn(remaining, callback=_PPOCallback(run), reset_num_timesteps=not resume)
     if stop_at_step is not None and model.num_timesteps < config.timesteps:
