@@ -47,7 +47,8 @@ clipped (``clip_obs`` is 10⁶), so the exported network sees what the SB3 model
   state (:meth:`train.ppo.envs.TaskVecEnv.get_state`: simulator arrays and counters), the
   normaliser's running returns and last raw observations, SB3's last observations and
   episode starts (read by :func:`sb3_rollout_state`, the one place that touches SB3's
-  private attributes), and the python, numpy and torch generators. ``formation-marl train
+  private attributes), with ``use_sde`` the exploration matrices of the rollout under way
+  (:func:`exploration_state`), and the python, numpy and torch generators. ``formation-marl train
   --resume DIR`` continues a killed run to the weights an uninterrupted run reaches (tested).
 
 ## Warm start (``--init BC.pt``)
@@ -211,7 +212,8 @@ def _build_model(config: PPOConfig, normalizer: VecNormalize) -> PPO:
                n_steps=config.n_steps, batch_size=batch_size, n_epochs=config.n_epochs, gamma=config.gamma,
                gae_lambda=config.gae_lambda, clip_range=config.clip_range, ent_coef=config.ent_coef,
                vf_coef=config.vf_coef, max_grad_norm=config.max_grad_norm, target_kl=config.target_kl,
-               use_sde=config.use_sde, sde_sample_freq=config.sde_sample_freq, policy_kwargs=policy_kwargs, seed=config.seed, device="cpu", verbose=0)
+               use_sde=config.use_sde, sde_sample_freq=config.sde_sample_freq, policy_kwargs=policy_kwargs,
+               seed=config.seed, device="cpu", verbose=0)
 
 
 def sb3_rollout_state(model: PPO) -> Dict[str, Any]:
