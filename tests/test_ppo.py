@@ -19,7 +19,9 @@ from baselines.networks import build_mlp  # noqa: E402
 from formation_marl_cli.curves import run_curves  # noqa: E402
 from train.cli import run_train  # noqa: E402
 from train.common.curves import LearningCurve, read_marl_eval, summarize, to_marl_eval  # noqa: E402
+from train.ppo.envs import TaskVecEnv  # noqa: E402
 from train.ppo.trainer import PPOConfig, train_ppo  # noqa: E402
+from formation_marl.metrics import formation_error, formation_errors  # noqa: E402
 from stable_baselines3 import PPO  # noqa: E402
 
 
@@ -172,6 +174,23 @@ def test_state_dependent_exploration_resumes_to_the_uninterrupted_weights(sample
     assert model.use_sde and model.sde_sample_freq == sample_every
     # One exploration weight per hidden unit of the policy's last layer and per action component.
     assert tuple(model.policy.log_std.shape) == (16, 2)
+
+
+def test_formation_error_reward_is_minus_the_evaluations_formation_error():
+    rows = TaskVecEnv(PPOConfig(task="paper-2", num_envs=3, reward="formation-error", horizon=50))
+    rows.reset()
+    actions = np.random.default_rng(0).normal(size=(rows.num_envs, 2))
+    for _ in range(4):
+        rows.step_async(actions)
+        _, rewards, _, _ = rows.step_wait()
+    simulator = rows.simulator
+    target_positions, target_velocities, _ = simulator.target_state
+    spec = rows.config.spec
+    expected = formation_error(formation_errors(simulator.positions, simulator.velocities, target_positions,
+                                                target_velocities, spec), spec)
+    np.testing.assert_allclose(rewards.reshape(3, spec.num_agents), -expected[:, None] * np.ones(spec.num_agents),
+                               rtol=1e-5)
+    assert len(set(np.round(expected, 6))) == 3, "three formations, three errors"
 
 
 def test_family_rows_stay_fixed_across_formation_redraws(tmp_path):

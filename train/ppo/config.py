@@ -25,7 +25,10 @@ from train.common.config import (
 )
 from train.data.source import ScenarioFields
 
-__all__ = ["PPOConfig", "env_overrides", "residual_gains", "RESIDUAL_LAW_FIELDS"]
+__all__ = ["PPOConfig", "env_overrides", "residual_gains", "RESIDUAL_LAW_FIELDS", "FORMATION_ERROR_REWARD"]
+
+# The reward computed by the training rows from the formation's headline error, not by the env.
+FORMATION_ERROR_REWARD = "formation-error"
 
 
 @dataclass
@@ -49,8 +52,12 @@ class PPOConfig(ScenarioFields, PPOFields, NetworkConfig):
     """Family: rollouts between redraws of each slot's formation."""
     dt: float = number(0.05, above=0)
     """Control period of the training environments (the suite's tasks use 0.05)."""
-    reward: str = choice("local", ("local", "team"))
-    """The environment's reward: ``local`` (each agent's own errors) or ``team`` (their mean)."""
+    reward: str = choice("local", ("local", "team", FORMATION_ERROR_REWARD))
+    """The environment's reward: ``local`` (each agent's own errors) or ``team`` (their mean);
+    ``formation-error``: every agent of a formation gets minus the formation's headline error ``E``
+    (:func:`formation_marl.metrics.formation_error`, what the score averages over the episode), so
+    the undiscounted return of an episode is minus its length times the time-mean error ``P`` in
+    the score ``log(Z/P)/log(Z/X)``. The reward weights and the transform do not apply to it."""
     radial_weight: float = number(1.0, minimum=0.0)
     """The reward's weight on the squared radial error."""
     gap_weight: float = number(1.0, minimum=0.0)
@@ -193,7 +200,9 @@ OWNED_ENV_FIELDS = ("formation", "target", "max_steps", "initial_speed", "dt", "
 
 def env_overrides(config: PPOConfig) -> Dict[str, Any]:
     """The environment fields a PPO config sets (control period, reward and ``env_fields``)."""
-    return {"dt": float(config.dt), "reward": config.reward, "effort_weight": float(config.effort_weight),
+    # The formation-error reward replaces the env's after each step; the env keeps its default.
+    env_reward = "local" if config.reward == FORMATION_ERROR_REWARD else config.reward
+    return {"dt": float(config.dt), "reward": env_reward, "effort_weight": float(config.effort_weight),
             "radial_weight": float(config.radial_weight), "gap_weight": float(config.gap_weight),
             "rate_weight": float(config.rate_weight), "reward_transform": config.reward_transform,
             "reward_log_floor": float(config.reward_log_floor), **parse_env_fields(config.env_fields, OWNED_ENV_FIELDS)}

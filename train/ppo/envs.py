@@ -16,6 +16,7 @@ from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecNormalize
 from baselines.residual import correction_gate
 from formation_marl import ObservationLayout
 from formation_marl.controller import ExpertGains
+from formation_marl.metrics import FormationErrors, formation_error
 from formation_marl.prediction import law_action
 from formation_marl.vec_env import FormationVecEnv
 from train.data.family import (
@@ -28,7 +29,7 @@ from train.data.family import (
     sized_scenarios,
     task_scenario,
 )
-from train.ppo.config import PPOConfig, env_overrides, residual_gains
+from train.ppo.config import FORMATION_ERROR_REWARD, PPOConfig, env_overrides, residual_gains
 
 __all__ = ["ScenarioVecEnv", "ResidualActions", "TaskVecEnv", "FamilyVecEnv", "training_vec_env", "reward_scale", "make_normalizer", "raw_env", "residual_wrapper", "wrap_rows", "NO_CLIP"]
 
@@ -48,7 +49,19 @@ class ScenarioVecEnv(FormationVecEnv):
         self.scenario = scenario
         self.run_seed = int(config.seed)
         self.episodes = 0
+        self.formation_error_reward = config.reward == FORMATION_ERROR_REWARD
         self.seed(reset_seed(scenario, config.seed, round_index=round_index))
+
+    def _formation_error_rewards(self) -> np.ndarray:
+        """Minus each formation's headline error ``E`` after the step, every agent's row, from the
+        step's error components (those of the state the step reached, before any restart)."""
+        infos = self.last_infos
+        # The headline error reads the radial, gap, rate and speed components only.
+        unused = np.full_like(infos["gap_error"], np.nan)
+        errors = FormationErrors(radial=infos["radial_error"], gap=infos["gap_error"], rate=infos["rate_error"],
+                                 speed=infos["speed_error"], gap_next=unused)
+        error = formation_error(errors, self.config.spec)
+        return -np.repeat(error, self.num_agents)
 
     def _restart_near_ring(self, ended: np.ndarray) -> None:
         starts = scenario_starts(self.scenario, self.config, self.run_seed, int(ended.sum()), self.episodes)
@@ -64,6 +77,8 @@ class ScenarioVecEnv(FormationVecEnv):
 
     def step_wait(self) -> Any:
         observations, rewards, dones, infos = super().step_wait()
+        if self.formation_error_reward:
+            rewards = self._formation_error_rewards().astype(rewards.dtype)
         ended = dones.reshape(self.num_formations, self.num_agents)[:, 0]
         if self.scenario.start_spread is not None and ended.any():
             self._restart_near_ring(ended)
