@@ -54,7 +54,7 @@ class ScenarioVecEnv(FormationVecEnv):
 
     def _formation_error_rewards(self) -> np.ndarray:
         """Minus each formation's headline error ``E`` after the step, every agent's row, from the
-        step's error components (those of the state the step reached, before any restart)."""
+        error components the simulator reports for the step."""
         infos = self.last_infos
         # The headline error reads the radial, gap, rate and speed components only.
         unused = np.full_like(infos["gap_error"], np.nan)
