@@ -49,6 +49,7 @@ __all__ = [
     "formation_errors",
     "geometry_errors",
     "formation_error",
+    "headline_error",
     "rate_scale",
     "convergence_time",
     "pairwise_distances",
@@ -127,13 +128,20 @@ def rate_scale(spec: FormationSpec) -> float:
 
 def formation_error(errors: FormationErrors, spec: FormationSpec) -> np.ndarray:
     """Headline formation error ``E`` (see module doc), shape ``(...)`` from components ``(..., N)``."""
+    return headline_error(errors.radial, errors.gap, errors.rate, errors.speed, spec)
+
+
+def headline_error(radial: np.ndarray, gap: np.ndarray, rate: np.ndarray, speed: np.ndarray,
+                   spec: FormationSpec) -> np.ndarray:
+    """:func:`formation_error` of the four components it reads, each ``(..., N)`` (the radial,
+    gap, angular-rate and speed errors, as the simulator's step infos name them too)."""
     scale = rate_scale(spec)
     mean_gap = TWO_PI / spec.num_agents
     squared = (
-        (errors.radial / spec.R) ** 2
-        + (errors.gap / mean_gap) ** 2
-        + (errors.rate / scale) ** 2
-        + (errors.speed / (spec.R * scale)) ** 2
+        (np.asarray(radial) / spec.R) ** 2
+        + (np.asarray(gap) / mean_gap) ** 2
+        + (np.asarray(rate) / scale) ** 2
+        + (np.asarray(speed) / (spec.R * scale)) ** 2
     )
     return np.sqrt(squared.mean(axis=-1))
 

@@ -16,7 +16,7 @@ from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecNormalize
 from baselines.residual import correction_gate
 from formation_marl import ObservationLayout
 from formation_marl.controller import ExpertGains
-from formation_marl.metrics import FormationErrors, formation_error
+from formation_marl.metrics import headline_error
 from formation_marl.prediction import law_action
 from formation_marl.vec_env import FormationVecEnv
 from train.data.family import (
@@ -56,11 +56,8 @@ class ScenarioVecEnv(FormationVecEnv):
         """Minus each formation's headline error ``E`` after the step, every agent's row, from the
         error components the simulator reports for the step."""
         infos = self.last_infos
-        # The headline error reads the radial, gap, rate and speed components only.
-        unused = np.full_like(infos["gap_error"], np.nan)
-        errors = FormationErrors(radial=infos["radial_error"], gap=infos["gap_error"], rate=infos["rate_error"],
-                                 speed=infos["speed_error"], gap_next=unused)
-        error = formation_error(errors, self.config.spec)
+        error = headline_error(infos["radial_error"], infos["gap_error"], infos["rate_error"], infos["speed_error"],
+                               self.config.spec)
         return -np.repeat(error, self.num_agents)
 
     def _restart_near_ring(self, ended: np.ndarray) -> None:
