@@ -13,16 +13,16 @@ pytest.importorskip("stable_baselines3")
 torch = pytest.importorskip("torch")
 
 import formation_marl as fm  # noqa: E402
+from stable_baselines3 import PPO  # noqa: E402
 from baselines.checkpoints import PolicyLoadError, save_mlp_checkpoint  # noqa: E402
 from baselines.learned import SB3Policy, TorchMLPPolicy  # noqa: E402
 from baselines.networks import build_mlp  # noqa: E402
+from formation_marl.metrics import formation_error, formation_errors  # noqa: E402
 from formation_marl_cli.curves import run_curves  # noqa: E402
 from train.cli import run_train  # noqa: E402
 from train.common.curves import LearningCurve, read_marl_eval, summarize, to_marl_eval  # noqa: E402
 from train.ppo.envs import TaskVecEnv  # noqa: E402
 from train.ppo.trainer import PPOConfig, train_ppo  # noqa: E402
-from formation_marl.metrics import formation_error, formation_errors  # noqa: E402
-from stable_baselines3 import PPO  # noqa: E402
 
 
 def run_ppo(argv):

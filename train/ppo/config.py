@@ -53,9 +53,9 @@ class PPOConfig(ScenarioFields, PPOFields, NetworkConfig):
     dt: float = number(0.05, above=0)
     """Control period of the training environments (the suite's tasks use 0.05)."""
     reward: str = choice("local", ("local", "team", FORMATION_ERROR_REWARD))
-    """The environment's reward: ``local`` (each agent's own errors) or ``team`` (their mean);
+    """The training reward: the env's ``local`` (each agent's own errors) or ``team`` (their mean);
     ``formation-error``: every agent of a formation gets minus the formation's headline error ``E``
-    (:func:`formation_marl.metrics.formation_error`, what the score averages over the episode), so
+    (:func:`formation_marl.metrics.headline_error`, what the score averages over the episode), so
     the undiscounted return of an episode is minus its length times the time-mean error ``P`` in
     the score ``log(Z/P)/log(Z/X)``. The reward weights and the transform do not apply to it."""
     radial_weight: float = number(1.0, minimum=0.0)
