@@ -13,7 +13,7 @@ import numpy as np
 from formation_marl.controller import ExpertGains, expert_action
 from formation_marl.geometry import from_frenet
 from formation_marl.prediction import predictive_expert_action
-from formation_marl.validation import is_integer
+from formation_marl.validation import is_integer, is_real_number
 
 __all__ = ["Policy", "LimitCycleExpert", "ZeroPolicy", "RandomPolicy"]
 
@@ -84,6 +84,10 @@ class LimitCycleExpert(_ArrayPolicy):
             (:func:`formation_marl.prediction.predictive_expert_action`), which makes the
             steady error of the sampled closed loop second order in ``dt`` instead of first.
         iterations: fixed-point iterations of the predictive expert (>= 1).
+        lead: how many control periods ahead the predictive expert predicts (>= 0; ½ by default).
+        across_delay: the predictive expert also predicts across the env's
+            ``observation_delay`` (``lead`` plus the delay in steps), so it acts on where it
+            expects the agents to be now rather than where they were when observed.
     """
 
     def __init__(
@@ -96,6 +100,8 @@ class LimitCycleExpert(_ArrayPolicy):
         clip: bool = True,
         predictive: bool = False,
         iterations: int = 3,
+        lead: float = 0.5,
+        across_delay: bool = False,
     ):
         self.layout, self.action_frame, self.max_acceleration = _env_parts(env)
         self.gains = ExpertGains(lam1=lam1, lam2=lam2, mu=mu, sigma=sigma)
@@ -104,17 +110,27 @@ class LimitCycleExpert(_ArrayPolicy):
             raise TypeError(f"predictive must be a bool, got {predictive!r}")
         if not is_integer(iterations) or iterations < 1:
             raise ValueError(f"iterations must be an integer >= 1, got {iterations!r}")
+        if not isinstance(across_delay, (bool, np.bool_)):
+            raise TypeError(f"across_delay must be a bool, got {across_delay!r}")
+        if not is_real_number(lead) or not np.isfinite(lead) or lead < 0:
+            raise ValueError(f"lead must be a finite number of control periods >= 0, got {lead!r}")
+        if (across_delay or lead != 0.5) and not predictive:
+            raise ValueError("lead and across_delay set how far the predictive expert predicts: "
+                             "they need predictive=True")
         self.predictive = bool(predictive)
         self.iterations = int(iterations)
         base = getattr(env, "unwrapped", env)
-        # The control period is part of the sampled-data design: read it from the env so
-        # the expert and the zero-order hold it compensates can never disagree.
-        self.dt = float(getattr(base, "simulator", base).config.dt)
+        config = getattr(base, "simulator", base).config
+        # The control period and the delay are part of the sampled-data design: read them from
+        # the env so the expert and what it compensates can never disagree.
+        self.dt = float(config.dt)
+        self.lead = float(lead) + (config.observation_delay if across_delay else 0)
 
     def act_array(self, observations: np.ndarray) -> np.ndarray:
         observations = _checked_observations(observations, self.layout.size)
         if self.predictive:
-            actions = predictive_expert_action(observations, self.layout, self.gains, self.dt, self.iterations)
+            actions = predictive_expert_action(observations, self.layout, self.gains, self.dt, self.iterations,
+                                                self.lead)
         else:
             actions = expert_action(observations, self.layout, self.gains)
         if self.action_frame == "world":

@@ -8,6 +8,9 @@ Names:
 * ``expert`` — :class:`baselines.LimitCycleExpert` (the paper's law);
 * ``predictive-expert`` — the same law evaluated half a control period ahead
   (``LimitCycleExpert(predictive=True)``, the sampled-data expert of docs/theory.md);
+* ``lookahead-expert`` — the predictive expert predicting across the task's observation delay
+  too (``observation_delay + ½`` control periods; ``LimitCycleExpert(predictive=True,
+  across_delay=True)``); without a delay it is ``predictive-expert``;
 * ``fitted-law`` — the predictive law with the gains λ1 = λ2 = 4, μ = 1.5 (σ = -1), chosen by
   ``formation-marl train gains`` on training formations (:data:`FITTED_LAWS`);
 * ``fitted-law-alternating`` — the predictive law with λ1 = 6, λ2 = 10, μ = 1 (σ = -1), chosen
@@ -131,6 +134,9 @@ BUILTIN_REGISTRY: Dict[str, BuiltinPolicy] = {
                       lambda simulator, seed, _: LimitCycleExpert(simulator)),
         BuiltinPolicy("predictive-expert", None, "the same law evaluated half a control period ahead",
                       lambda simulator, seed, _: LimitCycleExpert(simulator, predictive=True)),
+        BuiltinPolicy("lookahead-expert", None,
+                      "the predictive expert, predicting across the observation delay too",
+                      lambda simulator, seed, _: LimitCycleExpert(simulator, predictive=True, across_delay=True)),
         *(_fitted_law(name) for name in FITTED_LAWS),
         BuiltinPolicy("zero", None, "no action", lambda simulator, seed, _: ZeroPolicy(simulator)),
         BuiltinPolicy("random", None, "uniform random actions, seeded",

@@ -192,14 +192,21 @@ def predictive_expert_action(
     gains: ExpertGains,
     dt: float,
     iterations: int = 3,
+    lead: float = 0.5,
 ) -> np.ndarray:
-    """The paper's law evaluated at the state predicted half a control period ahead.
+    """The paper's law evaluated at the state predicted ``lead`` control periods ahead
+    (half a period by default).
 
     The agent's own prediction depends on the action it is choosing, so the action is a
-    fixed point, found by iteration: start from the plain law, predict ``dt/2`` ahead under
-    the current guess, evaluate the law there (the one implementation,
+    fixed point, found by iteration: start from the plain law, predict ``lead · dt`` ahead
+    under the current guess, evaluate the law there (the one implementation,
     :func:`formation_marl.controller.expert_action`), rotate it back to the current Frenet
-    frame, repeat. Each iteration multiplies the fixed-point error by ``O(dt²)``.
+    frame, repeat. Each iteration multiplies the fixed-point error by ``O((lead · dt)²)``.
+
+    Half a period is the middle of the hold, the sampled-data design of docs/theory.md. An
+    observation ``k`` steps old is best read ``k + 1/2`` periods ahead: the prediction then
+    spans the delay too, as if the candidate action had been held over it (a stateless
+    policy does not know the actions it took meanwhile).
 
     Args:
         observations: ``(..., layout.size)``.
@@ -207,6 +214,7 @@ def predictive_expert_action(
         gains: controller gains.
         dt: the control period over which the action will be held.
         iterations: fixed-point iterations (>= 1).
+        lead: how far ahead to predict, in control periods (finite, >= 0; 0 is the plain law).
 
     Returns:
         Frenet-frame accelerations at time ``t``, shape ``(..., 2)``.
@@ -215,7 +223,9 @@ def predictive_expert_action(
         raise ValueError(f"dt must be a finite number > 0, got {dt!r}")
     if not is_integer(iterations) or iterations < 1:
         raise ValueError(f"iterations must be an integer >= 1, got {iterations!r}")
-    horizon = 0.5 * float(dt)
+    if not is_real_number(lead) or not np.isfinite(lead) or lead < 0:
+        raise ValueError(f"lead must be a finite number of control periods >= 0, got {lead!r}")
+    horizon = float(lead) * float(dt)
     action = expert_action(observations, layout, gains)
     for _ in range(int(iterations)):
         predicted, turn = predict_observations(observations, layout, action, horizon)

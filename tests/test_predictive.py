@@ -165,3 +165,44 @@ def test_bad_arguments_are_named():
         predictive_expert_action(observations, env.layout, fm.ExpertGains(), dt=-0.1)
     with pytest.raises(ValueError, match="horizon"):
         predict_observations(observations, env.layout, np.zeros((1, 6, 2)), horizon=math.nan)
+
+
+def test_lead_zero_is_the_plain_law():
+    env = fm.batched_env(3, formation="paper-3", target="figure-eight", dt=0.1)
+    observations, _ = env.reset(seed=4)
+    gains = fm.ExpertGains()
+    np.testing.assert_allclose(predictive_expert_action(observations, env.layout, gains, 0.1, lead=0.0),
+                               fm.expert_action(observations, env.layout, gains), atol=1e-12)
+
+
+def test_without_delay_the_lookahead_expert_is_the_predictive_expert():
+    env = fm.batched_env(3, formation="paper-3", target="figure-eight")
+    observations, _ = env.reset(seed=5)
+    lookahead = LimitCycleExpert(env, predictive=True, across_delay=True)
+    np.testing.assert_array_equal(lookahead.act(observations), predictive(env).act(observations))
+
+
+@pytest.mark.parametrize("delay", [2, 5])
+def test_the_lookahead_expert_predicts_across_the_envs_delay(delay):
+    env = fm.batched_env(3, formation="paper-3", target="figure-eight", observation_delay=delay)
+    observations, _ = env.reset(seed=6)
+    for _ in range(delay + 3):
+        observations, *_ = env.step(LimitCycleExpert(env).act(observations))
+    expected = predictive_expert_action(observations, env.layout, fm.ExpertGains(), env.config.dt, lead=delay + 0.5)
+    actions = LimitCycleExpert(env, predictive=True, across_delay=True, clip=False).act(observations)
+    np.testing.assert_array_equal(actions, expected)
+    assert not np.allclose(actions, LimitCycleExpert(env, predictive=True, clip=False).act(observations))
+
+
+def test_bad_leads_are_named():
+    env = fm.batched_env(1, formation="paper-1")
+    observations, _ = env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"^lead must be a finite number of control periods >= 0, got -1$"):
+        predictive_expert_action(observations, env.layout, fm.ExpertGains(), 0.05, lead=-1)
+    with pytest.raises(ValueError, match=r"^lead must be a finite number of control periods >= 0, got nan$"):
+        LimitCycleExpert(env, predictive=True, lead=math.nan)
+    with pytest.raises(ValueError, match=r"^lead and across_delay set how far the predictive expert predicts: "
+                                         r"they need predictive=True$"):
+        LimitCycleExpert(env, across_delay=True)
+    with pytest.raises(TypeError, match=r"^across_delay must be a bool, got 'yes'$"):
+        LimitCycleExpert(env, predictive=True, across_delay="yes")
