@@ -21,7 +21,7 @@ from formation_marl.metrics import formation_error, formation_errors  # noqa: E4
 from formation_marl_cli.curves import run_curves  # noqa: E402
 from train.cli import run_train  # noqa: E402
 from train.common.curves import LearningCurve, read_marl_eval, summarize, to_marl_eval  # noqa: E402
-from train.ppo.envs import TaskVecEnv  # noqa: E402
+from train.ppo.envs import FamilyVecEnv, TaskVecEnv  # noqa: E402
 from train.ppo.trainer import PPOConfig, train_ppo  # noqa: E402
 
 
@@ -199,6 +199,20 @@ def test_family_rows_stay_fixed_across_formation_redraws(tmp_path):
                           batch_size=75, snapshot_every_agent_steps=0)
     train_ppo(config, out, show_progress=False)
     assert os.path.isfile(os.path.join(out, "policy.pt"))
+
+
+def test_each_ended_episode_is_logged_once_in_task_and_family_rows():
+    task_rows = TaskVecEnv(small_config(horizon=5))
+    family_rows = FamilyVecEnv("small", small_config(task=None, family="small", envs_per_agent_count=1, horizon=5))
+    for rows, formations in ((task_rows, 2), (family_rows, sum(slot.num_formations for slot in family_rows.slots))):
+        rows.reset()
+        for step in range(5):
+            assert rows.take_episode_ends() == [], step
+            rows.step_async(np.zeros((rows.num_envs, 2)))
+            rows.step_wait()
+        ends = rows.take_episode_ends()
+        assert len(ends) == formations and all(np.isfinite(ends)) and min(ends) > 0
+        assert rows.take_episode_ends() == []
 
 
 @pytest.mark.parametrize("argv, message", [

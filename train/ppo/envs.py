@@ -49,6 +49,7 @@ class ScenarioVecEnv(FormationVecEnv):
         self.scenario = scenario
         self.run_seed = int(config.seed)
         self.episodes = 0
+        self.episode_end_errors: List[float] = []
         self.formation_error_reward = config.reward == FORMATION_ERROR_REWARD
         self.seed(reset_seed(scenario, config.seed, round_index=round_index))
 
@@ -76,11 +77,21 @@ class ScenarioVecEnv(FormationVecEnv):
         observations, rewards, dones, infos = super().step_wait()
         if self.formation_error_reward:
             rewards = self._formation_error_rewards().astype(rewards.dtype)
-        ended = dones.reshape(self.num_formations, self.num_agents)[:, 0]
+        # A formation's episode ended when all of its rows are done (a failed agent's row is
+        # done alone).
+        ended = dones.reshape(self.num_formations, self.num_agents).all(axis=1)
+        if ended.any():
+            self.episode_end_errors.extend(np.abs(self.last_infos["radial_error"][ended]).mean(axis=1).tolist())
         if self.scenario.start_spread is not None and ended.any():
             self._restart_near_ring(ended)
             observations = self.simulator.observations.reshape(self.num_envs, -1)
         return observations, rewards, dones, infos
+
+    def take_episode_ends(self) -> List[float]:
+        """The mean absolute radial error of each episode that ended since the last call, at its
+        last step, one entry per episode (then forgotten)."""
+        ends, self.episode_end_errors = self.episode_end_errors, []
+        return ends
 
     def get_state(self) -> Dict[str, Any]:
         """The simulator's state (:meth:`FormationSimulator.get_state`) and the near-ring episode count."""
@@ -139,6 +150,7 @@ class FamilyVecEnv(VecEnv):
         self.rows = [slot.num_envs for slot in self.slots]
         self.layout = self.slots[0].layout
         self._resample_pending = False
+        self._episode_ends: List[float] = []
         self._actions: Optional[np.ndarray] = None
         super().__init__(sum(self.rows), self.slots[0].observation_space, self.slots[0].action_space)
 
@@ -164,6 +176,12 @@ class FamilyVecEnv(VecEnv):
             self.slots[index] = self._new_slot(count)
             self.slots[index].set_state(state["slots"][index])
 
+    def take_episode_ends(self) -> List[float]:
+        """:meth:`ScenarioVecEnv.take_episode_ends` over every slot (episodes cut by a redraw
+        are not counted: they did not end)."""
+        ends, self._episode_ends = self._episode_ends, []
+        return ends
+
     def request_resample(self) -> None:
         """Redraw every slot's formation at the next step."""
         self._resample_pending = True
@@ -185,6 +203,7 @@ class FamilyVecEnv(VecEnv):
             rows = self.rows[index]
             slot.step_async(actions[first:first + rows])
             obs, reward, done, info = slot.step_wait()
+            self._episode_ends.extend(slot.take_episode_ends())
             if resample:
                 for row in range(rows):
                     if not done[row]:

@@ -32,7 +32,9 @@ clipped (``clip_obs`` is 10⁶), so the exported network sees what the SB3 model
   the statistics beside the model);
 * ``log.csv`` and ``tensorboard/`` (:mod:`train.common.run_logger`) — one row per rollout:
   ``charts/mean_reward`` (the environment's reward after the transform),
-  ``charts/episodes`` and ``charts/abs_radial_error_at_episode_ends``, ``charts/action_std``,
+  ``charts/episodes`` (the episodes that ended in the rollout) and
+  ``charts/abs_radial_error_at_episode_ends`` (their mean absolute radial error at their
+  last step), ``charts/action_std``,
   ``losses/policy_loss``, ``losses/value_loss``, ``charts/approx_kl``,
   ``charts/clip_fraction``, ``charts/learning_rate``;
 * ``snapshots/step_XXXXXXXXXX.pt`` — the exported policy every ``snapshot_every_agent_steps`` agent-steps,
@@ -351,11 +353,7 @@ class _PPOCallback(BaseCallback):
         run = self.run
         # The environment's own reward, before the scale and the return normalisation.
         run.rewards.append(float(np.mean(self.model.get_env().get_original_reward())) / run.config.reward_scale)
-        dones = self.locals.get("dones")
-        if dones is not None and np.any(dones):
-            errors = getattr(raw_env(self.model.get_env()), "last_infos", {})
-            if "radial_error" in errors:
-                run.episode_errors.append(float(np.mean(np.abs(errors["radial_error"]))))
+        run.episode_errors.extend(raw_env(self.model.get_env()).take_episode_ends())
         if run.progress is not None:
             run.progress.n = min(self.model.num_timesteps, run.config.timesteps)
             if self.n_calls % 200 == 0:
