@@ -47,7 +47,8 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--run", action="append", required=True, metavar="[LABEL=]DIR",
                         help="a training output folder with snapshots/ (repeat: one per seed), optionally "
                              "LABEL=DIR to name its algorithm")
-    parser.add_argument("--task", required=True, help="evaluation task ids or suite names, comma-separated")
+    parser.add_argument("--task", required=True, action="append",
+                        help="evaluation task ids or suite names, comma-separated or repeated; scored together")
     parser.add_argument("--episodes", type=int, default=None, metavar="K", help="starts per task (default: the task's)")
     parser.add_argument("--label", default="ppo", help="the algorithm name of runs given without LABEL=")
     parser.add_argument("--out", required=True, metavar="PREFIX", help="writes PREFIX.curves.json, .marl-eval.json, .png")
@@ -118,7 +119,8 @@ def run_curves(argv: Sequence[str]) -> int:
     if args.every < 1:
         parser.error(f"argument --every: must be >= 1, got {args.every}")
     try:
-        tasks = resolve_tasks([name for name in args.task.split(",") if name])
+        task_names = [name for entry in args.task for name in entry.split(",") if name]
+        tasks = resolve_tasks(task_names)
     except (UnknownTaskError, ValueError) as error:
         print(f"formation-marl curves: error: {error.args[0] if error.args else error}", file=sys.stderr)
         return 2
@@ -135,7 +137,7 @@ def run_curves(argv: Sequence[str]) -> int:
         expert = evaluate_policy(task, "expert", lambda sim: make_policy("expert", sim), args.episodes)
         zero = evaluate_policy(task, "zero", lambda sim: make_policy("zero", sim), args.episodes)
         references[task.task_id] = (expert, zero)
-    task_name = tasks[0].task_id if len(tasks) == 1 else args.task
+    task_name = tasks[0].task_id if len(tasks) == 1 else ",".join(task_names)
     groups: Dict[str, List[LearningCurve]] = {}
     for label, run in runs:
         paths = snapshots[run]

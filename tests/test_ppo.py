@@ -287,3 +287,16 @@ def test_curves_of_labelled_runs_put_every_algorithm_in_one_marl_eval_file(train
                        "--every", "99", "--out", str(tmp_path / "twice")]) == 2
     assert "two curves for formation_marl/paper-1-v1/ppo/seed_3" in capsys.readouterr().err
     assert not os.path.exists(str(tmp_path / "twice.curves.json"))
+
+
+def test_curves_read_a_repeated_task_flag_as_the_comma_separated_list(trained_run, tmp_path):
+    files = {}
+    for name, task_flags in (("repeated", ["--task", "paper-1-v1", "--task", "paper-2-v1"]),
+                             ("commas", ["--task", "paper-1-v1,paper-2-v1"])):
+        out = str(tmp_path / name)
+        assert run_curves(["--run", trained_run, *task_flags, "--episodes", "1", "--every", "99", "--out", out]) == 0
+        data = json.loads(open(out + ".marl-eval.json").read())
+        runs = data["formation_marl"]["paper-1-v1,paper-2-v1"]["ppo"]["seed_3"]
+        files[name] = {step: values["score"] for step, values in runs.items() if step.startswith("step_")}
+    assert files["repeated"] == files["commas"]
+    assert all(len(scores) == 2 for scores in files["commas"].values())
