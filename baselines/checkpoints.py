@@ -35,7 +35,7 @@ from typing import Any, Dict, Optional, Sequence
 import numpy as np
 
 from formation_marl.io import atomic_write_bytes
-from formation_marl.prediction import EXPERT_LAWS
+from formation_marl.prediction import DEFAULT_LEAD, EXPERT_LAWS
 from formation_marl.validation import is_real_number
 
 __all__ = [
@@ -94,7 +94,8 @@ def save_mlp_checkpoint(
 ) -> None:
     """Write a ``.pt`` checkpoint that :class:`TorchMLPPolicy` loads (normaliser statistics included);
     with ``residual`` (``{"gate_scale": s, "expert_gains": {"lam1", "lam2", "mu", "sigma"}}``, and
-    optionally ``"law"`` (default ``"expert"``) and ``"dt"`` (required by the predictive law))
+    optionally ``"law"`` (default ``"expert"``), ``"dt"`` (required by the predictive law) and
+    ``"lead"`` (how many control periods ahead the predictive law predicts, default ½))
     a residual policy's checkpoint that :class:`ResidualPolicy` loads; with ``architecture``
     ``"gap-scaled"`` a ``formation-marl-gap-scaled-v1`` checkpoint of that network.
 
@@ -113,12 +114,15 @@ def save_mlp_checkpoint(
     if residual is not None:
         law = residual.get("law", "expert")
         dt = residual.get("dt")
-        problem = residual_law_problem(law, dt)
+        lead = residual.get("lead", DEFAULT_LEAD)
+        problem = residual_law_problem(law, dt, lead)
         if problem is not None:
             raise ValueError(f"save_mlp_checkpoint: {problem}")
         config["residual"] = {"gate_scale": float(residual["gate_scale"]),
                               "expert_gains": {name: float(value) for name, value in residual["expert_gains"].items()},
                               "law": law, "dt": None if dt is None else float(dt)}
+        if lead != DEFAULT_LEAD:
+            config["residual"]["lead"] = float(lead)
     checkpoint_format = MLP_FORMAT if residual is None else RESIDUAL_FORMAT
     if architecture == "gap-scaled":
         if residual is not None:
@@ -180,12 +184,17 @@ def checkpoint_statistic(path: str, config: Dict[str, Any], name: str, obs_dim: 
     return array
 
 
-def residual_law_problem(law: Any, dt: Any) -> Optional[str]:
-    """What is wrong with a residual's ``law`` and control period ``dt``, or ``None``."""
+def residual_law_problem(law: Any, dt: Any, lead: Any = DEFAULT_LEAD) -> Optional[str]:
+    """What is wrong with a residual's ``law``, control period ``dt`` and prediction ``lead``
+    (control periods), or ``None``."""
     if law not in EXPERT_LAWS:
         return f"residual law must be one of {list(EXPERT_LAWS)}, got {law!r}"
     if law == "predictive-expert" and not (is_real_number(dt) and 0 < dt < float("inf")):
         return f"the predictive law needs the control period dt > 0, got {dt!r}"
+    if not (is_real_number(lead) and 0 <= lead < float("inf")):
+        return f"the residual law's lead must be a finite number of control periods >= 0, got {lead!r}"
+    if lead != DEFAULT_LEAD and law != "predictive-expert":
+        return f"a lead sets how far the predictive law predicts: the {law!r} law takes none, got {lead!r}"
     return None
 
 

@@ -12,7 +12,7 @@ import numpy as np
 
 from formation_marl.controller import ExpertGains, expert_action
 from formation_marl.geometry import from_frenet
-from formation_marl.prediction import predictive_expert_action
+from formation_marl.prediction import DEFAULT_LEAD, predictive_expert_action
 from formation_marl.validation import is_integer, is_real_number
 
 __all__ = ["Policy", "LimitCycleExpert", "ZeroPolicy", "RandomPolicy"]
@@ -100,7 +100,7 @@ class LimitCycleExpert(_ArrayPolicy):
         clip: bool = True,
         predictive: bool = False,
         iterations: int = 3,
-        lead: float = 0.5,
+        lead: float = DEFAULT_LEAD,
         across_delay: bool = False,
     ):
         self.layout, self.action_frame, self.max_acceleration = _env_parts(env)
@@ -114,7 +114,7 @@ class LimitCycleExpert(_ArrayPolicy):
             raise TypeError(f"across_delay must be a bool, got {across_delay!r}")
         if not is_real_number(lead) or not np.isfinite(lead) or lead < 0:
             raise ValueError(f"lead must be a finite number of control periods >= 0, got {lead!r}")
-        if (across_delay or lead != 0.5) and not predictive:
+        if (across_delay or lead != DEFAULT_LEAD) and not predictive:
             raise ValueError("lead and across_delay set how far the predictive expert predicts: "
                              "they need predictive=True")
         self.predictive = bool(predictive)

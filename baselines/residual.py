@@ -20,7 +20,7 @@ from baselines.checkpoints import (
 from baselines.learned import TorchMLPPolicy
 from formation_marl import ObservationLayout
 from formation_marl.controller import ExpertGains
-from formation_marl.prediction import law_action
+from formation_marl.prediction import DEFAULT_LEAD, law_action
 
 __all__ = ["correction_gate", "residual_action", "ResidualPolicy", "load_torch_policy"]
 
@@ -37,11 +37,13 @@ def correction_gate(observations: np.ndarray, layout: ObservationLayout, scale: 
 
 
 def residual_action(observations: np.ndarray, layout: ObservationLayout, gains: ExpertGains, law: str,
-                    dt: Optional[float], gate_scale: float, correction: np.ndarray) -> np.ndarray:
-    """The executed Frenet-frame action ``(..., 2)`` of a residual policy: the law's action plus
-    ``correction`` ``(..., 2)`` times :func:`correction_gate`."""
+                    dt: Optional[float], gate_scale: float, correction: np.ndarray,
+                    lead: float = DEFAULT_LEAD) -> np.ndarray:
+    """The executed Frenet-frame action ``(..., 2)`` of a residual policy: the law's action
+    (:func:`formation_marl.prediction.law_action`) plus ``correction`` ``(..., 2)`` times
+    :func:`correction_gate`."""
     gate = correction_gate(observations, layout, gate_scale)
-    return law_action(observations, layout, gains, law, dt) + gate[..., None] * correction
+    return law_action(observations, layout, gains, law, dt, lead) + gate[..., None] * correction
 
 
 class ResidualPolicy(TorchMLPPolicy):
@@ -65,7 +67,8 @@ class ResidualPolicy(TorchMLPPolicy):
         # A v1 file predates the law and dt: it is the plain law.
         self.law = residual.get("law") if self.format == RESIDUAL_FORMAT else "expert"
         self.dt = residual.get("dt") if self.format == RESIDUAL_FORMAT else None
-        problem = residual_law_problem(self.law, self.dt)
+        self.lead = residual.get("lead", DEFAULT_LEAD) if self.format == RESIDUAL_FORMAT else DEFAULT_LEAD
+        problem = residual_law_problem(self.law, self.dt, self.lead)
         if problem is not None:
             raise PolicyLoadError(f"cannot load policy from {path}: {problem}")
         self.layout = ObservationLayout.for_action_frame("frenet")
@@ -76,7 +79,7 @@ class ResidualPolicy(TorchMLPPolicy):
     def act(self, observations: np.ndarray) -> np.ndarray:
         observations = np.asarray(observations, dtype=np.float64)
         return residual_action(observations, self.layout, self.gains, self.law, self.dt, self.gate_scale,
-                               super().act(observations))
+                               super().act(observations), self.lead)
 
 
 def load_torch_policy(path: str, obs_dim: int) -> TorchMLPPolicy:

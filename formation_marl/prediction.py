@@ -36,11 +36,14 @@ from formation_marl.geometry import wrap_gap
 from formation_marl.observation import OBSERVATION_FIELDS, ObservationLayout
 from formation_marl.validation import is_integer, is_real_number
 
-__all__ = ["EXPERT_LAWS", "rotate", "predict_observations", "predictive_expert_action", "law_action"]
+__all__ = ["EXPERT_LAWS", "DEFAULT_LEAD", "rotate", "predict_observations", "predictive_expert_action", "law_action"]
 
 # The two forms of the paper's law an agent can run: as written (``expert``), or evaluated at
 # the state predicted half a control period ahead (``predictive-expert``).
 EXPERT_LAWS = ("expert", "predictive-expert")
+# How far ahead the predictive law predicts by default, in control periods: the middle of the
+# hold, the sampled-data design of docs/theory.md.
+DEFAULT_LEAD = 0.5
 
 
 def rotate(vectors: np.ndarray, angle: np.ndarray) -> np.ndarray:
@@ -192,7 +195,7 @@ def predictive_expert_action(
     gains: ExpertGains,
     dt: float,
     iterations: int = 3,
-    lead: float = 0.5,
+    lead: float = DEFAULT_LEAD,
 ) -> np.ndarray:
     """The paper's law evaluated at the state predicted ``lead`` control periods ahead
     (half a period by default).
@@ -203,7 +206,7 @@ def predictive_expert_action(
     :func:`formation_marl.controller.expert_action`), rotate it back to the current Frenet
     frame, repeat. Each iteration multiplies the fixed-point error by ``O((lead · dt)²)``.
 
-    Half a period is the middle of the hold, the sampled-data design of docs/theory.md. An
+    Half a period (:data:`DEFAULT_LEAD`) is the middle of the hold. An
     observation ``k`` steps old is best read ``k + 1/2`` periods ahead: the prediction then
     spans the delay too, as if the candidate action had been held over it (a stateless
     policy does not know the actions it took meanwhile).
@@ -234,9 +237,10 @@ def predictive_expert_action(
 
 
 def law_action(observations: np.ndarray, layout: ObservationLayout, gains: ExpertGains, law: str,
-               dt: Optional[float] = None) -> np.ndarray:
+               dt: Optional[float] = None, lead: float = DEFAULT_LEAD) -> np.ndarray:
     """The Frenet-frame action ``(..., 2)`` of one of :data:`EXPERT_LAWS`, unclipped: the paper's
-    law (``expert``) or :func:`predictive_expert_action` for the control period ``dt``.
+    law (``expert``) or :func:`predictive_expert_action` for the control period ``dt``, predicting
+    ``lead`` control periods ahead.
 
     Raises:
         ValueError: an unknown ``law``, or ``predictive-expert`` without a valid ``dt``.
@@ -244,5 +248,5 @@ def law_action(observations: np.ndarray, layout: ObservationLayout, gains: Exper
     if law not in EXPERT_LAWS:
         raise ValueError(f"law must be one of {list(EXPERT_LAWS)}, got {law!r}")
     if law == "predictive-expert":
-        return predictive_expert_action(observations, layout, gains, dt)
+        return predictive_expert_action(observations, layout, gains, dt, lead=lead)
     return expert_action(observations, layout, gains)

@@ -158,6 +158,43 @@ def test_a_predictive_residual_checkpoint_is_that_law_plus_the_gated_correction(
     np.testing.assert_allclose(make_policy(path, env).act(observations), expected, rtol=0, atol=1e-12)
 
 
+def test_step_zero_of_a_residual_on_the_predictive_law_with_a_lead_is_that_law_exactly(tmp_path):
+    config = tiny_residual(timesteps=1, snapshot_every_agent_steps=1, checkpoint_every_agent_steps=10_000, law="predictive-expert",
+                           law_lead=3.5, env_fields=["observation_delay=3"])
+    out = str(tmp_path / "run")
+    train_ppo(config, out, show_progress=False)
+    env = fm.batched_env(4, formation="paper-2", target="figure-eight", observation_delay=3)
+    observations, _ = env.reset(seed=3)
+    for _ in range(5):
+        observations, *_ = env.step(LimitCycleExpert(env).act(observations))
+    policy = load_torch_policy(os.path.join(out, "snapshots", "step_0000000000.pt"), LAYOUT.size)
+    assert (policy.law, policy.lead) == ("predictive-expert", 3.5)
+    lookahead = LimitCycleExpert(env, clip=False, predictive=True, across_delay=True).act(observations)
+    np.testing.assert_array_equal(policy.act(observations), lookahead)
+    assert np.abs(lookahead - LimitCycleExpert(env, clip=False, predictive=True).act(observations)).max() > 1e-2
+
+
+def test_a_residual_checkpoint_without_a_lead_predicts_half_a_period_ahead(tmp_path):
+    path = str(tmp_path / "residual.pt")
+    save_mlp_checkpoint(path, build_mlp(LAYOUT.size, [4]), LAYOUT.size, [4],
+                        residual={"gate_scale": 0.1, "expert_gains": GAINS, "law": "predictive-expert", "dt": 0.05})
+    assert "lead" not in torch.load(path, weights_only=True)["config"]["residual"]
+    assert load_torch_policy(path, LAYOUT.size).lead == 0.5
+
+
+@pytest.mark.parametrize("residual, message", [
+    ({"law": "expert", "lead": 2.0}, "a lead sets how far the predictive law predicts: the 'expert' law takes none, got 2.0"),
+    ({"law": "predictive-expert", "dt": 0.05, "lead": -1.0},
+     "the residual law's lead must be a finite number of control periods >= 0, got -1.0"),
+])
+def test_bad_residual_leads_are_refused(residual, message, tmp_path):
+    path = str(tmp_path / "bad.pt")
+    with pytest.raises(ValueError, match=f"^save_mlp_checkpoint: {re.escape(message)}$"):
+        save_mlp_checkpoint(path, build_mlp(LAYOUT.size, [4]), LAYOUT.size, [4],
+                            residual={"gate_scale": 0.1, "expert_gains": GAINS, **residual})
+    assert not os.path.exists(path)
+
+
 def test_a_first_format_residual_file_is_the_plain_law(tmp_path):
     # A file written before the law and dt existed: format v1, no law, no dt.
     network = build_mlp(LAYOUT.size, [8])
@@ -196,6 +233,8 @@ def test_a_predictive_residual_without_a_control_period_is_refused(tmp_path):
     ({"law_lam1": 0.0}, "law_lam1 must be a number > 0, got 0.0"),
     ({"law_sigma": float("nan")}, "law_sigma must be a finite number, got nan"),
     ({"residual_gate_scale": None, "law_mu": 2.0}, "law_mu sets the law under a residual policy: give residual_gate_scale too"),
+    ({"law_lead": 2.0}, "law_lead 2 sets how far the predictive law predicts: give law predictive-expert, not 'expert'"),
+    ({"law_lead": -0.5}, "law_lead must be a number >= 0, got -0.5"),
 ])
 def test_bad_residual_law_fields_are_refused_naming_them(overrides, message):
     with pytest.raises(ConfigError, match=f"^{re.escape(message)}$"):

@@ -8,7 +8,7 @@ from typing import Any, ClassVar, Dict, List, Mapping, Optional
 
 from baselines.checkpoints import PolicyLoadError, read_mlp_checkpoint
 from formation_marl.controller import ExpertGains
-from formation_marl.prediction import EXPERT_LAWS
+from formation_marl.prediction import DEFAULT_LEAD, EXPERT_LAWS
 from formation_marl.reward_shaping import REWARD_TRANSFORMS
 from train.common.config import (
     ConfigError,
@@ -117,6 +117,10 @@ class PPOConfig(ScenarioFields, PPOFields, NetworkConfig):
     """Residual: the law's gain μ (the paper's: 1)."""
     law_sigma: float = -1.0
     """Residual: the law's exponent σ (the paper's: -1)."""
+    law_lead: float = number(DEFAULT_LEAD, minimum=0)
+    """Residual on ``predictive-expert``: how many control periods ahead the law predicts (½: the
+    middle of the hold; under an ``observation_delay`` of k steps, up to ``k + ½`` predicts across
+    the delay, as the ``lookahead-expert`` policy does)."""
     critic_warmup_agent_steps: int = integer(0, minimum=0)
     """Agent-steps at the start during which only the value network learns (the policy is frozen)."""
     checkpoint_every_agent_steps: int = integer(1_000_000, minimum=1)
@@ -162,6 +166,9 @@ class PPOConfig(ScenarioFields, PPOFields, NetworkConfig):
             changed = [name for name in RESIDUAL_LAW_FIELDS if getattr(self, name) != getattr(PPOConfig, name)]
             if changed:
                 raise ConfigError(f"{changed[0]} sets the law under a residual policy: give residual_gate_scale too")
+        if self.law_lead != DEFAULT_LEAD and self.law != "predictive-expert":
+            raise ConfigError(f"law_lead {self.law_lead:g} sets how far the predictive law predicts: "
+                              f"give law predictive-expert, not {self.law!r}")
         if self.init is not None:
             if not os.path.isfile(self.init):
                 raise ConfigError(f"init: BC checkpoint not found: {self.init}")
@@ -185,7 +192,7 @@ class PPOConfig(ScenarioFields, PPOFields, NetworkConfig):
 
 
 # The fields that choose the law under a residual policy's correction.
-RESIDUAL_LAW_FIELDS = ("law", "law_lam1", "law_lam2", "law_mu", "law_sigma")
+RESIDUAL_LAW_FIELDS = ("law", "law_lam1", "law_lam2", "law_mu", "law_sigma", "law_lead")
 
 
 def residual_gains(config: PPOConfig) -> ExpertGains:

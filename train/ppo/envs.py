@@ -17,7 +17,7 @@ from baselines.residual import correction_gate
 from formation_marl import ObservationLayout
 from formation_marl.controller import ExpertGains
 from formation_marl.metrics import headline_error
-from formation_marl.prediction import law_action
+from formation_marl.prediction import DEFAULT_LEAD, law_action
 from formation_marl.vec_env import FormationVecEnv
 from train.data.family import (
     FORMATION_BLOCKS,
@@ -264,13 +264,14 @@ class ResidualActions(VecEnvWrapper):
     :class:`baselines.residual.ResidualPolicy` computes at test time)."""
 
     def __init__(self, venv: VecEnv, gate_scale: float, gains: Optional[ExpertGains] = None, law: str = "expert",
-                 dt: Optional[float] = None):
+                 dt: Optional[float] = None, lead: float = DEFAULT_LEAD):
         super().__init__(venv)
         self.layout = ObservationLayout.for_action_frame("frenet")
         self.gate_scale = float(gate_scale)
         self.gains = ExpertGains() if gains is None else gains
         self.law = law
         self.dt = dt
+        self.lead = float(lead)
         self.last_observations: Optional[np.ndarray] = None
 
     def reset(self) -> np.ndarray:
@@ -281,7 +282,7 @@ class ResidualActions(VecEnvWrapper):
         observations = np.asarray(self.last_observations, dtype=np.float64)
         gate = correction_gate(observations, self.layout, self.gate_scale)
         corrections = np.asarray(actions, dtype=np.float64).reshape(observations.shape[0], 2)
-        base = law_action(observations, self.layout, self.gains, self.law, self.dt)
+        base = law_action(observations, self.layout, self.gains, self.law, self.dt, self.lead)
         self.venv.step_async(base + gate[:, None] * corrections)
 
     def step_wait(self) -> Any:
@@ -293,7 +294,8 @@ class ResidualActions(VecEnvWrapper):
 def wrap_rows(venv: VecEnv, config: PPOConfig) -> VecEnvWrapper:
     """The rows as the normaliser sees them: the residual action (if any), then the reward scale."""
     if config.residual:
-        venv = ResidualActions(venv, config.residual_gate_scale, residual_gains(config), config.law, config.dt)
+        venv = ResidualActions(venv, config.residual_gate_scale, residual_gains(config), config.law, config.dt,
+                               config.law_lead)
     return reward_scale(venv, config)
 
 

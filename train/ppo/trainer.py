@@ -135,7 +135,8 @@ def export_policy(path: str, model: Any, normalizer: Any, config: PPOConfig, ext
     residual = None
     if config.residual:
         residual = {"gate_scale": config.residual_gate_scale, "expert_gains": dataclasses.asdict(residual_gains(config)),
-                    "law": config.law, "dt": config.dt if config.law == "predictive-expert" else None}
+                    "law": config.law, "dt": config.dt if config.law == "predictive-expert" else None,
+                    "lead": config.law_lead}
     return write_policy(path, network, statistics.mean.size, hidden_sizes, activation, metadata, statistics,
                          residual=residual)
 
