@@ -28,7 +28,9 @@ from train.data.family import (
     SEED_TAGS,
     alternating_radii_scenarios,
     family_scenarios,
+    reset_seed,
     scenario_starts,
+    snapshot_selection_scenarios,
     task_scenario,
 )
 from train.data.tiers import QUALITIES, REPLAY_ROUNDS
@@ -171,6 +173,19 @@ def test_minari_missing_gives_an_error_naming_the_extra(tmp_path, noisy_dataset,
     monkeypatch.setitem(sys.modules, "minari", None)
     with pytest.raises(DatasetError, match=r"pip install 'formation-marl\[data\]'"):
         write_minari(str(tmp_path), noisy_dataset)
+
+
+@pytest.mark.parametrize("conditions", [{"observation_delay": 3}, {"observation_noise": 0.05, "action_noise": 0.1}])
+def test_a_scenario_under_conditions_keeps_its_starts_and_runs_under_them(conditions):
+    scenario = snapshot_selection_scenarios("small", 2, [])[1]
+    conditioned = scenario.under(conditions)
+    plain, perturbed = (FormationSimulator(4, item.env_config(50), autoreset=False) for item in (scenario, conditioned))
+    for simulator, item in ((plain, scenario), (perturbed, conditioned)):
+        simulator.reset(seed=reset_seed(item, 0, 7))
+    np.testing.assert_array_equal(plain.positions, perturbed.positions)
+    np.testing.assert_array_equal(plain.velocities, perturbed.velocities)
+    assert all(getattr(perturbed.config, name) == value for name, value in conditions.items())
+    assert conditioned.describe()["conditions"] == conditions and "conditions" not in scenario.describe()
 
 
 def test_training_seeds_are_disjoint_from_the_evaluation_suite():

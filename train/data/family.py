@@ -24,9 +24,10 @@ family with independent radii rarely draws them; a gain fit and imitation add th
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Any, Dict, List, Optional, Sequence, Tuple
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -122,6 +123,8 @@ class TrainingScenario:
         initial_speed: the velocity components relative to the target (plus the formation's
             own motion for near-ring starts) are uniform in ``[-initial_speed, initial_speed]``.
         seed_key: the entropy words after the tag that identify this scenario's streams.
+        conditions: ``EnvConfig`` fields every episode runs under, as ``(name, value)`` pairs
+            (a challenge's perturbation, e.g. ``(("observation_delay", 5),)``; none by default).
     """
 
     name: str
@@ -130,13 +133,20 @@ class TrainingScenario:
     start_spread: Optional[float] = None
     initial_speed: float = 0.5
     seed_key: Tuple[int, ...] = ()
+    conditions: Tuple[Tuple[str, Any], ...] = ()
 
     def env_config(self, horizon: int, **overrides: Any) -> EnvConfig:
-        """The environment configuration with episodes of ``horizon`` steps."""
+        """The environment configuration with episodes of ``horizon`` steps, under the scenario's
+        conditions; ``overrides`` come last."""
         config = {"formation": self.formation, "target": self.target, "max_steps": int(horizon),
-                  "initial_speed": self.initial_speed}
+                  "initial_speed": self.initial_speed, **dict(self.conditions)}
         config.update(overrides)
         return EnvConfig.from_kwargs(config)
+
+    def under(self, conditions: Mapping[str, Any]) -> "TrainingScenario":
+        """The same formation and starts under ``conditions`` (``EnvConfig`` fields), which replace
+        any the scenario had; the starts stay the same because their streams do not depend on them."""
+        return dataclasses.replace(self, conditions=tuple(sorted(dict(conditions).items())))
 
     def describe(self) -> Dict[str, Any]:
         """Plain values for metadata: name, formation (R, d, Ω), target, start distribution."""
@@ -149,6 +159,7 @@ class TrainingScenario:
             "start_spread": self.start_spread,
             "initial_speed": self.initial_speed,
             "seed_key": list(self.seed_key),
+            **({"conditions": dict(self.conditions)} if self.conditions else {}),
         }
 
 
