@@ -30,7 +30,7 @@ from train.common.shell import ConfigError  # noqa: E402
 from train.data.family import sized_scenarios  # noqa: E402
 from train.ppo.config import PPOConfig  # noqa: E402
 from train.ppo.envs import ScenarioVecEnv  # noqa: E402
-from train.ppo.trainer import train_ppo  # noqa: E402
+from train.ppo.trainer import selection_scenarios, train_ppo  # noqa: E402
 
 LAYOUT = ObservationLayout.for_action_frame("frenet")
 GAINS = {"lam1": 1.0, "lam2": 1.0, "mu": 1.0, "sigma": -1.0}
@@ -259,12 +259,22 @@ def test_snapshot_selection_writes_the_best_snapshot_and_scores_step_zero_as_the
         assert written.read() == snapshot.read()
 
 
+def test_snapshot_selection_under_a_delay_scores_against_the_paper_law_under_that_delay(tmp_path):
+    config = tiny_residual(timesteps=800, snapshot_every_agent_steps=400, checkpoint_every_agent_steps=10_000, horizon=100,
+                           select_snapshot=True, selection_formations=2, selection_agent_counts=[16], selection_episodes=2,
+                           env_fields=["observation_delay=4"])
+    assert all(scenario.env_config(100).observation_delay == 4 for scenario in selection_scenarios(config))
+    out = str(tmp_path / "run")
+    train_ppo(config, out, show_progress=False)
+    report = json.load(open(os.path.join(out, "snapshot_selection.json")))
+    # Step 0 is the paper's law; scored against that law under the same delay it is exactly 1.
+    assert report["candidates"]["step_0000000000.pt"]["objective"] == 1.0
+
+
 @pytest.mark.parametrize("overrides, message", [
     ({"select_snapshot": True, "family": None, "task": "paper-1", "large_agent_counts": []},
      "select_snapshot scores snapshots on a family's formations: give family too"),
     ({"select_snapshot": True, "snapshot_every_agent_steps": 0}, "select_snapshot chooses among the snapshots: snapshot_every_agent_steps must be > 0"),
-    ({"select_snapshot": True, "snapshot_every_agent_steps": 400, "env_fields": ["observation_delay=2"]},
-     "select_snapshot scores snapshots under the suite's conditions (dt 0.05, no env_fields): leave both at their defaults"),
     ({"selection_episodes": 0}, "selection_episodes must be an integer >= 1, got 0"),
 ])
 def test_bad_snapshot_selection_fields_are_refused_naming_them(overrides, message):

@@ -131,8 +131,9 @@ class PPOConfig(ScenarioFields, PPOFields, NetworkConfig):
     """Family: write ``policy.pt`` from the snapshot (step 0 included) with the highest score against the paper's
     law on held-out formations of the family (:func:`train.data.scoring.score_learners` on
     :func:`train.ppo.trainer.selection_scenarios`: ``selection_formations`` formations and rings of
-    ``selection_agent_counts`` that neither PPO's pool nor a gain fit draws, nor the evaluation), every snapshot's
-    figures in ``snapshot_selection.json``; otherwise the last step."""
+    ``selection_agent_counts`` that neither PPO's pool nor a gain fit draws, nor the evaluation), under the run's
+    own conditions (``dt`` and ``env_fields``, the paper's law under them too), every snapshot's figures in
+    ``snapshot_selection.json``; otherwise the last step."""
     selection_formations: int = integer(30, minimum=1)
     """Snapshot selection: how many of the family's formations."""
     selection_agent_counts: List[int] = integers(lambda: [24, 64, 200], minimum=13, distinct_sorted=True)
@@ -186,9 +187,6 @@ class PPOConfig(ScenarioFields, PPOFields, NetworkConfig):
                 raise ConfigError("select_snapshot scores snapshots on a family's formations: give family too")
             if self.snapshot_every_agent_steps == 0:
                 raise ConfigError("select_snapshot chooses among the snapshots: snapshot_every_agent_steps must be > 0")
-            if self.env_fields or self.dt != PPOConfig.dt:
-                raise ConfigError(f"select_snapshot scores snapshots under the suite's conditions (dt {PPOConfig.dt}, "
-                                  "no env_fields): leave both at their defaults")
 
 
 # The fields that choose the law under a residual policy's correction.

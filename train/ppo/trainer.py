@@ -83,12 +83,13 @@ from tqdm import tqdm
 from baselines.checkpoints import NEEDS_VECNORMALIZE_ATTRIBUTE, TRAINING_CHECKPOINT, read_mlp_checkpoint
 from baselines.networks import build_mlp
 from baselines.normaliser import ObservationNormaliser
+from train.common.config import parse_env_fields
 from train.common.export import policy_metadata, write_policy
 from train.common.run_logger import RunLogger, read_log
 from train.common.shell import LOG_FILE, TENSORBOARD_FOLDER, ConfigError, RunFolder, Trainer, python_run_folder
 from train.data.family import START_ROUNDS, TrainingScenario, snapshot_selection_scenarios
 from train.data.selection import write_selected_policy
-from train.ppo.config import PPOConfig, residual_gains
+from train.ppo.config import OWNED_ENV_FIELDS, PPOConfig, residual_gains
 from train.ppo.envs import FamilyVecEnv, make_normalizer, raw_env, residual_wrapper, training_vec_env, wrap_rows
 
 __all__ = ["PPOConfig", "PPO_TRAINER", "train_ppo", "export_policy", "export_network", "normalizer_statistics",
@@ -459,8 +460,11 @@ def _train(config: PPOConfig, folder: RunFolder, resume: bool, show_progress: bo
 def selection_scenarios(config: PPOConfig) -> List[TrainingScenario]:
     """The formations :attr:`PPOConfig.select_snapshot` scores snapshots on: ``selection_formations``
     of the family and one ring of each ``selection_agent_counts`` size, from a block of formation
-    indices that neither PPO's pool nor a gain fit draws from."""
-    return snapshot_selection_scenarios(config.family, config.selection_formations, config.selection_agent_counts)
+    indices that neither PPO's pool nor a gain fit draws from, under the run's control period and
+    ``env_fields``."""
+    conditions = {"dt": float(config.dt), **parse_env_fields(config.env_fields, OWNED_ENV_FIELDS)}
+    return [scenario.under(conditions) for scenario in
+            snapshot_selection_scenarios(config.family, config.selection_formations, config.selection_agent_counts)]
 
 
 def _write_selected_snapshot(config: PPOConfig, folder: RunFolder, show_progress: bool) -> str:
