@@ -206,10 +206,10 @@ def predictive_expert_action(
     :func:`formation_marl.controller.expert_action`), rotate it back to the current Frenet
     frame, repeat. Each iteration multiplies the fixed-point error by ``O((lead · dt)²)``.
 
-    Half a period (:data:`DEFAULT_LEAD`) is the middle of the hold. An
-    observation ``k`` steps old is best read ``k + 1/2`` periods ahead: the prediction then
-    spans the delay too, as if the candidate action had been held over it (a stateless
-    policy does not know the actions it took meanwhile).
+    Half a period (:data:`DEFAULT_LEAD`) is the middle of the hold. An observation ``k`` steps
+    old is ``k + 1/2`` periods behind it: a lead that long spans the delay too, as if the
+    candidate action had been held over it (a stateless policy does not know the actions it
+    took meanwhile), so it overshoots, and a shorter one can do better (docs/challenges.md).
 
     Args:
         observations: ``(..., layout.size)``.

@@ -137,7 +137,8 @@ def test_missing_and_foreign_checkpoints_have_clear_errors(tmp_path):
     with pytest.raises(PolicyLoadError, match=rf"^cannot load policy from {re.escape(str(foreign))}: not a torch checkpoint \(\w+\)$"):
         make_policy(str(foreign), simulator)
     unknown = (
-        "unknown policy 'nope'; built-in policies: expert, predictive-expert, fitted-law, fitted-law-alternating, zero, "
+        "unknown policy 'nope'; built-in policies: expert, predictive-expert, lookahead-expert, fitted-law, "
+        "fitted-law-alternating, zero, "
         "random, scaled-expert:F, "
         "or a path to a .pt / .zip checkpoint"
     )
