@@ -12,8 +12,8 @@ import numpy as np
 
 from formation_marl.controller import ExpertGains, expert_action
 from formation_marl.geometry import from_frenet
-from formation_marl.prediction import DEFAULT_LEAD, predictive_expert_action
-from formation_marl.validation import is_integer, is_real_number
+from formation_marl.prediction import DEFAULT_LEAD, checked_lead, predictive_expert_action
+from formation_marl.validation import is_integer
 
 __all__ = ["Policy", "LimitCycleExpert", "ZeroPolicy", "RandomPolicy"]
 
@@ -112,8 +112,7 @@ class LimitCycleExpert(_ArrayPolicy):
             raise ValueError(f"iterations must be an integer >= 1, got {iterations!r}")
         if not isinstance(across_delay, (bool, np.bool_)):
             raise TypeError(f"across_delay must be a bool, got {across_delay!r}")
-        if not is_real_number(lead) or not np.isfinite(lead) or lead < 0:
-            raise ValueError(f"lead must be a finite number of control periods >= 0, got {lead!r}")
+        lead = checked_lead(lead)
         if (across_delay or lead != DEFAULT_LEAD) and not predictive:
             raise ValueError("lead and across_delay set how far the predictive expert predicts: "
                              "they need predictive=True")
@@ -124,7 +123,7 @@ class LimitCycleExpert(_ArrayPolicy):
         # The control period and the delay are part of the sampled-data design: read them from
         # the env so the expert and what it compensates can never disagree.
         self.dt = float(config.dt)
-        self.lead = float(lead) + (config.observation_delay if across_delay else 0)
+        self.lead = lead + (config.observation_delay if across_delay else 0)
 
     def act_array(self, observations: np.ndarray) -> np.ndarray:
         observations = _checked_observations(observations, self.layout.size)

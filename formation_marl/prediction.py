@@ -26,7 +26,7 @@ Arrays have shape ``(..., obs_dim)`` for observations, ``(..., 2)`` for vectors 
 
 from __future__ import annotations
 
-from typing import Optional, Tuple
+from typing import Any, Optional, Tuple
 
 import numpy as np
 
@@ -36,7 +36,7 @@ from formation_marl.geometry import wrap_gap
 from formation_marl.observation import OBSERVATION_FIELDS, ObservationLayout
 from formation_marl.validation import is_integer, is_real_number
 
-__all__ = ["EXPERT_LAWS", "DEFAULT_LEAD", "rotate", "predict_observations", "predictive_expert_action", "law_action"]
+__all__ = ["EXPERT_LAWS", "DEFAULT_LEAD", "checked_lead", "rotate", "predict_observations", "predictive_expert_action", "law_action"]
 
 # The two forms of the paper's law an agent can run: as written (``expert``), or evaluated at
 # the state predicted half a control period ahead (``predictive-expert``).
@@ -44,6 +44,13 @@ EXPERT_LAWS = ("expert", "predictive-expert")
 # How far ahead the predictive law predicts by default, in control periods: the middle of the
 # hold, the sampled-data design of docs/theory.md.
 DEFAULT_LEAD = 0.5
+
+
+def checked_lead(lead: Any) -> float:
+    """``lead`` as a float; ``ValueError`` unless it is a finite number of control periods >= 0."""
+    if not is_real_number(lead) or not np.isfinite(lead) or lead < 0:
+        raise ValueError(f"lead must be a finite number of control periods >= 0, got {lead!r}")
+    return float(lead)
 
 
 def rotate(vectors: np.ndarray, angle: np.ndarray) -> np.ndarray:
@@ -226,9 +233,7 @@ def predictive_expert_action(
         raise ValueError(f"dt must be a finite number > 0, got {dt!r}")
     if not is_integer(iterations) or iterations < 1:
         raise ValueError(f"iterations must be an integer >= 1, got {iterations!r}")
-    if not is_real_number(lead) or not np.isfinite(lead) or lead < 0:
-        raise ValueError(f"lead must be a finite number of control periods >= 0, got {lead!r}")
-    horizon = float(lead) * float(dt)
+    horizon = checked_lead(lead) * float(dt)
     action = expert_action(observations, layout, gains)
     for _ in range(int(iterations)):
         predicted, turn = predict_observations(observations, layout, action, horizon)
