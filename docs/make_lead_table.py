@@ -42,18 +42,20 @@ from train.data.scoring import score_learners  # noqa: E402
 
 LAWS: Dict[str, ExpertGains] = {"paper's gains": ExpertGains(), "fitted-law gains": FITTED_LAWS["fitted-law"]}
 FRENET = ObservationLayout.for_action_frame("frenet")
-DT = 0.05
+HORIZON = 300
 
 
 def training_scores(delay: int, leads: Sequence[float], formations: int, episodes: int) -> Dict[str, List[float]]:
     """Per law, the score of each lead on held-out training formations under ``delay``."""
     scenarios = [scenario.under({"observation_delay": delay})
                  for scenario in snapshot_selection_scenarios("small", formations, [])]
+    # The control period the formations run at, which the law's prediction must use.
+    dt = scenarios[0].env_config(HORIZON).dt
     scores = {}
     for name, gains in LAWS.items():
         learners = [lambda observations, gains=gains, lead=lead: predictive_expert_action(
-            np.asarray(observations, dtype=np.float64), FRENET, gains, DT, lead=lead) for lead in leads]
-        rows, _ = score_learners(learners, scenarios, 300, episodes, 0, START_ROUNDS["snapshot_selection"])
+            np.asarray(observations, dtype=np.float64), FRENET, gains, dt, lead=lead) for lead in leads]
+        rows, _ = score_learners(learners, scenarios, HORIZON, episodes, 0, START_ROUNDS["snapshot_selection"])
         scores[name] = [row["objective"] for row in rows]
     return scores
 

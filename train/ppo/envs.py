@@ -82,9 +82,9 @@ class ScenarioVecEnv(FormationVecEnv):
         ended = dones.reshape(self.num_formations, self.num_agents).all(axis=1)
         if ended.any():
             self.episode_end_errors.extend(np.abs(self.last_infos["radial_error"][ended]).mean(axis=1).tolist())
-        if self.scenario.start_spread is not None and ended.any():
-            self._restart_near_ring(ended)
-            observations = self.simulator.observations.reshape(self.num_envs, -1)
+            if self.scenario.start_spread is not None:
+                self._restart_near_ring(ended)
+                observations = self.simulator.observations.reshape(self.num_envs, -1)
         return observations, rewards, dones, infos
 
     def take_episode_ends(self) -> List[float]:
