@@ -6,7 +6,7 @@ correction a ``.pt`` network of :class:`baselines.learned.TorchMLPPolicy`; the f
 
 from __future__ import annotations
 
-from typing import Optional
+from typing import Any, Optional
 
 import numpy as np
 
@@ -25,15 +25,16 @@ from formation_marl.prediction import DEFAULT_LEAD, law_action
 __all__ = ["correction_gate", "residual_action", "ResidualPolicy", "load_torch_policy"]
 
 
-def correction_gate(observations: np.ndarray, layout: ObservationLayout, scale: float) -> np.ndarray:
+def correction_gate(observations: np.ndarray, layout: ObservationLayout, scale: float, xp: Any = np) -> np.ndarray:
     """``tanh(e / scale)`` per agent ``(...,)``, ``e`` the norm of the agent's own formation
     errors read from its observation (radial error, both gap errors, angular-rate error):
-    0 at the agent's desired state, so a gated correction keeps the expert's equilibrium."""
+    0 at the agent's desired state, so a gated correction keeps the expert's equilibrium.
+    ``xp`` is the array namespace of ``observations`` (numpy, or ``torch`` for tensors)."""
     radial = layout.get(observations, "radial_error")
     gap_next = layout.get(observations, "gap_next") - layout.get(observations, "desired_gap_next")
     gap_prev = layout.get(observations, "gap_prev") - layout.get(observations, "desired_gap_prev")
     rate = layout.get(observations, "angular_rate") - layout.get(observations, "desired_rate")
-    return np.tanh(np.sqrt(radial ** 2 + gap_next ** 2 + gap_prev ** 2 + rate ** 2) / scale)
+    return xp.tanh(xp.sqrt(radial ** 2 + gap_next ** 2 + gap_prev ** 2 + rate ** 2) / scale)
 
 
 def residual_action(observations: np.ndarray, layout: ObservationLayout, gains: ExpertGains, law: str,

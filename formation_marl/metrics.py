@@ -132,18 +132,21 @@ def formation_error(errors: FormationErrors, spec: FormationSpec) -> np.ndarray:
 
 
 def headline_error(radial: np.ndarray, gap: np.ndarray, rate: np.ndarray, speed: np.ndarray,
-                   spec: FormationSpec) -> np.ndarray:
+                   spec: FormationSpec, xp: Any = np) -> np.ndarray:
     """:func:`formation_error` of the four components it reads, each ``(..., N)`` (the radial,
-    gap, angular-rate and speed errors, as the simulator's step infos name them too)."""
+    gap, angular-rate and speed errors, as the simulator's step infos name them too).
+
+    ``xp`` is the array namespace of the components: numpy, or ``torch`` for the tensors of
+    the differentiable rollout (:mod:`train.apg.rollout`), whose radii it takes as a tensor."""
     scale = rate_scale(spec)
     mean_gap = TWO_PI / spec.num_agents
-    squared = (
-        (np.asarray(radial) / spec.R) ** 2
-        + (np.asarray(gap) / mean_gap) ** 2
-        + (np.asarray(rate) / scale) ** 2
-        + (np.asarray(speed) / (spec.R * scale)) ** 2
-    )
-    return np.sqrt(squared.mean(axis=-1))
+    if xp is np:
+        radial, gap, rate, speed = (np.asarray(part) for part in (radial, gap, rate, speed))
+        radii = spec.R
+    else:
+        radii = xp.asarray(spec.R, dtype=radial.dtype, copy=True)
+    squared = (radial / radii) ** 2 + (gap / mean_gap) ** 2 + (rate / scale) ** 2 + (speed / (radii * scale)) ** 2
+    return xp.sqrt(squared.mean(axis=-1))
 
 
 def convergence_time(errors: np.ndarray, times: np.ndarray, tolerance: float) -> np.ndarray:

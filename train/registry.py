@@ -42,6 +42,8 @@ TRAINERS = (
                       "the paper's law with its gains fitted on training formations"),
     RegisteredTrainer("es", "train.es.trainer", "ES_TRAINER",
                       "evolution strategies on a correction to the law, climbing the evaluation's score"),
+    RegisteredTrainer("apg", "train.apg.trainer", "APG_TRAINER",
+                      "the analytic policy gradient on a correction to the law, through the simulator in torch"),
 )
 _BY_NAME = {entry.name: entry for entry in TRAINERS}
 

@@ -31,7 +31,7 @@ from train.data.family import TrainingScenario, reset_seed, scenario_starts, see
 
 __all__ = ["Episode", "Behaviour", "TEACHERS", "FRENET_LAYOUT", "teacher_actions", "flat_rows", "collect", "zero_behaviour",
            "episode_return", "closed_loop_errors", "closed_loop_outcomes", "ClosedLoopOutcome",
-           "scenario_simulator"]
+           "scenario_simulator", "reset_to_starts"]
 
 TEACHERS = EXPERT_LAWS
 FRENET_LAYOUT = ObservationLayout.for_action_frame("frenet")
@@ -111,8 +111,10 @@ def scenario_simulator(scenario: TrainingScenario, horizon: int, episodes: int, 
     return FormationSimulator(int(episodes), scenario.env_config(horizon, **overrides), autoreset=False)
 
 
-def _reset(simulator: FormationSimulator, scenario: TrainingScenario, seed: int, round_index: int,
-           repeats: int = 1) -> np.ndarray:
+def reset_to_starts(simulator: FormationSimulator, scenario: TrainingScenario, seed: int, round_index: int,
+                    repeats: int = 1) -> np.ndarray:
+    """Reset ``simulator`` to the starts of ``scenario`` for ``seed`` and ``round_index`` (``repeats``
+    copies of them, see :func:`closed_loop_outcomes`); returns the first observations."""
     episodes = simulator.num_envs // repeats
     starts = scenario_starts(scenario, simulator.config, seed, episodes, round_index)
     if starts is None and repeats == 1:
@@ -164,7 +166,7 @@ def collect(
     expert = LimitCycleExpert(simulator, lam1=gains.lam1, lam2=gains.lam2, mu=gains.mu, sigma=gains.sigma,
                               predictive=teacher == "predictive-expert")
     rng = seed_stream("noise", int(seed), *scenario.seed_key, int(round_index))
-    observations = _reset(simulator, scenario, seed, round_index)
+    observations = reset_to_starts(simulator, scenario, seed, round_index)
     count, num_agents, obs_dim = observations.shape
     record_observations = np.empty((horizon + 1, count, num_agents, obs_dim))
     labels = np.empty((horizon, count, num_agents, 2))
@@ -249,7 +251,7 @@ def closed_loop_outcomes(scenario: TrainingScenario, horizon: int, episodes: int
         raise ValueError(f"repeats must be an integer >= 1, got {repeats!r}")
     simulator = scenario_simulator(scenario, horizon, episodes * repeats)
     expert = LimitCycleExpert(simulator)
-    observations = _reset(simulator, scenario, seed, round_index, repeats)
+    observations = reset_to_starts(simulator, scenario, seed, round_index, repeats)
     spec = scenario.formation
 
     def current() -> Tuple[np.ndarray, np.ndarray]:

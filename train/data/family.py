@@ -66,6 +66,7 @@ SEED_TAGS = {
     "family_order": 7_304,  # the order in which PPO's family slots draw their formations
     "rate_jitter": 7_305,  # the moved formation rates of imitation's relabelled rows
     "evolution": 7_306,  # the perturbations and formations of an evolution-strategies generation
+    "gradient": 7_307,  # the formations of an analytic-policy-gradient iteration
 }
 # Blocks of the round index of the start and noise streams (``round_index`` below): DAgger's
 # rounds count up from 0; every other consumer has a block of its own.
@@ -79,6 +80,8 @@ START_ROUNDS = {
     "snapshot_selection": 3_001,  # the starts PPO's snapshot selection scores on (train.ppo.trainer)
     "es_normaliser": 900_002,  # the expert episodes that fit the evolution-strategies normaliser
     "es": 100_000_000,  # evolution strategies: this plus the generation (train.es.trainer)
+    "apg_normaliser": 900_003,  # the expert episodes that fit the analytic policy gradient's normaliser
+    "apg": 200_000_000,  # the analytic policy gradient: this plus the iteration (train.apg.trainer)
 }
 # Blocks of formation indices of a family: training formations count up from 0; PPO's pool
 # and the imitation validation formations (after ``formations``) start higher up, and the
