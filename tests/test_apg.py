@@ -6,6 +6,7 @@ weights."""
 
 from __future__ import annotations
 
+import json
 import os
 
 import numpy as np
@@ -29,6 +30,7 @@ from train.apg.trainer import (  # noqa: E402
     initial_network,
     iteration_gradient,
     pool_scenarios,
+    selection_scenarios,
     train,
 )
 
@@ -52,12 +54,13 @@ def moved_correction(config: GradientConfig, scenarios) -> TorchCorrection:
     return TorchCorrection(network, _normaliser(config, scenarios))
 
 
-@pytest.mark.parametrize("law", ["expert", "predictive-expert"])
-def test_the_rollout_of_the_law_is_the_simulators_episode(law):
-    config = tiny(large_agent_counts=[16])
+@pytest.mark.parametrize("law, delay, lead", [("expert", 0, 0.5), ("predictive-expert", 0, 0.5),
+                                              ("predictive-expert", 2, 0.5), ("predictive-expert", 5, 2.5)])
+def test_the_rollout_of_the_law_is_the_simulators_episode(law, delay, lead):
+    config = tiny(large_agent_counts=[16], observation_delay=delay)
     for scenario in pool_scenarios(config):
-        expected = law_outcome((scenario, config.gains(), law, 120, 3, 0, 5))
-        rolled = DifferentiableEpisodes(scenario, 120, 3, 0, 5).rollout(None, config.gains(), law, 0.005)
+        expected = law_outcome((scenario, config.gains(), law, 120, 3, 0, 5), lead)
+        rolled = DifferentiableEpisodes(scenario, 120, 3, 0, 5).rollout(None, config.gains(), law, 0.005, lead)
         np.testing.assert_allclose(rolled.errors.detach().numpy(), expected.errors, rtol=1e-12, atol=0)
         np.testing.assert_array_equal(rolled.winding, expected.winding)
 
@@ -138,11 +141,26 @@ def test_an_iterations_score_is_the_score_of_the_policy_it_rolls_out():
     assert figures.agent_steps == sum(config.episodes * s.formation.num_agents * config.horizon for s in scenarios)
 
 
-def test_a_scenario_under_a_perturbation_is_refused():
-    scenario = pool_scenarios(tiny())[0].under({"observation_delay": 2})
-    with pytest.raises(ValueError, match=r"the differentiable rollout models the plain training conditions only; "
-                                         r"scenario 'small/0' runs under \['observation_delay'\]"):
+def test_a_scenario_under_an_unmodelled_perturbation_is_refused():
+    scenario = pool_scenarios(tiny())[0].under({"observation_delay": 2, "observation_noise": 0.01})
+    with pytest.raises(ValueError, match=r"the differentiable rollout models the plain training conditions and the "
+                                         r"observation delay only; scenario 'small/0' runs under "
+                                         r"\['observation_noise'\]"):
         DifferentiableEpisodes(scenario, 10, 1, 0, 0)
+
+
+def test_a_delayed_run_trains_and_selects_under_its_delay_and_ships_its_lead(tmp_path):
+    config = tiny(iterations=1, observation_delay=3, law_lead=2.0, select_snapshot=True, selection_formations=2,
+                  selection_agent_counts=[], selection_episodes=1)
+    for scenarios in (pool_scenarios(config), selection_scenarios(config)):
+        assert all(dict(scenario.conditions) == {"observation_delay": 3} for scenario in scenarios)
+    train(config, str(tmp_path / "run"), show_progress=False)
+    policy = load_torch_policy(str(tmp_path / "run" / "snapshots" / "step_000000000000.pt"), FRENET_LAYOUT.size)
+    seen = np.random.default_rng(0).normal(size=(3, 5, FRENET_LAYOUT.size))
+    law = law_action(seen, FRENET_LAYOUT, config.gains(), "predictive-expert", 0.05, 2.0)
+    np.testing.assert_array_equal(policy.act(seen), law)
+    report = json.loads((tmp_path / "run" / "snapshot_selection.json").read_text())
+    assert report["formations"] == ["small/20000", "small/20001"]
 
 
 def test_a_resumed_run_ends_with_the_uninterrupted_runs_weights(tmp_path):
@@ -164,6 +182,8 @@ def test_a_resumed_run_ends_with_the_uninterrupted_runs_weights(tmp_path):
                                         "(formations + large_agent_counts + alternating_formations), got 9"),
     (dict(law_lam1=0.0), "law_lam1 must be a number > 0, got 0.0"),
     (dict(max_gradient_norm=0.0), "max_gradient_norm must be a number > 0, got 0.0"),
+    (dict(law="expert", law_lead=2.0), "law_lead is the predictive law's; law 'expert' has none, got law_lead 2.0"),
+    (dict(observation_delay=40), "observation_delay must be below horizon 40, got 40"),
 ])
 def test_bad_configs_name_the_field_and_the_value(overrides, message):
     with pytest.raises(ConfigError, match=message.replace("(", r"\(").replace(")", r"\)").replace("+", r"\+")):

@@ -38,9 +38,13 @@ TRAINERS = {
            "2", "--episodes", "2", "--horizon", "40", "--population", "3", "--hidden-sizes", "8", "--generations", "40",
            "--checkpoint-every-generations", "3", "--snapshot-every-generations", "10", "--selection-formations", "2",
            "--selection-agent-counts", "--selection-episodes", "2", "--seed", "5"],
+    "apg": ["--formations", "3", "--large-agent-counts", "--alternating-formations", "1", "--formations-per-iteration",
+            "2", "--episodes", "2", "--horizon", "20", "--hidden-sizes", "8", "--iterations", "30",
+            "--checkpoint-every-iterations", "3", "--snapshot-every-iterations", "10", "--selection-formations", "2",
+            "--selection-agent-counts", "--selection-episodes", "2", "--seed", "5"],
 }
 # The log row a kill waits for, as a fraction of the run's last step (drawn from a seeded generator).
-LAST_STEP = {"bc": 3000, "dagger": 3000, "ppo": 40000, "es": 40}
+LAST_STEP = {"bc": 3000, "dagger": 3000, "ppo": 40000, "es": 40, "apg": 30}
 
 
 def _command(*arguments: str) -> List[str]:

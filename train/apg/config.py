@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import List, Optional
+from typing import Any, Dict, List, Optional
 
 from formation_marl.controller import ExpertGains
-from formation_marl.prediction import EXPERT_LAWS
+from formation_marl.prediction import DEFAULT_LEAD, EXPERT_LAWS
 from train.common.config import ConfigError, NetworkConfig, choice, integer, integers, law_gains, number, switch
 from train.data.family import FAMILIES
 
@@ -43,6 +43,11 @@ class GradientConfig(NetworkConfig):
     """The law's gain μ."""
     law_sigma: float = -1.0
     """The law's exponent σ."""
+    law_lead: float = number(DEFAULT_LEAD, minimum=0.0)
+    """How many control periods ahead the predictive law predicts (``predictive-expert`` only)."""
+    observation_delay: int = integer(0, minimum=0)
+    """Every training and selection episode runs with the observations this many steps old (the
+    challenge tracks' delay); the rollout models it."""
     residual_gate_scale: float = number(0.005, above=0)
     """The correction is multiplied by ``tanh(local error / residual_gate_scale)``, so it vanishes at the
     agent's desired state."""
@@ -74,11 +79,19 @@ class GradientConfig(NetworkConfig):
     def check(self) -> None:
         """The checks across fields."""
         self.gains()
+        if self.law_lead != DEFAULT_LEAD and self.law != "predictive-expert":
+            raise ConfigError(f"law_lead is the predictive law's; law {self.law!r} has none, got law_lead {self.law_lead!r}")
+        if self.observation_delay >= self.horizon:
+            raise ConfigError(f"observation_delay must be below horizon {self.horizon}, got {self.observation_delay}")
         pool = self.formations + len(self.large_agent_counts) + self.alternating_formations
         if self.formations_per_iteration > pool:
             raise ConfigError(f"formations_per_iteration must be at most the pool's {pool} formations "
                               f"(formations + large_agent_counts + alternating_formations), "
                               f"got {self.formations_per_iteration}")
+
+    def conditions(self) -> Dict[str, Any]:
+        """The ``EnvConfig`` fields every episode of the run runs under (none without a delay)."""
+        return {"observation_delay": self.observation_delay} if self.observation_delay else {}
 
     def gains(self) -> ExpertGains:
         """The gains of the law under the correction; :class:`ConfigError` naming a bad field."""

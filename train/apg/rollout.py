@@ -11,8 +11,10 @@ it, on numpy (:func:`formation_marl.prediction.law_action`); its gradient is the
 up to terms of the order of the control period. A rollout of the zero correction reproduces
 ``closed_loop_outcomes`` of the law to rounding.
 
-The scenarios are the plain training conditions: a scenario under a perturbation (noise, delay,
-failures, disturbances) is refused, since the rollout has no model of it.
+Of the challenge conditions the rollout models the observation delay (the policy acts on the
+observations of ``observation_delay`` steps ago, the start's until then, as the simulator's delay
+line does); a scenario under any other perturbation (noise, failures, disturbances, saturation
+by agent) is refused.
 """
 
 from __future__ import annotations
@@ -34,7 +36,7 @@ from train.data.family import TrainingScenario
 __all__ = ["TorchGeometry", "torch_geometry", "DifferentiableEpisodes", "RolloutResult"]
 
 # The simulator's configuration fields a rollout has a model of; any other condition is refused.
-_MODELLED_CONDITIONS = ("dt",)
+_MODELLED_CONDITIONS = ("dt", "observation_delay")
 
 
 class TorchGeometry(NamedTuple):
@@ -93,14 +95,12 @@ class DifferentiableEpisodes:
     def __init__(self, scenario: TrainingScenario, horizon: int, episodes: int, seed: int, round_index: int):
         unmodelled = sorted(name for name, _ in scenario.conditions if name not in _MODELLED_CONDITIONS)
         if unmodelled:
-            raise ValueError(f"the differentiable rollout models the plain training conditions only; "
-                             f"scenario {scenario.name!r} runs under {unmodelled}")
+            raise ValueError(f"the differentiable rollout models the plain training conditions and the observation "
+                             f"delay only; scenario {scenario.name!r} runs under {unmodelled}")
         simulator = scenario_simulator(scenario, horizon, episodes)
-        if simulator.perturbations is not None or simulator.links is not None:
-            raise ValueError(f"the differentiable rollout models the plain training conditions only; "
-                             f"scenario {scenario.name!r} has perturbations or failures")
         reset_to_starts(simulator, scenario, seed, round_index)
         config = simulator.config
+        self.delay = int(config.observation_delay)
         self.scenario, self.horizon, self.dt = scenario, int(horizon), float(config.dt)
         self.spec = scenario.formation
         self.bound = float(config.bound)
@@ -162,8 +162,11 @@ class DifferentiableEpisodes:
         total = error
         running = torch.ones(self.num_episodes, dtype=torch.bool)
         winding = winding_number(geometry.gap_next.detach().numpy())
+        seen = []
         for step in range(self.horizon):
-            planes = self.observation_planes(geometry, step)
+            seen.append(self.observation_planes(geometry, step))
+            # The delay line: what the agents observed observation_delay steps ago (the start's before).
+            planes = seen[max(step - self.delay, 0)]
             observations = planes.permute(1, 2, 0)
             action = self._law(planes, observations, gains, law, lead)
             if correction is not None:

@@ -47,6 +47,7 @@ from baselines.networks import build_mlp
 from baselines.normaliser import ObservationNormaliser
 from formation_marl.io import atomic_write_bytes
 from formation_marl.metrics import log_scores
+from formation_marl.prediction import DEFAULT_LEAD
 from train.apg.config import GradientConfig
 from train.apg.rollout import DifferentiableEpisodes
 from train.common.export import policy_metadata, write_policy
@@ -76,13 +77,16 @@ TRAINING_CHECKPOINT = "policy.pt"
 def pool_scenarios(config: GradientConfig) -> List[TrainingScenario]:
     """The formations the iterations draw from: the family's first ``formations``, one ring of each
     ``large_agent_counts`` size, then the alternating-radii formations."""
-    return scored_training_formations(config.family, config.formations, config.large_agent_counts,
+    pool = scored_training_formations(config.family, config.formations, config.large_agent_counts,
                                       config.alternating_formations)
+    return [scenario.under(config.conditions()) for scenario in pool] if config.conditions() else pool
 
 
 def selection_scenarios(config: GradientConfig) -> List[TrainingScenario]:
-    """The held-out formations snapshot selection scores on (the block every trainer's selection uses)."""
-    return snapshot_selection_scenarios(config.family, config.selection_formations, config.selection_agent_counts)
+    """The held-out formations snapshot selection scores on (the block every trainer's selection uses),
+    under the run's conditions."""
+    held_out = snapshot_selection_scenarios(config.family, config.selection_formations, config.selection_agent_counts)
+    return [scenario.under(config.conditions()) for scenario in held_out] if config.conditions() else held_out
 
 
 def initial_network(config: GradientConfig) -> torch.nn.Module:
@@ -130,7 +134,8 @@ def iteration_gradient(config: GradientConfig, scenarios: Sequence[TrainingScena
         zero_errors = law_outcome((scenario, None, "expert", *arguments)).errors
         paper_errors = law_outcome((scenario, PAPER_GAINS, "expert", *arguments)).errors
         episodes = DifferentiableEpisodes(scenario, *arguments)
-        policy_errors = episodes.rollout(correction, gains, config.law, config.residual_gate_scale).errors
+        policy_errors = episodes.rollout(correction, gains, config.law, config.residual_gate_scale,
+                                         config.law_lead).errors
         counted = (zero_errors >= config.min_zero_ratio * paper_errors) & np.isfinite(
             log_scores(policy_errors.detach().numpy(), paper_errors, zero_errors))
         if counted.any():
@@ -138,7 +143,7 @@ def iteration_gradient(config: GradientConfig, scenarios: Sequence[TrainingScena
             weights = torch.as_tensor(np.where(counted, 1.0 / np.log(zero_errors / paper_errors), 0.0) / counted.sum())
             losses.append((weights * torch.log(torch.where(torch.as_tensor(counted), policy_errors, 1.0))).sum())
         errors.append(policy_errors.detach().numpy())
-        law_errors.append(law_outcome((scenario, gains, config.law, *arguments)).errors)
+        law_errors.append(law_outcome((scenario, gains, config.law, *arguments), config.law_lead).errors)
         reference.append(paper_errors)
         zero.append(zero_errors)
         agent_steps += config.episodes * scenario.formation.num_agents * config.horizon
@@ -182,6 +187,8 @@ def _write_policy(path: str, network: torch.nn.Module, normaliser: ObservationNo
     metadata = policy_metadata("apg", "residual-apg", f"family-{config.family}", config, **extra)
     residual = {"gate_scale": config.residual_gate_scale, "expert_gains": dataclasses.asdict(config.gains()),
                 "law": config.law, "dt": dt if config.law == "predictive-expert" else None}
+    if config.law_lead != DEFAULT_LEAD:
+        residual["lead"] = config.law_lead
     shipped = build_mlp(FRENET_LAYOUT.size, config.hidden_sizes, config.activation)
     shipped.load_state_dict({name: value.float() for name, value in network.state_dict().items()})
     return write_policy(path, shipped, FRENET_LAYOUT.size, config.hidden_sizes, config.activation, metadata,

@@ -16,6 +16,7 @@ from tqdm.auto import tqdm
 from baselines import LimitCycleExpert, ZeroPolicy
 from formation_marl.controller import ExpertGains
 from formation_marl.metrics import log_scores
+from formation_marl.prediction import DEFAULT_LEAD
 from train.data.collect import ClosedLoopOutcome, closed_loop_outcomes, scenario_simulator
 from train.data.family import TrainingScenario
 
@@ -29,16 +30,19 @@ PAPER_GAINS = ExpertGains()
 RolloutJob = Tuple[TrainingScenario, Optional[ExpertGains], str, int, int, int, int]
 
 
-def law_outcome(job: RolloutJob) -> ClosedLoopOutcome:
+def law_outcome(job: RolloutJob, lead: float = DEFAULT_LEAD) -> ClosedLoopOutcome:
     """The ``(episodes,)`` time-mean formation errors and final winding numbers of one law (the
-    zero policy when ``gains`` is None)."""
+    zero policy when ``gains`` is None); ``lead``: how many control periods ahead the predictive law
+    predicts."""
     scenario, gains, law, horizon, episodes, seed, round_index = job
     probe = scenario_simulator(scenario, horizon, 1)
     if gains is None:
         policy: Any = ZeroPolicy(probe)
-    else:
+    elif law == "predictive-expert":
         policy = LimitCycleExpert(probe, lam1=gains.lam1, lam2=gains.lam2, mu=gains.mu, sigma=gains.sigma,
-                                  predictive=law == "predictive-expert")
+                                  predictive=True, lead=lead)
+    else:
+        policy = LimitCycleExpert(probe, lam1=gains.lam1, lam2=gains.lam2, mu=gains.mu, sigma=gains.sigma)
     return closed_loop_outcomes(scenario, horizon, episodes, seed, round_index, policy.act)
 
 
