@@ -245,7 +245,8 @@ def test_closed_form_theory_never_imports_the_simulator(module):
 # method above both. ``train.cli`` (the ``train`` and ``dataset`` commands) and ``train.registry``
 # sit on top and may reach every wing.
 TRAIN_FLOORS = ("train.common", "train.data")
-TRAIN_WINGS = ("train.imitation", "train.offline", "train.gains", "train.es", "train.ppo", "train.rllib", "train.benchmarl")
+TRAIN_WINGS = ("train.imitation", "train.offline", "train.gains", "train.es", "train.apg", "train.ppo", "train.rllib",
+               "train.benchmarl")
 TRAIN_TOP = ("train", "train.cli", "train.registry")
 
 
