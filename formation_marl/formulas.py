@@ -126,8 +126,7 @@ def clip_acceleration(value, limit):
 def error_components(distance, radius, gap_next, gap, gap_prev, previous_gap, angular_rate, omega, speed):
     """An agent's error components, in the order of :data:`ERROR_NAMES`: ``ρ - R``,
     ``α̂_i - d_i``, ``α̂_{i-} - d_{i-}``, ``dα/dt - Ω`` and ``|v̄| - |R Ω|``. Arithmetic and the
-    builtin ``abs`` only, so torch tensors go through it too (the differentiable rollout of
-    :mod:`train.apg.rollout`)."""
+    builtin ``abs`` only, so that torch tensors go through it too (a differentiable rollout)."""
     return (
         distance - radius,
         gap_next - gap,

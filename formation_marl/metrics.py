@@ -136,8 +136,8 @@ def headline_error(radial: np.ndarray, gap: np.ndarray, rate: np.ndarray, speed:
     """:func:`formation_error` of the four components it reads, each ``(..., N)`` (the radial,
     gap, angular-rate and speed errors, as the simulator's step infos name them too).
 
-    ``xp`` is the array namespace of the components: numpy, or ``torch`` for the tensors of
-    the differentiable rollout (:mod:`train.apg.rollout`), whose radii it takes as a tensor."""
+    ``xp`` is the array namespace of the components: numpy, or ``torch`` for the tensors of a
+    differentiable rollout (the formation's radii then become a tensor of the components' dtype)."""
     scale = rate_scale(spec)
     mean_gap = TWO_PI / spec.num_agents
     if xp is np:

@@ -188,3 +188,19 @@ def test_a_resumed_run_ends_with_the_uninterrupted_runs_weights(tmp_path):
 def test_bad_configs_name_the_field_and_the_value(overrides, message):
     with pytest.raises(ConfigError, match=message.replace("(", r"\(").replace(")", r"\)").replace("+", r"\+")):
         tiny(**overrides)
+
+
+def test_a_step_with_a_non_finite_gradient_leaves_the_weights_as_they_were(tmp_path, monkeypatch, capsys):
+    import train.apg.trainer as trainer
+
+    def poisoned(config, scenarios, correction, iteration):
+        for parameter in correction.network.parameters():
+            parameter.grad = torch.full_like(parameter, float("nan"))
+        return trainer.IterationFigures(score=1.0, law_score=1.0, agent_steps=1)
+
+    monkeypatch.setattr(trainer, "iteration_gradient", poisoned)
+    train(tiny(iterations=2), str(tmp_path / "run"), show_progress=False)
+    saved = torch.load(os.path.join(tmp_path, "run", STATE_FILE), weights_only=True)
+    moved = torch.nn.utils.parameters_to_vector(list(saved["network"].values())) - saved["initial"]
+    assert float(moved.abs().max()) == 0.0
+    assert "apg: iteration 2: the gradient is not finite; no step taken" in capsys.readouterr().out

@@ -19,7 +19,8 @@ Each iteration:
   ``−∇ log P / log(Z / X)``, ``P`` the policy's time-mean formation error and ``X``, ``Z`` the
   paper's law's and the zero policy's on the same start (numpy rollouts), averaged as
   :func:`train.data.scoring.formation_scores` averages;
-* clips the gradient to ``max_gradient_norm`` and takes one Adam step.
+* clips the gradient to ``max_gradient_norm`` and takes one Adam step (none when the gradient is
+  not finite, which the log's ``charts/gradient_norm`` shows).
 
 The run folder gets ``log.csv`` (per iteration: the score of the rolled-out policy and its lead
 over the law's on the same starts, the gradient's norm, the weights' distance from the start,
@@ -35,6 +36,7 @@ from __future__ import annotations
 
 import dataclasses
 import io
+import math
 import os
 import time
 from typing import Any, Dict, List, Optional, Sequence, Tuple
@@ -241,7 +243,12 @@ def _run(config: GradientConfig, folder: RunFolder, resume: bool, show_progress:
             optimiser.zero_grad()
             figures = iteration_gradient(config, [pool[index] for index in sorted(picks)], correction, state.iteration)
             gradient_norm = float(torch.nn.utils.clip_grad_norm_(network.parameters(), config.max_gradient_norm))
-            optimiser.step()
+            if math.isfinite(gradient_norm):
+                optimiser.step()
+            else:
+                # An episode that blew up can leave a NaN in the gradient even where its error is
+                # not counted; the step is skipped rather than poison Adam's moments.
+                print(f"apg: iteration {state.iteration + 1}: the gradient is not finite; no step taken")
             state.iteration += 1
             state.agent_steps += figures.agent_steps
             state.seconds = time.time() - started
