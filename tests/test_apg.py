@@ -8,10 +8,12 @@ from __future__ import annotations
 
 import json
 import os
+import tempfile
 
 import numpy as np
 import pytest
 
+from baselines.normaliser import ObservationNormaliser
 from baselines.residual import load_torch_policy
 from formation_marl.prediction import law_action
 from train.common.shell import ConfigError, RunFolder
@@ -21,12 +23,14 @@ from train.data.scoring import PAPER_GAINS, formation_scores, law_outcome
 
 torch = pytest.importorskip("torch")
 
+import train.apg.trainer as trainer  # noqa: E402
 from train.apg.rollout import DifferentiableEpisodes  # noqa: E402
 from train.apg.trainer import (  # noqa: E402
     STATE_FILE,
     GradientConfig,
     TorchCorrection,
     _normaliser,
+    _write_policy,
     initial_network,
     iteration_gradient,
     pool_scenarios,
@@ -79,10 +83,6 @@ def test_the_rollout_of_a_correction_is_the_simulators_episode_of_the_policy_wri
 
 
 def load_written(config: GradientConfig, correction: TorchCorrection):
-    import tempfile
-
-    from train.apg.trainer import _write_policy
-
     folder = tempfile.mkdtemp()
     path = _write_policy(os.path.join(folder, "policy.pt"), correction.network, _normaliser_of(correction), config,
                          0.05, {"step": 0})
@@ -90,8 +90,6 @@ def load_written(config: GradientConfig, correction: TorchCorrection):
 
 
 def _normaliser_of(correction: TorchCorrection):
-    from baselines.normaliser import ObservationNormaliser
-
     return ObservationNormaliser(mean=correction.mean.numpy(), divisor=correction.divisor.numpy())
 
 
@@ -174,7 +172,7 @@ def test_a_resumed_run_ends_with_the_uninterrupted_runs_weights(tmp_path):
         torch.testing.assert_close(second["network"][name], value, rtol=0, atol=0)
     moved = torch.nn.utils.parameters_to_vector(list(first["network"].values())) - first["initial"]
     assert float(moved.norm()) > 0
-    assert RunFolder(split).file(STATE_FILE)
+    assert os.path.isfile(RunFolder(split).file(STATE_FILE))
 
 
 @pytest.mark.parametrize("overrides, message", [
@@ -191,8 +189,6 @@ def test_bad_configs_name_the_field_and_the_value(overrides, message):
 
 
 def test_a_step_with_a_non_finite_gradient_leaves_the_weights_as_they_were(tmp_path, monkeypatch, capsys):
-    import train.apg.trainer as trainer
-
     def poisoned(config, scenarios, correction, iteration):
         for parameter in correction.network.parameters():
             parameter.grad = torch.full_like(parameter, float("nan"))
