@@ -6,6 +6,7 @@ weights."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import tempfile
@@ -33,6 +34,7 @@ from train.apg.trainer import (  # noqa: E402
     _write_policy,
     initial_network,
     iteration_gradient,
+    iteration_picks,
     pool_scenarios,
     selection_scenarios,
     train,
@@ -139,6 +141,32 @@ def test_an_iterations_score_is_the_score_of_the_policy_it_rolls_out():
     assert figures.agent_steps == sum(config.episodes * s.formation.num_agents * config.horizon for s in scenarios)
 
 
+def test_every_iteration_draws_its_large_rings_besides_the_other_formations():
+    config = tiny(formations=4, large_agent_counts=[16, 20, 24], large_rings_per_iteration=2,
+                  formations_per_iteration=3)
+    rings = {4, 5, 6}
+    drawn = [iteration_picks(config, np.random.default_rng(seed)) for seed in range(40)]
+    assert all(len(picks) == 5 == len(set(picks)) and len(rings & set(picks)) == 2 for picks in drawn)
+    assert set().union(*drawn) == set(range(8))
+
+
+def test_a_formation_below_the_law_weighs_one_plus_the_drop_weight_times_in_the_gradient():
+    config = tiny(law="expert", horizon=60, min_zero_ratio=1.0)
+    scenarios = pool_scenarios(config)[:1]
+    correction = moved_correction(config, scenarios)
+    with torch.no_grad():
+        for parameter in list(correction.network.parameters())[-2:]:
+            parameter.mul_(10.0)
+    gradients = []
+    for weight in (0.0, 2.0):
+        correction.network.zero_grad()
+        figures = iteration_gradient(dataclasses.replace(config, formation_drop_weight=weight), scenarios,
+                                     correction, 0)
+        gradients.append(torch.nn.utils.parameters_to_vector([p.grad for p in correction.network.parameters()]))
+    assert figures.score < figures.law_score
+    torch.testing.assert_close(gradients[1], 3.0 * gradients[0], rtol=1e-12, atol=0)
+
+
 def test_a_scenario_under_an_unmodelled_perturbation_is_refused():
     scenario = pool_scenarios(tiny())[0].under({"observation_delay": 2, "observation_noise": 0.01})
     with pytest.raises(ValueError, match=r"the differentiable rollout models the plain training conditions and the "
@@ -178,6 +206,10 @@ def test_a_resumed_run_ends_with_the_uninterrupted_runs_weights(tmp_path):
 @pytest.mark.parametrize("overrides, message", [
     (dict(formations_per_iteration=9), "formations_per_iteration must be at most the pool's 4 formations "
                                         "(formations + large_agent_counts + alternating_formations), got 9"),
+    (dict(large_agent_counts=[16], large_rings_per_iteration=1, formations_per_iteration=5),
+     "formations_per_iteration must be at most the pool's 4 formations (formations + alternating_formations), got 5"),
+    (dict(large_agent_counts=[16], large_rings_per_iteration=2),
+     "large_rings_per_iteration must be at most the 1 large_agent_counts, got 2"),
     (dict(law_lam1=0.0), "law_lam1 must be a number > 0, got 0.0"),
     (dict(max_gradient_norm=0.0), "max_gradient_norm must be a number > 0, got 0.0"),
     (dict(law="expert", law_lead=2.0), "law_lead is the predictive law's; law 'expert' has none, got law_lead 2.0"),

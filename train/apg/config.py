@@ -28,7 +28,11 @@ class GradientConfig(NetworkConfig):
     alternating_formations: int = integer(16, minimum=0)
     """Formations with alternating radii (random starts) that join the pool."""
     formations_per_iteration: int = integer(4, minimum=1)
-    """Formations each iteration rolls out, drawn from the pool without replacement."""
+    """Formations each iteration rolls out, drawn from the pool without replacement (from the pool less the
+    large rings when ``large_rings_per_iteration`` is set)."""
+    large_rings_per_iteration: int = integer(0, minimum=0)
+    """Rings of the ``large_agent_counts`` sizes each iteration rolls out besides, drawn without replacement, so
+    that a few large rings in a pool of many small formations still weigh in every step."""
     episodes: int = integer(4, minimum=1)
     """Fresh starts per formation and iteration."""
     horizon: int = integer(300, minimum=1)
@@ -51,6 +55,9 @@ class GradientConfig(NetworkConfig):
     residual_gate_scale: float = number(0.005, above=0)
     """The correction is multiplied by ``tanh(local error / residual_gate_scale)``, so it vanishes at the
     agent's desired state."""
+    formation_drop_weight: float = number(0.0, minimum=0)
+    """A formation that scores below the law on an iteration's starts adds this many times its shortfall to the
+    loss, so its gradient weighs ``1 + formation_drop_weight`` times a formation's above the law."""
     learning_rate: float = number(1e-3, above=0)
     """Adam's step size on the gradient of the score."""
     max_gradient_norm: float = number(1.0, above=0)
@@ -83,11 +90,17 @@ class GradientConfig(NetworkConfig):
             raise ConfigError(f"law_lead is the predictive law's; law {self.law!r} has none, got law_lead {self.law_lead!r}")
         if self.observation_delay >= self.horizon:
             raise ConfigError(f"observation_delay must be below horizon {self.horizon}, got {self.observation_delay}")
-        pool = self.formations + len(self.large_agent_counts) + self.alternating_formations
+        if self.large_rings_per_iteration > len(self.large_agent_counts):
+            raise ConfigError(f"large_rings_per_iteration must be at most the {len(self.large_agent_counts)} "
+                              f"large_agent_counts, got {self.large_rings_per_iteration}")
+        pool = self.formations + self.alternating_formations
+        if not self.large_rings_per_iteration:
+            pool += len(self.large_agent_counts)
         if self.formations_per_iteration > pool:
+            drawn_from = ("formations + alternating_formations" if self.large_rings_per_iteration
+                          else "formations + large_agent_counts + alternating_formations")
             raise ConfigError(f"formations_per_iteration must be at most the pool's {pool} formations "
-                              f"(formations + large_agent_counts + alternating_formations), "
-                              f"got {self.formations_per_iteration}")
+                              f"({drawn_from}), got {self.formations_per_iteration}")
 
     def conditions(self) -> Dict[str, Any]:
         """The ``EnvConfig`` fields every episode of the run runs under (none without a delay)."""

@@ -67,7 +67,8 @@ from train.data.normaliser_fit import fit_expert_normaliser
 from train.data.scoring import PAPER_GAINS, formation_scores, law_outcome
 from train.data.selection import write_selected_policy
 
-__all__ = ["GradientConfig", "APG_TRAINER", "train", "pool_scenarios", "selection_scenarios", "initial_network",
+__all__ = ["GradientConfig", "APG_TRAINER", "train", "pool_scenarios", "pool_size", "iteration_picks",
+           "selection_scenarios", "initial_network",
            "TorchCorrection", "iteration_gradient", "IterationFigures", "STATE_FILE", "SELECTION_FILE"]
 
 STATE_FILE = "apg_state.pt"
@@ -82,6 +83,24 @@ def pool_scenarios(config: GradientConfig) -> List[TrainingScenario]:
     pool = scored_training_formations(config.family, config.formations, config.large_agent_counts,
                                       config.alternating_formations)
     return [scenario.under(config.conditions()) for scenario in pool] if config.conditions() else pool
+
+
+def iteration_picks(config: GradientConfig, rng: np.random.Generator) -> List[int]:
+    """The pool indices an iteration rolls out, in pool order: ``formations_per_iteration`` of the pool
+    (of the pool less its large rings when ``large_rings_per_iteration`` is set) and that many large rings."""
+    if not config.large_rings_per_iteration:
+        return sorted(int(index) for index in rng.choice(pool_size(config), size=config.formations_per_iteration,
+                                                         replace=False))
+    first_ring, rings = config.formations, len(config.large_agent_counts)
+    others = [index for index in range(pool_size(config)) if not first_ring <= index < first_ring + rings]
+    picks = [others[index] for index in rng.choice(len(others), size=config.formations_per_iteration, replace=False)]
+    picks += [first_ring + index for index in rng.choice(rings, size=config.large_rings_per_iteration, replace=False)]
+    return sorted(int(index) for index in picks)
+
+
+def pool_size(config: GradientConfig) -> int:
+    """How many formations :func:`pool_scenarios` holds."""
+    return config.formations + len(config.large_agent_counts) + config.alternating_formations
 
 
 def selection_scenarios(config: GradientConfig) -> List[TrainingScenario]:
@@ -140,12 +159,21 @@ def iteration_gradient(config: GradientConfig, scenarios: Sequence[TrainingScena
                                          config.law_lead).errors
         counted = (zero_errors >= config.min_zero_ratio * paper_errors) & np.isfinite(
             log_scores(policy_errors.detach().numpy(), paper_errors, zero_errors))
+        law_errors_here = law_outcome((scenario, gains, config.law, *arguments), config.law_lead).errors
+        policy_score, law_score = (
+            formation_scores(values[None], paper_errors[None], zero_errors[None], config.min_zero_ratio)[0]
+            for values in (policy_errors.detach().numpy(), law_errors_here))
         if counted.any():
             # d/dθ of log(Z/P) / log(Z/X) is -d/dθ log P / log(Z/X): minus the score's gradient.
             weights = torch.as_tensor(np.where(counted, 1.0 / np.log(zero_errors / paper_errors), 0.0) / counted.sum())
-            losses.append((weights * torch.log(torch.where(torch.as_tensor(counted), policy_errors, 1.0))).sum())
+            loss = (weights * torch.log(torch.where(torch.as_tensor(counted), policy_errors, 1.0))).sum()
+            if config.formation_drop_weight and policy_score < law_score:
+                # The shortfall law_score - score has the gradient of the loss, the score being a constant
+                # minus it: the hinge adds formation_drop_weight times the formation's own gradient.
+                loss = loss * (1.0 + config.formation_drop_weight)
+            losses.append(loss)
         errors.append(policy_errors.detach().numpy())
-        law_errors.append(law_outcome((scenario, gains, config.law, *arguments), config.law_lead).errors)
+        law_errors.append(law_errors_here)
         reference.append(paper_errors)
         zero.append(zero_errors)
         agent_steps += config.episodes * scenario.formation.num_agents * config.horizon
@@ -239,9 +267,9 @@ def _run(config: GradientConfig, folder: RunFolder, resume: bool, show_progress:
               disable=not show_progress) as bar:
         while state.iteration < config.iterations:
             rng = seed_stream("gradient", config.seed, state.iteration)
-            picks = rng.choice(len(pool), size=config.formations_per_iteration, replace=False)
             optimiser.zero_grad()
-            figures = iteration_gradient(config, [pool[index] for index in sorted(picks)], correction, state.iteration)
+            figures = iteration_gradient(config, [pool[index] for index in iteration_picks(config, rng)], correction,
+                                         state.iteration)
             gradient_norm = float(torch.nn.utils.clip_grad_norm_(network.parameters(), config.max_gradient_norm))
             if math.isfinite(gradient_norm):
                 optimiser.step()
