@@ -56,18 +56,21 @@ from train.common.export import policy_metadata, write_policy
 from train.common.run_logger import RunLogger
 from train.common.shell import RunFolder, Trainer, python_run_folder
 from train.data.collect import FRENET_LAYOUT
+from train.data.correction import (
+    correction_normaliser,
+    correction_pool,
+    correction_selection_scenarios,
+    residual_block,
+    select_correction_snapshot,
+)
 from train.data.family import (
     START_ROUNDS,
     TrainingScenario,
-    scored_training_formations,
     seed_stream,
-    snapshot_selection_scenarios,
 )
-from train.data.normaliser_fit import fit_expert_normaliser
 from train.data.scoring import PAPER_GAINS, formation_scores, law_outcome
-from train.data.selection import write_selected_policy
 
-__all__ = ["GradientConfig", "APG_TRAINER", "train", "pool_scenarios", "pool_size", "iteration_picks",
+__all__ = ["GradientConfig", "APG_TRAINER", "train", "pool_scenarios", "iteration_picks",
            "selection_scenarios", "initial_network",
            "TorchCorrection", "iteration_gradient", "IterationFigures", "STATE_FILE", "SELECTION_FILE"]
 
@@ -80,34 +83,26 @@ TRAINING_CHECKPOINT = "policy.pt"
 def pool_scenarios(config: GradientConfig) -> List[TrainingScenario]:
     """The formations the iterations draw from: the family's first ``formations``, one ring of each
     ``large_agent_counts`` size, then the alternating-radii formations."""
-    pool = scored_training_formations(config.family, config.formations, config.large_agent_counts,
-                                      config.alternating_formations)
-    return [scenario.under(config.conditions()) for scenario in pool] if config.conditions() else pool
+    return correction_pool(config)
 
 
 def iteration_picks(config: GradientConfig, rng: np.random.Generator) -> List[int]:
     """The pool indices an iteration rolls out, in pool order: ``formations_per_iteration`` of the pool
     (of the pool less its large rings when ``large_rings_per_iteration`` is set) and that many large rings."""
     if not config.large_rings_per_iteration:
-        return sorted(int(index) for index in rng.choice(pool_size(config), size=config.formations_per_iteration,
+        return sorted(int(index) for index in rng.choice(config.pool_size(), size=config.formations_per_iteration,
                                                          replace=False))
     first_ring, rings = config.formations, len(config.large_agent_counts)
-    others = [index for index in range(pool_size(config)) if not first_ring <= index < first_ring + rings]
+    others = [index for index in range(config.pool_size()) if not first_ring <= index < first_ring + rings]
     picks = [others[index] for index in rng.choice(len(others), size=config.formations_per_iteration, replace=False)]
     picks += [first_ring + index for index in rng.choice(rings, size=config.large_rings_per_iteration, replace=False)]
     return sorted(int(index) for index in picks)
 
 
-def pool_size(config: GradientConfig) -> int:
-    """How many formations :func:`pool_scenarios` holds."""
-    return config.formations + len(config.large_agent_counts) + config.alternating_formations
-
-
 def selection_scenarios(config: GradientConfig) -> List[TrainingScenario]:
     """The held-out formations snapshot selection scores on (the block every trainer's selection uses),
     under the run's conditions."""
-    held_out = snapshot_selection_scenarios(config.family, config.selection_formations, config.selection_agent_counts)
-    return [scenario.under(config.conditions()) for scenario in held_out] if config.conditions() else held_out
+    return correction_selection_scenarios(config)
 
 
 def initial_network(config: GradientConfig) -> torch.nn.Module:
@@ -215,8 +210,7 @@ class GradientState:
 def _write_policy(path: str, network: torch.nn.Module, normaliser: ObservationNormaliser, config: GradientConfig,
                   dt: float, extra: Dict[str, Any]) -> str:
     metadata = policy_metadata("apg", "residual-apg", f"family-{config.family}", config, **extra)
-    residual = {"gate_scale": config.residual_gate_scale, "expert_gains": dataclasses.asdict(config.gains()),
-                "law": config.law, "dt": dt if config.law == "predictive-expert" else None}
+    residual = residual_block(config, dt)
     if config.law_lead != DEFAULT_LEAD:
         residual["lead"] = config.law_lead
     shipped = build_mlp(FRENET_LAYOUT.size, config.hidden_sizes, config.activation)
@@ -235,8 +229,7 @@ def _write_snapshot(folder: RunFolder, normaliser: ObservationNormaliser, config
 
 
 def _normaliser(config: GradientConfig, pool: Sequence[TrainingScenario]) -> ObservationNormaliser:
-    return fit_expert_normaliser(pool, [scenario.env_config(config.horizon) for scenario in pool], 1, config.seed,
-                                 START_ROUNDS["apg_normaliser"], config.obs_std_floor)
+    return correction_normaliser(config, pool, "apg_normaliser")
 
 
 def train(config: GradientConfig, out: str, resume: bool = False, show_progress: bool = True) -> str:
@@ -291,11 +284,7 @@ def _run(config: GradientConfig, folder: RunFolder, resume: bool, show_progress:
             bar.set_postfix(score=f"{figures.score:.3f}", over_law=f"{figures.score - figures.law_score:+.4f}")
     logger.close()
     if config.select_snapshot:
-        names = sorted(name for name in os.listdir(folder.file(SNAPSHOT_FOLDER)) if name.endswith(".pt"))
-        return write_selected_policy(folder, names, [folder.file(SNAPSHOT_FOLDER, name) for name in names],
-                                     selection_scenarios(config), config.horizon, config.selection_episodes,
-                                     config.seed, START_ROUNDS["snapshot_selection"], SELECTION_FILE, show_progress,
-                                     config.selection_max_formation_drop)
+        return select_correction_snapshot(folder, config, SNAPSHOT_FOLDER, SELECTION_FILE, show_progress)
     return _write_policy(folder.file(TRAINING_CHECKPOINT), network, normaliser, config, dt,
                          {"step": state.agent_steps, "iteration": state.iteration})
 

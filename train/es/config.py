@@ -3,50 +3,24 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import List, Optional
+from typing import List
 
-from formation_marl.controller import ExpertGains
-from formation_marl.prediction import EXPERT_LAWS
-from train.common.config import ConfigError, NetworkConfig, choice, integer, integers, law_gains, number, switch
-from train.data.family import FAMILIES
+from train.common.config import integer, integers, number
+from train.data.correction import CorrectionConfig
 
 __all__ = ["EvolutionConfig"]
 
 
 @dataclass
-class EvolutionConfig(NetworkConfig):
+class EvolutionConfig(CorrectionConfig):
     """One evolution-strategies run. Every field can be set in a ``--config`` JSON file or by its flag."""
 
     hidden_sizes: List[int] = integers(lambda: [32], minimum=1, non_empty=True)
     """Widths of the correction network's hidden layers (every weight is searched, so keep it small)."""
-    family: str = choice("small", tuple(FAMILIES))
-    """The training family whose first ``formations`` formations the generations draw from."""
-    formations: int = integer(30, minimum=1)
-    """How many of the family's formations (its training block, never an evaluation formation)."""
-    large_agent_counts: List[int] = integers(lambda: [24], minimum=13, distinct_sorted=True)
-    """One ring of each size joins the pool (near-ring starts); a 200-agent ring costs a generation
-    as much as 30 small formations."""
-    alternating_formations: int = integer(16, minimum=0)
-    """Formations with alternating radii (random starts) that join the pool."""
     formations_per_generation: int = integer(6, minimum=1)
     """Formations each generation scores its population on, drawn from the pool without replacement."""
     episodes: int = integer(2, minimum=1)
     """Starts per formation and generation; every member of the population meets the same ones."""
-    horizon: int = integer(300, minimum=1)
-    """Control steps per episode."""
-    law: str = choice("predictive-expert", EXPERT_LAWS)
-    """The law under the correction, ``expert`` or ``predictive-expert``."""
-    law_lam1: float = 1.0
-    """The law's gain λ1 (``formation-marl train gains`` fits them)."""
-    law_lam2: float = 1.0
-    """The law's gain λ2."""
-    law_mu: float = 1.0
-    """The law's gain μ."""
-    law_sigma: float = -1.0
-    """The law's exponent σ."""
-    residual_gate_scale: float = number(0.005, above=0)
-    """The correction is multiplied by ``tanh(local error / residual_gate_scale)``, so it vanishes at the
-    agent's desired state."""
     population: int = integer(32, minimum=1)
     """Antithetic pairs per generation: ``2 · population`` perturbed networks, plus the unperturbed one."""
     noise_std: float = number(0.02, above=0)
@@ -57,34 +31,13 @@ class EvolutionConfig(NetworkConfig):
     """Pulls every weight back towards its starting value by this fraction of the distance per generation."""
     generations: int = integer(200, minimum=1)
     """Generations to run."""
-    min_zero_ratio: float = number(2.0, minimum=1.0)
-    """A start counts in the fitness where the zero policy's error is at least this many times the paper's law's."""
     snapshot_every_generations: int = integer(20, minimum=1)
     """Generations between policy snapshots (generation 0, the law itself, is always one)."""
     checkpoint_every_generations: int = integer(5, minimum=1)
     """Generations between resumable checkpoints."""
-    select_snapshot: bool = switch(True)
-    """Write ``policy.pt`` from the snapshot (generation 0 included) that scores best against the paper's law on
-    held-out formations of the family; otherwise the last generation."""
-    selection_formations: int = integer(30, minimum=1)
-    """Snapshot selection: how many of the family's formations (a block no trainer draws from)."""
-    selection_agent_counts: List[int] = integers(lambda: [24, 64, 200], minimum=13, distinct_sorted=True)
-    """Snapshot selection: one ring of each size beside them."""
-    selection_episodes: int = integer(4, minimum=1)
-    """Snapshot selection: starts per formation."""
-    selection_max_formation_drop: Optional[float] = number(0.02, minimum=0, optional=True)
-    """Snapshot selection: pass over snapshots that score on some held-out formation more than this below
-    generation 0 (the law); None: no limit."""
 
     def check(self) -> None:
         """The checks across fields."""
         self.gains()
-        pool = self.formations + len(self.large_agent_counts) + self.alternating_formations
-        if self.formations_per_generation > pool:
-            raise ConfigError(f"formations_per_generation must be at most the pool's {pool} formations "
-                              f"(formations + large_agent_counts + alternating_formations), "
-                              f"got {self.formations_per_generation}")
-
-    def gains(self) -> ExpertGains:
-        """The gains of the law under the correction; :class:`ConfigError` naming a bad field."""
-        return law_gains(self, "law_")
+        self.check_draw("formations_per_generation", self.pool_size(),
+                        "formations + large_agent_counts + alternating_formations")

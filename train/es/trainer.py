@@ -35,7 +35,6 @@ weights.
 
 from __future__ import annotations
 
-import dataclasses
 import io
 import os
 import time
@@ -52,16 +51,19 @@ from train.common.export import policy_metadata, write_policy
 from train.common.run_logger import RunLogger
 from train.common.shell import RunFolder, Trainer, python_run_folder
 from train.data.collect import FRENET_LAYOUT, closed_loop_outcomes
+from train.data.correction import (
+    correction_normaliser,
+    correction_pool,
+    correction_selection_scenarios,
+    residual_block,
+    select_correction_snapshot,
+)
 from train.data.family import (
     START_ROUNDS,
     TrainingScenario,
-    scored_training_formations,
     seed_stream,
-    snapshot_selection_scenarios,
 )
-from train.data.normaliser_fit import fit_expert_normaliser
 from train.data.scoring import PAPER_GAINS, formation_scores, law_outcome
-from train.data.selection import write_selected_policy
 from train.es.config import EvolutionConfig
 
 __all__ = ["EvolutionConfig", "ES_TRAINER", "train", "CorrectionNetworks", "pool_scenarios", "selection_scenarios",
@@ -79,14 +81,13 @@ ADAM_EPSILON = 1e-8
 def pool_scenarios(config: EvolutionConfig) -> List[TrainingScenario]:
     """The formations the generations draw from: the family's first ``formations``, one ring of each
     ``large_agent_counts`` size, then the alternating-radii formations."""
-    return scored_training_formations(config.family, config.formations, config.large_agent_counts,
-                                      config.alternating_formations)
+    return correction_pool(config)
 
 
 def selection_scenarios(config: EvolutionConfig) -> List[TrainingScenario]:
     """The held-out formations snapshot selection scores on (the block PPO's selection uses, which
     no trainer trains on and the evaluation never draws)."""
-    return snapshot_selection_scenarios(config.family, config.selection_formations, config.selection_agent_counts)
+    return correction_selection_scenarios(config)
 
 
 def centred_ranks(values: np.ndarray) -> np.ndarray:
@@ -265,15 +266,13 @@ def _write_snapshot(folder: RunFolder, networks: CorrectionNetworks, normaliser:
 def _write_policy(path: str, networks: CorrectionNetworks, weights: np.ndarray, normaliser: ObservationNormaliser,
                   config: EvolutionConfig, dt: float, extra: Dict[str, Any]) -> str:
     metadata = policy_metadata("es", "residual-es", f"family-{config.family}", config, **extra)
-    residual = {"gate_scale": config.residual_gate_scale, "expert_gains": dataclasses.asdict(config.gains()),
-                "law": config.law, "dt": dt if config.law == "predictive-expert" else None}
+    residual = residual_block(config, dt)
     return write_policy(path, networks.torch_module(weights), networks.obs_dim, networks.hidden_sizes,
                         networks.activation, metadata, normaliser=normaliser, residual=residual)
 
 
 def _normaliser(config: EvolutionConfig, pool: Sequence[TrainingScenario]) -> ObservationNormaliser:
-    return fit_expert_normaliser(pool, [scenario.env_config(config.horizon) for scenario in pool], 1, config.seed,
-                                 START_ROUNDS["es_normaliser"], config.obs_std_floor)
+    return correction_normaliser(config, pool, "es_normaliser")
 
 
 def train(config: EvolutionConfig, out: str, resume: bool = False, show_progress: bool = True) -> str:
@@ -332,11 +331,7 @@ def _run(config: EvolutionConfig, folder: RunFolder, resume: bool, show_progress
             bar.set_postfix(fitness=f"{current:.3f}", over_law=f"{current - law:+.4f}")
     logger.close()
     if config.select_snapshot:
-        names = sorted(name for name in os.listdir(folder.file(SNAPSHOT_FOLDER)) if name.endswith(".pt"))
-        return write_selected_policy(folder, names, [folder.file(SNAPSHOT_FOLDER, name) for name in names],
-                                     selection_scenarios(config), config.horizon, config.selection_episodes,
-                                     config.seed, START_ROUNDS["snapshot_selection"], SELECTION_FILE, show_progress,
-                                     config.selection_max_formation_drop)
+        return select_correction_snapshot(folder, config, SNAPSHOT_FOLDER, SELECTION_FILE, show_progress)
     return _write_policy(folder.file(TRAINING_CHECKPOINT), networks, state.weights, normaliser, config, dt,
                          {"step": state.agent_steps, "generation": state.generation})
 
