@@ -19,6 +19,7 @@ from baselines.residual import load_torch_policy
 from formation_marl.prediction import law_action
 from train.common.shell import ConfigError, RunFolder
 from train.data.collect import FRENET_LAYOUT, closed_loop_outcomes
+from train.data.correction import correction_normaliser
 from train.data.family import START_ROUNDS
 from train.data.scoring import PAPER_GAINS, formation_scores, law_outcome
 
@@ -30,7 +31,6 @@ from train.apg.trainer import (  # noqa: E402
     STATE_FILE,
     GradientConfig,
     TorchCorrection,
-    _normaliser,
     _write_policy,
     initial_network,
     iteration_gradient,
@@ -57,7 +57,7 @@ def moved_correction(config: GradientConfig, scenarios) -> TorchCorrection:
     with torch.no_grad():
         for parameter in network.parameters():
             parameter.add_(0.05 * torch.randn(parameter.shape, generator=generator, dtype=parameter.dtype))
-    return TorchCorrection(network, _normaliser(config, scenarios))
+    return TorchCorrection(network, correction_normaliser(config, scenarios, "apg_normaliser"))
 
 
 @pytest.mark.parametrize("law, delay, lead", [("expert", 0, 0.5), ("predictive-expert", 0, 0.5),

@@ -228,10 +228,6 @@ def _write_snapshot(folder: RunFolder, normaliser: ObservationNormaliser, config
                                       "train_seconds": round(state.seconds, 1)})
 
 
-def _normaliser(config: GradientConfig, pool: Sequence[TrainingScenario]) -> ObservationNormaliser:
-    return correction_normaliser(config, pool, "apg_normaliser")
-
-
 def train(config: GradientConfig, out: str, resume: bool = False, show_progress: bool = True) -> str:
     """Run the validated ``config`` into the folder ``out`` (``resume``: continue from its
     ``apg_state.pt``); returns the path of ``policy.pt``."""
@@ -242,7 +238,7 @@ def _run(config: GradientConfig, folder: RunFolder, resume: bool, show_progress:
     torch.set_num_threads(config.threads)
     pool = pool_scenarios(config)
     dt = float(pool[0].env_config(config.horizon).dt)
-    normaliser = _normaliser(config, pool)
+    normaliser = correction_normaliser(config, pool, "apg_normaliser")
     network = initial_network(config)
     optimiser = torch.optim.Adam(network.parameters(), lr=config.learning_rate)
     state = GradientState(network, optimiser, torch.nn.utils.parameters_to_vector(network.parameters()).detach().clone())

@@ -271,10 +271,6 @@ def _write_policy(path: str, networks: CorrectionNetworks, weights: np.ndarray, 
                         networks.activation, metadata, normaliser=normaliser, residual=residual)
 
 
-def _normaliser(config: EvolutionConfig, pool: Sequence[TrainingScenario]) -> ObservationNormaliser:
-    return correction_normaliser(config, pool, "es_normaliser")
-
-
 def train(config: EvolutionConfig, out: str, resume: bool = False, show_progress: bool = True) -> str:
     """Run the validated ``config`` into the folder ``out`` (``resume``: continue from its
     ``es_state.npz``); returns the path of ``policy.pt``."""
@@ -285,7 +281,7 @@ def _run(config: EvolutionConfig, folder: RunFolder, resume: bool, show_progress
     pool = pool_scenarios(config)
     dt = float(pool[0].env_config(config.horizon).dt)
     networks = CorrectionNetworks(FRENET_LAYOUT.size, config.hidden_sizes, config.activation)
-    normaliser = _normaliser(config, pool)
+    normaliser = correction_normaliser(config, pool, "es_normaliser")
     state: Optional[EvolutionState] = None
     if resume and os.path.isfile(folder.file(STATE_FILE)):
         state = EvolutionState.load(folder)
