@@ -13,12 +13,14 @@ Each iteration:
 
 * draws ``formations_per_iteration`` formations from the pool (the family's first ``formations``,
   one ring of each ``large_agent_counts`` size, ``alternating_formations`` formations with
-  alternating radii; never an evaluation formation) and ``episodes`` fresh starts of each;
+  alternating radii; never an evaluation formation), with ``large_rings_per_iteration`` that many
+  of the large rings besides, and ``episodes`` fresh starts of each;
 * rolls the policy out in torch for the whole horizon and takes the gradient of the evaluation's
   score against the paper's law: per start ``log(Z / P) / log(Z / X)``, whose gradient is
   ``−∇ log P / log(Z / X)``, ``P`` the policy's time-mean formation error and ``X``, ``Z`` the
   paper's law's and the zero policy's on the same start (numpy rollouts), averaged as
-  :func:`train.data.scoring.formation_scores` averages;
+  :func:`train.data.scoring.formation_scores` averages, a formation below the law on these starts
+  weighing ``1 + formation_drop_weight`` times;
 * clips the gradient to ``max_gradient_norm`` and takes one Adam step (none when the gradient is
   not finite, which the log's ``charts/gradient_norm`` shows).
 

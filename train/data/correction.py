@@ -45,8 +45,8 @@ class CorrectionConfig(NetworkConfig):
     formations: int = integer(30, minimum=1)
     """How many of the family's formations (its training block, never an evaluation formation)."""
     large_agent_counts: List[int] = integers(lambda: [24], minimum=13, distinct_sorted=True)
-    """One ring of each size joins the pool (near-ring starts); a 200-agent ring costs a step as much as
-    30 small formations."""
+    """One ring of each size joins the pool (near-ring starts); a ring's rollouts cost in proportion to its
+    agents."""
     alternating_formations: int = integer(16, minimum=0)
     """Formations with alternating radii (random starts) that join the pool."""
     horizon: int = integer(300, minimum=1)
