@@ -147,7 +147,7 @@ def iteration_gradient(config: GradientConfig, scenarios: Sequence[TrainingScena
     minus its score (the mean over formations of the mean over counted starts) to the network's ``.grad``."""
     round_index = START_ROUNDS["apg"] + iteration
     gains, arguments = config.gains(), (config.horizon, config.episodes, config.seed, round_index)
-    errors, law_errors, reference, zero, losses, agent_steps = [], [], [], [], [], 0
+    policy_scores, law_scores, losses, agent_steps = [], [], [], 0
     for scenario in scenarios:
         zero_errors = law_outcome((scenario, None, "expert", *arguments)).errors
         paper_errors = law_outcome((scenario, PAPER_GAINS, "expert", *arguments)).errors
@@ -156,10 +156,10 @@ def iteration_gradient(config: GradientConfig, scenarios: Sequence[TrainingScena
                                          config.law_lead).errors
         counted = (zero_errors >= config.min_zero_ratio * paper_errors) & np.isfinite(
             log_scores(policy_errors.detach().numpy(), paper_errors, zero_errors))
-        law_errors_here = law_outcome((scenario, gains, config.law, *arguments), config.law_lead).errors
+        law_errors = law_outcome((scenario, gains, config.law, *arguments), config.law_lead).errors
         policy_score, law_score = (
             formation_scores(values[None], paper_errors[None], zero_errors[None], config.min_zero_ratio)[0]
-            for values in (policy_errors.detach().numpy(), law_errors_here))
+            for values in (policy_errors.detach().numpy(), law_errors))
         if counted.any():
             # d/dθ of log(Z/P) / log(Z/X) is -d/dθ log P / log(Z/X): minus the score's gradient.
             weights = torch.as_tensor(np.where(counted, 1.0 / np.log(zero_errors / paper_errors), 0.0) / counted.sum())
@@ -169,17 +169,14 @@ def iteration_gradient(config: GradientConfig, scenarios: Sequence[TrainingScena
                 # minus it: the hinge adds formation_drop_weight times the formation's own gradient.
                 loss = loss * (1.0 + config.formation_drop_weight)
             losses.append(loss)
-        errors.append(policy_errors.detach().numpy())
-        law_errors.append(law_errors_here)
-        reference.append(paper_errors)
-        zero.append(zero_errors)
+        policy_scores.append(policy_score)
+        law_scores.append(law_score)
         agent_steps += config.episodes * scenario.formation.num_agents * config.horizon
     if losses:
         (torch.stack(losses).sum() / len(losses)).backward()
-    scores = [formation_scores(np.stack(values), np.stack(reference), np.stack(zero), config.min_zero_ratio)
-              for values in (errors, law_errors)]
-    score, law_score = (float(np.nanmean(values)) if np.isfinite(values).any() else float("nan") for values in scores)
-    return IterationFigures(score=score, law_score=law_score, agent_steps=agent_steps)
+    score, law_mean = (float(np.nanmean(values)) if np.isfinite(values).any() else float("nan")
+                       for values in (np.array(policy_scores), np.array(law_scores)))
+    return IterationFigures(score=score, law_score=law_mean, agent_steps=agent_steps)
 
 
 class GradientState:
