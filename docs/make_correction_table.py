@@ -9,7 +9,8 @@ One ``formation-marl eval --no-plots`` per task set (``--task``, default: the de
 task set: its suite mean score and the law's, and the paired difference (per start the policy's
 score minus the law's, the mean over tasks of the task means, with its 95% stratified bootstrap
 interval), and the task whose mean difference is lowest. Prints the markdown table and writes it
-to ``OUT.md``. ``--from-scores`` makes the table from the ``scores.json`` files already there.
+to ``OUT.md``. ``--horizon`` runs every episode that many steps instead of the task's (eval's
+``--horizon``). ``--from-scores`` makes the table from the ``scores.json`` files already there.
 """
 
 from __future__ import annotations
@@ -75,6 +76,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--policy", action="append", required=True, help="a correction's policy file (repeatable)")
     parser.add_argument("--task", action="append", help="a task set of eval's --task (repeatable; "
                                                          "default: default and fresh:16)")
+    parser.add_argument("--horizon", type=int, help="steps per episode (default: each task's)")
     parser.add_argument("--out", required=True, help="PREFIX of the table and the eval folders")
     parser.add_argument("--from-scores", action="store_true", help="use the eval folders' scores.json as they are")
     args = parser.parse_args(argv)
@@ -84,7 +86,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         folder = folder_name(args.out, tasks)
         if not args.from_scores:
             policies = [argument for name in (args.law, *args.policy) for argument in ("--policy", name)]
-            if run_eval([*policies, "--task", tasks, "--no-plots", "--out", str(folder), "--no-progress"]) != 0:
+            horizon = ["--horizon", str(args.horizon)] if args.horizon is not None else []
+            if run_eval([*policies, "--task", tasks, *horizon, "--no-plots", "--out", str(folder), "--no-progress"]) != 0:
                 return 1
         reports[tasks] = json.loads((folder / "scores.json").read_text())
     text = table(reports, args.policy, args.law)

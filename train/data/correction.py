@@ -50,7 +50,8 @@ class CorrectionConfig(NetworkConfig):
     alternating_formations: int = integer(16, minimum=0)
     """Formations with alternating radii (random starts) that join the pool."""
     horizon: int = integer(300, minimum=1)
-    """Control steps per episode."""
+    """Control steps per training and selection episode. The evaluation's tasks run 600: a correction
+    trained on fewer steps can buy its early steps with later ones it never sees (docs/gradient.md)."""
     law: str = choice("predictive-expert", EXPERT_LAWS)
     """The law under the correction, ``expert`` or ``predictive-expert``."""
     law_lam1: float = 1.0
@@ -63,7 +64,8 @@ class CorrectionConfig(NetworkConfig):
     """The law's exponent σ."""
     residual_gate_scale: float = number(0.005, above=0)
     """The correction is multiplied by ``tanh(local error / residual_gate_scale)``, so it vanishes at the
-    agent's desired state."""
+    agent's desired state. Where the network's output is not zero there, a narrow gate lets it hold the
+    error where the law's pull balances it (docs/gradient.md)."""
     min_zero_ratio: float = number(2.0, minimum=1.0)
     """A start counts where the zero policy's error is at least this many times the paper's law's."""
     select_snapshot: bool = switch(True)
