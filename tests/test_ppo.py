@@ -150,6 +150,21 @@ def test_warm_start_reproduces_the_bc_actions(tmp_path):
     np.testing.assert_allclose(np.exp(zipped.model.policy.log_std.detach().numpy()), np.exp(-2.0), rtol=1e-6)
 
 
+def exported_algorithm(run_folder):
+    return torch.load(os.path.join(run_folder, "policy.pt"), weights_only=False)["extra"]["algorithm"]
+
+
+def test_a_warm_start_names_what_went_into_the_policy(trained_run, tmp_path):
+    bc_checkpoint(str(tmp_path / "bc.pt"))
+    from_bc, from_ppo = str(tmp_path / "from-bc"), str(tmp_path / "from-ppo")
+    train_ppo(small_config(init=str(tmp_path / "bc.pt"), timesteps=768), from_bc, show_progress=False)
+    # PPO continued from a PPO policy trained from scratch is still from scratch.
+    train_ppo(small_config(init=os.path.join(trained_run, "policy.pt"), timesteps=768), from_ppo, show_progress=False)
+    assert exported_algorithm(trained_run) == "ppo"
+    assert exported_algorithm(from_bc) == "bc+ppo"
+    assert exported_algorithm(from_ppo) == "ppo"
+
+
 def test_killed_run_resumes_to_the_uninterrupted_weights(trained_run, tmp_path):
     out = str(tmp_path / "killed")
     train_ppo(small_config(), out, stop_at_step=1100, show_progress=False)

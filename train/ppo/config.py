@@ -38,7 +38,7 @@ class PPOConfig(ScenarioFields, PPOFields, NetworkConfig):
     timesteps: int = integer(4_000_000, minimum=1)
     """Agent-steps of training (SB3's ``num_timesteps``: one per agent row per control step)."""
     init: Optional[str] = None
-    """A BC ``.pt`` checkpoint whose network becomes the policy's mean (warm start); None: from scratch."""
+    """A policy ``.pt`` (BC, or a PPO run's ``policy.pt``) whose network becomes the policy's mean (warm start); None: from scratch."""
     num_envs: int = integer(32, minimum=1)
     """Formations simulated in parallel for a task (rows = num_envs · N)."""
     envs_per_agent_count: int = integer(4, minimum=1)

@@ -53,11 +53,13 @@ clipped (``clip_obs`` is 10⁶), so the exported network sees what the SB3 model
   (:func:`exploration_state`), and the python, numpy and torch generators. ``formation-marl train
   --resume DIR`` continues a killed run to the weights an uninterrupted run reaches (tested).
 
-## Warm start (``--init BC.pt``)
+## Warm start (``--init POLICY.pt``)
 
-The policy's mean network is the BC network (same layers, same weights, and the BC
-normaliser kept fixed for the whole run), so the PPO policy's deterministic action equals
-the BC action at step 0. The value network starts from SB3's orthogonal initialisation and
+The policy's mean network is the init's network, a BC policy or another PPO run's (same
+layers, same weights, and the init's normaliser kept fixed for the whole run), so the PPO
+policy's deterministic action equals the init's action at step 0. Continuing a PPO policy
+this way runs a second stage with other settings (a smaller reward floor, less noise, a
+lower learning rate: ``ppo-small-precision.json``); the result is still PPO from scratch. The value network starts from SB3's orthogonal initialisation and
 learns alone for the first ``critic_warmup_agent_steps`` agent-steps (the policy is frozen, so
 PPO's first updates do not follow a random critic's advantages); the action noise starts at
 ``exp(init_log_std)`` in every component and is learned afterwards.
@@ -131,8 +133,7 @@ def export_policy(path: str, model: Any, normalizer: Any, config: PPOConfig, ext
     hidden_sizes, activation = _network_shape(config)
     statistics = normalizer_statistics(normalizer)
     network = export_network(model.policy, hidden_sizes, activation)
-    algorithm = "residual-ppo" if config.residual else "ppo" if config.init is None else "bc+ppo"
-    metadata = policy_metadata("ppo", algorithm, config.source_name, config, **(extra or {}))
+    metadata = policy_metadata("ppo", policy_algorithm(config), config.source_name, config, **(extra or {}))
     residual = None
     if config.residual:
         residual = {"gate_scale": config.residual_gate_scale, "expert_gains": dataclasses.asdict(residual_gains(config)),
@@ -140,6 +141,18 @@ def export_policy(path: str, model: Any, normalizer: Any, config: PPOConfig, ext
                     "lead": config.law_lead}
     return write_policy(path, network, statistics.mean.size, hidden_sizes, activation, metadata, statistics,
                          residual=residual)
+
+
+def policy_algorithm(config: PPOConfig) -> str:
+    """The exported policy's ``algorithm``: ``ppo`` from scratch, ``residual-ppo`` on a law, and for a
+    warm start the init's own algorithm joined to ``+ppo`` (``bc+ppo``), except that PPO continued from
+    a PPO policy from scratch is still ``ppo``: no demonstration or law went into it."""
+    if config.residual:
+        return "residual-ppo"
+    if config.init is None:
+        return "ppo"
+    init_algorithm = str(read_mlp_checkpoint(config.init).get("extra", {}).get("algorithm") or "bc")
+    return "ppo" if init_algorithm == "ppo" else f"{init_algorithm}+ppo"
 
 
 def _network_shape(config: PPOConfig) -> Tuple[List[int], str]:
@@ -150,7 +163,7 @@ def _network_shape(config: PPOConfig) -> Tuple[List[int], str]:
 
 
 def _warm_start(model: Any, normalizer: Any, config: PPOConfig) -> None:
-    """Copy the BC network into the policy's mean network and fix the normaliser to BC's."""
+    """Copy the init's network into the policy's mean network and fix the normaliser to the init's."""
     payload = read_mlp_checkpoint(config.init)
     bc_config = payload["config"]
     obs_dim = model.observation_space.shape[0]
@@ -165,7 +178,7 @@ def _warm_start(model: Any, normalizer: Any, config: PPOConfig) -> None:
             target.bias.copy_(source.bias)
     mean = np.zeros(obs_dim) if bc_config.get("obs_mean") is None else np.asarray(bc_config["obs_mean"], dtype=np.float64)
     std = np.ones(obs_dim) if bc_config.get("obs_std") is None else np.asarray(bc_config["obs_std"], dtype=np.float64)
-    # VecNormalize divides by sqrt(var + epsilon); choose var so that the divisor is BC's.
+    # VecNormalize divides by sqrt(var + epsilon); choose var so that the divisor is the init's.
     normalizer.epsilon = 1e-12
     normalizer.obs_rms.mean = mean.copy()
     normalizer.obs_rms.var = np.maximum(std, 1e-6) ** 2 - normalizer.epsilon
