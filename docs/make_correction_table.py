@@ -72,7 +72,7 @@ def table(reports: Dict[str, Dict], policies: Sequence[str], law: str) -> str:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--law", required=True, help="the law the corrections sit on (a built-in policy name)")
+    parser.add_argument("--law", required=True, help="the law the corrections sit on (a built-in policy name or a policy file)")
     parser.add_argument("--policy", action="append", required=True, help="a correction's policy file (repeatable)")
     parser.add_argument("--task", action="append", help="a task set of eval's --task (repeatable; "
                                                          "default: default and fresh:16)")
