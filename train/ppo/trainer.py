@@ -59,10 +59,11 @@ The policy's mean network is the init's network, a BC policy or another PPO run'
 layers, same weights, and the init's normaliser kept fixed for the whole run), so the PPO
 policy's deterministic action equals the init's action at step 0. Continuing a PPO policy
 this way runs a second stage with other settings (a smaller reward floor, less noise, a
-lower learning rate: ``ppo-small-precision.json``); the result is still PPO from scratch. The value network starts from SB3's orthogonal initialisation and
-learns alone for the first ``critic_warmup_agent_steps`` agent-steps (the policy is frozen, so
-PPO's first updates do not follow a random critic's advantages); the action noise starts at
-``exp(init_log_std)`` in every component and is learned afterwards.
+lower learning rate: ``ppo-small-precision.json``); the result is still PPO from scratch.
+The value network starts from SB3's orthogonal initialisation and learns alone for the first
+``critic_warmup_agent_steps`` agent-steps (the policy is frozen, so PPO's first updates do not
+follow a random critic's advantages); the action noise starts at ``exp(init_log_std)`` in
+every component and is learned afterwards.
 """
 
 from __future__ import annotations
@@ -165,19 +166,19 @@ def _network_shape(config: PPOConfig) -> Tuple[List[int], str]:
 def _warm_start(model: Any, normalizer: Any, config: PPOConfig) -> None:
     """Copy the init's network into the policy's mean network and fix the normaliser to the init's."""
     payload = read_mlp_checkpoint(config.init)
-    bc_config = payload["config"]
+    init_config = payload["config"]
     obs_dim = model.observation_space.shape[0]
-    if bc_config.get("obs_dim") != obs_dim:
-        raise ConfigError(f"init: {config.init} expects observations of size {bc_config.get('obs_dim')}, the task has {obs_dim}")
-    network = build_mlp(obs_dim, bc_config["hidden_sizes"], bc_config.get("activation", "tanh"))
+    if init_config.get("obs_dim") != obs_dim:
+        raise ConfigError(f"init: {config.init} expects observations of size {init_config.get('obs_dim')}, the task has {obs_dim}")
+    network = build_mlp(obs_dim, init_config["hidden_sizes"], init_config.get("activation", "tanh"))
     network.load_state_dict(payload["state_dict"])
     sources = [module for module in network if isinstance(module, torch.nn.Linear)]
     with torch.no_grad():
         for target, source in zip(_policy_layers(model.policy), sources):
             target.weight.copy_(source.weight)
             target.bias.copy_(source.bias)
-    mean = np.zeros(obs_dim) if bc_config.get("obs_mean") is None else np.asarray(bc_config["obs_mean"], dtype=np.float64)
-    std = np.ones(obs_dim) if bc_config.get("obs_std") is None else np.asarray(bc_config["obs_std"], dtype=np.float64)
+    mean = np.zeros(obs_dim) if init_config.get("obs_mean") is None else np.asarray(init_config["obs_mean"], dtype=np.float64)
+    std = np.ones(obs_dim) if init_config.get("obs_std") is None else np.asarray(init_config["obs_std"], dtype=np.float64)
     # VecNormalize divides by sqrt(var + epsilon); choose var so that the divisor is the init's.
     normalizer.epsilon = 1e-12
     normalizer.obs_rms.mean = mean.copy()
