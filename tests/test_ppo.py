@@ -234,7 +234,7 @@ def test_each_ended_episode_is_logged_once_in_task_and_family_rows():
     (["--task", "paper-9", "--out", "OUT"], "unknown training task"),
     (["--task", "paper-1", "--family", "small", "--out", "OUT"], "give task or family, not both"),
     (["--task", "paper-1", "--timesteps", "0", "--out", "OUT"], "timesteps must be an integer >= 1"),
-    (["--task", "paper-1", "--init", "missing.pt", "--out", "OUT"], "BC checkpoint not found"),
+    (["--task", "paper-1", "--init", "missing.pt", "--out", "OUT"], "init: policy file not found: missing.pt"),
     (["--task", "paper-1", "--use-sde", "--sde-sample-freq", "0", "--out", "OUT"],
      "sde_sample_freq must be -1 (once per rollout) or >= 1 steps, got 0"),
     (["--task", "paper-1", "--sde-sample-freq", "4", "--out", "OUT"], "sde_sample_freq 4 sets gSDE's draws: give use_sde too"),

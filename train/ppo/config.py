@@ -172,7 +172,7 @@ class PPOConfig(ScenarioFields, PPOFields, NetworkConfig):
                               f"give law predictive-expert, not {self.law!r}")
         if self.init is not None:
             if not os.path.isfile(self.init):
-                raise ConfigError(f"init: BC checkpoint not found: {self.init}")
+                raise ConfigError(f"init: policy file not found: {self.init}")
             try:
                 read_mlp_checkpoint(self.init)
             except PolicyLoadError as error:
