@@ -274,7 +274,7 @@ def test_pyproject_license_is_an_spdx_string():
 def test_every_shipped_checkpoint_has_a_card_and_acts_on_a_suite_task_from_this_checkout():
     folder = os.path.join(ROOT, "checkpoints")
     shipped = sorted(name for name in os.listdir(folder) if name != "README.md")
-    assert 1 <= len(shipped) <= 9 and all(name.endswith(".pt") for name in shipped)
+    assert 1 <= len(shipped) <= 8 and all(name.endswith(".pt") for name in shipped)
     with open(os.path.join(folder, "README.md"), encoding="utf-8") as stream:
         cards = [line[len("## `"):-1] for line in stream.read().splitlines() if line.startswith("## `")]
     assert sorted(cards) == shipped

@@ -83,7 +83,7 @@ def test_each_score_file_is_its_policy_on_the_whole_suite(entries):
 def test_the_readme_leaderboard_has_one_line_per_policy_ordered_by_the_suite_mean(entries):
     block = read("README.md").split(README_START)[1].split(README_END)[0].strip().splitlines()
     # The front page's table stays short: the references, the laws and the zoo, nothing else.
-    assert len(block) == 2 + len(entries) <= 2 + 15
+    assert len(block) == 2 + len(entries) <= 2 + 14
     means = [entry.aggregate("default")["mean"]["value"] for entry in entries]
     assert means == sorted(means, reverse=True)
     # the references sit at their definition: 1 for the expert, 0 for no action
@@ -103,7 +103,7 @@ def test_the_figure_draws_the_aggregates_of_the_data(entries):
 
 def test_the_leaderboard_lists_the_zoo_and_the_built_in_laws(entries):
     zoo = sorted(name for name in os.listdir(os.path.join(ROOT, "checkpoints")) if name != "README.md")
-    assert len(zoo) <= 9
+    assert len(zoo) <= 8
     listed = {entry.policy for entry in entries}
     assert {f"checkpoints/{name}" for name in zoo} <= listed
     assert set(FITTED_LAWS) | {"expert", "zero", "random"} <= listed
