@@ -9,7 +9,8 @@ The manifest lists each policy: the ``--policy`` argument it was scored under, i
 
 From those files alone the command writes ``docs/results.md`` (the full tables with their
 intervals, the per-task scores, the fresh formations, the seeds and the command behind every
-file), the README's leaderboard table (between :data:`README_START` and :data:`README_END`),
+file; and, if the folder has ``references.json``, the MARL references of
+:mod:`eval.references`), the README's leaderboard table (between :data:`README_START` and :data:`README_END`),
 the score line of each card in ``checkpoints/README.md`` (between ``<!-- score: LABEL -->``
 and ``<!-- /score -->``) and ``docs/figures/leaderboard.png``. ``--check`` writes nothing and exits 1 naming each page
 whose text differs from what the data gives. Rows are ordered by the default suite's mean
@@ -31,6 +32,7 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 import matplotlib.pyplot as plt
 import numpy as np
 
+from eval.references import REFERENCES_MANIFEST, Reference, ReferenceDataError, load_references, references_section
 from eval.report_files import DOCS_PAGE, format_interval, format_number, load_report
 from eval.scores import ReportVersionError
 from formation_marl.io import atomic_write, atomic_write_text
@@ -42,6 +44,7 @@ __all__ = [
     "LeaderboardError",
     "Entry",
     "load_leaderboard",
+    "load_optional_references",
     "results_page",
     "readme_table",
     "replace_readme_table",
@@ -236,8 +239,8 @@ def _per_task_table(entries: Sequence[Entry], folder: str) -> List[str]:
     return lines
 
 
-def results_page(entries: Sequence[Entry], data_dir: str = "docs/leaderboard") -> str:
-    """The text of ``docs/results.md``; links are relative to ``docs/``."""
+def results_page(entries: Sequence[Entry], data_dir: str = "docs/leaderboard", references: Sequence[Reference] = ()) -> str:
+    """The text of ``docs/results.md``, with a section on ``references`` if any; links are relative to ``docs/``."""
     data_link = os.path.relpath(data_dir, "docs").replace(os.sep, "/")
     first = entries[0].reports["default"]
     lines = [
@@ -266,6 +269,8 @@ def results_page(entries: Sequence[Entry], data_dir: str = "docs/leaderboard") -
         card = _link(entry.card, "card", "../") if entry.card else "built in"
         lines.append(f"| `{entry.label}` | {entry.what} | {entry.trained_on} | {seed} | {card} |")
     lines.append("")
+    if references:
+        lines += references_section(references, data_link)
     for folder, _, title in SUITES:
         lines += [f"## Per task: the {title} (task mean score)", ""] + _per_task_table(entries, folder) + [""]
     lines += ["## The score files and their commands", "",
@@ -342,13 +347,20 @@ def _parser() -> argparse.ArgumentParser:
     return parser  # fmt: skip
 
 
+def load_optional_references(data_dir: str) -> List[Reference]:
+    """The references of ``data_dir`` (:func:`eval.references.load_references`), none if it has no manifest of them."""
+    return load_references(data_dir) if os.path.isfile(os.path.join(data_dir, REFERENCES_MANIFEST)) else []
+
+
 def run_leaderboard(argv: Sequence[str]) -> int:
     """``formation-marl leaderboard``; returns the exit code."""
     args = _parser().parse_args(list(argv))
     try:
         entries = load_leaderboard(args.data)
-        pages = {args.results: results_page(entries, args.data), **_outputs(entries, args.data, args.readme, args.cards)}
-    except (LeaderboardError, OSError) as error:
+        references = load_optional_references(args.data)
+        pages = {args.results: results_page(entries, args.data, references),
+                 **_outputs(entries, args.data, args.readme, args.cards)}  # fmt: skip
+    except (LeaderboardError, ReferenceDataError, OSError) as error:
         print(f"formation-marl leaderboard: error: {error}", file=sys.stderr)
         return 2
     if args.check:

@@ -14,6 +14,7 @@ from eval.leaderboard import (
     LeaderboardError,
     figure_values,
     load_leaderboard,
+    load_optional_references,
     readme_table,
     replace_card_scores,
     replace_readme_table,
@@ -39,7 +40,7 @@ def entries():
 
 def test_the_committed_pages_are_what_the_committed_data_gives(entries):
     # Relative paths, as the command's defaults write them from the checkout.
-    assert read("docs", "results.md") == results_page(entries, "docs/leaderboard")
+    assert read("docs", "results.md") == results_page(entries, "docs/leaderboard", load_optional_references(DATA))
     readme = read("README.md")
     assert readme == replace_readme_table(readme, readme_table(entries))
     cards = read("checkpoints", "README.md")

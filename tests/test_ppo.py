@@ -160,9 +160,13 @@ def test_a_warm_start_names_what_went_into_the_policy(trained_run, tmp_path):
     train_ppo(small_config(init=str(tmp_path / "bc.pt"), timesteps=768), from_bc, show_progress=False)
     # PPO continued from a PPO policy trained from scratch is still from scratch.
     train_ppo(small_config(init=os.path.join(trained_run, "policy.pt"), timesteps=768), from_ppo, show_progress=False)
+    # BC, then PPO, then PPO again: still a BC warm start continued by PPO.
+    from_bc_ppo = str(tmp_path / "from-bc-ppo")
+    train_ppo(small_config(init=os.path.join(from_bc, "policy.pt"), timesteps=768), from_bc_ppo, show_progress=False)
     assert exported_algorithm(trained_run) == "ppo"
     assert exported_algorithm(from_bc) == "bc+ppo"
     assert exported_algorithm(from_ppo) == "ppo"
+    assert exported_algorithm(from_bc_ppo) == "bc+ppo"
 
 
 def test_killed_run_resumes_to_the_uninterrupted_weights(trained_run, tmp_path):

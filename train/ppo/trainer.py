@@ -146,14 +146,14 @@ def export_policy(path: str, model: Any, normalizer: Any, config: PPOConfig, ext
 
 def policy_algorithm(config: PPOConfig) -> str:
     """The exported policy's ``algorithm``: ``ppo`` from scratch, ``residual-ppo`` on a law, and for a
-    warm start the init's own algorithm joined to ``+ppo`` (``bc+ppo``), except that PPO continued from
-    a PPO policy from scratch is still ``ppo``: no demonstration or law went into it."""
+    warm start the init's own algorithm joined to ``+ppo`` (``bc+ppo``). A policy whose init was itself
+    continued by PPO keeps its init's name (``ppo``, ``bc+ppo``): more PPO adds nothing else that went in."""
     if config.residual:
         return "residual-ppo"
     if config.init is None:
         return "ppo"
     init_algorithm = str(read_mlp_checkpoint(config.init).get("extra", {}).get("algorithm") or "bc")
-    return "ppo" if init_algorithm == "ppo" else f"{init_algorithm}+ppo"
+    return init_algorithm if init_algorithm == "ppo" or init_algorithm.endswith("+ppo") else f"{init_algorithm}+ppo"
 
 
 def _network_shape(config: PPOConfig) -> Tuple[List[int], str]:
