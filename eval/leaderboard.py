@@ -21,7 +21,6 @@ score. Exit codes: 0 on success, 1 for ``--check`` finding a difference, 2 for a
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import re
 import shlex
@@ -33,7 +32,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from eval.references import REFERENCES_MANIFEST, Reference, ReferenceDataError, load_references, references_section
-from eval.report_files import DOCS_PAGE, format_interval, format_number, load_report
+from eval.report_files import DOCS_PAGE, format_interval, format_number, load_report, read_manifest
 from eval.scores import ReportVersionError
 from formation_marl.io import atomic_write, atomic_write_text
 
@@ -97,27 +96,6 @@ class Entry:
         return task_id, scores[task_id]
 
 
-def _read_manifest(path: str) -> List[Dict[str, Any]]:
-    try:
-        with open(path, encoding="utf-8") as stream:
-            manifest = json.load(stream)
-    except FileNotFoundError:
-        raise LeaderboardError(f"leaderboard manifest not found: {path}") from None
-    except json.JSONDecodeError as error:
-        raise LeaderboardError(f"{path}: not JSON ({error})") from None
-    policies = manifest.get("policies") if isinstance(manifest, dict) else None
-    if not isinstance(policies, list) or not policies:
-        raise LeaderboardError(f"{path}: expected {{\"policies\": [...]}} with at least one policy")
-    for index, item in enumerate(policies):
-        if not isinstance(item, dict) or set(item) != set(MANIFEST_KEYS):
-            keys = sorted(item) if isinstance(item, dict) else item
-            raise LeaderboardError(f"{path}: policies[{index}] must have exactly the keys {list(MANIFEST_KEYS)}, got {keys!r}")
-    labels = [item["label"] for item in policies]
-    if len(set(labels)) != len(labels):
-        raise LeaderboardError(f"{path}: labels must be distinct, got {labels}")
-    return policies
-
-
 def load_leaderboard(data_dir: str) -> List[Entry]:
     """The rows of the leaderboard in ``data_dir``, ordered by the default suite's mean score (best first).
 
@@ -126,7 +104,7 @@ def load_leaderboard(data_dir: str) -> List[Entry]:
             policy, or reports of one suite that were not run on the same tasks and seed.
     """
     entries = []
-    for item in _read_manifest(os.path.join(data_dir, MANIFEST)):
+    for item in read_manifest(os.path.join(data_dir, MANIFEST), "policies", MANIFEST_KEYS, LeaderboardError, "leaderboard", "policy"):
         reports, files = {}, {}
         for folder, _, _ in SUITES:
             path = os.path.join(data_dir, folder, f"{item['label']}.json")

@@ -14,14 +14,13 @@ the same stratified bootstrap as a single policy's (:func:`eval.scores.aggregate
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass
 from typing import Any, Dict, List, Mapping, Sequence
 
 import numpy as np
 
-from eval.report_files import format_interval, format_number, load_report
+from eval.report_files import format_interval, format_number, load_report, read_manifest
 from eval.scores import ReportVersionError, aggregate
 
 __all__ = ["REFERENCES_MANIFEST", "Reference", "ReferenceDataError", "load_references", "references_section"]
@@ -77,29 +76,14 @@ def _scores(summary: Mapping[str, Any]) -> np.ndarray:
 
 
 def _read_manifest(path: str) -> List[Dict[str, Any]]:
-    try:
-        with open(path, encoding="utf-8") as stream:
-            manifest = json.load(stream)
-    except FileNotFoundError:
-        raise ReferenceDataError(f"references manifest not found: {path}") from None
-    except json.JSONDecodeError as error:
-        raise ReferenceDataError(f"{path}: not JSON ({error})") from None
-    references = manifest.get("references") if isinstance(manifest, dict) else None
-    if not isinstance(references, list) or not references:
-        raise ReferenceDataError(f"{path}: expected {{\"references\": [...]}} with at least one reference")
+    references = read_manifest(path, "references", REFERENCE_KEYS, ReferenceDataError, "references", "reference")
     for index, item in enumerate(references):
-        if not isinstance(item, dict) or set(item) != set(REFERENCE_KEYS):
-            keys = sorted(item) if isinstance(item, dict) else item
-            raise ReferenceDataError(f"{path}: references[{index}] must have exactly the keys {list(REFERENCE_KEYS)}, got {keys!r}")
         runs = item["runs"]
         if not isinstance(runs, dict) or len(runs) < 2 or not all(key.isdigit() for key in runs):
             raise ReferenceDataError(f"{path}: references[{index}].runs must map two or more training seeds to "
                                  f"the runs' --policy names, got {runs!r}")  # fmt: skip
         if not isinstance(item["agent_steps"], int) or item["agent_steps"] <= 0:
             raise ReferenceDataError(f"{path}: references[{index}].agent_steps must be a positive integer, got {item['agent_steps']!r}")
-    labels = [item["label"] for item in references]
-    if len(set(labels)) != len(labels):
-        raise ReferenceDataError(f"{path}: labels must be distinct, got {labels}")
     return references
 
 

@@ -7,7 +7,7 @@ import json
 import math
 import os
 import shlex
-from typing import Any, Dict, Mapping, Optional
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Type
 
 import numpy as np
 
@@ -15,8 +15,8 @@ from eval.scores import REPORT_VERSION, ReportVersionError
 from formation_marl.io import atomic_write_text
 from formation_marl.validation import is_integer
 
-__all__ = ["write_report", "load_report", "markdown_report", "aggregate_table", "format_interval", "format_number",
-           "COLUMN_LEGEND", "DOCS_PAGE"]
+__all__ = ["write_report", "load_report", "read_manifest", "markdown_report", "aggregate_table", "format_interval",
+           "format_number", "COLUMN_LEGEND", "DOCS_PAGE"]
 
 
 def format_interval(entry: Mapping[str, Optional[float]], digits: int = 3) -> str:
@@ -215,3 +215,34 @@ def load_report(path: str) -> Dict[str, Any]:
             f"{path}: scores.json version {version}, this reader reads version {REPORT_VERSION} ({hint})"
         )
     return report
+
+
+def read_manifest(path: str, list_key: str, keys: Sequence[str], error: Type[Exception], kind: str,
+                  item_name: str) -> List[Dict[str, Any]]:
+    """The items of a results manifest: ``{list_key: [...]}``, each item a dict with exactly ``keys``.
+
+    ``kind`` names the manifest and ``item_name`` one item in the messages (``leaderboard`` and
+    ``policy``, say). Items must carry distinct ``label`` values.
+
+    Raises:
+        error: a missing file, invalid JSON, an empty list, an item with other keys, or a repeated
+            label; the message names the file and the field.
+    """
+    try:
+        with open(path, encoding="utf-8") as stream:
+            manifest = json.load(stream)
+    except FileNotFoundError:
+        raise error(f"{kind} manifest not found: {path}") from None
+    except json.JSONDecodeError as decode_error:
+        raise error(f"{path}: not JSON ({decode_error})") from None
+    items = manifest.get(list_key) if isinstance(manifest, dict) else None
+    if not isinstance(items, list) or not items:
+        raise error(f"{path}: expected {{\"{list_key}\": [...]}} with at least one {item_name}")
+    for index, item in enumerate(items):
+        if not isinstance(item, dict) or set(item) != set(keys):
+            found = sorted(item) if isinstance(item, dict) else item
+            raise error(f"{path}: {list_key}[{index}] must have exactly the keys {list(keys)}, got {found!r}")
+    labels = [item["label"] for item in items]
+    if len(set(labels)) != len(labels):
+        raise error(f"{path}: labels must be distinct, got {labels}")
+    return items
