@@ -32,8 +32,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from eval.references import REFERENCES_MANIFEST, Reference, ReferenceDataError, load_references, references_section
-from eval.report_files import DOCS_PAGE, format_interval, format_number, load_report, read_manifest
-from eval.scores import ReportVersionError
+from eval.report_files import DOCS_PAGE, format_interval, format_number, load_score_file, read_manifest
 from formation_marl.io import atomic_write, atomic_write_text
 
 __all__ = [
@@ -108,12 +107,7 @@ def load_leaderboard(data_dir: str) -> List[Entry]:
         reports, files = {}, {}
         for folder, _, _ in SUITES:
             path = os.path.join(data_dir, folder, f"{item['label']}.json")
-            if not os.path.isfile(path):
-                raise LeaderboardError(f"score file not found: {path} (from formation-marl eval --policy {item['policy']})")
-            try:
-                report = load_report(path)
-            except (ReportVersionError, ValueError) as error:
-                raise LeaderboardError(str(error)) from None
+            report = load_score_file(path, LeaderboardError, f"from formation-marl eval --policy {item['policy']}")
             if report["policies"][0] != item["policy"]:
                 raise LeaderboardError(f"{path}: scores {report['policies'][0]!r} first, the manifest names {item['policy']!r}")
             reports[folder], files[folder] = report, path

@@ -20,8 +20,8 @@ from typing import Any, Dict, List, Mapping, Sequence
 
 import numpy as np
 
-from eval.report_files import format_interval, format_number, load_report, read_manifest
-from eval.scores import ReportVersionError, aggregate
+from eval.report_files import format_interval, format_number, load_score_file, read_manifest
+from eval.scores import aggregate
 
 __all__ = ["REFERENCES_MANIFEST", "Reference", "ReferenceDataError", "load_references", "references_section"]
 
@@ -98,12 +98,7 @@ def load_references(data_dir: str) -> List[Reference]:
     references = []
     for item in _read_manifest(manifest):
         path = os.path.join(data_dir, item["scores"])
-        if not os.path.isfile(path):
-            raise ReferenceDataError(f"score file not found: {path} (named by {manifest} for {item['label']})")
-        try:
-            report = load_report(path)
-        except (ReportVersionError, ValueError) as error:
-            raise ReferenceDataError(str(error)) from None
+        report = load_score_file(path, ReferenceDataError, f"named by {manifest} for {item['label']}")
         runs = {int(seed): policy for seed, policy in sorted(item["runs"].items(), key=lambda pair: int(pair[0]))}
         missing = [policy for policy in runs.values() if policy not in report["policies"]]
         if missing:

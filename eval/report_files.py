@@ -15,7 +15,7 @@ from eval.scores import REPORT_VERSION, ReportVersionError
 from formation_marl.io import atomic_write_text
 from formation_marl.validation import is_integer
 
-__all__ = ["write_report", "load_report", "read_manifest", "markdown_report", "aggregate_table", "format_interval",
+__all__ = ["write_report", "load_report", "load_score_file", "read_manifest", "markdown_report", "aggregate_table", "format_interval",
            "format_number", "COLUMN_LEGEND", "DOCS_PAGE"]
 
 
@@ -246,3 +246,18 @@ def read_manifest(path: str, list_key: str, keys: Sequence[str], error: Type[Exc
     if len(set(labels)) != len(labels):
         raise error(f"{path}: labels must be distinct, got {labels}")
     return items
+
+
+def load_score_file(path: str, error: Type[Exception], named_by: str) -> Dict[str, Any]:
+    """:func:`load_report` for a score file that a manifest names; ``named_by`` says where, in the message.
+
+    Raises:
+        error: the file is missing (``score file not found: PATH (NAMED_BY)``), not JSON, or not a
+            report of this version (:func:`load_report`'s message).
+    """
+    if not os.path.isfile(path):
+        raise error(f"score file not found: {path} ({named_by})")
+    try:
+        return load_report(path)
+    except (ReportVersionError, ValueError) as load_error:
+        raise error(str(load_error)) from None
