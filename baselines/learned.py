@@ -23,8 +23,9 @@ from baselines.checkpoints import (
     find_vecnormalize,
     read_mlp_checkpoint,
 )
-from baselines.networks import build_network
+from baselines.networks import build_mlp, build_network
 from baselines.normaliser import ObservationNormaliser
+from baselines.sb3_files import SB3Actor, VecNormalizeStatistics, read_sb3_actor, read_vecnormalize
 from formation_marl.validation import is_integer
 
 __all__ = ["TorchMLPPolicy", "SB3Policy", "RLlibPolicy"]
@@ -136,21 +137,70 @@ def _spaces_only_vec_env(observation_space: Any, action_space: Any) -> Any:
 
 
 class SB3Policy:
-    """A Stable-Baselines3 PPO ``.zip`` as a policy, ``predict(obs, deterministic=True)`` per agent row.
+    """A Stable-Baselines3 PPO ``.zip`` as a policy, the deterministic action per agent row.
+
+    By default the file is read as data (:mod:`baselines.sb3_files`): the ``MlpPolicy``'s actor
+    from its weights and the JSON fields of ``data``, with no pickle of the file opened, so a
+    stranger's file runs no code; its action is the one SB3's ``predict(obs,
+    deterministic=True)`` gives. With ``allow_pickle`` the file is loaded by SB3's own
+    ``PPO.load`` and ``VecNormalize.load``, which unpickle (and so may run code stored in the
+    file): for the user's own files, custom policy classes included.
 
     A model trained under ``VecNormalize`` needs its statistics: the file saved beside the
     ``.zip`` (``MODEL_vecnormalize.pkl``, ``MODEL.vecnormalize.pkl``, ``vecnormalize.pkl`` or
-    ``vec_normalize.pkl`` in its folder, or ``vecnormalize=PATH``) is loaded with SB3's own
-    ``VecNormalize.load`` and applied to the observations (frozen, as at test time). A model
-    that ``formation-marl train ppo`` marked as trained on normalised observations is refused
-    with :class:`PolicyLoadError` when no statistics are there. A user's model carries no
-    such mark, so without a statistics file beside it it is run on raw observations.
+    ``vec_normalize.pkl`` in its folder, or ``vecnormalize=PATH``) is read and applied to the
+    observations (frozen, as at test time). A model that ``formation-marl train ppo`` marked as
+    trained on normalised observations is refused with :class:`PolicyLoadError` when no
+    statistics are there. A user's model carries no such mark, so without a statistics file
+    beside it it is run on raw observations.
 
     Attributes:
-        model: the SB3 model; vecnormalize: the ``VecNormalize`` or ``None``; vecnormalize_path.
+        actor: the :class:`~baselines.sb3_files.SB3Actor` read from the file (``None`` with ``allow_pickle``).
+        statistics: the :class:`~baselines.sb3_files.VecNormalizeStatistics` or ``None``;
+        model, vecnormalize: SB3's objects, with ``allow_pickle`` only; vecnormalize_path.
     """
 
-    def __init__(self, path: str, obs_dim: int, vecnormalize: Optional[str] = None):
+    def __init__(self, path: str, obs_dim: int, vecnormalize: Optional[str] = None, allow_pickle: bool = False):
+        import torch
+
+        self.torch = torch
+        self.actor: Optional[SB3Actor] = None
+        self.statistics: Optional[VecNormalizeStatistics] = None
+        self.model: Any = None
+        self.vecnormalize: Any = None
+        if allow_pickle:
+            self._load_with_sb3(path)
+            shape = getattr(self.model.observation_space, "shape", None)
+            needs_statistics = bool(getattr(self.model, NEEDS_VECNORMALIZE_ATTRIBUTE, False))
+        else:
+            self.actor = read_sb3_actor(path)
+            shape = (self.actor.obs_dim,)
+            needs_statistics = self.actor.needs_vecnormalize
+        if shape != (obs_dim,):
+            raise PolicyLoadError(
+                f"cannot load policy from {path}: it expects observations of shape {shape}, the task has ({obs_dim},)"
+            )
+        self.vecnormalize_path = vecnormalize if vecnormalize is not None else find_vecnormalize(path)
+        if self.vecnormalize_path is None:
+            if needs_statistics:
+                names = ", ".join(pattern.format(stem="MODEL") for pattern in VECNORMALIZE_NAMES)
+                raise PolicyLoadError(
+                    f"cannot load policy from {path}: the model was trained on VecNormalize-normalised observations "
+                    f"and no statistics file is beside it (looked for {names}); copy the run's vecnormalize.pkl next to it"
+                )
+        elif allow_pickle:
+            self._load_vecnormalize_with_sb3(path)
+        else:
+            self.statistics = read_vecnormalize(self.vecnormalize_path, obs_dim)
+        if self.actor is not None:
+            self.network = build_mlp(obs_dim, self.actor.hidden_sizes, self.actor.activation)
+            try:
+                self.network.load_state_dict(self.actor.state_dict)
+            except RuntimeError as error:
+                raise PolicyLoadError(f"cannot load policy from {path}: its weights do not fit its layers: {error}") from None
+            self.network.eval()
+
+    def _load_with_sb3(self, path: str) -> None:
         try:
             from stable_baselines3 import PPO
         except ImportError:
@@ -161,21 +211,8 @@ class SB3Policy:
             raise PolicyLoadError(
                 f"cannot load policy from {path}: not a Stable-Baselines3 PPO model ({type(error).__name__}: {error})"
             ) from None
-        shape = getattr(self.model.observation_space, "shape", None)
-        if shape != (obs_dim,):
-            raise PolicyLoadError(
-                f"cannot load policy from {path}: it expects observations of shape {shape}, the task has ({obs_dim},)"
-            )
-        self.vecnormalize_path = vecnormalize if vecnormalize is not None else find_vecnormalize(path)
-        self.vecnormalize: Any = None
-        if self.vecnormalize_path is None:
-            if getattr(self.model, NEEDS_VECNORMALIZE_ATTRIBUTE, False):
-                names = ", ".join(pattern.format(stem="MODEL") for pattern in VECNORMALIZE_NAMES)
-                raise PolicyLoadError(
-                    f"cannot load policy from {path}: the model was trained on VecNormalize-normalised observations "
-                    f"and no statistics file is beside it (looked for {names}); copy the run's vecnormalize.pkl next to it"
-                )
-            return
+
+    def _load_vecnormalize_with_sb3(self, path: str) -> None:
         from stable_baselines3.common.vec_env import VecNormalize
 
         try:
@@ -192,9 +229,17 @@ class SB3Policy:
     def act(self, observations: np.ndarray) -> np.ndarray:
         observations = np.asarray(observations)
         rows = observations.reshape(-1, observations.shape[-1])
-        if self.vecnormalize is not None:
-            rows = self.vecnormalize.normalize_obs(rows)
-        actions, _ = self.model.predict(rows, deterministic=True)
+        if self.actor is None:
+            if self.vecnormalize is not None:
+                rows = self.vecnormalize.normalize_obs(rows)
+            actions, _ = self.model.predict(rows, deterministic=True)
+        else:
+            if self.statistics is not None:
+                rows = self.statistics.normalize(rows)
+            # SB3's predict: float32 inputs, the Gaussian's mean, clipped into the model's action box.
+            with self.torch.no_grad():
+                means = self.network(self.torch.as_tensor(rows).float()).numpy()
+            actions = np.clip(means, self.actor.action_low, self.actor.action_high)
         return np.asarray(actions, dtype=np.float64).reshape(observations.shape[:-1] + (2,))
 
 
@@ -205,16 +250,27 @@ class SB3Policy:
 class RLlibPolicy:
     """The shared policy of an RLlib checkpoint (``formation-marl train rllib``), deterministic, CPU.
 
-    Needs Ray RLlib (the ``[rllib]`` extra); without it, score the ``policy.pt`` the trainer
-    wrote beside the checkpoint, which holds the same network. Acts with the Gaussian's mean
-    on observations normalised by the statistics saved in the checkpoint.
+    RLlib restores a module by unpickling its class and state, which may run code stored in
+    the folder, so it is loaded only with ``allow_pickle`` (for the user's own checkpoints);
+    otherwise :class:`PolicyLoadError` names the safe routes: the ``policy.pt`` the trainer
+    wrote beside the checkpoint (the same network), or ``formation-marl convert``. Needs Ray
+    RLlib (the ``[rllib]`` extra). Acts with the Gaussian's mean on observations normalised
+    by the statistics saved in the checkpoint.
     """
 
-    def __init__(self, path: str, obs_dim: int):
+    def __init__(self, path: str, obs_dim: int, allow_pickle: bool = False):
         import json
         import os
 
         import torch
+
+        if not allow_pickle:
+            raise PolicyLoadError(
+                f"cannot load policy from {path}: RLlib restores a checkpoint by unpickling it, which may run code "
+                f"stored in it; score the {TRAINING_CHECKPOINT} of its training folder (the same network), or, if "
+                f"the checkpoint is your own, pass --allow-pickle or convert it once with "
+                f"formation-marl convert --allow-pickle {path} --out policy.pt"
+            )
 
         try:
             with open(os.path.join(path, RLLIB_POLICY_METADATA), encoding="utf-8") as handle:

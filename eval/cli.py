@@ -59,6 +59,11 @@ def _eval_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     parser.add_argument("--animate", action="store_true", help="also write a GIF (and MP4 with ffmpeg) per task and policy")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    parser.add_argument(
+        "--allow-pickle", action="store_true",
+        help="load SB3 .zip models, VecNormalize statistics and RLlib checkpoints with their libraries' own loaders, "
+             "which unpickle and so may run code stored in the file: only for your own files (without it, .pt and "
+             "SB3 files are read as data and no file runs code)")
     return parser
 
 
@@ -128,7 +133,7 @@ def run_eval(argv: Sequence[str]) -> int:
     # Load every policy once on a small simulator first, so a bad path fails before any rollout.
     try:
         for name in requested:
-            make_policy(name, tasks[0].make_simulator(1), seed=args.seed)
+            make_policy(name, tasks[0].make_simulator(1), seed=args.seed, allow_pickle=args.allow_pickle)
     except PolicyLoadError as error:
         return _error(str(error))
 
@@ -166,7 +171,7 @@ def run_eval(argv: Sequence[str]) -> int:
                         last[0] = done
 
                     def factory(simulator, name: str = name):
-                        return make_policy(name, simulator, seed=args.seed)
+                        return make_policy(name, simulator, seed=args.seed, allow_pickle=args.allow_pickle)
 
                     try:
                         results[task.task_id][name] = evaluate_policy(

@@ -24,9 +24,14 @@ Checkpoints (loaded by path; the formats are defined in :mod:`baselines.checkpoi
 
 * ``*.pt`` — an MLP checkpoint written by :func:`baselines.checkpoints.save_mlp_checkpoint`;
 * ``*.zip`` — a Stable-Baselines3 PPO model, run on the ``(B·N, obs_dim)`` agent rows, with the
-  ``VecNormalize`` statistics saved beside it (:class:`baselines.learned.SB3Policy`);
+  ``VecNormalize`` statistics saved beside it (:class:`baselines.learned.SB3Policy`), read as
+  data unless ``allow_pickle``;
 * a folder — a training output folder (``formation-marl train``): its ``policy.pt``;
-* an RLlib checkpoint folder (``formation-marl train rllib``, ``RUN/checkpoint``), with Ray installed.
+* an RLlib checkpoint folder (``formation-marl train rllib``, ``RUN/checkpoint``), with Ray
+  installed and ``allow_pickle`` (RLlib unpickles it).
+
+No file is unpickled unless ``allow_pickle`` is set, so scoring a stranger's checkpoint runs
+none of its code.
 """
 
 from __future__ import annotations
@@ -166,7 +171,7 @@ def is_builtin(name: str) -> bool:
     return _builtin(name)[0] is not None
 
 
-def make_policy(name_or_path: str, simulator: Any, seed: Optional[int] = None) -> Policy:
+def make_policy(name_or_path: str, simulator: Any, seed: Optional[int] = None, allow_pickle: bool = False) -> Policy:
     """A policy for ``simulator`` (a :class:`~formation_marl.FormationSimulator` or env).
 
     Args:
@@ -174,6 +179,11 @@ def make_policy(name_or_path: str, simulator: Any, seed: Optional[int] = None) -
             ``.zip`` checkpoint path, or a training output folder holding ``policy.pt``.
         simulator: its observation layout, action frame and action bound are read.
         seed: seeds the random policy.
+        allow_pickle: load SB3 ``.zip`` files, ``VecNormalize`` statistics and RLlib checkpoints
+            with their libraries' own loaders, which unpickle and so may run code stored in the
+            file: for the user's own files only. Without it no file runs code: ``.pt`` files are
+            read with ``torch.load(weights_only=True)``, SB3 files as data
+            (:mod:`baselines.sb3_files`), and an RLlib checkpoint is refused with the safe routes.
 
     Raises:
         PolicyLoadError: unknown name, missing file, or a file that is not a policy checkpoint.
@@ -188,7 +198,7 @@ def make_policy(name_or_path: str, simulator: Any, seed: Optional[int] = None) -
             "or a path to a .pt / .zip checkpoint"
         )
     if os.path.isdir(name_or_path) and is_rllib_checkpoint(name_or_path):
-        return RLlibPolicy(name_or_path, simulator.layout.size)
+        return RLlibPolicy(name_or_path, simulator.layout.size, allow_pickle=allow_pickle)
     if os.path.isdir(name_or_path):
         folder_checkpoint = os.path.join(name_or_path, TRAINING_CHECKPOINT)
         if not os.path.isfile(folder_checkpoint):
@@ -201,7 +211,7 @@ def make_policy(name_or_path: str, simulator: Any, seed: Optional[int] = None) -
         raise PolicyLoadError(f"checkpoint not found: {name_or_path}")
     obs_dim = simulator.layout.size
     if name_or_path.endswith(".zip"):
-        return SB3Policy(name_or_path, obs_dim)
+        return SB3Policy(name_or_path, obs_dim, allow_pickle=allow_pickle)
     if name_or_path.endswith(".pt"):
         return load_torch_policy(name_or_path, obs_dim)
     raise PolicyLoadError(f"cannot load policy from {name_or_path}: expected a .pt or .zip checkpoint")

@@ -1,5 +1,5 @@
 """The ``formation-marl`` command: ``eval``, ``tasks``, ``leaderboard``, ``paper``, ``analyze``,
-``dataset``, ``train`` and ``curves`` subcommands.
+``dataset``, ``train``, ``curves``, ``alignment`` and ``convert`` subcommands.
 
 ``formation-marl eval`` scores policies against the expert on the task suite
 (:func:`eval.cli.run_eval`), ``tasks`` lists the suite (:func:`eval.cli.run_tasks`),
@@ -31,13 +31,14 @@ from eval.leaderboard import run_leaderboard  # noqa: E402
 from eval.paper_examples import main as run_paper  # noqa: E402
 from formation_marl_cli.alignment import run_alignment  # noqa: E402
 from formation_marl_cli.analyze import run_analyze  # noqa: E402
+from formation_marl_cli.convert import run_convert  # noqa: E402
 from formation_marl_cli.curves import run_curves  # noqa: E402
 from train.cli import run_dataset, run_train  # noqa: E402
 from train.registry import trainer_names  # noqa: E402
 
 __all__ = ["USAGE", "main"]
 
-USAGE = f"""usage: formation-marl {{eval,tasks,paper,analyze,dataset,train,curves,leaderboard,alignment}} [options]
+USAGE = f"""usage: formation-marl {{eval,tasks,paper,analyze,dataset,train,curves,leaderboard,alignment,convert}} [options]
 
   eval         score policies against the expert on the task suite (scores.json, scores.md, plots)
   tasks        list the evaluation tasks and suites
@@ -48,6 +49,7 @@ USAGE = f"""usage: formation-marl {{eval,tasks,paper,analyze,dataset,train,curve
   curves       learning curves of training runs' snapshots on held-out starts (JSON, marl-eval JSON, PNG)
   leaderboard  rebuild docs/results.md, the README's leaderboard and its figure from docs/leaderboard/
   alignment    whether a reward orders policies as the score does (pairs ordered alike, per task)
+  convert      an SB3 .zip or an RLlib checkpoint as a .pt checkpoint, the format that loads without running code
 
 Run `formation-marl COMMAND --help` for a command's options."""
 
@@ -87,6 +89,8 @@ def _dispatch(argv: Optional[Sequence[str]]) -> int:
         return run_curves(rest)
     if command == "alignment":
         return run_alignment(rest)
+    if command == "convert":
+        return run_convert(rest)
     print(f"formation-marl: unknown command {command!r}\n\n{USAGE}", file=sys.stderr)
     return 2
 

@@ -12,8 +12,9 @@ import pytest
 pytest.importorskip("stable_baselines3")
 torch = pytest.importorskip("torch")
 
-import formation_marl as fm  # noqa: E402
 from stable_baselines3 import PPO  # noqa: E402
+
+import formation_marl as fm  # noqa: E402
 from baselines.checkpoints import PolicyLoadError, save_mlp_checkpoint  # noqa: E402
 from baselines.learned import SB3Policy, TorchMLPPolicy  # noqa: E402
 from baselines.networks import build_mlp  # noqa: E402

@@ -146,7 +146,7 @@ class TrainingScenario:
         config.update(overrides)
         return EnvConfig.from_kwargs(config)
 
-    def under(self, conditions: Mapping[str, Any]) -> "TrainingScenario":
+    def under(self, conditions: Mapping[str, Any]) -> TrainingScenario:
         """The same formation and starts under ``conditions`` (``EnvConfig`` fields), which replace
         any the scenario had; the starts stay the same because their streams do not depend on them."""
         return dataclasses.replace(self, conditions=tuple(sorted(dict(conditions).items())))

@@ -80,6 +80,7 @@ import numpy as np
 import torch
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.vec_env import VecNormalize
 from tqdm import tqdm
 
@@ -444,6 +445,9 @@ def _train(config: PPOConfig, folder: RunFolder, resume: bool, show_progress: bo
                 model.policy.action_net.weight.zero_()
                 model.policy.action_net.bias.zero_()
         state = {"iteration": 0, "seconds": 0.0}
+    # SB3's default logger makes a folder in the system's temporary folder for every run; the
+    # run's own logger writes log.csv, and SB3's keeps its values in memory only.
+    model.set_logger(Logger(folder=None, output_formats=[]))
     logger = RunLogger(folder, LOG_COLUMNS, resume_step=model.num_timesteps if resume else None)
     remaining = config.timesteps - model.num_timesteps
     with tqdm(total=config.timesteps, initial=model.num_timesteps, desc="ppo", unit="step", unit_scale=True,
