@@ -57,7 +57,7 @@ import torch
 from tensordict.nn import AddStateIndependentNormalScale, TensorDictModule
 from torch import nn
 from torchrl.data import LazyTensorStorage, ReplayBuffer, SamplerWithoutReplacement
-from torchrl.envs import Compose, DoubleToFloat, ObservationNorm, TransformedEnv
+from torchrl.envs import ObservationNorm, TransformedEnv
 from torchrl.envs.libs.pettingzoo import PettingZooWrapper
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import MultiAgentMLP, ProbabilisticActor, TanhNormal
@@ -167,8 +167,8 @@ def make_env(args: Args, normaliser: ObservationNorm, api: Optional[str] = None)
     base = PettingZooWrapper(
         env=formation_marl.parallel_env(**config), use_mask=False, categorical_actions=False, seed=args.seed
     )
-    # The PettingZoo env speaks float64; the networks and the losses run in float32.
-    return TransformedEnv(base, Compose(DoubleToFloat(in_keys=[OBSERVATION], in_keys_inv=[ACTION]), normaliser.clone()))
+    # The PettingZoo env hands out float32, as the networks and the losses run.
+    return TransformedEnv(base, normaliser.clone())
 
 
 def observation_statistics(args: Args, obs_dim: int) -> ObservationNorm:

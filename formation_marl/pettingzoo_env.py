@@ -7,19 +7,25 @@ start); agent ``i``'s ring neighbours are ``agent_{i+1}`` and ``agent_{i-1}`` (m
 
 ## Observation Space
 
-``Box(low, high, (obs_dim,), dtype)``, the named layout of :mod:`formation_marl.observation`
+``Box(low, high, (obs_dim,), float32)``, the named layout of :mod:`formation_marl.observation`
 (``env.unwrapped.layout``), all in the agent's Frenet frame. The bounds are finite and follow
 from the config's ``bound``, ``max_acceleration``, ``dt`` and formation
 (:mod:`formation_marl.spaces`, ``env.unwrapped.envelope``); every observation is clipped into
 the box, which acts only beyond the physical envelope (the angular rates of close passes
-included).
+included). Observations and ``state()`` are float32 by default, as PettingZoo's own
+environments, Gymnasium's ``Box`` and VMAS hand out, so a float32 network reads them as they
+come; the simulation itself runs in float64 (``EnvConfig.dtype``) and the values are rounded
+once, after the clip. ``parallel_env(space_dtype="float64")`` hands out the simulator's
+float64 values unrounded (and float64 spaces).
 
 ## Action Space
 
-``Box(-max_acceleration, max_acceleration, (2,))``: the acceleration in the agent's Frenet
+``Box(-max_acceleration, max_acceleration, (2,), float32)``: the acceleration in the agent's Frenet
 frame (radial, tangential), or world ``(x, y)`` with ``action_frame="world"``. Actions
 outside the box are clipped component-wise; non-finite actions are a ``ValueError``. With
 one ``max_acceleration`` per agent (heterogeneous saturation) each agent's box is its own.
+Actions of any real dtype are taken; the simulator clips them at the exact (float64) limit,
+which the float32 box's bound approximates to float32 precision.
 
 ## Rewards
 
@@ -64,7 +70,8 @@ view returns the same dicts.
 
 ## Version History
 
-* v0: initial release.
+* v0: initial release; observations, ``state()`` and the spaces float32 by default
+  (``space_dtype``), the dynamics, rewards and infos unchanged.
 """
 
 from __future__ import annotations
@@ -83,8 +90,12 @@ from formation_marl.simulator import FormationSimulator
 from formation_marl.spaces import ObservationEnvelope
 from formation_marl.validation import as_real_array
 
-__all__ = ["FormationParallelEnv", "TerminationCause", "INFO_KEYS", "parallel_env", "env", "raw_env"]
+__all__ = ["FormationParallelEnv", "TerminationCause", "INFO_KEYS", "SPACE_DTYPES", "parallel_env", "env", "raw_env"]
 
+# The dtype of the spaces and of the observations and state handed out: float32 by default, as
+# PettingZoo's own environments, Gymnasium's Box and VMAS; the simulation runs in the
+# simulator's dtype (EnvConfig.dtype) either way.
+SPACE_DTYPES = ("float32", "float64")
 # The per-agent error components that the simulator reports, in info order.
 ERROR_INFO_KEYS = ERROR_NAMES
 # Every per-agent info dict has exactly these keys, on reset and on every step.
@@ -110,7 +121,9 @@ class FormationParallelEnv(ParallelEnv):
         "render_fps": 20,
     }
 
-    def __init__(self, **config: Any):
+    def __init__(self, space_dtype: str = "float32", **config: Any):
+        if space_dtype not in SPACE_DTYPES:
+            raise ValueError(f"space_dtype must be one of {list(SPACE_DTYPES)}, got {space_dtype!r}")
         self.config = EnvConfig.from_kwargs(config)
         self.render_mode = self.config.render_mode
         self.simulator = FormationSimulator(1, self.config, autoreset=False)
@@ -119,19 +132,23 @@ class FormationParallelEnv(ParallelEnv):
         self.agents: list = []
         self._agent_index = {name: i for i, name in enumerate(self.possible_agents)}
         dtype = self.simulator.dtype
+        self.space_dtype = np.dtype(space_dtype)
         self.envelope = ObservationEnvelope.for_config(self.config)
         low, high = self.envelope.bounds(self.layout)
-        self._observation_space = gymnasium.spaces.Box(low.astype(dtype), high.astype(dtype), dtype=dtype)
-        # The clip in the simulator's dtype, so that a clipped value is the box's own bound.
-        self._observation_low, self._observation_high = self._observation_space.low, self._observation_space.high
+        # The clip in the simulator's dtype, before the cast: rounding is monotone, so a value
+        # inside the simulator's box stays inside the cast box, and a clipped value is its bound.
+        self._observation_low, self._observation_high = low.astype(dtype), high.astype(dtype)
+        self._observation_space = gymnasium.spaces.Box(
+            self._observation_low.astype(self.space_dtype), self._observation_high.astype(self.space_dtype),
+            dtype=self.space_dtype)
         self._action_spaces = {
-            agent: gymnasium.spaces.Box(-limit, limit, (2,), dtype)
+            agent: gymnasium.spaces.Box(-limit, limit, (2,), self.space_dtype)
             for agent, limit in zip(self.possible_agents, self.config.acceleration_limits.tolist())
         }
         # The dicts that older PettingZoo client code reads (the AEC view has them too).
         self.observation_spaces = dict.fromkeys(self.possible_agents, self._observation_space)
         self.action_spaces = dict(self._action_spaces)
-        self.state_space = gymnasium.spaces.Box(-np.inf, np.inf, (self.simulator.state_size,), dtype)
+        self.state_space = gymnasium.spaces.Box(-np.inf, np.inf, (self.simulator.state_size,), self.space_dtype)
         self._renderer = None
         self._has_reset = False
 
@@ -178,7 +195,7 @@ class FormationParallelEnv(ParallelEnv):
         """The centralised state ``(6N + 3,)`` of :meth:`FormationSimulator.global_state`."""
         if not self._has_reset:
             raise RuntimeError("state() was called before reset(): call reset() first")
-        return self.simulator.global_state()[0]
+        return self.simulator.global_state()[0].astype(self.space_dtype, copy=False)
 
     # ----------------------------------------------------------------- API
     def reset(self, seed: Optional[int] = None, options: Optional[dict] = None):
@@ -280,7 +297,7 @@ class FormationParallelEnv(ParallelEnv):
         # np.minimum(np.maximum(...)) is np.clip without its argument checks (a third faster here).
         clipped = np.maximum(observations, self._observation_low)
         np.minimum(clipped, self._observation_high, out=clipped)
-        return dict(zip(self.possible_agents, clipped))
+        return dict(zip(self.possible_agents, clipped.astype(self.space_dtype, copy=False)))
 
     def _agent_infos(self, infos: Dict[str, Any], terminated: bool = False) -> Dict[str, dict]:
         """The simulator's infos of env 0 as one dict per agent with the keys :data:`INFO_KEYS`."""
@@ -331,14 +348,16 @@ class FormationParallelEnv(ParallelEnv):
             self._renderer = None
 
 
-def parallel_env(**config: Any) -> FormationParallelEnv:
-    """A PettingZoo ``ParallelEnv``; keywords are :class:`EnvConfig` fields."""
-    return FormationParallelEnv(**config)
+def parallel_env(space_dtype: str = "float32", **config: Any) -> FormationParallelEnv:
+    """A PettingZoo ``ParallelEnv``; keywords are :class:`EnvConfig` fields, and
+    ``space_dtype`` (``"float32"``, the default, or ``"float64"``) that of its spaces and of
+    the observations and state it hands out."""
+    return FormationParallelEnv(space_dtype, **config)
 
 
-def raw_env(**config: Any):
+def raw_env(space_dtype: str = "float32", **config: Any):
     """The AEC view of :func:`parallel_env`."""
-    return parallel_to_aec(FormationParallelEnv(**config))
+    return parallel_to_aec(FormationParallelEnv(space_dtype, **config))
 
 
 env = raw_env

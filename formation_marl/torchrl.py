@@ -8,11 +8,10 @@ and a leading batch dimension ``B = num_envs``, so a policy, loss or BenchMARL t
 for the wrapper runs unchanged, without the wrapper's per-agent Python loop. This module is
 the only one that imports torchrl (the ``[torchrl]`` extra).
 
-The native env's tensors are float32; the parallel env computes and returns float64 by
-default, so the same float32 policy runs on the wrapper inside
-``TransformedEnv(PettingZooWrapper(...), DoubleToFloat())``, which converts as this env does
-(float64 simulation, float32 tensors: equal observations for equal seeds), or on
-``parallel_env(dtype="float32")``, which also simulates in float32 (``docs/clients.md``).
+The native env's tensors are float32, and so are the parallel env's spaces, observations and
+state (float64 simulation, float32 values handed out, as here), so the same float32 policy
+runs on ``PettingZooWrapper(formation_marl.parallel_env(...))`` with no transform and sees
+equal observations for equal seeds (``docs/clients.md``).
 
 ## Keys
 

@@ -182,7 +182,8 @@ def test_physical_bounds_hold_before_the_clip_over_rollouts_that_leave_the_bound
     # Bang-bang actions at the limit drive agents out of a small bound: every episode ends at
     # the bound, where the envelope's margin for the last step is needed.
     config = {**ROLLOUT_CONFIGS[name], "bound": 6.0, "max_steps": 400}
-    box = fm.parallel_env(**config).observation_space("agent_0")
+    # The physics' envelope, before the float32 rounding of the handed-out observations.
+    box = fm.parallel_env(**config, space_dtype="float64").observation_space("agent_0")
     layout = fm.parallel_env(**config).layout
     columns = np.concatenate([np.arange(layout.size)[layout[field]] for field in PHYSICAL_FIELDS])
     simulator = fm.batched_env(16, **config)
@@ -209,14 +210,16 @@ def test_every_observation_is_in_the_box_and_the_clip_acts_only_outside_it(confi
     env = fm.parallel_env(**config)
     twin = fm.batched_env(1, **config)
     box = env.observation_space("agent_0")
+    simulator_box = fm.parallel_env(**config, space_dtype="float64").observation_space("agent_0")
     observations, _ = env.reset(seed=2)
     raw, _ = twin.reset(seed=2)
     rng = np.random.default_rng(0)
     while env.agents:
         rows = np.stack([observations[agent] for agent in env.agents])
         assert all(box.contains(observations[agent]) for agent in env.agents)
+        # Clipped in the simulator's float64, then rounded once to the box's float32.
         np.testing.assert_array_equal(rows, np.clip(raw[0][[env.possible_agents.index(a) for a in env.agents]],
-                                                    box.low, box.high))
+                                                    simulator_box.low, simulator_box.high).astype(box.dtype))
         actions = rng.uniform(-1.5, 1.5, size=(len(env.possible_agents), 2))
         observations, *_ = env.step({agent: actions[i] for i, agent in enumerate(env.possible_agents)
                                      if agent in env.agents})

@@ -36,7 +36,7 @@ def test_ring_links_relink_around_failed_agents_and_gaps_sum_to_two_pi():
 
 @pytest.mark.parametrize("mode", ["vanish", "drift"])
 def test_after_a_failure_the_agent_is_gone_from_agents_and_every_neighbour_field(mode):
-    env = fm.parallel_env(formation="paper-2", agent_failures=FAILURES, failed_agents=mode)
+    env = fm.parallel_env(formation="paper-2", agent_failures=FAILURES, failed_agents=mode, space_dtype="float64")
     observations, _ = env.reset(seed=2)
     expert = LimitCycleExpert(env)
     for step in range(1, 16):

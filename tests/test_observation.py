@@ -70,7 +70,8 @@ def hand_observation(positions, velocities, time, agent):
 @pytest.mark.parametrize("backend", ["auto", "numpy"])
 @pytest.mark.parametrize("action_frame", ["frenet", "world"])
 def test_every_observation_field_equals_the_local_information_by_hand(action_frame, backend):
-    env = fm.parallel_env(formation=SPEC, target=TARGET, dt=0.1, action_frame=action_frame, backend=backend)
+    env = fm.parallel_env(formation=SPEC, target=TARGET, dt=0.1, action_frame=action_frame, backend=backend,
+                          space_dtype="float64")  # the simulator's values, unrounded
     start_positions = RELATIVE + target_state(0.0)[0]
     observations, _ = env.reset(options={"positions": start_positions, "velocities": VELOCITIES})
     layout = env.unwrapped.layout

@@ -74,8 +74,10 @@ def test_pettingzoo_actions_errors():
         env.step({**actions, "agent_0": np.zeros(3)})
 
 
-def test_pettingzoo_env_is_the_batched_simulator_at_one_env():
-    env = fm.parallel_env(formation="paper-2", target="figure-eight", max_steps=50)
+@pytest.mark.parametrize("space_dtype", ["float32", "float64"])
+def test_pettingzoo_env_is_the_batched_simulator_at_one_env(space_dtype):
+    """The same float64 simulation; the observations are its values rounded once to the env's dtype."""
+    env = fm.parallel_env(formation="paper-2", target="figure-eight", max_steps=50, space_dtype=space_dtype)
     batched = fm.batched_env(1, formation="paper-2", target="figure-eight", max_steps=50)
     observations, _ = env.reset(seed=11)
     batch_observations, _ = batched.reset(seed=11)
@@ -84,8 +86,22 @@ def test_pettingzoo_env_is_the_batched_simulator_at_one_env():
         actions = expert.act(observations)
         observations, rewards, *_ = env.step(actions)
         batch_observations, batch_rewards, *_ = batched.step(np.stack([actions[a] for a in env.possible_agents])[None])
-        np.testing.assert_array_equal(np.stack([observations[a] for a in env.possible_agents]), batch_observations[0])
+        stacked = np.stack([observations[a] for a in env.possible_agents])
+        assert stacked.dtype == np.dtype(space_dtype)
+        np.testing.assert_array_equal(stacked, batch_observations[0].astype(space_dtype))
         np.testing.assert_array_equal([rewards[a] for a in env.possible_agents], batch_rewards[0])
+    np.testing.assert_array_equal(env.positions, batched.positions[0])
+
+
+def test_observations_and_state_are_float32_by_default():
+    env = fm.parallel_env(formation="paper-1")
+    observations, _ = env.reset(seed=0)
+    assert env.observation_space("agent_0").dtype == np.float32 and env.state_space.dtype == np.float32
+    assert all(observation.dtype == np.float32 and env.observation_space(agent).contains(observation)
+               for agent, observation in observations.items())
+    assert env.state().dtype == np.float32
+    with pytest.raises(ValueError, match=r"^space_dtype must be one of \['float32', 'float64'\], got 'float16'$"):
+        fm.parallel_env(formation="paper-1", space_dtype="float16")
 
 
 def test_expert_accepts_dicts_and_arrays_alike():

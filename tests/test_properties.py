@@ -186,7 +186,7 @@ def test_batched_pettingzoo_and_sb3_give_identical_trajectories(num_agents, seed
     steps = config["max_steps"]
     action_at = rollout_actions(seed + 1, steps, num_agents, 3.0)
     batched = fm.batched_env(1, **config)
-    parallel = fm.parallel_env(**config)
+    parallel = fm.parallel_env(**config, space_dtype="float64")  # the simulator's values, unrounded
     venv = sb3_vec_env(1, **config)
     batch_obs, _ = batched.reset(seed=seed)
     agent_obs, _ = parallel.reset(seed=seed)

@@ -254,18 +254,12 @@ def float32_policy(observation_size: int):
 
 
 def test_one_float32_policy_runs_on_the_native_env_and_on_the_wrapped_parallel_env():
-    from torchrl.envs import DoubleToFloat, TransformedEnv
-
     config = {"formation": "paper-2", "target": "figure-eight", "max_steps": MAX_STEPS}
     native = fm.torchrl_env(1, seed=5, **config)
     policy = float32_policy(native.observation_spec["agent", "observation"].shape[-1])
-    # The parallel env computes in float64; DoubleToFloat gives the policy float32 and the env
-    # float64 back, the conversion the native env makes inside.
-    wrapped = TransformedEnv(
-        PettingZooWrapper(env=fm.parallel_env(**config), use_mask=False, categorical_actions=False,
-                          return_state=True),
-        DoubleToFloat(),
-    )
+    # Both simulate in float64 and hand out float32: no transform between the policy and the wrapper.
+    wrapped = PettingZooWrapper(env=fm.parallel_env(**config), use_mask=False, categorical_actions=False,
+                                return_state=True)
     assert wrapped.observation_spec["agent", "observation"].dtype == torch.float32
     assert wrapped.full_action_spec["agent", "action"].dtype == torch.float32
     native_rollout = native.rollout(MAX_STEPS, policy=policy)[0]
@@ -276,14 +270,19 @@ def test_one_float32_policy_runs_on_the_native_env_and_on_the_wrapped_parallel_e
     assert native_rollout["next", "truncated"][-1].item()
 
 
-def test_parallel_env_without_the_transform_is_float64_and_with_dtype_float32_is_float32():
-    float64 = PettingZooWrapper(env=fm.parallel_env(), use_mask=False, categorical_actions=False)
+def test_a_float32_policy_steps_the_wrapped_parallel_env_with_no_transform():
+    env = PettingZooWrapper(env=fm.parallel_env(), use_mask=False, categorical_actions=False)
+    assert env.observation_spec["agent", "observation"].dtype == torch.float32
+    check_env_specs(env)
+    policy = torch.nn.Linear(env.observation_spec["agent", "observation"].shape[-1], 2)  # float32 weights
+
+    def act(tensordict):
+        return tensordict.set(("agent", "action"), policy(tensordict["agent", "observation"]).detach())
+
+    rollout = env.rollout(5, policy=act)
+    assert rollout["next", "agent", "observation"].dtype == torch.float32 and rollout.batch_size == (5,)
+    float64 = PettingZooWrapper(env=fm.parallel_env(space_dtype="float64"), use_mask=False, categorical_actions=False)
     assert float64.observation_spec["agent", "observation"].dtype == torch.float64
-    float32 = PettingZooWrapper(env=fm.parallel_env(dtype="float32"), use_mask=False, categorical_actions=False)
-    assert float32.observation_spec["agent", "observation"].dtype == torch.float32
-    policy = float32_policy(float32.observation_spec["agent", "observation"].shape[-1])
-    rollout = float32.rollout(3, policy=policy)
-    assert rollout["next", "agent", "observation"].dtype == torch.float32
 
 
 @pytest.mark.parametrize("group_map", ["ALL_IN_ONE_GROUP", "ONE_GROUP_PER_AGENT"])
