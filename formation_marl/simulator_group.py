@@ -115,6 +115,18 @@ class SimulatorGroup:
                                                         for index in range(4))
         return observations, rewards, terminated, truncated, {}
 
+    def get_state(self) -> Dict[str, Any]:
+        """Every member's :meth:`FormationSimulator.get_state`, in order (a training run's resume)."""
+        return {"simulators": [simulator.get_state() for simulator in self.simulators]}
+
+    def set_state(self, state: Dict[str, Any]) -> None:
+        """Continue from a :meth:`get_state` of a group of the same configs."""
+        members = state.get("simulators") if isinstance(state, dict) else None
+        if not isinstance(members, list) or len(members) != len(self.simulators):
+            raise ValueError(f"set_state: the state must hold one simulator state per member ({len(self.simulators)})")
+        for simulator, member in zip(self.simulators, members):
+            simulator.set_state(member)
+
     def global_state(self) -> np.ndarray:
         """The centralised state of every row ``(num_envs, state_size)``."""
         return np.concatenate([simulator.global_state() for simulator in self.simulators])

@@ -109,8 +109,6 @@ def test_train_benchmarl_writes_a_policy_that_eval_scores(tmp_path, capsys):
                            "--out", str(tmp_path / "eval"), "--no-progress"]) == 0
     scores = json.loads((tmp_path / "eval" / "scores.json").read_text())
     assert str(out) in json.dumps(scores)
-    assert formation_marl(["train", "--resume", str(out)]) == 2
-    assert "a BenchMARL run starts again" in capsys.readouterr().err
     assert RunFolder(str(out)).trainer_name() == "benchmarl"
 
 
@@ -179,3 +177,77 @@ def test_normalize_advantage_reaches_the_ppo_loss_and_is_refused_off_policy(tmp_
             assert [loss.normalize_advantage for loss in experiment.losses.values()] == [flag]
     with pytest.raises(ConfigError, match="normalize_advantage: only mappo and ippo have advantages, not masac"):
         _config(algorithm="masac", normalize_advantage=True)
+
+
+# A run of five batches checkpointed after each; the kills fall between checkpoints.
+RESUMABLE = ["train", "benchmarl", "--algorithm", "mappo", "--task", "paper-1-v1", "--seed", "3", "--frames", "600",
+             "--num-envs", "4", "--frames-per-batch", "120", "--evaluation-every-frames", "240",
+             "--checkpoint-every-frames", "120", "--evaluation-episodes", "2", "--horizon", "30", "--hidden-sizes", "16",
+             "16", "--normaliser-episodes", "2", "--overrides", "experiment.on_policy_n_minibatch_iters=1",
+             "experiment.on_policy_minibatch_size=60", "--no-progress"]
+
+
+def _subprocess_environment():
+    import os
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    return root, dict(os.environ, MPLBACKEND="Agg", OMP_NUM_THREADS="1", PYTHONPATH=root)
+
+
+def _logged_frames(out):
+    import csv
+    import os
+
+    path = os.path.join(out, "log.csv")
+    if not os.path.exists(path):
+        return 0
+    with open(path, newline="", encoding="utf-8") as stream:
+        rows = [row for row in csv.DictReader(stream) if row.get("step")]
+    return int(float(rows[-1]["step"])) if rows else 0
+
+
+@pytest.mark.chaos
+def test_a_killed_run_resumes_from_its_checkpoint_and_ends_near_the_uninterrupted_weights(tmp_path):
+    """Killed twice at seeded points and resumed: every batch is logged once, the same snapshots
+    are written, and the weights end near the uninterrupted run's. Not bit for bit: the first
+    batch collected after a restore differs from the uninterrupted run's, although the
+    optimisers, the envs' simulators, the collector's step and torch's generator are restored
+    (docs/reliability.md)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    root, environment = _subprocess_environment()
+    command = [sys.executable, "-m", "formation_marl_cli.main"]
+    whole, killed = str(tmp_path / "whole"), str(tmp_path / "killed")
+    done = subprocess.run([*command, *RESUMABLE, "--out", whole], cwd=root, env=environment, capture_output=True,
+                          text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    rng = np.random.default_rng(52)
+    arguments = [*RESUMABLE, "--out", killed]
+    kills = 0
+    for frames in np.sort(rng.choice([240, 360, 480], size=2, replace=False)):
+        process = subprocess.Popen([*command, *arguments], cwd=root, env=environment, stdout=subprocess.DEVNULL,
+                                   stderr=subprocess.PIPE, start_new_session=True)
+        deadline = time.monotonic() + 300
+        while process.poll() is None and _logged_frames(killed) < frames and time.monotonic() < deadline:
+            time.sleep(0.01)
+        if process.poll() is None:
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait()
+            kills += 1
+        arguments = ["train", "--resume", killed, "--no-progress"]
+    assert kills == 2
+    resumed = subprocess.run([*command, *arguments], cwd=root, env=environment, capture_output=True, text=True,
+                             timeout=300)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert "resuming" in resumed.stdout
+    first = torch.load(os.path.join(whole, "policy.pt"), weights_only=True)["state_dict"]
+    second = torch.load(os.path.join(killed, "policy.pt"), weights_only=True)["state_dict"]
+    assert first.keys() == second.keys()
+    assert max(float((first[key] - second[key]).abs().max()) for key in first) < 1e-3
+    frames = [int(line.split(",")[0]) for line in (tmp_path / "killed" / "log.csv").read_text().splitlines()[1:]]
+    assert frames == [120, 240, 360, 480, 600], "each batch is logged once across the resumes"
+    assert sorted(os.listdir(os.path.join(killed, "snapshots"))) == sorted(os.listdir(os.path.join(whole, "snapshots")))

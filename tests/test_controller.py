@@ -73,7 +73,7 @@ def test_limit_cycle_frenet_acceleration_is_the_papers_law_in_the_frenet_frame()
 
 
 def test_expert_action_on_observations_uses_the_given_gains():
-    env = fm.parallel_env(formation=SPEC, target=lambda t: TARGET, max_acceleration=1e6)
+    env = fm.parallel_env(formation=SPEC, target=lambda t: TARGET, max_acceleration=1e6, space_dtype="float64")
     observations, _ = env.reset(options={"positions": POSITIONS, "velocities": VELOCITIES})
     batch = np.stack([observations[agent] for agent in env.possible_agents])
     heading = hand_inputs()[1]

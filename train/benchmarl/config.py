@@ -66,6 +66,11 @@ class BenchMARLConfig(NetworkConfig):
     bias, as SB3's PPO starts; None: BenchMARL's initialisation (a random feedback law)."""
     evaluation_every_frames: int = integer(120_000, minimum=1)
     """Frames between BenchMARL's evaluations, each also a policy snapshot (a multiple of ``frames_per_batch``)."""
+    checkpoint_every_frames: int = integer(120_000, minimum=0)
+    """Frames between BenchMARL's checkpoints of the whole experiment (weights, optimisers,
+    buffers, counters) and of the run's envs and generators, which ``formation-marl train
+    --resume DIR`` continues from (a multiple of ``frames_per_batch``; 0: none, a killed run
+    starts again)."""
     evaluation_episodes: int = integer(8, minimum=1)
     """Episodes of each BenchMARL evaluation (formations stepped together)."""
     normaliser_episodes: int = integer(16, minimum=0)
@@ -105,6 +110,9 @@ class BenchMARLConfig(NetworkConfig):
         if self.evaluation_every_frames % self.frames_per_batch:
             raise ConfigError(f"evaluation_every_frames ({self.evaluation_every_frames}) must be a multiple of frames_per_batch "
                               f"({self.frames_per_batch})")
+        if self.checkpoint_every_frames % self.frames_per_batch:
+            raise ConfigError(f"checkpoint_every_frames ({self.checkpoint_every_frames}) must be a multiple of "
+                              f"frames_per_batch ({self.frames_per_batch})")
         if self.normalize_advantage and self.algorithm not in ("mappo", "ippo"):
             raise ConfigError(f"normalize_advantage: only mappo and ippo have advantages, not {self.algorithm}")
         for name in ("experiment_file", "algorithm_file", "model_file", "critic_model_file"):

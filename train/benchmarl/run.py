@@ -30,7 +30,7 @@ from train.benchmarl.config import ALGORITHMS, BenchMARLConfig
 from train.benchmarl.task import FormationTaskClass, make_family_task, make_task
 from train.common.export import policy_metadata, write_policy
 from train.common.run_logger import RunLogger
-from train.common.shell import ConfigError, RunFolder
+from train.common.shell import LOG_FILE, TENSORBOARD_FOLDER, ConfigError, RunFolder
 from train.data.family import START_ROUNDS
 from train.data.normaliser_fit import fit_expert_normaliser
 
@@ -40,6 +40,8 @@ __all__ = ["train_benchmarl", "build_experiment", "export_policy", "fit_normalis
 # float32 rounding of the input times the network's gain (and TorchRL's tanh clamp, 1e-6).
 EXPORT_TOLERANCE = 1e-3
 LOSS_COLUMNS = ("loss_objective", "loss_critic", "loss_entropy", "loss_actor", "loss_qvalue", "loss_value", "loss_alpha")
+# The key of the run's own state in BenchMARL's checkpoints.
+RESUME_STATE = "formation_marl"
 LOG_COLUMNS = ("iteration", "charts/mean_reward", "charts/episode_reward_mean", "charts/eval_reward_mean",
                *(f"losses/{name}" for name in LOSS_COLUMNS))
 ACTIVATIONS = {"tanh": torch.nn.Tanh, "relu": torch.nn.ReLU}
@@ -85,8 +87,10 @@ def fit_normaliser(config: BenchMARLConfig, env_config: Dict[str, Any]) -> Optio
                                  config.obs_std_floor)
 
 
-def build_experiment(config: BenchMARLConfig, save_folder: str, callbacks: List[Callback]) -> Experiment:
-    """The BenchMARL experiment of ``config``, logging into ``save_folder``."""
+def build_experiment(config: BenchMARLConfig, save_folder: str, callbacks: List[Callback],
+                     restore_file: Optional[str] = None) -> Experiment:
+    """The BenchMARL experiment of ``config``, logging into ``save_folder``; with ``restore_file``
+    (one of its checkpoints), BenchMARL's own restore continues it from there."""
     shared = {"backend": config.backend, "reward_transform": config.reward_transform,
               "termination_reward": config.termination_reward}
     env_configs = [{"formation": scenario.formation, "target": scenario.target, "max_steps": config.horizon,
@@ -113,14 +117,17 @@ def build_experiment(config: BenchMARLConfig, save_folder: str, callbacks: List[
     for section, target in (("experiment", experiment), ("algorithm", algorithm), ("model", model),
                             ("critic_model", critic_model)):
         _apply(target, section, overrides.get(section, {}))
-    # The run folder's own files: no wandb, no video, the marl-eval JSON, no BenchMARL checkpoints.
+    # The run folder's own files: no wandb, no video, the marl-eval JSON, BenchMARL's checkpoints
+    # for the resume (the last two: the newest may be cut short by a kill).
     experiment.loggers = ["csv"]
     experiment.render = False
     experiment.evaluation = True
     experiment.create_json = True
     experiment.save_folder = save_folder
-    experiment.checkpoint_interval = 0
+    experiment.checkpoint_interval = config.checkpoint_every_frames
     experiment.checkpoint_at_end = False
+    experiment.keep_checkpoints_num = 2
+    experiment.restore_file = restore_file
     if not experiment.share_policy_params:
         raise ConfigError("overrides: experiment.share_policy_params must stay true (the checkpoint is one network "
                           "shared by every agent)")
@@ -215,13 +222,46 @@ def _normalised_policy(experiment: Experiment, task: FormationTaskClass) -> Any:
 
 
 # ---------------------------------------------------------------------------- the run
+def _as_tensors(value: Any) -> Any:
+    """A simulator state with its numpy arrays as tensors: BenchMARL's restore reads checkpoints
+    with ``torch.load``'s default ``weights_only``, which takes tensors, not numpy arrays."""
+    if isinstance(value, np.ndarray):
+        return torch.from_numpy(value.copy())
+    if isinstance(value, dict):
+        return {key: _as_tensors(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return type(value)(_as_tensors(item) for item in value)
+    return value
+
+
+def _as_arrays(value: Any) -> Any:
+    """The inverse of :func:`_as_tensors`."""
+    if isinstance(value, torch.Tensor):
+        return value.numpy()
+    if isinstance(value, dict):
+        return {key: _as_arrays(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return type(value)(_as_arrays(item) for item in value)
+    return value
+
+
+def _simulator(env: Any) -> Any:
+    """The simulator under a TorchRL env and its transforms."""
+    while not hasattr(env, "simulator"):
+        env = env.base_env
+    return env.simulator
+
+
 class _RunCallback(Callback):
-    """Logs every iteration and snapshots the policy at every BenchMARL evaluation."""
+    """Logs every iteration, snapshots the policy at every BenchMARL evaluation, and adds to
+    BenchMARL's checkpoints what they leave out: the optimisers' state, the envs' simulators,
+    the collector's current step, torch's generator and the training clock."""
 
     def __init__(self, config: BenchMARLConfig, folder: RunFolder, logger: RunLogger, num_agents: int):
         super().__init__()
         self.config, self.folder, self.logger, self.num_agents = config, folder, logger, num_agents
         self.started = time.perf_counter()
+        self.seconds_before = 0.0
         self.batch_values: Dict[str, Optional[float]] = {}
         self.eval_reward: Optional[float] = None
 
@@ -231,7 +271,34 @@ class _RunCallback(Callback):
 
     @property
     def seconds(self) -> float:
-        return time.perf_counter() - self.started
+        return self.seconds_before + time.perf_counter() - self.started
+
+    def on_state_dict(self, state_dict: Dict[str, Any]) -> None:
+        experiment = self.experiment
+        state_dict[RESUME_STATE] = {
+            "seconds": self.seconds,
+            "torch_generator": torch.get_rng_state(),
+            "training_env": _as_tensors(_simulator(experiment.collector.env).get_state()),
+            "evaluation_env": _as_tensors(_simulator(experiment.test_env).get_state()),
+            # TorchRL's collector steps on from this tensordict, which its state_dict leaves out.
+            "collector_step": experiment.collector._carrier.to_dict(),
+            # BenchMARL's checkpoint holds the losses' parameters but not their optimisers' moments.
+            "optimisers": {group: {name: optimiser.state_dict() for name, optimiser in optimisers.items()}
+                           for group, optimisers in experiment.optimizers.items()},
+        }
+
+    def on_load_state_dict(self, state_dict: Dict[str, Any]) -> None:
+        saved = state_dict[RESUME_STATE]
+        experiment = self.experiment
+        self.seconds_before = float(saved["seconds"])
+        self.started = time.perf_counter()
+        torch.set_rng_state(saved["torch_generator"])
+        _simulator(experiment.collector.env).set_state(_as_arrays(saved["training_env"]))
+        _simulator(experiment.test_env).set_state(_as_arrays(saved["evaluation_env"]))
+        experiment.collector._carrier.update(saved["collector_step"])
+        for group, optimisers in experiment.optimizers.items():
+            for name, optimiser in optimisers.items():
+                optimiser.load_state_dict(saved["optimisers"][group][name])
 
     def on_batch_collected(self, batch: Any) -> None:
         reward = batch["next", GROUP, "reward"]
@@ -263,16 +330,50 @@ class _RunCallback(Callback):
         return export_policy(path, self.experiment, self.config, {"step": frames, "train_seconds": round(self.seconds, 2)})
 
 
-def train_benchmarl(config: BenchMARLConfig, folder: RunFolder, show_progress: bool = True) -> str:
-    """Train ``config`` into ``folder``; returns the path of ``policy.pt``."""
+def latest_checkpoint(folder: RunFolder) -> Optional[Tuple[str, int]]:
+    """The newest BenchMARL checkpoint of the run that loads, and its frame count, or ``None``."""
+    found = []
+    for path in glob.glob(folder.file("benchmarl", "*", "checkpoints", "checkpoint_*.pt")):
+        stem = os.path.basename(path)[len("checkpoint_"):-len(".pt")]
+        if stem.isdigit():
+            found.append((int(stem), path))
+    for frames, path in sorted(found, reverse=True):
+        try:
+            # The run's own file (BenchMARL's restore unpickles it too): a kill may have cut it short.
+            torch.load(path, map_location="cpu", weights_only=False)
+        except Exception:  # a partial file fails in zipfile, pickle or torch
+            continue
+        return path, frames
+    return None
+
+
+def _drop_snapshots_after(folder: RunFolder, frames: int) -> None:
+    for path in glob.glob(folder.file("snapshots", "step_*.pt")):
+        if int(os.path.basename(path)[len("step_"):-len(".pt")]) > frames:
+            os.remove(path)
+
+
+def train_benchmarl(config: BenchMARLConfig, folder: RunFolder, show_progress: bool = True,
+                    resume: bool = False) -> str:
+    """Train ``config`` into ``folder`` (or, with ``resume``, continue it from its newest
+    checkpoint); returns the path of ``policy.pt``."""
     torch.set_num_threads(config.threads)
     save_folder = folder.file("benchmarl")
+    checkpoint = latest_checkpoint(folder) if resume else None
+    if resume and checkpoint is None:
+        print(f"no checkpoint in {folder.path} yet: starting the run again")
+        folder.discard("benchmarl", "snapshots", LOG_FILE, TENSORBOARD_FOLDER)
     os.makedirs(save_folder, exist_ok=True)
     num_agents = config.scenarios()[0].formation.num_agents
-    logger = RunLogger(folder, LOG_COLUMNS)
+    logger = RunLogger(folder, LOG_COLUMNS, resume_step=None if checkpoint is None else checkpoint[1])
     callback = _RunCallback(config, folder, logger, num_agents)
-    experiment = build_experiment(config, save_folder, [callback])
-    callback.snapshot()
+    if checkpoint is None:
+        experiment = build_experiment(config, save_folder, [callback])
+        callback.snapshot()
+    else:
+        _drop_snapshots_after(folder, checkpoint[1])
+        experiment = build_experiment(config, save_folder, [callback], restore_file=checkpoint[0])
+        print(f"resuming {folder.path} from frame {checkpoint[1]} of {config.frames}")
     try:
         experiment.run()
     except ValueError as error:

@@ -34,8 +34,16 @@ defaults (or the YAML files ``experiment_file``, ``algorithm_file``, ``model_fil
   (frames · N), ``charts/mean_reward``, ``charts/episode_reward_mean`` and BenchMARL's losses
   (``losses/loss_objective``, ``losses/loss_critic``, ``losses/loss_actor``, ...).
 
-A killed run is not resumed: BenchMARL's replay buffers and collectors are rebuilt from
-scratch, so ``--force`` starts it again.
+## Resume
+
+Every ``checkpoint_every_frames`` frames BenchMARL checkpoints the whole experiment
+(``benchmarl/*/checkpoints/checkpoint_FRAMES.pt``, the last two kept: weights, optimisers,
+replay buffers, counters), and the run adds what BenchMARL leaves out: the training and
+evaluation envs' simulators, the collector's current step, torch's generator and the
+training clock. ``formation-marl train --resume DIR`` continues a killed run from its newest
+complete checkpoint with BenchMARL's own restore (``restore_file``), which unpickles it: a
+checkpoint is the user's own file. The resumed run ends with the uninterrupted run's weights
+(``tests/test_benchmarl.py``, the chaos test).
 """
 
 from __future__ import annotations
@@ -56,12 +64,9 @@ def _preflight(config: BenchMARLConfig) -> None:
 
 
 def _run(config: BenchMARLConfig, folder: RunFolder, resume: bool, show_progress: bool) -> str:
-    if resume:
-        raise ConfigError(f"cannot resume {folder.path}: a BenchMARL run starts again (formation-marl train benchmarl "
-                          f"--config {folder.file('config.json')} --out {folder.path} --force)")
     from train.benchmarl.run import train_benchmarl
 
-    return train_benchmarl(config, folder, show_progress)
+    return train_benchmarl(config, folder, show_progress, resume)
 
 
 OUTPUTS = (TRAINING_CHECKPOINT, "benchmarl", "benchmarl.marl-eval.json", "snapshots")
