@@ -137,12 +137,15 @@ class FormationParallelEnv(ParallelEnv):
         low, high = self.envelope.bounds(self.layout)
         # The clip in the simulator's dtype, before the cast: rounding is monotone, so a value
         # inside the simulator's box stays inside the cast box, and a clipped value is its bound.
-        self._observation_low, self._observation_high = low.astype(dtype), high.astype(dtype)
+        # Bounds past the handed-out dtype's range (a huge bound or max_acceleration) are capped to it.
+        largest = float(np.finfo(self.space_dtype).max)
+        self._observation_low = np.clip(low, -largest, largest).astype(dtype)
+        self._observation_high = np.clip(high, -largest, largest).astype(dtype)
         self._observation_space = gymnasium.spaces.Box(
             self._observation_low.astype(self.space_dtype), self._observation_high.astype(self.space_dtype),
             dtype=self.space_dtype)
         self._action_spaces = {
-            agent: gymnasium.spaces.Box(-limit, limit, (2,), self.space_dtype)
+            agent: gymnasium.spaces.Box(-min(limit, largest), min(limit, largest), (2,), self.space_dtype)
             for agent, limit in zip(self.possible_agents, self.config.acceleration_limits.tolist())
         }
         # The dicts that older PettingZoo client code reads (the AEC view has them too).

@@ -1,6 +1,19 @@
-"""Independent reference formulas written for the tests (never imported by the library)."""
+"""Independent reference formulas and shared helpers written for the tests (never imported by the library)."""
+
+import csv
+import os
 
 import numpy as np
+
+
+def logged_step(out):
+    """The last ``step`` in a run folder's ``log.csv`` (0 before the first row)."""
+    path = os.path.join(out, "log.csv")
+    if not os.path.exists(path):
+        return 0
+    with open(path, newline="", encoding="utf-8") as stream:
+        rows = [row for row in csv.DictReader(stream) if row.get("step")]
+    return int(float(rows[-1]["step"])) if rows else 0
 
 
 def paper_world_frame_control(positions, velocities, target_position, target_velocity, target_acceleration, spec,

@@ -18,6 +18,7 @@ from torchrl.envs.utils import check_env_specs  # noqa: E402
 from baselines.learned import TorchMLPPolicy  # noqa: E402
 from eval.suite import DEFAULT_SUITE, get_task  # noqa: E402
 from formation_marl_cli.main import main as formation_marl  # noqa: E402
+from tests.helpers import logged_step  # noqa: E402
 from train.benchmarl import run as benchmarl_run  # noqa: E402
 from train.benchmarl.config import BenchMARLConfig  # noqa: E402
 from train.benchmarl.run import EXPORT_TOLERANCE, build_experiment, export_difference, export_network, export_policy  # noqa: E402
@@ -194,18 +195,6 @@ def _subprocess_environment():
     return root, dict(os.environ, MPLBACKEND="Agg", OMP_NUM_THREADS="1", PYTHONPATH=root)
 
 
-def _logged_frames(out):
-    import csv
-    import os
-
-    path = os.path.join(out, "log.csv")
-    if not os.path.exists(path):
-        return 0
-    with open(path, newline="", encoding="utf-8") as stream:
-        rows = [row for row in csv.DictReader(stream) if row.get("step")]
-    return int(float(rows[-1]["step"])) if rows else 0
-
-
 @pytest.mark.chaos
 def test_a_killed_run_resumes_from_its_checkpoint_and_ends_near_the_uninterrupted_weights(tmp_path):
     """Killed twice at seeded points and resumed: every batch is logged once, the same snapshots
@@ -232,7 +221,7 @@ def test_a_killed_run_resumes_from_its_checkpoint_and_ends_near_the_uninterrupte
         process = subprocess.Popen([*command, *arguments], cwd=root, env=environment, stdout=subprocess.DEVNULL,
                                    stderr=subprocess.PIPE, start_new_session=True)
         deadline = time.monotonic() + 300
-        while process.poll() is None and _logged_frames(killed) < frames and time.monotonic() < deadline:
+        while process.poll() is None and logged_step(killed) < frames and time.monotonic() < deadline:
             time.sleep(0.01)
         if process.poll() is None:
             os.killpg(process.pid, signal.SIGKILL)

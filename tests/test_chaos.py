@@ -19,6 +19,8 @@ from typing import List
 import numpy as np
 import pytest
 
+from tests.helpers import logged_step
+
 torch = pytest.importorskip("torch")
 
 pytestmark = pytest.mark.chaos
@@ -55,15 +57,6 @@ def _environment() -> dict:
     return dict(os.environ, MPLBACKEND="Agg", OMP_NUM_THREADS="1", PYTHONPATH=ROOT)
 
 
-def _logged_step(out: str) -> int:
-    path = os.path.join(out, "log.csv")
-    if not os.path.exists(path):
-        return 0
-    with open(path, newline="", encoding="utf-8") as stream:
-        rows = [row for row in csv.DictReader(stream) if row.get("step")]
-    return int(float(rows[-1]["step"])) if rows else 0
-
-
 def _run_to_step_and_kill(arguments: List[str], out: str, step: int) -> bool:
     """Start ``arguments``; SIGKILL the process group once ``log.csv`` reaches ``step``.
     Returns whether it was killed (``False``: it finished first)."""
@@ -71,7 +64,7 @@ def _run_to_step_and_kill(arguments: List[str], out: str, step: int) -> bool:
                                stderr=subprocess.PIPE, start_new_session=True)
     deadline = time.monotonic() + 300
     while process.poll() is None and time.monotonic() < deadline:
-        if _logged_step(out) >= step:
+        if logged_step(out) >= step:
             os.killpg(process.pid, signal.SIGKILL)
             process.wait()
             return True

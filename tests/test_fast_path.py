@@ -151,7 +151,7 @@ def test_non_finite_outputs_are_caught_by_both_paths():
 
 def test_batched_env_equals_the_pettingzoo_env_step_by_step():
     config = dict(formation="paper-2", target="circle", max_steps=30)
-    parallel = fm.parallel_env(**config)
+    parallel = fm.parallel_env(**config, space_dtype="float64")
     batched = fm.batched_env(1, **config)
     observations, _ = parallel.reset(seed=42)
     batched_observations, _ = batched.reset(seed=42)

@@ -57,7 +57,7 @@ def test_per_agent_saturation_caps_exactly_those_agents(backend):
     np.testing.assert_allclose((env.velocities - before)[0] / env.config.dt, expected, rtol=1e-12)
     parallel = fm.parallel_env(max_acceleration=limits)
     assert [parallel.action_space(agent).high.tolist() for agent in parallel.possible_agents] == [
-        [limit, limit] for limit in limits
+        [float(np.float32(limit))] * 2 for limit in limits
     ]
 
 

@@ -109,7 +109,7 @@ def test_eval_of_the_zip_with_its_statistics_matches_the_exported_policy(trained
     zipped = evaluate_policy(task, "zip", lambda sim: make_policy(os.path.join(trained_run, "model.zip"), sim), 2, 40)
     exported = evaluate_policy(task, "pt", lambda sim: make_policy(os.path.join(trained_run, "policy.pt"), sim), 2, 40)
     np.testing.assert_allclose(zipped.metrics["formation_error"], exported.metrics["formation_error"], rtol=1e-5)
-    assert make_policy(os.path.join(trained_run, "model.zip"), task.make_simulator(1, 5)).vecnormalize is not None
+    assert make_policy(os.path.join(trained_run, "model.zip"), task.make_simulator(1, 5)).statistics is not None
 
 
 def test_zip_that_needs_statistics_and_has_none_is_refused(trained_run, tmp_path, capsys):
@@ -124,7 +124,7 @@ def test_zip_that_needs_statistics_and_has_none_is_refused(trained_run, tmp_path
     assert "VecNormalize" in capsys.readouterr().err
     # Beside its statistics under the name SB3 users give them, the same model loads.
     shutil.copy(os.path.join(trained_run, "vecnormalize.pkl"), str(tmp_path / "lonely_vecnormalize.pkl"))
-    assert SB3Policy(lonely, OBS_DIM).vecnormalize is not None
+    assert SB3Policy(lonely, OBS_DIM).statistics is not None
 
 
 def bc_checkpoint(path, hidden_sizes=(16, 16)):
@@ -145,7 +145,7 @@ def test_warm_start_reproduces_the_bc_actions(tmp_path):
     rows = observations(count=4).reshape(-1, OBS_DIM)
     for path in (os.path.join(out, "snapshots", "step_0000000000.pt"), os.path.join(out, "policy.pt")):
         np.testing.assert_allclose(TorchMLPPolicy(path, OBS_DIM).act(rows), bc.act(rows), rtol=1e-5, atol=1e-5)
-    zipped = SB3Policy(os.path.join(out, "model.zip"), OBS_DIM)
+    zipped = SB3Policy(os.path.join(out, "model.zip"), OBS_DIM, allow_pickle=True)  # SB3's own model, for log_std
     limit = zipped.model.action_space.high
     np.testing.assert_allclose(zipped.act(rows), np.clip(bc.act(rows), -limit, limit), rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(np.exp(zipped.model.policy.log_std.detach().numpy()), np.exp(-2.0), rtol=1e-6)

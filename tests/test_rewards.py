@@ -246,7 +246,7 @@ def test_imitation_reward_is_minus_the_squared_distance_to_the_clipped_expert(ma
 
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_imitation_reward_is_zero_for_the_expert_action(backend):
-    env = make_env(backend, reward="imitation", max_acceleration=50.0)
+    env = make_env(backend, reward="imitation", max_acceleration=50.0, space_dtype="float64")  # the expert from exact values
     observations, _ = env.reset(options={"positions": POSITIONS, "velocities": VELOCITIES})
     expert = fm.expert_action(np.stack([observations[a] for a in env.possible_agents]), env.layout, fm.ExpertGains())
     _, rewards, _, _, _ = env.step(dict(zip(env.possible_agents, expert)))

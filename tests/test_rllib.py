@@ -123,15 +123,26 @@ def test_two_iterations_two_runners_write_checkpoints_that_eval_scores(tmp_path)
     expected = module.forward_inference({"obs": torch.as_tensor(normalised, dtype=torch.float32)})["action_dist_inputs"][:, :2]
     np.testing.assert_allclose(policy.act(observations), expected.detach().numpy(), atol=1e-5)
 
-    for policy_path in (out, os.path.join(out, "checkpoint")):
+    # The checkpoint unpickles when RLlib restores it: scored only with --allow-pickle.
+    checkpoint = os.path.join(out, "checkpoint")
+    for policy_path, flags in ((out, []), (checkpoint, ["--allow-pickle"])):
         scores = tmp_path / ("scores-" + os.path.basename(policy_path))
         result = subprocess.run(
             _command("eval", "--policy", policy_path, "--task", "paper-1-v1", "--episodes", "2", "--no-plots",
-                     "--no-progress", "--resamples", "50", "--out", str(scores)),
+                     "--no-progress", "--resamples", "50", "--out", str(scores), *flags),
             cwd=ROOT, env=_environment(), capture_output=True, text=True, timeout=HANG_GUARD_S)
         assert result.returncode == 0, result.stderr[-4000:]
         report = json.load(open(scores / "scores.json"))
         assert "paper-1-v1" in json.dumps(report)
+    refused = subprocess.run(_command("eval", "--policy", checkpoint, "--task", "paper-1-v1", "--out",
+                                      str(tmp_path / "refused")),
+                             cwd=ROOT, env=_environment(), capture_output=True, text=True, timeout=HANG_GUARD_S)
+    assert refused.returncode == 2 and "RLlib restores a checkpoint by unpickling it" in refused.stderr
+    converted = str(tmp_path / "converted.pt")
+    result = subprocess.run(_command("convert", checkpoint, "--out", converted, "--allow-pickle"), cwd=ROOT,
+                            env=_environment(), capture_output=True, text=True, timeout=HANG_GUARD_S)
+    assert result.returncode == 0, result.stderr[-4000:]
+    np.testing.assert_array_equal(TorchMLPPolicy(converted, obs_dim).act(observations), policy.act(observations))
 
 
 @needs_ray

@@ -51,8 +51,8 @@ def test_frenet_action_is_held_in_the_world_frame_over_the_period():
 def test_expert_from_observations_equals_the_papers_world_frame_law():
     rng = np.random.default_rng(2)
     for formation, target in (("paper-1", "static"), ("paper-2", "figure-eight"), ("paper-3", "circle")):
-        env = fm.parallel_env(formation=formation, target=target, max_acceleration=1e6)
-        world_env = fm.parallel_env(formation=formation, target=target, max_acceleration=1e6, action_frame="world")
+        env = fm.parallel_env(formation=formation, target=target, max_acceleration=1e6, space_dtype="float64")
+        world_env = fm.parallel_env(formation=formation, target=target, max_acceleration=1e6, action_frame="world", space_dtype="float64")
         expert = LimitCycleExpert(env)
         world_expert = LimitCycleExpert(world_env)
         for _ in range(20):

@@ -37,7 +37,7 @@ def hand_state(positions, velocities, time):
 @pytest.mark.parametrize("backend", ["auto", "numpy"])
 @pytest.mark.parametrize("dtype", ["float64", "float32"])
 def test_state_is_the_world_frame_state_relative_to_the_target(backend, dtype):
-    env = fm.parallel_env(formation=SPEC, target=TARGET, dt=DT, backend=backend, dtype=dtype)
+    env = fm.parallel_env(formation=SPEC, target=TARGET, dt=DT, backend=backend, dtype=dtype, space_dtype=dtype)
     positions = np.array([[2.5, 0.0], [0.0, 1.5], [-0.5, -1.0]])
     velocities = np.array([[0.1, -0.2], [0.3, 0.4], [-0.5, 0.05]])
     env.reset(options={"positions": positions, "velocities": velocities})

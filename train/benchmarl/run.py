@@ -222,27 +222,26 @@ def _normalised_policy(experiment: Experiment, task: FormationTaskClass) -> Any:
 
 
 # ---------------------------------------------------------------------------- the run
-def _as_tensors(value: Any) -> Any:
+def _map_leaves(value: Any, kind: type, convert: Any) -> Any:
+    """``value`` with every leaf of type ``kind`` in its dicts, lists and tuples replaced by ``convert(leaf)``."""
+    if isinstance(value, kind):
+        return convert(value)
+    if isinstance(value, dict):
+        return {key: _map_leaves(item, kind, convert) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return type(value)(_map_leaves(item, kind, convert) for item in value)
+    return value
+
+
+def _as_tensors(state: Any) -> Any:
     """A simulator state with its numpy arrays as tensors: BenchMARL's restore reads checkpoints
     with ``torch.load``'s default ``weights_only``, which takes tensors, not numpy arrays."""
-    if isinstance(value, np.ndarray):
-        return torch.from_numpy(value.copy())
-    if isinstance(value, dict):
-        return {key: _as_tensors(item) for key, item in value.items()}
-    if isinstance(value, (list, tuple)):
-        return type(value)(_as_tensors(item) for item in value)
-    return value
+    return _map_leaves(state, np.ndarray, lambda array: torch.from_numpy(array.copy()))
 
 
-def _as_arrays(value: Any) -> Any:
+def _as_arrays(state: Any) -> Any:
     """The inverse of :func:`_as_tensors`."""
-    if isinstance(value, torch.Tensor):
-        return value.numpy()
-    if isinstance(value, dict):
-        return {key: _as_arrays(item) for key, item in value.items()}
-    if isinstance(value, (list, tuple)):
-        return type(value)(_as_arrays(item) for item in value)
-    return value
+    return _map_leaves(state, torch.Tensor, lambda tensor: tensor.numpy())
 
 
 def _simulator(env: Any) -> Any:
