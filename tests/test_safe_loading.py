@@ -7,6 +7,7 @@ the marker is absent afterwards.
 """
 
 import base64
+import io
 import json
 import os
 import pickle
@@ -139,7 +140,7 @@ def test_pickled_payload_in_sb3_optimizer_is_never_opened(tmp_path, simulator):
 def test_pickled_payload_as_sb3_weights_is_refused(tmp_path, simulator, capsys):
     marker = tmp_path / "ran"
     _, path = saved_model(tmp_path, simulator.layout.size)
-    buffer = __import__("io").BytesIO()
+    buffer = io.BytesIO()
     torch.save({"action_net.weight": Payload(marker)}, buffer)
     rewrite_entry(path, "policy.pth", buffer.getvalue())
     message = f"cannot load policy from {path}: policy.pth is not a state dict of tensors (UnpicklingError)"
@@ -180,8 +181,6 @@ def test_pickled_payload_in_vecnormalize_runs_nothing(tmp_path, simulator):
 
 
 def test_data_only_unpickler_imports_nothing_it_is_told_to():
-    import io
-
     loaded = DataOnlyUnpickler(io.BytesIO(pickle.dumps({"array": np.arange(3.0), "call": Payload("/nonexistent/x")}))).load()
     np.testing.assert_array_equal(loaded["array"], np.arange(3.0))
     assert loaded["call"].global_name in ("io.open", "builtins.open")
@@ -215,7 +214,6 @@ def test_pickled_object_in_pt_file_is_refused(tmp_path, simulator):
     with pytest.raises(PolicyLoadError, match=f"^{re.escape(message)}$"):
         make_policy(str(path), simulator)
     assert not marker.exists()
-    assert not os.path.exists(marker)
 
 
 def test_convert_writes_a_pt_that_acts_as_the_sb3_model(tmp_path, simulator, capsys):
